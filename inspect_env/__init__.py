@@ -1,0 +1,38 @@
+"""inspect_env: a 7-DoF arm with a LiDAR around a mock space station, for active inspection.
+
+The simulation core: station layouts (:func:`load_layout`, :func:`random_layout`), damage
+synthesis (:class:`DamageConfig`), the arm and the world (:func:`build_station`) and the LiDAR
+(:class:`Lidar`, :class:`LidarConfig`). Off-screen rendering uses EGL on headless Linux.
+"""
+
+import os
+import sys
+
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first `import mujoco`
+
+from inspect_env.damage import TIERS, DamageConfig  # noqa: E402
+from inspect_env.kinematics import ARM_JOINTS, IKConfig  # noqa: E402
+from inspect_env.layout import Layout, layout_from_dict, load_layout, shipped_layouts  # noqa: E402
+from inspect_env.lidar import Lidar, LidarConfig, Scan  # noqa: E402
+from inspect_env.procedural import random_layout  # noqa: E402
+from inspect_env.station import DamageSite, Station, SurfaceSamples, build_station  # noqa: E402
+
+__all__ = [
+    "ARM_JOINTS",
+    "TIERS",
+    "DamageConfig",
+    "DamageSite",
+    "IKConfig",
+    "Layout",
+    "Lidar",
+    "LidarConfig",
+    "Scan",
+    "Station",
+    "SurfaceSamples",
+    "build_station",
+    "layout_from_dict",
+    "load_layout",
+    "random_layout",
+    "shipped_layouts",
+]

@@ -1,0 +1,148 @@
+"""Benchmarks of the simulation core, side by side in one run (``python -m inspect_env bench``).
+
+Figures printed:
+
+* LiDAR rays/s end to end (``Lidar.scan``: transform, raycast, noise, dropout, ground-truth
+  labels) against a bare ``mujoco.mj_multiRay`` call on the same model and rays (target >= 0.8);
+* the same rays cast with trimesh's ray caster on the same (damaged, world-frame) meshes
+  (target: the LiDAR is faster);
+* ``build_station`` wall time with 3 damage sites (target median <= 150 ms).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import trimesh
+
+from inspect_env.damage import DamageConfig
+from inspect_env.layout import load_layout
+from inspect_env.lidar import Lidar, LidarConfig
+from inspect_env.station import STATION_GROUP, Station, build_station
+from inspect_env.viewpoints import find_view
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Seconds per call over repeats: median and the interquartile range."""
+
+    median: float
+    q25: float
+    q75: float
+
+
+def time_calls(fn: Callable[[], object], repeats: int, warmup: int = 2) -> Timing:
+    """Time ``fn`` ``repeats`` times after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - start)
+    q25, median, q75 = np.percentile(samples, [25, 50, 75])
+    return Timing(float(median), float(q25), float(q75))
+
+
+def _scan_pose(station: Station) -> None:
+    """Point the LiDAR at the habitat's first damage site (a typical inspection view)."""
+    site = station.sites[0]
+    q = find_view(station, site.center_world, site.normal_world)
+    if q is None:
+        raise RuntimeError("benchmark: no reachable view of the first damage site")
+    station.set_arm(q)
+
+
+def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[str, float]:
+    """Rays/s of ``Lidar.scan``, a bare ``mj_multiRay`` and trimesh on the same rays."""
+    lidar = Lidar(config)
+    rng = np.random.default_rng(0)
+    origin, rotation = station.sensor_pose()
+    vec = (lidar.directions_sensor @ rotation.T).ravel()
+    n = config.n_rays
+    geomid, dist, normal = np.empty(n, np.int32), np.empty(n), np.empty(3 * n)
+    group = np.zeros(6, np.uint8)
+    group[STATION_GROUP] = 1
+
+    def bare() -> None:
+        mujoco.mj_multiRay(
+            station.model,
+            station.data,
+            origin,
+            vec,
+            group,
+            1,
+            -1,
+            geomid,
+            dist,
+            normal,
+            n,
+            config.max_range,
+        )
+
+    # interleave the two so that machine noise hits both alike
+    bare_t, scan_t = [], []
+    for _ in range(5):
+        bare_t.append(time_calls(bare, max(1, repeats // 5)).median)
+        scan_t.append(time_calls(lambda: lidar.scan(station, rng), max(1, repeats // 5)).median)
+    bare_s, scan_s = float(np.median(bare_t)), float(np.median(scan_t))
+
+    world = trimesh.util.concatenate(
+        [
+            trimesh.Trimesh(c.to_world(m.vertices), m.faces, process=False)
+            for c, m in zip(station.components, station.meshes, strict=True)
+        ]
+    )
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(world)
+    caster.intersects_first(origin[None], vec.reshape(-1, 3)[:1])  # builds its BVH, untimed
+    origins = np.repeat(origin[None], n, 0)
+    directions = vec.reshape(-1, 3)
+    tri_s = time_calls(
+        lambda: caster.intersects_location(origins, directions, multiple_hits=False),
+        max(1, repeats // 20),
+        warmup=1,
+    ).median
+    return {
+        "rays": n,
+        "scan_s": scan_s,
+        "bare_s": bare_s,
+        "trimesh_s": tri_s,
+        "returns": len(lidar.scan(station, rng)),
+    }
+
+
+def build_figures(repeats: int, n_sites: int = 3) -> Timing:
+    """``build_station`` time on ``gateway-mock`` with new damage each call."""
+    layout = load_layout("gateway-mock")
+    seeds = iter(range(10_000))
+    return time_calls(
+        lambda: build_station(layout, DamageConfig(n_sites=n_sites), next(seeds)), repeats
+    )
+
+
+def run(repeats: int = 50) -> list[str]:
+    """Run every benchmark and return the report lines (also printed by the CLI)."""
+    lines = ["inspect_env benchmark (gateway-mock, medium damage)"]
+    station = build_station(load_layout("gateway-mock"), DamageConfig(n_sites=3), seed=0)
+    _scan_pose(station)
+    lines.append(
+        f"{'LiDAR rays':>12} {'scan rays/s':>12} {'bare rays/s':>12} {'ratio':>6} "
+        f"{'trimesh rays/s':>15} {'x trimesh':>10}"
+    )
+    for rows, cols in ((64, 64), (128, 128)):
+        f = lidar_figures(station, LidarConfig(rows=rows, cols=cols), repeats)
+        lines.append(
+            f"{f['rays']:>12d} {f['rays'] / f['scan_s']:>12,.0f} {f['rays'] / f['bare_s']:>12,.0f} "
+            f"{f['bare_s'] / f['scan_s']:>6.2f} {f['rays'] / f['trimesh_s']:>15,.0f} "
+            f"{f['trimesh_s'] / f['scan_s']:>10.1f}"
+        )
+    build = build_figures(max(5, repeats // 3))
+    lines.append(
+        f"build_station, 3 damage sites: median {build.median * 1e3:.0f} ms "
+        f"(IQR {build.q25 * 1e3:.0f}-{build.q75 * 1e3:.0f} ms)"
+    )
+    return lines

@@ -1,0 +1,188 @@
+"""A range-limited raster LiDAR on the arm's end effector: one ``mj_multiRay`` call per scan.
+
+Sensor frame (the arm's ``lidar`` site): +z is the boresight, +x the horizontal scan axis,
++y the vertical one. Ray (row ``i``, col ``j``) has azimuth ``az_j`` about -y and elevation
+``el_i`` towards +y, spread evenly over the fields of view:
+``d = (cos el sin az, sin el, cos el cos az)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from inspect_env.station import STATION_GROUP, Station
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """LiDAR settings, validated on construction (angles in radians, distances in metres)."""
+
+    rows: int = 64
+    cols: int = 64
+    h_fov: float = math.radians(40.0)
+    v_fov: float = math.radians(40.0)
+    min_range: float = 0.3
+    max_range: float = 8.0
+    range_noise: float = 0.002
+    """Standard deviation of the Gaussian range noise, metres."""
+    dropout: float = 0.01
+    """Probability that a return is lost at random."""
+    max_incidence: float = math.radians(80.0)
+    """Returns whose angle between ray and surface normal exceeds this are lost (grazing)."""
+
+    def __post_init__(self) -> None:
+        for name in ("rows", "cols"):
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"LidarConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("h_fov", "v_fov"):
+            value = getattr(self, name)
+            if not 0 < value < math.pi:
+                raise ValueError(f"LidarConfig.{name} must be in (0, pi) radians, got {value!r}")
+        if not 0 <= self.min_range < self.max_range or not math.isfinite(self.max_range):
+            raise ValueError(
+                f"LidarConfig.min_range/max_range need 0 <= min_range < max_range < inf, got "
+                f"{self.min_range!r}, {self.max_range!r}"
+            )
+        if not self.range_noise >= 0:
+            raise ValueError(f"LidarConfig.range_noise must be >= 0, got {self.range_noise!r}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"LidarConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        if not 0 < self.max_incidence <= math.pi / 2:
+            raise ValueError(
+                f"LidarConfig.max_incidence must be in (0, pi/2] radians, "
+                f"got {self.max_incidence!r}"
+            )
+
+    @property
+    def n_rays(self) -> int:
+        return self.rows * self.cols
+
+    def ray_directions(self) -> np.ndarray:
+        """Unit ray directions in the sensor frame, (rows * cols, 3), row-major."""
+        az = (np.arange(self.cols) + 0.5) / self.cols * self.h_fov - self.h_fov / 2
+        el = (np.arange(self.rows) + 0.5) / self.rows * self.v_fov - self.v_fov / 2
+        el, az = np.meshgrid(el, az, indexing="ij")
+        d = np.stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)], -1)
+        return d.reshape(-1, 3)
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One LiDAR scan: the returns that survived, with per-point ground truth.
+
+    ``component_id`` and ``site_id`` are ground truth, for rewards and evaluation only.
+    """
+
+    points_world: np.ndarray  # (N, 3) float32
+    points_sensor: np.ndarray  # (N, 3) float32
+    ranges: np.ndarray  # (N,) float32, measured (noisy) range along the ray
+    normals_world: np.ndarray  # (N, 3) float32, surface normal at the true hit
+    component_id: np.ndarray  # (N,) int32, index into the layout's components
+    site_id: np.ndarray  # (N,) int32, damage site index, -1 where not on damage
+    ray_index: np.ndarray  # (N,) int32, row * cols + col of each return
+    sensor_position: np.ndarray = field(repr=False)  # (3,) world
+    sensor_rotation: np.ndarray = field(repr=False)  # (3, 3) sensor -> world
+    config: LidarConfig = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.ranges)
+
+
+class Lidar:
+    """Raycasts scans of a :class:`~inspect_env.station.Station` from the arm's LiDAR site."""
+
+    def __init__(self, config: LidarConfig | None = None) -> None:
+        self.config = config or LidarConfig()
+        self.directions_sensor = self.config.ray_directions()
+        n = self.config.n_rays
+        self._geomid = np.empty(n, dtype=np.int32)
+        self._dist = np.empty(n, dtype=np.float64)
+        self._normal = np.empty(3 * n, dtype=np.float64)
+        self._geomgroup = np.zeros(6, dtype=np.uint8)
+        self._geomgroup[STATION_GROUP] = 1  # only the station: the arm's geoms are excluded
+        self._cos_incidence = math.cos(self.config.max_incidence)
+
+    def scan(self, station: Station, rng: np.random.Generator | None = None) -> Scan:
+        """Scan from the arm's current pose.
+
+        Parameters
+        ----------
+        station : the world, with the arm where it should scan from.
+        rng : source of range noise and dropout. ``None`` gives an ideal scan (no noise, no
+            random dropout; range limits and grazing losses still apply).
+        """
+        cfg = self.config
+        origin, rotation = station.sensor_pose()
+        vec = self.directions_sensor @ rotation.T
+        mujoco.mj_multiRay(
+            station.model,
+            station.data,
+            origin,
+            vec.ravel(),
+            self._geomgroup,
+            1,
+            -1,
+            self._geomid,
+            self._dist,
+            self._normal,
+            cfg.n_rays,
+            cfg.max_range,
+        )
+        normal = self._normal.reshape(-1, 3)
+        cos_incidence = -np.einsum("ij,ij->i", normal, vec)
+        keep = (self._geomid >= 0) & (self._dist >= cfg.min_range) & (self._dist <= cfg.max_range)
+        keep &= cos_incidence >= self._cos_incidence
+        if rng is not None and cfg.dropout > 0:
+            keep &= rng.random(cfg.n_rays) >= cfg.dropout
+        index = np.flatnonzero(keep).astype(np.int32)
+        true_range = self._dist[index]
+        ranges = true_range
+        if rng is not None and cfg.range_noise > 0:
+            ranges = true_range + rng.normal(0.0, cfg.range_noise, len(index))
+        directions = self.directions_sensor[index]
+        points_sensor = directions * ranges[:, None]
+        points_world = origin + vec[index] * ranges[:, None]
+        component_id = station.geom_component[self._geomid[index]]
+        normals_world = normal[index]
+        site_id = _label_sites(
+            station, origin + vec[index] * true_range[:, None], normals_world, component_id
+        )
+        return Scan(
+            points_world=points_world.astype(np.float32),
+            points_sensor=points_sensor.astype(np.float32),
+            ranges=ranges.astype(np.float32),
+            normals_world=normals_world.astype(np.float32),
+            component_id=component_id,
+            site_id=site_id,
+            ray_index=index,
+            sensor_position=origin,
+            sensor_rotation=rotation,
+            config=cfg,
+        )
+
+
+def _label_sites(
+    station: Station, hits_world: np.ndarray, normals_world: np.ndarray, component_id: np.ndarray
+) -> np.ndarray:
+    """Damage-site id of each true hit point (-1 off damage), by the sites' own region rule."""
+    site_id = np.full(len(hits_world), -1, dtype=np.int32)
+    for site in station.sites:
+        on_component = np.flatnonzero(component_id == site.component_id)
+        if len(on_component) == 0:
+            continue
+        near = on_component[
+            np.linalg.norm(hits_world[on_component] - site.center_world, axis=1) < site.radius
+        ]
+        if len(near) == 0:
+            continue
+        component = station.components[site.component_id]
+        inside = site.crater.region_mask(
+            component.to_local(hits_world[near]), normals_world[near] @ component.rotation
+        )
+        site_id[near[inside]] = site.site_id
+    return site_id

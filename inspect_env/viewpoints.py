@@ -1,0 +1,51 @@
+"""Sensor poses that view a surface point: stand-off candidates and the first reachable one."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+
+from inspect_env.station import Station
+
+STANDOFFS: tuple[float, ...] = (3.0, 2.0, 4.0, 1.5, 5.0)
+"""Default stand-off distances tried, metres, in order of preference."""
+
+TILTS: tuple[float, ...] = (0.0, np.radians(25.0), np.radians(50.0))
+"""Angles between the view axis and the surface normal tried, radians."""
+
+
+def candidate_positions(
+    target: np.ndarray,
+    normal: np.ndarray,
+    standoffs: Sequence[float] = STANDOFFS,
+    tilts: Sequence[float] = TILTS,
+    n_azimuth: int = 6,
+) -> Iterator[np.ndarray]:
+    """Sensor positions looking at ``target``: along ``normal``, then tilted around it."""
+    normal = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    for tilt in tilts:
+        azimuths = [0.0] if tilt == 0 else np.linspace(0, 2 * np.pi, n_azimuth, endpoint=False)
+        for standoff in standoffs:
+            for phi in azimuths:
+                axis = np.cos(tilt) * normal + np.sin(tilt) * (np.cos(phi) * u + np.sin(phi) * v)
+                yield np.asarray(target, dtype=float) + standoff * axis
+
+
+def find_view(
+    station: Station,
+    target: np.ndarray,
+    normal: np.ndarray,
+    standoffs: Sequence[float] = STANDOFFS,
+    tilts: Sequence[float] = TILTS,
+) -> np.ndarray | None:
+    """Joint vector of the first reachable, collision-free pose viewing ``target``, or None."""
+    for position in candidate_positions(target, normal, standoffs, tilts):
+        q = station.solve_ik(position, target)
+        if q is not None:
+            return q
+    return None

@@ -1,0 +1,110 @@
+"""Layout schema: loading, validation errors that name the field, procedural stations."""
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from inspect_env import layout_from_dict, load_layout, random_layout, shipped_layouts
+from inspect_env.shapes import SHAPES, primitive_mesh, signed_distance
+
+
+def gateway_dict():
+    from inspect_env.layout import STATIONS_DIR
+
+    return json.loads((STATIONS_DIR / "gateway-mock.json").read_text())
+
+
+def test_gateway_mock_is_shipped_and_gateway_like(gateway):
+    assert "gateway-mock" in shipped_layouts()
+    assert len(gateway.components) >= 8
+    assert {c.shape for c in gateway.components} == set(SHAPES)
+    assert len(gateway.arm_bases) >= 1
+
+
+def test_round_trip_through_json(gateway, tmp_path):
+    path = gateway.save(tmp_path / "copy.json")
+    again = load_layout(path)
+    assert again.component_names == gateway.component_names
+    for a, b in zip(again.components, gateway.components, strict=True):
+        np.testing.assert_allclose(a.pos, b.pos)
+        np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-12)
+
+
+def test_euler_is_intrinsic_xyz():
+    data = gateway_dict()
+    habitat = layout_from_dict(data).components[0]
+    # euler [0, pi/2, 0]: the cylinder's local z (its axis) lies along world x
+    np.testing.assert_allclose(habitat.rotation @ [0, 0, 1], [1, 0, 0], atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "words"),
+    [
+        (lambda d: d["components"][0].update(shape="sphere"), ["habitat", "shape", "cone"]),
+        (lambda d: d["components"][1].update(size=[1.5, -3.0]), ["power_module", "size"]),
+        (lambda d: d["components"][2].update(size=[0.6]), ["thruster_nozzle", "size"]),
+        (lambda d: d["components"][3].pop("pos"), ["refuel_module", "pos"]),
+        (lambda d: d["components"][4].pop("shape"), ["comm_antenna", "shape"]),
+        (lambda d: d.pop("arm_bases"), ["arm_bases"]),
+        (lambda d: d["components"][5].update(pos=[0.5, 0.5, 0.0]), ["airlock", "pos", "inside"]),
+        (lambda d: d["components"][6].update(pos=[40.0, 0.0, 0.0]), ["logistics_block", "view"]),
+        (lambda d: d["components"][7].update(name="habitat"), ["habitat", "name"]),
+        (lambda d: d["components"][0].update(quat=[0, 0, 0, 0]), ["habitat", "quat"]),
+    ],
+)
+def test_bad_layouts_name_the_component_and_field(mutate, words):
+    data = copy.deepcopy(gateway_dict())
+    mutate(data)
+    with pytest.raises(ValueError) as error:
+        layout_from_dict(data)
+    for word in words:
+        assert word in str(error.value)
+
+
+def test_unknown_station_name_lists_the_shipped_ones():
+    with pytest.raises(ValueError, match="gateway-mock"):
+        load_layout("no-such-station")
+
+
+def test_docked_components_are_not_overlaps():
+    data = gateway_dict()
+    layout_from_dict(data)  # habitat and power module share an end face: legal
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_meshes_are_closed_and_match_the_exact_distance(shape):
+    size = {
+        "cone": [0.8, 1.5],
+        "cube": [2.0, 1.0, 0.5],
+        "cylinder": [1.6, 3.0],
+        "pyramid": [1.0, 1.2],
+    }[shape]
+    mesh = primitive_mesh(shape, size)
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+    samples = mesh.sample(500, seed=0)
+    assert np.abs(signed_distance(shape, size, samples)).max() < 1e-3  # facets within sagitta
+    assert signed_distance(shape, size, np.zeros((1, 3)))[0] < 0
+    assert signed_distance(shape, size, np.array([[0.0, 0.0, 5.0]]))[0] > 3.0
+
+
+def test_pyramid_distance_matches_trimesh():
+    import trimesh
+
+    mesh = primitive_mesh("pyramid", [1.0, 1.2])
+    points = np.random.default_rng(0).uniform(-1.5, 1.5, (2000, 3))
+    reference = -trimesh.proximity.signed_distance(mesh, points)
+    np.testing.assert_allclose(signed_distance("pyramid", [1.0, 1.2], points), reference, atol=1e-6)
+
+
+def test_random_layouts_are_valid_deterministic_and_varied():
+    a = random_layout(np.random.default_rng(3))
+    b = random_layout(np.random.default_rng(3))
+    c = random_layout(np.random.default_rng(4))
+    assert a.to_dict() == b.to_dict()
+    assert a.to_dict() != c.to_dict()
+    assert 6 <= len(a.components) <= 10
+    layout_from_dict(a.to_dict())  # passes the same validation as a hand-written layout
+    with pytest.raises(ValueError, match="n_components"):
+        random_layout(np.random.default_rng(0), n_components=(5, 2))
