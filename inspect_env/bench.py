@@ -26,6 +26,10 @@ from inspect_env.station import STATION_GROUP, Station, build_station
 from inspect_env.viewpoints import find_view
 
 
+TRIMESH_RAYS = 128
+"""Rays given to trimesh's (embree-less) ray caster; its time is scaled to the full scan."""
+
+
 @dataclass(frozen=True)
 class Timing:
     """Seconds per call over repeats: median and the interquartile range."""
@@ -98,14 +102,17 @@ def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[s
         ]
     )
     caster = trimesh.ray.ray_triangle.RayMeshIntersector(world)
-    caster.intersects_first(origin[None], vec.reshape(-1, 3)[:1])  # builds its BVH, untimed
-    origins = np.repeat(origin[None], n, 0)
-    directions = vec.reshape(-1, 3)
+    caster.intersects_first(origin[None], vec.reshape(-1, 3)[:1])  # builds its tree, untimed
+    # trimesh's caster needs memory per ray-triangle candidate (about 1 GB for 256 rays here),
+    # so it gets an evenly spread subset of the same rays and is compared per ray
+    subset = np.linspace(0, n - 1, TRIMESH_RAYS).astype(int)
+    origins = np.repeat(origin[None], len(subset), 0)
+    directions = vec.reshape(-1, 3)[subset]
     tri_s = time_calls(
         lambda: caster.intersects_location(origins, directions, multiple_hits=False),
-        max(1, repeats // 20),
+        3,
         warmup=1,
-    ).median
+    ).median * (n / len(subset))
     return {
         "rays": n,
         "scan_s": scan_s,
