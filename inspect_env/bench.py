@@ -25,7 +25,6 @@ from inspect_env.lidar import Lidar, LidarConfig
 from inspect_env.station import STATION_GROUP, Station, build_station
 from inspect_env.viewpoints import find_view
 
-
 TRIMESH_RAYS = 128
 """Rays given to trimesh's (embree-less) ray caster; its time is scaled to the full scan."""
 
