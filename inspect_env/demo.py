@@ -9,7 +9,7 @@ import imageio.v3 as iio
 import numpy as np
 import trimesh
 
-from inspect_env.damage import DamageConfig
+from inspect_env.damage import DamageConfig, export_mesh
 from inspect_env.layout import load_layout
 from inspect_env.lidar import Lidar, LidarConfig, Scan
 from inspect_env.render import DAMAGE_RGBA, SURFACE_RGBA, CameraView, StationRenderer
@@ -34,7 +34,7 @@ def run_demo(
     width: int = 960,
     height: int = 720,
 ) -> dict:
-    """Scan the first reachable damage site of a station; write scan.ply, station.png, demo.json.
+    """Scan the first reachable damage site; write the scan, its damaged mesh, PNGs and JSON.
 
     Returns the summary written to ``demo.json``.
     """
@@ -51,6 +51,13 @@ def run_demo(
             break
     scan = lidar.scan(world, np.random.default_rng(seed))
     write_scan_ply(scan, out / "scan.ply")
+    files = ["scan.ply"]
+    if viewed is not None:
+        component = world.components[viewed.component_id]
+        mesh = world.meshes[viewed.component_id].copy()
+        mesh.vertices = component.to_world(mesh.vertices)
+        export_mesh(mesh, out / f"damaged_{component.name}.ply")
+        files.append(f"damaged_{component.name}.ply")
     renderer = StationRenderer(width, height)
     sensor, _ = world.sensor_pose()
     overview = CameraView.looking_from(
@@ -91,7 +98,7 @@ def run_demo(
                 {world.layout.components[i].name for i in np.unique(scan.component_id)}
             ),
         },
-        "files": ["scan.ply", "station.png"] + (["closeup.png"] if viewed else []) + ["demo.json"],
+        "files": files + ["station.png"] + (["closeup.png"] if viewed else []) + ["demo.json"],
     }
     (out / "demo.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
