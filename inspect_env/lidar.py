@@ -17,6 +17,12 @@ import numpy as np
 from inspect_env.station import STATION_GROUP, Station
 
 
+DAMAGE_MIN_DEPTH = 0.001
+"""A return counts as damage where the surface lies at least this far below nominal, metres.
+
+Above the facets' largest deviation from curved surfaces (0.5 mm, ``shapes.SAGITTA``)."""
+
+
 @dataclass(frozen=True)
 class LidarConfig:
     """LiDAR settings, validated on construction (angles in radians, distances in metres)."""
@@ -83,7 +89,7 @@ class Scan:
     ranges: np.ndarray  # (N,) float32, measured (noisy) range along the ray
     normals_world: np.ndarray  # (N, 3) float32, surface normal at the true hit
     component_id: np.ndarray  # (N,) int32, index into the layout's components
-    site_id: np.ndarray  # (N,) int32, damage site index, -1 where not on damage
+    site_id: np.ndarray  # (N,) int32, damage site index, -1 off damage (see DAMAGE_MIN_DEPTH)
     ray_index: np.ndarray  # (N,) int32, row * cols + col of each return
     sensor_position: np.ndarray = field(repr=False)  # (3,) world
     sensor_rotation: np.ndarray = field(repr=False)  # (3, 3) sensor -> world
@@ -169,7 +175,12 @@ class Lidar:
 def _label_sites(
     station: Station, hits_world: np.ndarray, normals_world: np.ndarray, component_id: np.ndarray
 ) -> np.ndarray:
-    """Damage-site id of each true hit point (-1 off damage), by the sites' own region rule."""
+    """Damage-site id of each true hit point, -1 off damage.
+
+    A return is on site ``s`` when its true hit point lies in the site's region (the crater's
+    own rule: within the radius, on the site's side) *and* at least :data:`DAMAGE_MIN_DEPTH`
+    below the nominal surface: the flat ground between a site's pits is not damage.
+    """
     site_id = np.full(len(hits_world), -1, dtype=np.int32)
     for site in station.sites:
         on_component = np.flatnonzero(component_id == site.component_id)
@@ -184,5 +195,7 @@ def _label_sites(
         inside = site.crater.region_mask(
             component.to_local(hits_world[near]), normals_world[near] @ component.rotation
         )
-        site_id[near[inside]] = site.site_id
+        near = near[inside]
+        depth = -component.signed_distance(hits_world[near])
+        site_id[near[depth >= DAMAGE_MIN_DEPTH]] = site.site_id
     return site_id

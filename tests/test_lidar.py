@@ -8,6 +8,7 @@ import pytest
 import trimesh
 
 from inspect_env import Lidar, LidarConfig
+from inspect_env.lidar import DAMAGE_MIN_DEPTH
 
 IDEAL = LidarConfig(range_noise=0.0, dropout=0.0)
 
@@ -62,13 +63,17 @@ def test_returns_on_damaged_faces_carry_their_site_id(station, at_site):
     mine = np.flatnonzero(scan.component_id == cid)
     local = component.to_local(scan.points_world[mine])
     _, _, face = trimesh.proximity.closest_point(mesh, local)
-    centre = at_site.crater.center
-    inner = np.linalg.norm(mesh.vertices - centre, axis=1) < 0.9 * at_site.radius
-    # damaged faces whose three vertices lie well inside the site's radius
-    interior = np.isin(face, at_site.face_ids) & inner[mesh.faces[face]].all(axis=1)
-    assert interior.sum() >= 10
-    assert np.all(scan.site_id[mine[interior]] == at_site.site_id)
+    depth = -station.components[cid].signed_distance(component.to_world(mesh.vertices))
+    # damaged faces whose three vertices all sank well below the nominal surface
+    deep = np.isin(face, at_site.face_ids) & (depth[mesh.faces[face]] > 2 * DAMAGE_MIN_DEPTH).all(1)
+    assert deep.sum() >= 10
+    assert np.all(scan.site_id[mine[deep]] == at_site.site_id)
+    # returns on faces the site left alone are never damage
+    untouched = ~np.isin(face, at_site.face_ids) & (scan.site_id[mine] == at_site.site_id)
+    assert not untouched.any()
     labelled = scan.site_id == at_site.site_id
+    labelled_depth = -component.signed_distance(scan.points_world[labelled].astype(float))
+    assert labelled_depth.min() > DAMAGE_MIN_DEPTH - 1e-4
     assert np.all(scan.component_id[labelled] == cid)
     distance = np.linalg.norm(scan.points_world[labelled] - at_site.center_world, axis=1)
     assert distance.max() <= at_site.radius + 1e-4
