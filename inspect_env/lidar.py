@@ -16,7 +16,6 @@ import numpy as np
 
 from inspect_env.station import STATION_GROUP, Station
 
-
 DAMAGE_MIN_DEPTH = 0.001
 """A return counts as damage where the surface lies at least this far below nominal, metres.
 
