@@ -10,8 +10,10 @@ The pattern is the thesis's Blender node group (Voronoi texture, F1, Euclidean -
   the distance to the nearest feature point over the 27 neighbouring cells, in cell units.
 * **Colour ramp**: ``ramp(F1)`` falls by a smoothstep from 1 at ``F1 = 0`` to 0 at
   ``F1 = ramp_position`` (0 beyond), so every feature point near the surface digs a pit.
-* **Site falloff**: ``(1 - (r/R)^2)^2`` for ``r < R``, exactly 0 beyond (``r`` = distance from
-  the site centre). Displacement ``d = depth_scale * ramp * falloff`` moves a vertex *inward*
+* **Site falloff** (:func:`site_falloff`): 1 out to ``FALLOFF_PLATEAU * R``, then a smoothstep
+  down to exactly 0 at ``R`` and beyond (``r`` = distance from the site centre), so a site is a
+  field of full-depth pits with a soft rim rather than one dimple. Displacement
+  ``d = depth_scale * ramp * falloff`` moves a vertex *inward*
   along its nominal unit normal, ``v' = v - d n``, with ``depth_scale = value * max_depth``.
 * **Side rule**: a vertex is in a site's region only if ``r < R`` and ``n . n_site > -0.5``,
   so the back face of a thin panel is never hit (:meth:`Crater.region_mask`).
@@ -25,9 +27,9 @@ reaches also depends on its pits and is reported in :attr:`DamagedMesh.max_depth
 ======  ==============  =========  ===================
 tier    radius R (m)    max depth  peak depth range
 ======  ==============  =========  ===================
-easy    0.20 - 0.35     60 mm      6.0 - 57 mm
-medium  0.10 - 0.20     30 mm      3.0 - 28.5 mm
-hard    0.05 - 0.10     12 mm      1.2 - 11.4 mm
+easy    0.20 - 0.35     100 mm     10 - 95 mm
+medium  0.10 - 0.20     50 mm      5.0 - 47.5 mm
+hard    0.05 - 0.10     20 mm      2.0 - 19 mm
 ======  ==============  =========  ===================
 
 **Subdivision rule**: before displacing, every face that can reach a site (face centroid closer
@@ -53,6 +55,7 @@ from trimesh.remesh import subdivide
 __all__ = [
     "CELL_EDGE_FRACTION",
     "DEFAULT_MAX_FACES",
+    "FALLOFF_PLATEAU",
     "EXPORT_SUFFIXES",
     "MAX_SUBDIVISION_ITERATIONS",
     "SIDE_RULE_MIN_COS",
@@ -68,7 +71,18 @@ __all__ = [
     "damage_whole_object",
     "export_mesh",
     "sample_crater",
+    "site_falloff",
 ]
+
+FALLOFF_PLATEAU = 0.5
+"""Fraction of a site's radius over which its pits keep their full depth."""
+
+
+def site_falloff(r_over_radius: np.ndarray) -> np.ndarray:
+    """Radial falloff of a site: 1 inside ``FALLOFF_PLATEAU``, smoothstep to 0 at 1, 0 beyond."""
+    t = np.clip((np.asarray(r_over_radius, float) - FALLOFF_PLATEAU) / (1 - FALLOFF_PLATEAU), 0, 1)
+    return 1.0 - t * t * (3.0 - 2.0 * t)
+
 
 CELL_EDGE_FRACTION = 0.25
 """Refined faces have their longest edge ``<= cell_size * CELL_EDGE_FRACTION``: a pit (radius
@@ -175,9 +189,9 @@ class TierSpec:
 
 
 TIERS: dict[str, TierSpec] = {
-    "easy": TierSpec((0.20, 0.35), 0.060),
-    "medium": TierSpec((0.10, 0.20), 0.030),
-    "hard": TierSpec((0.05, 0.10), 0.012),  # a few mm: what a LiDAR at a few metres just sees
+    "easy": TierSpec((0.20, 0.35), 0.100),
+    "medium": TierSpec((0.10, 0.20), 0.050),
+    "hard": TierSpec((0.05, 0.10), 0.020),  # a few mm: what a LiDAR at a few metres just sees
 }
 """Damage size tiers by name (see the module table)."""
 
@@ -190,10 +204,11 @@ class DamageConfig:
     ----------
     n_sites : sites per station, or an inclusive ``(lo, hi)`` range; 0 allowed.
     tier : one of :data:`TIERS`.
-    cell_fraction : Voronoi cell size as a fraction of the site radius. At 0.2 - 0.45 a site
-        holds about 15 - 80 cells (several pits, not one dimple), and since refined edges are
-        ``cell / 4`` a site costs about ``200 / fraction**2`` faces (1,000 - 5,000, up to 4x
-        more where halving overshoots the edge target) whatever its radius.
+    cell_fraction : Voronoi cell size as a fraction of the site radius. At 0.35 - 0.7 a site
+        holds about 6 - 25 cells: several pits, each wide enough (0.07 - 0.55 R across) for a
+        LiDAR at a few metres to put returns in it. Refined edges are ``cell / 4``, so a site
+        costs about ``200 / fraction**2`` faces (400 - 1,600, up to 4x more where halving
+        overshoots the edge target) whatever its radius.
     randomness : feature-point jitter range, thesis Table 3-2 (0.35 - 1), within [0, 1].
     value : depth range as a fraction of the tier's max depth, Table 3-2 (0.1 - 0.95).
     ramp_position : second colour-ramp stop (pit radius in cells), Table 3-2 (0.2 - 0.8).
@@ -201,7 +216,7 @@ class DamageConfig:
 
     n_sites: int | tuple[int, int] = 0
     tier: str = "medium"
-    cell_fraction: tuple[float, float] = (0.2, 0.45)
+    cell_fraction: tuple[float, float] = (0.35, 0.7)
     randomness: tuple[float, float] = (0.35, 1.0)
     value: tuple[float, float] = (0.1, 0.95)
     ramp_position: tuple[float, float] = (0.2, 0.8)
@@ -324,7 +339,7 @@ class Crater:
         return self._region(*_points_normals(points, normals))
 
     def displacement(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """Inward displacement ``depth_scale * ramp(F1) * falloff(r)`` at nominal points.
+        """Inward displacement ``depth_scale * ramp(F1) * site_falloff(r / R)`` at nominal points.
 
         Parameters
         ----------
@@ -343,8 +358,8 @@ class Crater:
         t = np.clip(self._f1(pm) / self.ramp_position, 0.0, 1.0)
         value = 1.0 - t * t * (3.0 - 2.0 * t)
         if not self.whole_object:
-            s = np.einsum("ij,ij->i", pm - self.center, pm - self.center) / self.radius**2
-            value *= (1.0 - s) ** 2
+            r = np.sqrt(np.einsum("ij,ij->i", pm - self.center, pm - self.center))
+            value *= site_falloff(r / self.radius)
         out[mask] = self.depth_scale * value
         return out
 

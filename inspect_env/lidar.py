@@ -32,7 +32,7 @@ class LidarConfig:
     v_fov: float = math.radians(40.0)
     min_range: float = 0.3
     max_range: float = 8.0
-    range_noise: float = 0.002
+    range_noise: float = 0.0015
     """Standard deviation of the Gaussian range noise, metres."""
     dropout: float = 0.01
     """Probability that a return is lost at random."""
