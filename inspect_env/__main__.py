@@ -1,4 +1,4 @@
-"""Command line: ``python -m inspect_env {demo,bench,layouts}``."""
+"""Command line: ``python -m inspect_env {demo,bench,capture,simple-objects,layouts}``."""
 
 from __future__ import annotations
 
@@ -23,6 +23,20 @@ def main(argv: list[str] | None = None) -> int:
     bench = sub.add_parser("bench", help="print LiDAR and station-build benchmark figures")
     bench.add_argument("--repeats", type=int, default=50)
 
+    cap = sub.add_parser("capture", help="LiDAR segments of random stations (detector dataset)")
+    cap.add_argument("--stations", type=int, default=20)
+    cap.add_argument("--scans", type=int, default=12, help="scans per station")
+    cap.add_argument("--tiers", default="easy,medium,hard", help="comma-separated damage tiers")
+    cap.add_argument("--seed", type=int, default=0)
+    cap.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
+
+    simple = sub.add_parser("simple-objects", help="thesis Simple Objects clouds (dataset)")
+    simple.add_argument("--style", default="random", help="full, targeted, random or damaged")
+    simple.add_argument("--per-object", type=int, default=250)
+    simple.add_argument("--points", type=int, default=2048)
+    simple.add_argument("--seed", type=int, default=0)
+    simple.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
+
     layouts = sub.add_parser("layouts", help="list shipped layouts, or write a random one")
     layouts.add_argument(
         "--random-seed",
@@ -44,6 +58,25 @@ def main(argv: list[str] | None = None) -> int:
 
             for line in run(args.repeats):
                 print(line)
+        elif args.command == "capture":
+            from inspect_env.captures import CaptureConfig, capture
+
+            config = CaptureConfig(
+                stations=args.stations,
+                scans_per_station=args.scans,
+                tiers=tuple(args.tiers.split(",")),
+                seed=args.seed,
+            )
+            dataset = capture(args.out, config)
+            print(f"{len(dataset)} segments ({int(dataset.damaged.sum())} damaged) in {args.out}")
+        elif args.command == "simple-objects":
+            from inspect_env.simple_objects import SimpleObjectsConfig, generate_simple_objects
+
+            config = SimpleObjectsConfig(
+                style=args.style, per_object=args.per_object, n_points=args.points, seed=args.seed
+            )
+            dataset = generate_simple_objects(args.out, config)
+            print(f"{len(dataset)} clouds in {args.out}")
         else:
             from inspect_env import random_layout, shipped_layouts
 

@@ -1,0 +1,278 @@
+"""One-file detector checkpoints: weights, architecture, label map, normalisation, thresholds.
+
+The file is ``torch.save`` of a plain dict, loadable with ``torch.load(weights_only=True)``::
+
+    {"format": "inspect-detector", "format_version": 1,
+     "config": {PointNetConfig fields}, "state_dict": {name: tensor},
+     "label_map": {class name: index}, "normalization": {...},
+     "thresholds": {name: float}, "metadata": {..., "torch_version": str}}
+
+Only plain containers (dict, list, tuple), str, int, float, bool, None and tensors are stored;
+numpy scalars and arrays are converted to Python numbers and lists on saving. Files are written
+atomically (a temporary file in the same folder, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from detector.model import LABEL_MAP, PointNet, PointNetConfig
+
+FORMAT = "inspect-detector"
+"""Marker stored under ``"format"``."""
+
+FORMAT_VERSION = 1
+"""Newest ``format_version`` this code writes and reads."""
+
+DEFAULT_THRESHOLD = "default"
+"""Name under which a single float ``threshold`` is stored."""
+
+_KEYS = ("config", "state_dict", "label_map", "normalization", "thresholds", "metadata")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is corrupt, or valid but incompatible with this code."""
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint; ``model`` is in eval mode."""
+
+    model: PointNet
+    config: PointNetConfig
+    label_map: dict[str, int]
+    """``{class name: label index}``."""
+    normalization: dict[str, Any]
+    """How input clouds must be prepared, as saved (e.g. ``{"method": "unit_sphere"}``)."""
+    thresholds: dict[str, float]
+    """Calibrated anomaly thresholds by name (a single saved float is under ``"default"``)."""
+    metadata: dict[str, Any]
+    """Training record (data, seed, epochs, metrics, ``torch_version``...)."""
+    path: Path
+    format_version: int
+
+    @property
+    def threshold(self) -> float | None:
+        """The ``"default"`` threshold, or None if there is none."""
+        return self.thresholds.get(DEFAULT_THRESHOLD)
+
+
+def _to_plain(value: Any, where: str) -> Any:
+    """Copy ``value`` as weights-only-loadable plain data, or raise ValueError naming the key."""
+    if value is None or isinstance(value, bool | str | int | float):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str | int):
+                raise ValueError(f"{where}: keys must be str or int, got {type(k).__name__}")
+            out[k] = _to_plain(v, f"{where}[{k!r}]")
+        return out
+    if isinstance(value, list | tuple):
+        items = [_to_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return items if isinstance(value, list) else tuple(items)
+    raise ValueError(
+        f"{where}: {type(value).__name__} cannot be stored in a checkpoint; use plain "
+        "dicts, lists, str, int, float, bool, None or tensors"
+    )
+
+
+def _check_label_map(label_map: Mapping[str, int], n_classes: int) -> dict[str, int]:
+    plain = {str(k): int(v) for k, v in label_map.items()}
+    if sorted(plain.values()) != list(range(n_classes)) or len(plain) != len(label_map):
+        raise ValueError(
+            f"label_map must map {n_classes} names onto 0..{n_classes - 1} one to one, "
+            f"got {dict(label_map)!r}"
+        )
+    return plain
+
+
+def _thresholds(threshold: float | Mapping[str, float] | None) -> dict[str, float]:
+    if threshold is None:
+        return {}
+    items = (
+        threshold.items() if isinstance(threshold, Mapping) else [(DEFAULT_THRESHOLD, threshold)]
+    )
+    out = {}
+    for name, value in items:
+        if not isinstance(name, str) or isinstance(value, bool):
+            raise ValueError(f"threshold: need str names and float values, got {name!r}: {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"threshold {name!r} must be finite, got {value!r}")
+        out[name] = value
+    return out
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    model: PointNet,
+    config: PointNetConfig | None = None,
+    *,
+    label_map: Mapping[str, int] = LABEL_MAP,
+    normalization: Mapping[str, Any],
+    threshold: float | Mapping[str, float] | None = None,
+    metadata: Mapping[str, Any],
+) -> Path:
+    """Write ``model`` and everything needed to use it to one file, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        Destination; its folder is created if missing, an existing file is replaced.
+    model : PointNet
+        The trained model (its state dict is saved; its mode is left alone).
+    config : PointNetConfig, optional
+        Must equal ``model.config`` (the default).
+    label_map : Mapping[str, int]
+        ``{class name: index}`` covering ``0 .. n_classes - 1``.
+    normalization : Mapping
+        How clouds were prepared for training, e.g. ``{"method": "unit_sphere",
+        "n_points": 2048}``; plain data only.
+    threshold : float or Mapping[str, float], optional
+        Calibrated anomaly threshold(s) in the score's units; a float is stored as
+        ``{"default": value}``.
+    metadata : Mapping
+        Training record: data description, seed, epochs, metrics...; plain data only.
+        ``torch_version`` is added.
+
+    Returns
+    -------
+    Path
+        The written file.
+    """
+    if not isinstance(model, PointNet):
+        raise ValueError(f"model must be a PointNet, got {type(model).__name__}")
+    if config is not None and config != model.config:
+        raise ValueError(f"config {config!r} differs from model.config {model.config!r}")
+    cfg = model.config
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": _to_plain(cfg.to_dict(), "config"),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "label_map": _check_label_map(label_map, cfg.n_classes),
+        "normalization": _to_plain(dict(normalization), "normalization"),
+        "thresholds": _thresholds(threshold),
+        "metadata": _to_plain({**metadata, "torch_version": torch.__version__}, "metadata"),
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _incompatible(path: Path, why: str) -> CheckpointError:
+    return CheckpointError(f"checkpoint {path} is incompatible: {why}")
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], *, map_location: str | torch.device = "cpu"
+) -> Checkpoint:
+    """Read a checkpoint written by :func:`save_checkpoint` and rebuild its model.
+
+    Parameters
+    ----------
+    path : path-like
+        The file.
+    map_location : str or torch.device
+        Device for the model's tensors.
+
+    Returns
+    -------
+    Checkpoint
+        Model in eval mode, config, label map, normalisation, thresholds, metadata.
+
+    Raises
+    ------
+    FileNotFoundError
+        No file at ``path``.
+    CheckpointError
+        The file is corrupt (truncated, not a torch file) or incompatible (wrong format
+        marker, a newer ``format_version``, a config this code rejects, a state dict that does
+        not match the config).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint file at {path}")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or not a torch file ({type(e).__name__}: {first})"
+        ) from e
+
+    if not isinstance(data, dict):
+        raise _incompatible(path, f"expected a dict, found {type(data).__name__}")
+    marker = data.get("format")
+    if marker != FORMAT:
+        raise _incompatible(path, f"format marker is {marker!r}, expected {FORMAT!r}")
+    version = data.get("format_version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise _incompatible(path, f"format_version {version!r} is not a positive int")
+    if version > FORMAT_VERSION:
+        raise _incompatible(
+            path,
+            f"format_version {version} is newer than the supported {FORMAT_VERSION}; "
+            "update the detector package",
+        )
+    missing = [k for k in _KEYS if k not in data]
+    if missing:
+        raise _incompatible(path, f"missing entries {missing}")
+    if not isinstance(data["config"], dict):
+        raise _incompatible(path, "config is not a dict")
+    try:
+        config = PointNetConfig(**data["config"])
+    except (TypeError, ValueError) as e:
+        raise _incompatible(path, f"config rejected: {e}") from e
+    model = PointNet(config)
+    try:
+        model.load_state_dict(data["state_dict"], strict=True)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        detail = " ".join(str(e).split())
+        raise _incompatible(path, f"state dict does not match the config: {detail}") from e
+    try:
+        label_map = _check_label_map(data["label_map"], config.n_classes)
+        thresholds = _thresholds(data["thresholds"])
+        normalization, metadata = dict(data["normalization"]), dict(data["metadata"])
+    except (AttributeError, TypeError, ValueError) as e:
+        raise _incompatible(path, str(e)) from e
+    model.to(map_location).eval()
+    return Checkpoint(
+        model=model,
+        config=config,
+        label_map=label_map,
+        normalization=normalization,
+        thresholds=thresholds,
+        metadata=metadata,
+        path=path,
+        format_version=version,
+    )
