@@ -1,15 +1,22 @@
-"""Point clouds in, damage scores out: PointNet classifier + decoder, Chamfer distance, checkpoints.
+"""Point clouds in, damage scores out: PointNet classifier + decoder, patch autoencoder scores.
+
+``det = detector.load(path)``; ``det.score(points)`` / ``det.score_batch(clouds)`` give a
+:class:`DamageScore` (label, class_probs, score, is_damaged, point_scores) per cloud.
 
 Knows nothing of MuJoCo or the environment: it works on ``(N, 3)`` / ``(B, N, 3)`` float
 clouds.
 """
+
+from pathlib import Path
 
 from detector.chamfer import chamfer_distance, nearest_sq_dist
 from detector.checkpoint import (
     Checkpoint,
     CheckpointError,
     load_checkpoint,
+    load_detector,
     save_checkpoint,
+    save_detector,
 )
 from detector.model import (
     LABEL_MAP,
@@ -20,8 +27,30 @@ from detector.model import (
     normalize_cloud,
     normalize_clouds,
 )
+from detector.scoring import DamageScore, Detector
+
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "assets" / "detector" / "detector.pt"
+"""Where the shipped detector lives (see its model card, ``assets/detector/README.md``)."""
+
+
+def load(path: str | Path | None = None) -> Detector:
+    """The shipped detector, or the detector checkpoint at ``path``."""
+    path = Path(path) if path is not None else SHIPPED_MODEL
+    if path == SHIPPED_MODEL and not path.exists():
+        raise FileNotFoundError(
+            f"no shipped detector at {path} yet; train one with `python -m detector train` "
+            "and pass its best.pt to detector.load(path)"
+        )
+    return load_detector(path)
+
 
 __all__ = [
+    "SHIPPED_MODEL",
+    "DamageScore",
+    "Detector",
+    "load",
+    "load_detector",
+    "save_detector",
     "LABELS",
     "LABEL_MAP",
     "Checkpoint",

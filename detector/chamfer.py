@@ -3,7 +3,7 @@
 Memory: the neighbour search runs in chunks of ``chunk`` query points, so the largest temporary
 is one ``(B, chunk, M)`` block of distances (``B * chunk * M * itemsize`` bytes), never the full
 ``(B, N, M)`` matrix. By default ``chunk`` is picked so that block fits ``memory_budget`` bytes
-(1 MiB on CPU, where cache-sized blocks are fastest; 64 MiB on accelerators). The search runs
+(16 MiB on CPU, see :data:`CPU_MEMORY_BUDGET`; 64 MiB on accelerators). The search runs
 without autograd; the distances are then recomputed from the chosen neighbours, so the autograd
 graph holds only ``(B, N, 3)`` tensors whatever the cloud sizes.
 
@@ -23,18 +23,21 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-CPU_MEMORY_BUDGET = 2**20
+CPU_MEMORY_BUDGET = 16 * 2**20
 """Default bytes for one ``(B, chunk, M)`` distance block on CPU.
 
-Small on purpose: a block that stays in the L2 cache makes the search about 4x faster than a
-64 MiB one (2 Xeon cores, B=2, N=M=8192: 62 ms vs 235 ms per direction)."""
+Measured on 2 Xeon cores, Chamfer of B=2, N=M=8192 (2 threads / 1 thread, idle machine):
+1 MiB 116 / 212 ms, 4 MiB 115 / 271 ms, 16 MiB 129 / 358 ms, 64 MiB 412 / 687 ms. With the two
+cores shared with another busy process, 2 threads took 11.8 s at 1 MiB, 1.1 s at 4 MiB and
+0.14 s at 16 MiB (each chunk's parallel regions wait for a descheduled thread), so 16 MiB is the
+robust choice."""
 
 ACCELERATOR_MEMORY_BUDGET = 64 * 2**20
 """Default bytes for one distance block on other devices (fewer, larger kernels)."""
 
 
 def default_memory_budget(device: torch.device | str) -> int:
-    """Default distance-block budget in bytes for ``device`` (CPU: 1 MiB, else 64 MiB)."""
+    """Default distance-block budget in bytes for ``device`` (CPU: 16 MiB, else 64 MiB)."""
     return CPU_MEMORY_BUDGET if torch.device(device).type == "cpu" else ACCELERATOR_MEMORY_BUDGET
 
 
@@ -163,7 +166,7 @@ def nearest_sq_dist(
         Default: the largest chunk whose block fits ``memory_budget``.
     memory_budget : int, optional
         Bytes for one distance block when ``chunk`` is None; default
-        :func:`default_memory_budget` of the device (1 MiB on CPU, 64 MiB elsewhere).
+        :func:`default_memory_budget` of the device (16 MiB on CPU, 64 MiB elsewhere).
 
     Returns
     -------

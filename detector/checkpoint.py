@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
+import re
 import tempfile
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +29,7 @@ import numpy as np
 import torch
 
 from detector.model import LABEL_MAP, PointNet, PointNetConfig
+from detector.scoring import Detector, DetectorNet, ModelConfig
 
 FORMAT = "inspect-detector"
 """Marker stored under ``"format"``."""
@@ -68,10 +72,13 @@ class Checkpoint:
 
 def _to_plain(value: Any, where: str) -> Any:
     """Copy ``value`` as weights-only-loadable plain data, or raise ValueError naming the key."""
-    if value is None or isinstance(value, bool | str | int | float):
-        return value
-    if isinstance(value, np.generic):
+    if isinstance(value, np.generic):  # before float: np.float64 subclasses float
         return value.item()
+    if value is None:
+        return None
+    for plain in (bool, int, float, str):  # also strips subclasses (TorchVersion, IntEnum)
+        if isinstance(value, plain):
+            return plain(value)
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, torch.Tensor):
@@ -173,7 +180,10 @@ def save_checkpoint(
         "thresholds": _thresholds(threshold),
         "metadata": _to_plain({**metadata, "torch_version": torch.__version__}, "metadata"),
     }
-    path = Path(path)
+    return _write_atomic(Path(path), payload)
+
+
+def _write_atomic(path: Path, payload: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -220,33 +230,9 @@ def load_checkpoint(
         not match the config).
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint file at {path}")
-    try:
-        data = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(
-            f"checkpoint {path} is corrupt or not a torch file ({type(e).__name__}: {first})"
-        ) from e
-
-    if not isinstance(data, dict):
-        raise _incompatible(path, f"expected a dict, found {type(data).__name__}")
-    marker = data.get("format")
-    if marker != FORMAT:
-        raise _incompatible(path, f"format marker is {marker!r}, expected {FORMAT!r}")
-    version = data.get("format_version")
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise _incompatible(path, f"format_version {version!r} is not a positive int")
-    if version > FORMAT_VERSION:
-        raise _incompatible(
-            path,
-            f"format_version {version} is newer than the supported {FORMAT_VERSION}; "
-            "update the detector package",
-        )
-    missing = [k for k in _KEYS if k not in data]
-    if missing:
-        raise _incompatible(path, f"missing entries {missing}")
+    data = _read_payload(path, map_location)
+    if data.get("kind", "pointnet") != "pointnet":
+        raise _incompatible(path, f"it holds a {data['kind']!r}; load it with detector.load()")
     if not isinstance(data["config"], dict):
         raise _incompatible(path, "config is not a dict")
     try:
@@ -274,5 +260,121 @@ def load_checkpoint(
         thresholds=thresholds,
         metadata=metadata,
         path=path,
-        format_version=version,
+        format_version=data["format_version"],
     )
+
+
+def _read_payload(path: Path, map_location: str | torch.device) -> dict:
+    """The checked top level of a checkpoint file (format, version, entries)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint file at {path}")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
+        text = " ".join(str(e).split())
+        if isinstance(e, pickle.UnpicklingError) and zipfile.is_zipfile(path):
+            # A whole torch file whose pickle names classes outside the weights-only allowlist.
+            found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+            what = found.group(1) if found else "objects beyond plain containers and tensors"
+            raise _incompatible(
+                path, f"it stores {what}, which weights-only loading refuses"
+            ) from e
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or not a torch file ({type(e).__name__}: {first})"
+        ) from e
+
+    if not isinstance(data, dict):
+        raise _incompatible(path, f"expected a dict, found {type(data).__name__}")
+    marker = data.get("format")
+    if marker != FORMAT:
+        raise _incompatible(path, f"format marker is {marker!r}, expected {FORMAT!r}")
+    version = data.get("format_version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise _incompatible(path, f"format_version {version!r} is not a positive int")
+    if version > FORMAT_VERSION:
+        raise _incompatible(
+            path,
+            f"format_version {version} is newer than the supported {FORMAT_VERSION}; "
+            "update the detector package",
+        )
+    missing = [k for k in _KEYS if k not in data]
+    if missing:
+        raise _incompatible(path, f"missing entries {missing}")
+    return data
+
+
+def save_detector(
+    path: str | os.PathLike[str],
+    detector: Detector,
+    metadata: Mapping[str, Any],
+    *,
+    optimizer: torch.optim.Optimizer | None = None,
+    training: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write a whole :class:`~detector.scoring.Detector` (both networks, thresholds) atomically.
+
+    ``optimizer`` and ``training`` (epoch, best loss...) make the file resumable by
+    :func:`load_training_state`; a shipped model leaves them out.
+    """
+    net = detector.net
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": "detector",
+        "config": _to_plain(net.config.to_dict(), "config"),
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "label_map": dict(LABEL_MAP),
+        "normalization": {
+            "classifier": "unit_sphere (centroid, farthest point at 1)",
+            "patches": "metric, sensor frame",
+        },
+        "thresholds": _thresholds(detector.thresholds),
+        "metadata": _to_plain({**metadata, "torch_version": torch.__version__}, "metadata"),
+    }
+    if optimizer is not None:
+        payload["optimizer"] = optimizer.state_dict()
+        payload["training"] = _to_plain(dict(training or {}), "training")
+    return _write_atomic(Path(path), payload)
+
+
+def _detector_payload(path: Path, map_location: str | torch.device) -> tuple[dict, DetectorNet]:
+    data = _read_payload(path, map_location)
+    if data.get("kind") != "detector":
+        raise _incompatible(path, "it holds a bare PointNet; load it with load_checkpoint()")
+    try:
+        net = DetectorNet(ModelConfig.from_dict(data["config"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise _incompatible(path, f"config rejected: {e}") from e
+    try:
+        net.load_state_dict(data["state_dict"], strict=True)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        detail = " ".join(str(e).split())
+        raise _incompatible(path, f"state dict does not match the config: {detail}") from e
+    return data, net
+
+
+def load_detector(path: str | os.PathLike[str], *, map_location: str = "cpu") -> Detector:
+    """Read a detector written by :func:`save_detector` (errors as :func:`load_checkpoint`)."""
+    path = Path(path)
+    data, net = _detector_payload(path, map_location)
+    thresholds = _thresholds(data["thresholds"])
+    if DEFAULT_THRESHOLD not in thresholds:
+        raise _incompatible(path, "it has no calibrated 'default' threshold")
+    metadata = {**dict(data["metadata"]), "path": str(path)}
+    return Detector(net.to(map_location), thresholds[DEFAULT_THRESHOLD], thresholds, metadata)
+
+
+def load_training_state(
+    path: str | os.PathLike[str], net: DetectorNet, optimizer: torch.optim.Optimizer
+) -> dict[str, Any]:
+    """Restore ``net`` and ``optimizer`` from a resumable checkpoint; returns its training state."""
+    path = Path(path)
+    data, saved = _detector_payload(path, "cpu")
+    if "optimizer" not in data:
+        raise _incompatible(path, "it is not resumable (no optimizer state)")
+    if saved.config != net.config:
+        raise _incompatible(path, "its model config differs from the one asked for")
+    net.load_state_dict(saved.state_dict())
+    optimizer.load_state_dict(data["optimizer"])
+    return dict(data["training"])

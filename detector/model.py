@@ -15,7 +15,8 @@ In eval mode ``forward`` takes a fused path: batch norm folded into the linear l
 processed a few at a time so the widest ``(rows, 16b)`` block stays in cache, and the last
 shared layer max-pooled before its bias and activation (valid because both activations are
 monotonic). It matches the training-mode layer stack to float rounding and is several times
-faster (run ``python -m detector.model`` for the figures).
+faster (``python -c "from detector.model import print_benchmark; print_benchmark()"`` prints
+the figures).
 """
 
 from __future__ import annotations
@@ -566,8 +567,10 @@ def measure_throughput(
     }
 
 
-def _main() -> None:
-    torch.set_num_threads(2)
+def print_benchmark(threads: int = 2) -> None:
+    """Print fused vs layer-stack eval throughput at base width 32, 2,048 points, both measured
+    in this run (sets ``torch.set_num_threads(threads)``)."""
+    torch.set_num_threads(threads)
     torch.manual_seed(0)
     for cfg in (PointNetConfig(), PointNetConfig(use_tnet=True)):
         model = PointNet(cfg).eval()
@@ -577,13 +580,9 @@ def _main() -> None:
         ref = measure_throughput(model)
         model.forward = fwd  # type: ignore[method-assign]
         print(
-            f"base {cfg.base_width}, tnet {cfg.use_tnet}, 2048 pts, 2 threads: "
+            f"base {cfg.base_width}, tnet {cfg.use_tnet}, 2048 pts, {threads} threads: "
             f"fused {fused['clouds_per_s']:.0f} clouds/s (batch 64), {fused['single_ms']:.1f} ms "
             f"single | layer stack {ref['clouds_per_s']:.0f} clouds/s, {ref['single_ms']:.1f} ms "
             f"| speed-up {fused['clouds_per_s'] / ref['clouds_per_s']:.1f}x batched, "
             f"{ref['single_ms'] / fused['single_ms']:.1f}x single"
         )
-
-
-if __name__ == "__main__":
-    _main()

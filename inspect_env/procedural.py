@@ -81,9 +81,13 @@ class _Builder:
             if max(overlap_depth(new, old), overlap_depth(old, new)) > OVERLAP_TOLERANCE:
                 return False
         everything = self.parts + [new]
-        if not is_viewable(new, everything, mount_positions):
+        # the same samples (seed = index + 1) as the final check_viewable, so it cannot disagree
+        if not is_viewable(new, everything, mount_positions, seed=len(self.parts) + 1):
             return False
-        if not all(is_viewable(old, everything, mount_positions) for old in self.parts):
+        if not all(
+            is_viewable(old, everything, mount_positions, seed=i + 1)
+            for i, old in enumerate(self.parts)
+        ):
             return False
         self.components.append(entry)
         self.parts.append(new)

@@ -1,0 +1,75 @@
+"""Command line: ``python -m detector {train,eval,bench}``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m detector", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    train = sub.add_parser("train", help="train (or resume) a detector on a dataset")
+    train.add_argument("--data", required=True, help="dataset folder (inspect-clouds format)")
+    train.add_argument("--out", required=True, help="run folder: last.pt, best.pt, log.csv")
+    train.add_argument("--epochs", type=int, default=30)
+    train.add_argument("--batch-size", type=int, default=32)
+    train.add_argument("--lr", type=float, default=1e-3)
+    train.add_argument("--patience", type=int, default=5, help="early-stopping patience")
+    train.add_argument("--max-minutes", type=float, default=30.0)
+    train.add_argument("--base-width", type=int, default=32, help="PointNet base width")
+    train.add_argument("--points", type=int, default=1024, help="points per cloud")
+    train.add_argument("--seed", type=int, default=0)
+
+    ev = sub.add_parser("eval", help="metrics JSON, markdown table and plots for a dataset")
+    ev.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    ev.add_argument("--data", required=True, help="dataset folder")
+    ev.add_argument("--out", required=True, help="report folder")
+
+    bench = sub.add_parser("bench", help="inference throughput and latency")
+    bench.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    bench.add_argument("--points", type=int, default=2048)
+
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "train":
+            from detector.model import PointNetConfig
+            from detector.scoring import ModelConfig, ScoringConfig
+            from detector.train import TrainConfig, train
+
+            model = ModelConfig(
+                classifier=PointNetConfig(n_points=args.points, base_width=args.base_width),
+                scoring=ScoringConfig(n_points=args.points),
+            )
+            config = TrainConfig(
+                epochs=args.epochs,
+                batch_size=args.batch_size,
+                learning_rate=args.lr,
+                patience=args.patience,
+                max_minutes=args.max_minutes,
+                seed=args.seed,
+            )
+            print(f"best model: {train(args.data, args.out, model, config)}")
+        elif args.command == "eval":
+            import detector
+            from detector.dataset import Dataset
+            from detector.evaluate import evaluate, write_report
+
+            result = evaluate(detector.load(args.model), Dataset(args.data))
+            report = write_report(result, args.out)
+            print(report.read_text())
+        else:
+            import detector
+            from detector.bench import run
+
+            for line in run(detector.load(args.model), args.points):
+                print(line)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

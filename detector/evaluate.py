@@ -1,0 +1,210 @@
+"""Evaluating a detector on a dataset: metrics JSON, a markdown table and plots.
+
+Figures: classification accuracy and confusion matrix; damaged-vs-normal detection (recall,
+specificity, precision at the calibrated threshold and at the thesis's rules; AUROC, AUPR and
+recall at 5 % false positives, threshold-free) overall, per damage tier (that tier's damaged
+clouds against every normal cloud) and per class; per-point AUROC of the point scores against
+the per-point damage masks (localisation); and the thesis's Ch. 5.1 baseline, the Z-score of
+the classifier's confidence, as a second scorer.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from detector.dataset import LABELS, TIERS
+from detector.metrics import auroc, binary_report, confusion_matrix, roc_curve
+from detector.scoring import Detector
+
+
+def score_dataset(detector: Detector, dataset, batch: int = 64) -> dict[str, np.ndarray]:
+    """Scores, predictions and ground truth of every record of ``dataset``."""
+    scores, preds, confidence, point_scores, masks = [], [], [], [], []
+    for start in range(0, len(dataset), batch):
+        records = [dataset[i] for i in range(start, min(start + batch, len(dataset)))]
+        for record, out in zip(
+            records, detector.score_batch([r.points for r in records]), strict=True
+        ):
+            scores.append(out.score)
+            preds.append(out.label)
+            confidence.append(float(out.class_probs.max()))
+            point_scores.append(out.point_scores)
+            masks.append(np.asarray(record.damage_mask))
+    return {
+        "score": np.array(scores),
+        "pred": np.array(preds),
+        "confidence": np.array(confidence),
+        "label": np.asarray(dataset.labels, int),
+        "damaged": np.asarray(dataset.damaged, bool),
+        "tier": np.asarray(dataset.tiers, int),
+        "point_scores": np.concatenate(point_scores),
+        "point_mask": np.concatenate(masks),
+    }
+
+
+def zscore_confidence(confidence: np.ndarray, pred: np.ndarray, stats: dict) -> np.ndarray:
+    """Thesis Ch. 5.1: how many standard deviations the confidence lies below its class's mean.
+
+    ``stats`` maps a class name to the mean and std of the max class probability on normal
+    training clouds (stored by training in the checkpoint metadata).
+    """
+    mean = np.array([stats[name]["mean"] for name in LABELS])[pred]
+    std = np.array([max(stats[name]["std"], 1e-6) for name in LABELS])[pred]
+    return (mean - confidence) / std
+
+
+def evaluate(detector: Detector, dataset) -> dict:
+    """All metrics of ``detector`` on ``dataset`` (see the module docstring) as plain data."""
+    s = score_dataset(detector, dataset)
+    damaged = s["damaged"]
+    result: dict = {
+        "n_clouds": int(len(damaged)),
+        "n_damaged": int(damaged.sum()),
+        "classification": {
+            "accuracy": float((s["pred"] == s["label"]).mean()),
+            "confusion_matrix": confusion_matrix(s["label"], s["pred"], len(LABELS)).tolist(),
+            "labels": list(LABELS),
+        },
+        "thresholds": detector.thresholds,
+    }
+    if damaged.any() and not damaged.all():
+        result["detection"] = {
+            name: binary_report(s["score"], damaged, value).to_dict()
+            for name, value in detector.thresholds.items()
+        }
+        result["per_tier"] = {}
+        for code, tier in enumerate(TIERS):
+            positives = damaged & (s["tier"] == code)
+            if positives.any():
+                keep = ~damaged | positives
+                result["per_tier"][tier] = binary_report(
+                    s["score"][keep], damaged[keep], detector.threshold
+                ).to_dict()
+        result["per_class_auroc"] = {}
+        for code, name in enumerate(LABELS):
+            keep = s["label"] == code
+            if damaged[keep].any() and not damaged[keep].all():
+                result["per_class_auroc"][name] = auroc(s["score"][keep], damaged[keep])
+        stats = detector.metadata.get("confidence_stats")
+        if stats:
+            z = zscore_confidence(s["confidence"], s["pred"], stats)
+            result["zscore_baseline"] = binary_report(z, damaged, 1.0).to_dict()
+    if s["point_mask"].any() and not s["point_mask"].all():
+        result["per_point_auroc"] = auroc(s["point_scores"], s["point_mask"])
+    result["_scores"] = s
+    return result
+
+
+def write_report(result: dict, out: str | Path, title: str = "Detector evaluation") -> Path:
+    """Write ``metrics.json``, ``report.md`` and the plots of an :func:`evaluate` result."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scores = result["_scores"]
+    plain = {k: v for k, v in result.items() if k != "_scores"}
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(plain, indent=2) + "\n")
+    tmp.replace(out / "metrics.json")
+    _plots(scores, plain, out)
+    (out / "report.md").write_text(_markdown(plain, title))
+    return out / "report.md"
+
+
+def _markdown(result: dict, title: str) -> str:
+    lines = [
+        f"# {title}",
+        "",
+        f"{result['n_clouds']} clouds, {result['n_damaged']} damaged.",
+        "",
+        f"Classification accuracy: **{result['classification']['accuracy']:.2%}**",
+        "",
+    ]
+    if "detection" in result:
+        lines += [
+            "| threshold | value | recall | specificity | precision | AUROC | AUPR | "
+            "recall at 5% FPR |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for name, r in result["detection"].items():
+            lines.append(
+                f"| {name} | {r['threshold']:.5f} | {r['recall']:.2%} | "
+                f"{r['specificity']:.2%} | {r['precision']:.2%} | {r['auroc']:.4f} | "
+                f"{r['aupr']:.4f} | {r['tpr_at_5_fpr']:.2%} |"
+            )
+        if "zscore_baseline" in result:
+            r = result["zscore_baseline"]
+            lines.append(
+                f"| thesis Ch. 5.1 Z-score (z > 1) | 1 | {r['recall']:.2%} | "
+                f"{r['specificity']:.2%} | {r['precision']:.2%} | {r['auroc']:.4f} | "
+                f"{r['aupr']:.4f} | {r['tpr_at_5_fpr']:.2%} |"
+            )
+        lines += [
+            "",
+            "| tier | damaged | AUROC | recall at 5% FPR | recall at threshold |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for tier, r in result["per_tier"].items():
+            lines.append(
+                f"| {tier} | {r['n_damaged']} | {r['auroc']:.4f} | "
+                f"{r['tpr_at_5_fpr']:.2%} | {r['recall']:.2%} |"
+            )
+    if "per_point_auroc" in result:
+        lines += ["", f"Per-point AUROC (localisation): **{result['per_point_auroc']:.4f}**"]
+    lines += ["", "![confusion](confusion.png) ![roc](roc.png)", "", "![scores](scores.png)", ""]
+    return "\n".join(lines)
+
+
+def _plots(s: dict, result: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    matrix = np.array(result["classification"]["confusion_matrix"])
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    ax.imshow(matrix, cmap="Blues")
+    for (i, j), value in np.ndenumerate(matrix):
+        ax.text(j, i, str(value), ha="center", va="center")
+    ax.set(
+        xticks=range(len(LABELS)),
+        yticks=range(len(LABELS)),
+        xticklabels=LABELS,
+        yticklabels=LABELS,
+        xlabel="predicted",
+        ylabel="true",
+        title="Confusion matrix",
+    )
+    fig.tight_layout()
+    fig.savefig(out / "confusion.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    damaged = s["damaged"]
+    for code, tier in enumerate(TIERS):
+        positives = damaged & (s["tier"] == code)
+        if positives.any() and (~damaged).any():
+            keep = ~damaged | positives
+            fpr, tpr = roc_curve(s["score"][keep], damaged[keep])
+            ax.plot(fpr, tpr, label=f"{tier} (AUROC {np.trapezoid(tpr, fpr):.3f})")
+    ax.plot([0, 1], [0, 1], "k:", lw=0.8)
+    ax.axvline(0.05, color="grey", lw=0.8, ls="--")
+    ax.set(xlabel="false-positive rate", ylabel="recall", title="ROC by damage tier")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "roc.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, len(LABELS), figsize=(12, 3), sharey=False)
+    bins = np.linspace(0, np.quantile(s["score"], 0.995) * 1000 + 1e-9, 40)
+    for code, (ax, name) in enumerate(zip(axes, LABELS, strict=True)):
+        keep = s["label"] == code
+        ax.hist(1000 * s["score"][keep & ~damaged], bins, alpha=0.6, label="normal")
+        ax.hist(1000 * s["score"][keep & damaged], bins, alpha=0.6, label="damaged")
+        ax.axvline(1000 * result["thresholds"]["default"], color="k", lw=0.8)
+        ax.set(title=name, xlabel="score (mm)")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(out / "scores.png", dpi=120)
+    plt.close(fig)

@@ -1,0 +1,103 @@
+"""The damage scorer: a PointNet autoencoder of local surface patches with a height-grid decoder.
+
+Encoder: a shared per-point MLP on a patch's points (in the patch frame, see
+:mod:`detector.patches`) with batch norm and ReLU, then a global max pool into a small latent
+code. Decoder: fully connected layers to a ``grid x grid`` height field over the patch's unit
+square, so the reconstruction is ``grid**2`` points ``(x, y, h(x, y))``. Trained on undamaged
+surface only, the bottleneck learns smooth shapes (planes, curved skins, creases); a point's
+score is how far it lies *below* the reconstructed surface at its ``(x, y)``, in metres, since
+damage dents a surface inward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True)
+class PatchAEConfig:
+    """Patch autoencoder shape (validated)."""
+
+    widths: tuple[int, ...] = (64, 64, 128)
+    latent: int = 16
+    decoder_widths: tuple[int, ...] = (128, 128)
+    grid: int = 8
+
+    def __post_init__(self) -> None:
+        if not self.widths or min(self.widths) < 1:
+            raise ValueError(f"PatchAEConfig.widths must be positive, got {self.widths}")
+        if self.latent < 1:
+            raise ValueError(f"PatchAEConfig.latent must be >= 1, got {self.latent}")
+        if not self.decoder_widths or min(self.decoder_widths) < 1:
+            raise ValueError(
+                f"PatchAEConfig.decoder_widths must be positive, got {self.decoder_widths}"
+            )
+        if self.grid < 2:
+            raise ValueError(f"PatchAEConfig.grid must be >= 2, got {self.grid}")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PatchAEConfig:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def _mlp(widths: list[int], norm: bool) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(widths[:-1], widths[1:], strict=True):
+        layers.append(nn.Linear(a, b))
+        if norm:
+            layers.append(nn.BatchNorm1d(b))
+        layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class PatchAE(nn.Module):
+    """Encode patches (M, K, 3) and decode height grids (M, grid, grid), metres."""
+
+    def __init__(self, config: PatchAEConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or PatchAEConfig()
+        c = self.config
+        self.encoder = _mlp([3, *c.widths], norm=True)
+        self.to_latent = nn.Linear(c.widths[-1], c.latent)
+        self.decoder = nn.Sequential(
+            _mlp([c.latent, *c.decoder_widths], norm=False),
+            nn.Linear(c.decoder_widths[-1], c.grid * c.grid),
+        )
+
+    def forward(self, local: torch.Tensor) -> torch.Tensor:
+        m, k, _ = local.shape
+        features = self.encoder[0](local.reshape(m * k, 3))
+        for layer in list(self.encoder)[1:]:
+            features = layer(features)
+        code = self.to_latent(features.reshape(m, k, -1).amax(dim=1))
+        return self.decoder(code).reshape(m, self.config.grid, self.config.grid)
+
+    def reconstruction_points(self, heights: torch.Tensor) -> torch.Tensor:
+        """The decoded grids as points (M, grid**2, 3) in unit-square patch coordinates."""
+        g = self.config.grid
+        axis = torch.linspace(-1, 1, g, device=heights.device, dtype=heights.dtype)
+        y, x = torch.meshgrid(axis, axis, indexing="ij")
+        xy = torch.stack([x, y], -1).reshape(1, g * g, 2).expand(len(heights), -1, -1)
+        return torch.cat([xy, heights.reshape(len(heights), g * g, 1)], dim=-1)
+
+
+def surface_height(heights: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """Bilinear height (M, K) of grids (M, G, G) at unit-square coordinates xy (M, K, 2).
+
+    Outside the square the border heights are extended.
+    """
+    sample = F.grid_sample(
+        heights[:, None],
+        xy[:, None].clamp(-1, 1),
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=True,
+    )
+    return sample[:, 0, 0]

@@ -1,0 +1,113 @@
+"""Local surface patches at metric scale, the unit the damage scorer reconstructs.
+
+A crater a few millimetres deep on a component metres across vanishes once a whole segment is
+normalised to unit size, so damage is scored on small patches that keep metres: ``n_patches``
+centres by farthest-point sampling, the ``patch_points`` nearest neighbours of each, expressed
+in the patch's own frame (origin at the neighbours' centroid, z along the smallest principal
+axis, turned towards the sensor, which sits at the origin of a scan's sensor frame). In that
+frame a patch of undamaged surface is a smooth height field ``z = h(x, y)`` and damage is
+where points sink below it. ``x, y`` are divided by ``DISC_SCALE`` x the patch radius, so the
+members fill a disc of radius 1/sqrt(2) that any in-plane rotation keeps inside the decoder's
+unit square; ``z`` stays in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+DISC_SCALE = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    """How clouds are cut into patches (validated)."""
+
+    n_patches: int = 48
+    patch_points: int = 64
+
+    def __post_init__(self) -> None:
+        if self.n_patches < 1:
+            raise ValueError(f"PatchConfig.n_patches must be >= 1, got {self.n_patches}")
+        if self.patch_points < 8:
+            raise ValueError(f"PatchConfig.patch_points must be >= 8, got {self.patch_points}")
+
+
+@dataclass(frozen=True)
+class Patches:
+    """Patches of a batch of clouds (all tensors batched over clouds B and patches P)."""
+
+    local: torch.Tensor  # (B, P, K, 3): x, y / (DISC_SCALE radius), z in metres, patch frame
+    center: torch.Tensor  # (B, P, 3): patch origins in the cloud frame
+    frame: torch.Tensor  # (B, P, 3, 3): rows = patch axes (u, v, n) in the cloud frame
+    radius: torch.Tensor  # (B, P): largest in-plane distance of a member, metres
+    members: torch.Tensor  # (B, P, K) long: indices of the member points in their cloud
+
+
+def farthest_point_sample(points: torch.Tensor, count: int, valid: torch.Tensor) -> torch.Tensor:
+    """Indices (B, count) of farthest-point samples, starting from the first valid point.
+
+    ``valid`` (B, N) masks padding; a cloud with fewer valid points than ``count`` repeats.
+    """
+    b, n, _ = points.shape
+    chosen = torch.zeros(b, count, dtype=torch.long, device=points.device)
+    distance = torch.where(valid, torch.inf, -torch.inf).to(points.dtype)
+    current = valid.to(torch.int8).argmax(dim=1)
+    rows = torch.arange(b, device=points.device)
+    for i in range(count):
+        chosen[:, i] = current
+        step = ((points - points[rows, current][:, None]) ** 2).sum(-1)
+        distance = torch.minimum(distance, torch.where(valid, step, -torch.inf))
+        current = distance.argmax(dim=1)
+    return chosen
+
+
+def extract_patches(
+    points: torch.Tensor, config: PatchConfig, valid: torch.Tensor | None = None
+) -> Patches:
+    """Cut clouds (B, N, 3) in a sensor frame (metres) into patches (see the module docstring)."""
+    b, n, _ = points.shape
+    if valid is None:
+        valid = torch.ones(b, n, dtype=torch.bool, device=points.device)
+    k = min(config.patch_points, n)
+    centers_idx = farthest_point_sample(points, config.n_patches, valid)
+    rows = torch.arange(b, device=points.device)[:, None]
+    seeds = points[rows, centers_idx]  # (B, P, 3)
+    d2 = torch.cdist(seeds, points) ** 2
+    d2 = d2.masked_fill(~valid[:, None, :], torch.inf)
+    members = d2.topk(k, dim=-1, largest=False).indices  # (B, P, K)
+    neighbours = points[rows[..., None], members]  # (B, P, K, 3)
+    center = neighbours.mean(dim=2)
+    offsets = neighbours - center[:, :, None]
+    cov = offsets.transpose(-1, -2) @ offsets
+    _, vectors = torch.linalg.eigh(cov.double())
+    vectors = vectors.to(points.dtype)  # columns ascending: normal first
+    normal, v_axis, u_axis = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    faces_away = (normal * -center).sum(-1, keepdim=True) < 0  # the sensor is at the origin
+    normal = torch.where(faces_away, -normal, normal)
+    v_axis = torch.linalg.cross(normal, u_axis)  # right-handed (u, v, n)
+    frame = torch.stack([u_axis, v_axis, normal], dim=-2)  # rows
+    local = offsets @ frame.transpose(-1, -2)
+    radius = local[..., :2].norm(dim=-1).amax(dim=-1).clamp_min(1e-6)
+    xy = local[..., :2] / (DISC_SCALE * radius[..., None, None])
+    local = torch.cat([xy, local[..., 2:]], dim=-1)
+    return Patches(local=local, center=center, frame=frame, radius=radius, members=members)
+
+
+def to_patch_frame(
+    points: torch.Tensor, patches: Patches, patch_index: torch.Tensor
+) -> torch.Tensor:
+    """Points (B, N, 3) in the frame of their assigned patch (B, N), xy scaled like members."""
+    rows = torch.arange(points.shape[0], device=points.device)[:, None]
+    center = patches.center[rows, patch_index]
+    frame = patches.frame[rows, patch_index]
+    local = ((points - center)[..., None, :] @ frame.transpose(-1, -2))[..., 0, :]
+    radius = patches.radius[rows, patch_index]
+    return torch.cat([local[..., :2] / (DISC_SCALE * radius[..., None]), local[..., 2:]], dim=-1)
+
+
+def nearest_patch(points: torch.Tensor, patches: Patches) -> torch.Tensor:
+    """Index (B, N) of the patch whose centre is nearest to each point."""
+    return torch.cdist(points, patches.center).argmin(dim=-1)

@@ -1,0 +1,297 @@
+"""Training the detector: the thesis's multi-output PointNet plus the patch autoencoder.
+
+One optimiser trains both networks of a :class:`~detector.scoring.DetectorNet` on a dataset in
+the ``inspect-clouds`` format:
+
+* classifier loss: cross-entropy over the four shapes (all clouds) + ``chamfer_weight`` x the
+  thesis's Chamfer reconstruction loss (undamaged clouds, normalised to unit size);
+* patch loss: mean absolute height error of the patch autoencoder on the patches of undamaged
+  clouds (metric scale), with random in-plane rotations and mirror flips as augmentation.
+
+The last ``val_fraction`` of the records (whole stations, since captures are written station by
+station) is held out: it drives early stopping and calibrates the threshold (the
+``1 - target_fpr`` quantile of its normal clouds' scores). Every epoch writes ``last.pt`` (with
+the optimiser state, for resuming) and, when validation improves, ``best.pt``; ``log.csv``
+gets a line per epoch. Rerunning the same command resumes from ``last.pt``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from detector.chamfer import chamfer_distance
+from detector.dataset import LABELS, Dataset
+from detector.metrics import threshold_at_fpr, threshold_mean_std, threshold_percentile
+from detector.model import normalize_clouds
+from detector.patch_model import surface_height
+from detector.patches import extract_patches
+from detector.scoring import Detector, DetectorNet, ModelConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings (validated)."""
+
+    epochs: int = 30
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    chamfer_weight: float = 1.0
+    patience: int = 5
+    val_fraction: float = 0.2
+    target_fpr: float = 0.05
+    jitter: float = 0.0005
+    seed: int = 0
+    max_minutes: float = 30.0
+    """Stop after this much wall time (the epoch in progress finishes)."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "epochs": self.epochs >= 1,
+            "batch_size": self.batch_size >= 2,
+            "learning_rate": self.learning_rate > 0,
+            "chamfer_weight": self.chamfer_weight >= 0,
+            "patience": self.patience >= 1,
+            "val_fraction": 0.0 < self.val_fraction < 1.0,
+            "target_fpr": 0.0 < self.target_fpr < 1.0,
+            "jitter": self.jitter >= 0,
+            "max_minutes": self.max_minutes > 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"TrainConfig.{name} is out of range: {getattr(self, name)!r}")
+
+
+def _random_resample(cloud: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    return cloud[rng.choice(len(cloud), size=n, replace=len(cloud) < n)]
+
+
+def _batch(clouds: list[np.ndarray], n: int, rng: np.random.Generator, jitter: float):
+    sampled = np.stack([_random_resample(c, n, rng) for c in clouds]).astype(np.float32)
+    if jitter > 0:
+        sampled += rng.normal(0.0, jitter, sampled.shape).astype(np.float32)
+    return torch.from_numpy(sampled)
+
+
+def patch_loss(
+    net: DetectorNet,
+    sampled: torch.Tensor,
+    config: ModelConfig,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Mean absolute height error of the patch autoencoder on clouds (B, n, 3), metres."""
+    patches = extract_patches(sampled, config.scoring.patches)
+    b, p, k, _ = patches.local.shape
+    local = patches.local.reshape(b * p, k, 3)
+    angle = torch.rand(b * p, generator=generator) * (2 * math.pi)
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    flip = torch.where(torch.rand(b * p, generator=generator) < 0.5, -1.0, 1.0)
+    x, y = local[..., 0], local[..., 1] * flip[:, None]
+    xy = torch.stack([cos[:, None] * x - sin[:, None] * y, sin[:, None] * x + cos[:, None] * y], -1)
+    augmented = torch.cat([xy, local[..., 2:]], dim=-1)
+    heights = net.patch_ae(augmented)
+    return (surface_height(heights, xy) - local[..., 2]).abs().mean()
+
+
+def classifier_loss(
+    net: DetectorNet,
+    sampled: torch.Tensor,
+    labels: torch.Tensor,
+    normal: torch.Tensor,
+    chamfer_weight: float,
+) -> tuple[torch.Tensor, float]:
+    """Cross-entropy (+ Chamfer on normal clouds) and the batch's accuracy."""
+    normalized, _, _ = normalize_clouds(sampled)
+    out = net.classifier(normalized)
+    loss = F.cross_entropy(out.logits, labels) + out.regularizer
+    if out.reconstruction is not None and chamfer_weight > 0 and normal.any():
+        loss = (
+            loss
+            + chamfer_weight
+            * chamfer_distance(normalized[normal], out.reconstruction[normal]).mean()
+        )
+    accuracy = float((out.logits.argmax(-1) == labels).float().mean())
+    return loss, accuracy
+
+
+def _load(dataset: Dataset) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    clouds = [np.asarray(dataset[i].points, dtype=np.float32) for i in range(len(dataset))]
+    return clouds, np.asarray(dataset.labels, dtype=np.int64), np.asarray(dataset.damaged)
+
+
+def train(
+    data: str | Path,
+    out: str | Path,
+    model: ModelConfig | None = None,
+    config: TrainConfig | None = None,
+    show_progress: bool = True,
+) -> Path:
+    """Train (or resume training) a detector on ``data``; returns the path of ``best.pt``."""
+    from detector.checkpoint import load_training_state, save_detector
+
+    model = model or ModelConfig()
+    config = config or TrainConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    dataset = Dataset(data)
+    clouds, labels, damaged = _load(dataset)
+    n_val = max(2, int(round(len(clouds) * config.val_fraction)))
+    train_idx = np.arange(len(clouds) - n_val)
+    val_idx = np.arange(len(clouds) - n_val, len(clouds))
+    net = DetectorNet(model)
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
+    start_epoch, best, stale, minutes_before = 0, math.inf, 0, 0.0
+    if (out / "last.pt").exists():
+        state = load_training_state(out / "last.pt", net, optimizer)
+        start_epoch, best, stale = state["epoch"] + 1, state["best"], state["stale"]
+        minutes_before = state.get("minutes", 0.0)
+    rng = np.random.default_rng([config.seed, start_epoch])
+    started = time.monotonic()
+    n = model.scoring.n_points
+    log_path = out / "log.csv"
+    for epoch in range(start_epoch, config.epochs):
+        net.train()
+        order = rng.permutation(train_idx)
+        steps = [order[i : i + config.batch_size] for i in range(0, len(order), config.batch_size)]
+        steps = [s for s in steps if len(s) >= 2]
+        totals = np.zeros(3)
+        bar = tqdm(steps, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not show_progress)
+        for batch in bar:
+            sampled = _batch([clouds[i] for i in batch], n, rng, config.jitter)
+            normal = torch.from_numpy(~damaged[batch])
+            c_loss, accuracy = classifier_loss(
+                net, sampled, torch.from_numpy(labels[batch]), normal, config.chamfer_weight
+            )
+            p_loss = patch_loss(net, sampled[normal], model) if normal.any() else torch.zeros(())
+            loss = c_loss + 100.0 * p_loss  # patch error is in metres: ~1 mm -> 0.1
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            totals += [c_loss.item(), p_loss.item(), accuracy]
+            bar.set_postfix(
+                cls=f"{totals[0] / (bar.n + 1):.3f}",
+                patch_mm=f"{1000 * totals[1] / (bar.n + 1):.2f}",
+            )
+        net.eval()
+        val = _validate(net, clouds, labels, damaged, val_idx, model, config)
+        train_means = totals / max(len(steps), 1)
+        improved = val["loss"] < best
+        best, stale = (val["loss"], 0) if improved else (best, stale + 1)
+        row = {
+            "epoch": epoch + 1,
+            "train_classifier_loss": train_means[0],
+            "train_patch_mae_m": train_means[1],
+            "train_accuracy": train_means[2],
+            **{f"val_{k}": v for k, v in val.items()},
+            "minutes": minutes_before + (time.monotonic() - started) / 60,
+        }
+        _append_csv(log_path, row)
+        detector = calibrate(net, clouds, labels, damaged, train_idx, val_idx, config)
+        metadata = {
+            "data": str(data),
+            "data_meta": dataset.meta,
+            "seed": config.seed,
+            "epoch": epoch + 1,
+            "train_config": asdict(config),
+            "log": row,
+            **detector.metadata,
+        }
+        save_detector(
+            out / "last.pt",
+            detector,
+            metadata,
+            optimizer=optimizer,
+            training={"epoch": epoch, "best": best, "stale": stale, "minutes": row["minutes"]},
+        )
+        if improved:
+            save_detector(out / "best.pt", detector, metadata)
+        timed_out = row["minutes"] > config.max_minutes
+        if stale >= config.patience or timed_out:
+            break
+    return out / "best.pt"
+
+
+@torch.inference_mode()
+def _validate(net, clouds, labels, damaged, val_idx, model: ModelConfig, config: TrainConfig):
+    rng = np.random.default_rng(config.seed + 1)
+    gen = torch.Generator().manual_seed(config.seed + 1)
+    c_losses, p_losses, correct = [], [], 0
+    for i in range(0, len(val_idx), config.batch_size):
+        batch = val_idx[i : i + config.batch_size]
+        sampled = _batch([clouds[j] for j in batch], model.scoring.n_points, rng, 0.0)
+        normal = torch.from_numpy(~damaged[batch])
+        c_loss, accuracy = classifier_loss(
+            net, sampled, torch.from_numpy(labels[batch]), normal, config.chamfer_weight
+        )
+        c_losses.append(float(c_loss) * len(batch))
+        correct += accuracy * len(batch)
+        if normal.any():
+            p_losses.append(float(patch_loss(net, sampled[normal], model, gen)) * int(normal.sum()))
+    n_normal = max(int((~damaged[val_idx]).sum()), 1)
+    c = sum(c_losses) / len(val_idx)
+    p = sum(p_losses) / n_normal
+    return {
+        "loss": c + 100.0 * p,
+        "classifier_loss": c,
+        "patch_mae_m": p,
+        "accuracy": correct / len(val_idx),
+    }
+
+
+def calibrate(
+    net: DetectorNet, clouds, labels, damaged, train_idx, val_idx, config: TrainConfig
+) -> Detector:
+    """A detector whose default threshold flags ``target_fpr`` of the normal validation clouds.
+
+    The thesis's rules on training scores are stored beside it (``thesis_mean_0.5std``,
+    ``thesis_p75``), and so are the per-class mean and std of the classifier's confidence on
+    normal training clouds, for the thesis's Ch. 5.1 Z-score baseline.
+    """
+    detector = Detector(net, threshold=math.inf)
+    val_normal = [clouds[i] for i in val_idx if not damaged[i]]
+    train_normal_idx = [i for i in train_idx[:: max(1, len(train_idx) // 400)] if not damaged[i]]
+    val_scores = np.array([s.score for s in _score_all(detector, val_normal)])
+    train_out = _score_all(detector, [clouds[i] for i in train_normal_idx])
+    train_scores = np.array([s.score for s in train_out])
+    confidence = np.array([s.class_probs.max() for s in train_out])
+    train_labels = labels[train_normal_idx]
+    stats = {
+        name: {
+            "mean": float(confidence[train_labels == code].mean()),
+            "std": float(confidence[train_labels == code].std()),
+        }
+        if (train_labels == code).any()
+        else {"mean": 1.0, "std": 1.0}
+        for code, name in enumerate(LABELS)
+    }
+    thresholds = {
+        "default": threshold_at_fpr(val_scores, config.target_fpr),
+        "thesis_mean_0.5std": threshold_mean_std(train_scores, 0.5),
+        "thesis_p75": threshold_percentile(train_scores, 75.0),
+    }
+    return Detector(net, thresholds["default"], thresholds, {"confidence_stats": stats})
+
+
+def _score_all(detector: Detector, clouds: list[np.ndarray], batch: int = 64):
+    results = []
+    for i in range(0, len(clouds), batch):
+        results.extend(detector.score_batch(clouds[i : i + batch]))
+    return results
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)

@@ -1,0 +1,183 @@
+"""The damage scorer: patches, point scores, checkpoints, training, calibration, evaluation."""
+
+import numpy as np
+import pytest
+import torch
+
+import detector
+from detector.checkpoint import CheckpointError, load_checkpoint, save_detector
+from detector.dataset import CloudRecord, Dataset, write_dataset
+from detector.evaluate import evaluate, write_report
+from detector.metrics import auroc, threshold_at_fpr, tpr_at_fpr
+from detector.model import PointNetConfig
+from detector.patch_model import PatchAEConfig, surface_height
+from detector.patches import PatchConfig, extract_patches
+from detector.scoring import Detector, DetectorNet, ModelConfig, ScoringConfig, grid_height_at
+from detector.train import TrainConfig, train
+
+TINY = ModelConfig(
+    classifier=PointNetConfig(n_points=256, base_width=8),
+    patch_ae=PatchAEConfig(widths=(32, 32), latent=8, decoder_widths=(64,), grid=6),
+    scoring=ScoringConfig(n_points=256, patches=PatchConfig(n_patches=12, patch_points=32)),
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # robust when the other core is busy
+    yield
+    torch.set_num_threads(threads)
+
+
+def skin(rng, n=400, dent=0.0, curvature=0.0):
+    """A patch of surface 3 m in front of the sensor; ``dent`` metres deep at its middle."""
+    xy = rng.uniform(-0.6, 0.6, size=(n, 2))
+    z = 3.0 + curvature * (xy**2).sum(1)
+    r = np.linalg.norm(xy - 0.1, axis=1)
+    depth = dent * np.clip(1 - (r / 0.1) ** 2, 0, None)  # a 10 cm pit, smaller than a patch
+    z = z + depth + rng.normal(0, 0.001, n)  # pushed away from the sensor
+    mask = depth > 0.002
+    return np.column_stack([xy, z]).astype(np.float32), mask
+
+
+def records(rng, n, damaged_fraction):
+    out = []
+    for i in range(n):
+        bad = i < damaged_fraction * n
+        points, mask = skin(rng, n=600, dent=0.03 if bad else 0.0, curvature=rng.uniform(-0.2, 0.2))
+        out.append(
+            CloudRecord(
+                points=points,
+                damage_mask=mask & bad,
+                label=int(i % 4),
+                damaged=bool(bad),
+                sensor_pose=np.eye(4),
+                tier=2 if bad else 0,
+            )
+        )
+    rng.shuffle(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("det")
+    rng = np.random.default_rng(0)
+    write_dataset(
+        root / "train",
+        records(rng, 120, 0.2),
+        generator={"name": "skins"},
+        seed=0,
+        sources=["synthetic"],
+    )
+    write_dataset(
+        root / "test",
+        records(rng, 60, 0.3),
+        generator={"name": "skins"},
+        seed=1,
+        sources=["synthetic"],
+    )
+    config = TrainConfig(epochs=15, batch_size=16, learning_rate=3e-3, patience=20)
+    best = train(root / "train", root / "run", TINY, config, show_progress=False)
+    return root, best
+
+
+def test_grid_gather_matches_grid_sample():
+    torch.manual_seed(0)
+    heights = torch.randn(2, 5, 8, 8)
+    patch = torch.randint(0, 5, (2, 50))
+    xy = torch.rand(2, 50, 2) * 2.4 - 1.2  # some outside the square: border extended
+    rows = torch.arange(2)[:, None]
+    reference = surface_height(heights[rows, patch].reshape(100, 8, 8), xy.reshape(100, 1, 2))
+    torch.testing.assert_close(grid_height_at(heights, patch, xy), reference.reshape(2, 50))
+
+
+def test_patches_of_a_plane_are_flat_and_face_the_sensor():
+    points, _ = skin(np.random.default_rng(1), n=600)
+    patches = extract_patches(torch.from_numpy(points)[None], PatchConfig(16, 32))
+    assert patches.local.shape == (1, 16, 32, 3)
+    assert patches.local[..., 2].abs().max() < 0.006  # noise only
+    normal = patches.frame[0, :, 2]
+    assert torch.all((normal * -patches.center[0]).sum(-1) > 0)
+    assert patches.local[..., :2].norm(dim=-1).max() <= 2**-0.5 + 1e-5
+
+
+def test_scores_are_permutation_invariant_and_shaped():
+    net = DetectorNet(TINY)
+    det = Detector(net, threshold=0.01)
+    points, _ = skin(np.random.default_rng(2), n=500, dent=0.03)
+    perm = np.random.default_rng(3).permutation(len(points))
+    a, b = det.score(points), det.score(points[perm])
+    assert a.point_scores.shape == (500,) and a.class_probs.shape == (4,)
+    assert a.score == pytest.approx(b.score, abs=1e-6)
+    np.testing.assert_allclose(a.point_scores[perm], b.point_scores, atol=1e-6)
+    np.testing.assert_allclose(a.class_probs, b.class_probs, atol=1e-6)
+    with pytest.raises(ValueError, match="cloud 1"):
+        det.score_batch([points, points[:5]])
+
+
+def test_tiny_trained_detector_separates_dents_from_clean_skin(trained):
+    root, best = trained
+    det = detector.load(best)
+    test = Dataset(root / "test")
+    scores = np.array([s.score for s in det.score_batch([r.points for r in test])])
+    assert auroc(scores, test.damaged) > 0.9
+    result = evaluate(det, test)
+    assert result["per_point_auroc"] > 0.8
+    report = write_report(result, root / "report")
+    for name in ("metrics.json", "report.md", "confusion.png", "roc.png", "scores.png"):
+        assert (report.parent / name).stat().st_size > 0
+    assert "medium" in report.read_text()
+
+
+def test_save_load_round_trip_and_clear_errors(trained, tmp_path):
+    _, best = trained
+    det = detector.load(best)
+    points, _ = skin(np.random.default_rng(4))
+    path = save_detector(tmp_path / "copy.pt", det, {"note": "round trip"})
+    again = detector.load(path)
+    np.testing.assert_array_equal(det.score(points).point_scores, again.score(points).point_scores)
+    assert again.thresholds == det.thresholds
+    with pytest.raises(CheckpointError, match="detector.load"):
+        load_checkpoint(path)
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        detector.load(broken)
+
+
+def test_training_resumes_from_last_checkpoint(trained):
+    root, _ = trained
+    lines = (root / "run" / "log.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + 15
+    config = TrainConfig(epochs=16, batch_size=16, learning_rate=3e-3, patience=20)
+    train(root / "train", root / "run", TINY, config, show_progress=False)
+    lines = (root / "run" / "log.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + 16 and lines[-1].startswith("16,")
+
+
+def test_calibration_gives_the_asked_false_positive_rate():
+    rng = np.random.default_rng(5)
+    normal, damaged = rng.normal(0, 1, 20000), rng.normal(3, 1, 2000)
+    for fpr in (0.01, 0.05, 0.2):
+        threshold = threshold_at_fpr(normal[:10000], fpr)
+        assert abs((normal[10000:] > threshold).mean() - fpr) < 0.01
+    labels = np.r_[np.zeros(20000, bool), np.ones(2000, bool)]
+    scores = np.r_[normal, damaged]
+    assert tpr_at_fpr(scores, labels, 0.05) == pytest.approx(0.91, abs=0.03)
+
+
+def test_auroc_matches_pairwise_counting():
+    rng = np.random.default_rng(6)
+    scores = np.round(rng.normal(size=300), 1)  # ties included
+    labels = rng.random(300) < 0.3
+    pos, neg = scores[labels], scores[~labels]
+    pairs = (pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean()
+    assert auroc(scores, labels) == pytest.approx(pairs)
+
+
+def test_missing_shipped_model_says_how_to_train(monkeypatch, tmp_path):
+    monkeypatch.setattr(detector, "SHIPPED_MODEL", tmp_path / "none.pt")
+    with pytest.raises(FileNotFoundError, match="python -m detector train"):
+        detector.load()
