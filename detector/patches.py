@@ -27,12 +27,27 @@ class PatchConfig:
 
     n_patches: int = 48
     patch_points: int = 64
+    hole_points: int = 0
+    """The patch's nearest members kept from the encoder (context inpainting); 0 = none."""
 
     def __post_init__(self) -> None:
         if self.n_patches < 1:
             raise ValueError(f"PatchConfig.n_patches must be >= 1, got {self.n_patches}")
         if self.patch_points < 8:
             raise ValueError(f"PatchConfig.patch_points must be >= 8, got {self.patch_points}")
+        if not 0 <= self.hole_points <= self.patch_points - 8:
+            raise ValueError(
+                f"PatchConfig.hole_points must be in 0..patch_points - 8, got {self.hole_points}"
+            )
+
+    def context(self, local: torch.Tensor) -> torch.Tensor:
+        """The members the encoder sees: all but the ``hole_points`` nearest the patch seed.
+
+        Members are ordered by distance from the seed, so the hole is the patch's middle: the
+        encoder must infer the surface there from its surroundings, and damage in the middle
+        cannot be reconstructed away.
+        """
+        return local[..., self.hole_points :, :]
 
 
 @dataclass(frozen=True)

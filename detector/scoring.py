@@ -144,7 +144,8 @@ def patch_point_scores(
     """
     patches = extract_patches(sampled, config)
     b, p, k, _ = patches.local.shape
-    heights = net(patches.local.reshape(b * p, k, 3)).reshape(b, p, *net_grid(net))
+    context = config.context(patches.local.reshape(b * p, k, 3))
+    heights = net(context).reshape(b, p, *net_grid(net))
     assigned = nearest_patch(points, patches)
     local = to_patch_frame(points, patches, assigned)
     surface = grid_height_at(heights, assigned, local[..., :2])

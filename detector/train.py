@@ -97,7 +97,7 @@ def patch_loss(
     x, y = local[..., 0], local[..., 1] * flip[:, None]
     xy = torch.stack([cos[:, None] * x - sin[:, None] * y, sin[:, None] * x + cos[:, None] * y], -1)
     augmented = torch.cat([xy, local[..., 2:]], dim=-1)
-    heights = net.patch_ae(augmented)
+    heights = net.patch_ae(config.scoring.patches.context(augmented))
     return (surface_height(heights, xy) - local[..., 2]).abs().mean()
 
 

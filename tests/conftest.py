@@ -29,3 +29,15 @@ def site_views(station):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Run torch on one thread: two threads on two cores shared with other jobs can be 100x
+    slower (every parallel region waits for a descheduled thread)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

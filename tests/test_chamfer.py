@@ -8,15 +8,7 @@ from scipy.spatial import cKDTree
 from detector import chamfer
 from detector.chamfer import auto_chunk, chamfer_distance, nearest_sq_dist
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Run torch on one thread: two threads on two cores shared with other jobs can be 100x
-    slower (every parallel region waits for a descheduled thread)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def _clouds(seed: int, b: int, n: int, m: int, dtype=torch.float32):

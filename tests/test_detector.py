@@ -22,12 +22,7 @@ TINY = ModelConfig(
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # robust when the other core is busy
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def skin(rng, n=400, dent=0.0, curvature=0.0):
@@ -181,3 +176,19 @@ def test_missing_shipped_model_says_how_to_train(monkeypatch, tmp_path):
     monkeypatch.setattr(detector, "SHIPPED_MODEL", tmp_path / "none.pt")
     with pytest.raises(FileNotFoundError, match="python -m detector train"):
         detector.load()
+
+
+def test_context_hides_the_patch_middle_from_the_encoder():
+    config = PatchConfig(n_patches=4, patch_points=32, hole_points=10)
+    points, _ = skin(np.random.default_rng(7), n=300)
+    patches = extract_patches(torch.from_numpy(points)[None], config)
+    context = config.context(patches.local)
+    assert context.shape[-2] == 22
+    # members are ordered by distance from the seed (their first), so the hole is the nearest ten
+    cloud = torch.from_numpy(points)
+    members = cloud[patches.members[0]]  # (P, K, 3)
+    distance = (members - members[:, :1]).norm(dim=-1)
+    assert torch.all(distance[:, 1:] >= distance[:, :-1] - 1e-6)
+    np.testing.assert_allclose(context.numpy(), patches.local[..., 10:, :].numpy())
+    with pytest.raises(ValueError, match="hole_points"):
+        PatchConfig(patch_points=32, hole_points=30)

@@ -28,14 +28,7 @@ from detector.model import (
 SMALL = {"base_width": 8, "n_points": 64}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Run torch on one thread: two threads on two cores shared with other jobs can be 100x
-    slower (every parallel region waits for a descheduled thread)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def _model(seed: int = 0, **overrides) -> PointNet:
