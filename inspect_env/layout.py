@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from inspect_env.shapes import SHAPES, check_shape, signed_distance
+from inspect_env.shapes import SHAPES, cached_mesh, check_shape, sample_surface, signed_distance
 
 STATIONS_DIR = Path(__file__).resolve().parents[1] / "assets" / "stations"
 """Where the shipped layouts live (``load_layout(name)`` looks here)."""
@@ -254,22 +254,9 @@ def layout_from_dict(data: dict[str, Any], check_visibility: bool = True) -> Lay
 
 @lru_cache(maxsize=1024)
 def _local_samples(shape: str, size: tuple[float, ...], count: int, seed: int):
-    mesh = _cached_mesh_for_sampling(shape, size)
-    rng = np.random.default_rng(seed)
-    face_area = mesh.area_faces
-    faces = rng.choice(len(face_area), size=count, p=face_area / face_area.sum())
-    r = rng.random((count, 2))
-    flip = r.sum(1) > 1
-    r[flip] = 1 - r[flip]
-    tri = mesh.triangles[faces]
-    points = tri[:, 0] + r[:, :1] * (tri[:, 1] - tri[:, 0]) + r[:, 1:] * (tri[:, 2] - tri[:, 0])
+    mesh = cached_mesh(shape, size, SAMPLING_EDGE)
+    points, faces, _ = sample_surface(mesh, count, np.random.default_rng(seed))
     return points, mesh.face_normals[faces]
-
-
-def _cached_mesh_for_sampling(shape: str, size: tuple[float, ...]):
-    from inspect_env.shapes import _cached_mesh
-
-    return _cached_mesh(shape, size, SAMPLING_EDGE)
 
 
 def surface_points(component: Component, count: int, seed: int = 0):

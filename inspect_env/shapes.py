@@ -58,6 +58,12 @@ def check_shape(shape: str, size: np.ndarray | list[float], where: str = "compon
         )
 
 
+def cached_mesh(shape: str, size: tuple[float, ...], edge: float = EDGE) -> trimesh.Trimesh:
+    """Like :func:`primitive_mesh` but shared: callers must not modify the returned mesh."""
+    check_shape(shape, size)
+    return _cached_mesh(shape, tuple(float(s) for s in size), float(edge))
+
+
 def primitive_mesh(
     shape: str, size: np.ndarray | list[float], edge: float = EDGE
 ) -> trimesh.Trimesh:
@@ -210,6 +216,20 @@ def _pyramid(size, edge):
     parts = [_triangle_patch(base[k], base[(k + 1) % 4], apex, n) for k in range(4)]
     parts.append(_grid(base[0], np.array([0.0, side, 0.0]), np.array([side, 0.0, 0.0]), n, n))
     return _merge(parts)
+
+
+def sample_surface(
+    mesh: trimesh.Trimesh, count: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-weighted surface samples: points (N, 3), face index (N,), barycentrics (N, 3)."""
+    area = mesh.area_faces
+    faces = rng.choice(len(area), size=count, p=area / area.sum())
+    r = rng.random((count, 2))
+    flip = r.sum(1) > 1
+    r[flip] = 1 - r[flip]
+    bary = np.column_stack([1 - r.sum(1), r])
+    points = np.einsum("nk,nkd->nd", bary, mesh.triangles[faces])
+    return points, faces, bary
 
 
 # --------------------------------------------------------------------------- signed distance

@@ -31,14 +31,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from detector.dataset import LABELS, CloudRecord, Dataset, DatasetWriter, resume_range
 from inspect_env.damage import DamageConfig, damage_whole_object
 from inspect_env.progress import progress
-from inspect_env.shapes import primitive_mesh
+from inspect_env.shapes import primitive_mesh, sample_surface
 
 SIMPLE_SIZES: dict[str, tuple[float, ...]] = {
     "cone": (1.0, 2.0),
@@ -87,20 +86,6 @@ class SimpleObjectsConfig:
             raise ValueError(f"SimpleObjectsConfig.per_object must be >= 1, got {self.per_object}")
         if self.n_points < 16:
             raise ValueError(f"SimpleObjectsConfig.n_points must be >= 16, got {self.n_points}")
-
-
-def sample_surface(
-    mesh: trimesh.Trimesh, count: int, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area-weighted surface samples: points (N, 3), face index (N,), barycentrics (N, 3)."""
-    area = mesh.area_faces
-    faces = rng.choice(len(area), size=count, p=area / area.sum())
-    r = rng.random((count, 2))
-    flip = r.sum(1) > 1
-    r[flip] = 1 - r[flip]
-    bary = np.column_stack([1 - r.sum(1), r])
-    points = np.einsum("nk,nkd->nd", bary, mesh.triangles[faces])
-    return points, faces, bary
 
 
 def hidden_point_removal(points: np.ndarray, camera: np.ndarray, radius: float) -> np.ndarray:

@@ -19,7 +19,7 @@ import trimesh
 from inspect_env.damage import Crater, DamageConfig, damage_mesh, sample_crater
 from inspect_env.kinematics import ARM_JOINTS, ARM_XML, LIDAR_SITE, ArmKinematics, IKConfig
 from inspect_env.layout import Component, Layout, surface_points
-from inspect_env.shapes import primitive_mesh
+from inspect_env.shapes import primitive_mesh, sample_surface
 
 STATION_GROUP = 0
 """MuJoCo geom group of the station's (damaged) meshes: the LiDAR sees only this group."""
@@ -249,13 +249,9 @@ def _place_craters(
         for _attempt in range(max_tries):
             cid = int(rng.choice(len(areas), p=areas / areas.sum()))
             component, mesh = layout.components[cid], nominal[cid]
-            face = int(rng.choice(len(mesh.faces), p=mesh.area_faces / mesh.area))
-            u, v = rng.random(2)
-            if u + v > 1:
-                u, v = 1 - u, 1 - v
-            a, b, c = mesh.triangles[face]
-            center_local = a + u * (b - a) + v * (c - a)
-            crater = sample_crater(rng, center_local, mesh.face_normals[face], damage)
+            points, faces, _ = sample_surface(mesh, 1, rng)
+            center_local = points[0]
+            crater = sample_crater(rng, center_local, mesh.face_normals[faces[0]], damage)
             center = component.to_world(center_local[None])[0]
             normal = component.rotation @ crater.normal
             if _site_is_clear(layout, cid, center, normal, crater.radius, centres_world, mounts):
