@@ -39,6 +39,8 @@ class ScoringConfig:
     n_points: int = 2048
     top_k: int = 10
     patches: PatchConfig = field(default_factory=PatchConfig)
+    reconstruction_score: bool = True
+    """Compute the thesis's Chamfer score too (about half the scoring time at 2,048 points)."""
 
     def __post_init__(self) -> None:
         if self.n_points < MIN_POINTS:
@@ -59,11 +61,7 @@ class ModelConfig:
         return {
             "classifier": self.classifier.to_dict(),
             "patch_ae": self.patch_ae.to_dict(),
-            "scoring": {
-                "n_points": self.scoring.n_points,
-                "top_k": self.scoring.top_k,
-                "patches": asdict(self.scoring.patches),
-            },
+            "scoring": {**asdict(self.scoring), "patches": asdict(self.scoring.patches)},
         }
 
     @classmethod
@@ -217,7 +215,7 @@ class Detector:
         normalized, _, _ = normalize_clouds(sampled)
         out = self.net.classifier(normalized)
         probs = torch.softmax(out.logits, dim=-1).numpy()
-        if out.reconstruction is not None:
+        if out.reconstruction is not None and self.config.reconstruction_score:
             recon = chamfer_distance(normalized, out.reconstruction).numpy()
         else:
             recon = np.full(len(arrays), np.nan)
