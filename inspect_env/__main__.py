@@ -1,10 +1,11 @@
-"""Command line: ``python -m inspect_env {demo,bench,capture,simple-objects,layouts}``."""
+"""Command line: ``python -m inspect_env {demo,bench,capture,simple-objects,thesis,layouts}``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -36,6 +37,12 @@ def main(argv: list[str] | None = None) -> int:
     simple.add_argument("--points", type=int, default=2048)
     simple.add_argument("--seed", type=int, default=0)
     simple.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
+
+    thesis = sub.add_parser("thesis", help="rerun the thesis's Ch. 4-6 experiments (CPU sizes)")
+    thesis.add_argument("--out", default="docs/thesis-reproduction", help="results folder")
+    thesis.add_argument("--per-object", type=int, default=250, help="training clouds per object")
+    thesis.add_argument("--epochs", type=int, default=12)
+    thesis.add_argument("--seed", type=int, default=0)
 
     layouts = sub.add_parser("layouts", help="list shipped layouts, or write a random one")
     layouts.add_argument(
@@ -77,6 +84,17 @@ def main(argv: list[str] | None = None) -> int:
             )
             dataset = generate_simple_objects(args.out, config)
             print(f"{len(dataset)} clouds in {args.out}")
+        elif args.command == "thesis":
+            from inspect_env.thesis import ThesisConfig, reproduce
+
+            config = ThesisConfig(
+                train_per_object=args.per_object,
+                classifier_epochs=args.epochs,
+                autoencoder_epochs=args.epochs,
+                seed=args.seed,
+            )
+            reproduce(args.out, config)
+            print((Path(args.out) / "README.md").read_text())
         else:
             from inspect_env import random_layout, shipped_layouts
 

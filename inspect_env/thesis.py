@@ -1,0 +1,207 @@
+"""Reproduction of the thesis's experiments on Simple Objects (``python -m inspect_env thesis``).
+
+* Ch. 4: a PointNet classifier trained on full, targeted, random and mixed (full + random)
+  scans, each tested on random partial scans (classification accuracy);
+* Ch. 5.1: the random-scan classifier as a damage detector through the Z-score of its
+  confidence (flagged when the confidence lies more than one std below its class's mean on
+  the training clouds);
+* Ch. 5.2: the original multi-output model (base width 64, T-nets, classifier + decoder trained
+  with Chamfer distance), threshold mean + 0.5 std of the training Chamfer scores;
+* Ch. 6: the tuned model (base width 32), threshold = 75th percentile of the training scores.
+
+Every detection row also gets the threshold-free AUROC and AUPR and the recall at 5 % false
+positives. Sizes are scaled for a 2-core CPU (see :class:`ThesisConfig`); datasets are cached
+under ``out/data`` and reused (or resumed) by a rerun.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from detector.dataset import Dataset
+from detector.evaluate import zscore_confidence
+from detector.metrics import binary_report, threshold_mean_std, threshold_percentile
+from detector.model import LABELS, PointNetConfig
+from detector.train import fit_pointnet, predict_pointnet
+from inspect_env.simple_objects import SimpleObjectsConfig, generate_simple_objects
+
+THESIS = {
+    "ch4": {"full": 0.293, "targeted": 0.374, "random": 0.987, "mixed": 0.978},
+    "ch5.1": {"recall": 0.0615},
+    "ch5.2": {"accuracy": 0.957, "recall": 0.599, "fpr": 0.2307},
+    "ch6": {"accuracy": 0.9793, "recall": 0.9042, "specificity": 0.7931},
+}
+"""The thesis's figures (thesis-notes.md, "Results to beat")."""
+
+
+@dataclass(frozen=True)
+class ThesisConfig:
+    """Sizes of the reproduction (the thesis's are in brackets)."""
+
+    train_per_object: int = 250  # (2,000 random; 1,000 x 2 zooms x views targeted)
+    test_per_object: int = 250  # (1,000)
+    damaged_per_object: int = 100  # (250, hand-checked down to 616 of 1,000)
+    classifier_points: int = 2048  # (2,048)
+    autoencoder_points: int = 1024  # (4,096)
+    classifier_epochs: int = 12
+    autoencoder_epochs: int = 12
+    seed: int = 0
+
+
+def _clouds(dataset: Dataset) -> list[np.ndarray]:
+    return [np.asarray(dataset[i].points) for i in range(len(dataset))]
+
+
+def _data(out: Path, style: str, per_object: int, seed: int, n_points: int) -> Dataset:
+    config = SimpleObjectsConfig(style=style, per_object=per_object, n_points=n_points, seed=seed)
+    return generate_simple_objects(out / "data" / f"{style}-{per_object}-{seed}", config)
+
+
+def reproduce(out: str | Path, config: ThesisConfig | None = None) -> dict:
+    """Run every experiment; write ``results.json`` and ``README.md`` under ``out``."""
+    config = config or ThesisConfig()
+    out = Path(out)
+    torch.set_num_threads(2)
+    n = config.classifier_points
+    train = {
+        s: _data(out, s, config.train_per_object, config.seed, n)
+        for s in ("full", "targeted", "random")
+    }
+    test = _data(out, "random", config.test_per_object, config.seed + 1, n)
+    damaged = _data(out, "damaged", config.damaged_per_object, config.seed + 2, n)
+    test_clouds, test_labels = _clouds(test), np.asarray(test.labels)
+    results: dict = {"config": asdict(config), "ch4": {}}
+
+    classifiers = {}
+    for style in ("full", "targeted", "random", "mixed"):
+        parts = ("full", "random") if style == "mixed" else (style,)
+        clouds = [c for p in parts for c in _clouds(train[p])]
+        labels = np.concatenate([train[p].labels for p in parts])
+        model = fit_pointnet(
+            clouds,
+            labels,
+            np.ones(len(clouds), bool),
+            PointNetConfig(n_points=n, decoder=False),
+            config.classifier_epochs,
+            seed=config.seed,
+        )
+        probs, _ = predict_pointnet(model, test_clouds)
+        results["ch4"][style] = float((probs.argmax(1) == test_labels).mean())
+        classifiers[style] = (model, clouds, labels)
+
+    eval_clouds = test_clouds + _clouds(damaged)
+    eval_labels = np.concatenate([test_labels, damaged.labels])
+    is_damaged = np.concatenate([np.zeros(len(test_clouds), bool), np.ones(len(damaged), bool)])
+
+    model, clouds, labels = classifiers["random"]
+    train_probs, _ = predict_pointnet(model, clouds)
+    confidence = train_probs.max(1)
+    stats = {
+        name: {
+            "mean": float(confidence[labels == k].mean()),
+            "std": float(confidence[labels == k].std()),
+        }
+        for k, name in enumerate(LABELS)
+    }
+    probs, _ = predict_pointnet(model, eval_clouds)
+    z = zscore_confidence(probs.max(1), probs.argmax(1), stats)
+    results["ch5.1"] = binary_report(z, is_damaged, 1.0).to_dict()
+
+    ae_points = config.autoencoder_points
+    random_train = classifiers["random"]
+    for chapter, model_config, rule in (
+        ("ch5.2", PointNetConfig.thesis_original(n_points=ae_points), "mean_0.5std"),
+        ("ch6", PointNetConfig.thesis_tuned(n_points=ae_points), "p75"),
+    ):
+        model = fit_pointnet(
+            random_train[1],
+            random_train[2],
+            np.ones(len(random_train[1]), bool),
+            model_config,
+            config.autoencoder_epochs,
+            seed=config.seed,
+        )
+        _, train_cd = predict_pointnet(model, random_train[1])
+        threshold = (
+            threshold_mean_std(train_cd, 0.5)
+            if rule == "mean_0.5std"
+            else threshold_percentile(train_cd, 75.0)
+        )
+        probs, cd = predict_pointnet(model, eval_clouds)
+        report = binary_report(cd, is_damaged, threshold).to_dict()
+        report["classification_accuracy"] = float((probs.argmax(1) == eval_labels).mean())
+        report["threshold_rule"] = rule
+        report["parameters"] = model.count_parameters()
+        results[chapter] = report
+    _write(out, results)
+    return results
+
+
+def _write(out: Path, results: dict) -> None:
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    c = results["config"]
+    ch4 = results["ch4"]
+    lines = [
+        "# Thesis reproduction: Simple Objects",
+        "",
+        "Written by `python -m inspect_env thesis --out docs/thesis-reproduction`. Sizes (thesis "
+        "in brackets): "
+        f"{c['train_per_object']} training clouds per object and style (2,000 random), "
+        f"{c['test_per_object']} random test clouds per object (1,000), "
+        f"{c['damaged_per_object']} damaged random clouds per object (616 kept of 1,000), "
+        f"{c['classifier_points']} points for classifiers (2,048), "
+        f"{c['autoencoder_points']} for the multi-output models (4,096), "
+        f"{c['classifier_epochs']} / {c['autoencoder_epochs']} epochs.",
+        "",
+        "## Ch. 4: training style vs classification accuracy on random partial scans",
+        "",
+        "| trained on | ours | thesis |",
+        "| --- | --- | --- |",
+    ]
+    for style in ("full", "targeted", "random", "mixed"):
+        lines.append(f"| {style} | {ch4[style]:.1%} | {THESIS['ch4'][style]:.1%} |")
+    lines += [
+        "",
+        "## Ch. 5-6: damage detection on random partial scans (normal + damaged)",
+        "",
+        "| model and rule | classification | recall | specificity | AUROC | AUPR | "
+        "recall at 5% FPR | thesis |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    z = results["ch5.1"]
+    lines.append(
+        f"| Ch. 5.1 classifier Z-score > 1 | - | {z['recall']:.1%} | "
+        f"{z['specificity']:.1%} | {z['auroc']:.3f} | {z['aupr']:.3f} | "
+        f"{z['tpr_at_5_fpr']:.1%} | recall 6.15% |"
+    )
+    for chapter, label, thesis in (
+        (
+            "ch5.2",
+            "Ch. 5.2 original multi-output, mean + 0.5 std",
+            "95.7%, recall 59.9%, FPR 23.07%",
+        ),
+        (
+            "ch6",
+            "Ch. 6 tuned multi-output, 75th percentile",
+            "97.93%, recall 90.42%, specificity 79.31%",
+        ),
+    ):
+        r = results[chapter]
+        lines.append(
+            f"| {label} | {r['classification_accuracy']:.1%} | {r['recall']:.1%} | "
+            f"{r['specificity']:.1%} | {r['auroc']:.3f} | {r['aupr']:.3f} | "
+            f"{r['tpr_at_5_fpr']:.1%} | {thesis} |"
+        )
+    lines += [
+        "",
+        "A 75th-percentile threshold on training scores flags about a quarter of "
+        "normal clouds by construction; AUROC, AUPR and recall at 5 % false positives "
+        "are the threshold-free comparison.",
+        "",
+    ]
+    (out / "README.md").write_text("\n".join(lines))
