@@ -6,7 +6,8 @@ Figures printed:
   labels) against a bare ``mujoco.mj_multiRay`` call on the same model and rays (target >= 0.8);
 * the same rays cast with trimesh's ray caster on the same (damaged, world-frame) meshes
   (target: the LiDAR is faster);
-* ``build_station`` wall time with 3 damage sites (target median <= 150 ms).
+* ``build_station`` wall time with 3 damage sites (target median <= 150 ms);
+* how deep the LiDAR's damage returns lie below the nominal surface, per tier.
 """
 
 from __future__ import annotations
@@ -130,6 +131,36 @@ def build_figures(repeats: int, n_sites: int = 3) -> Timing:
     )
 
 
+def damage_depth_figures(stations: int = 8) -> dict[str, np.ndarray]:
+    """Depth below the nominal surface of the returns on damage, per tier, metres.
+
+    Random stations (layout seeds 100...), 4 sites each, every site viewed once from a
+    reachable stand-off with the default (noisy) LiDAR: how visible each tier is.
+    """
+    from inspect_env.procedural import random_layout
+
+    rng = np.random.default_rng(0)
+    lidar = Lidar(LidarConfig())
+    result = {}
+    for tier in ("easy", "medium", "hard"):
+        depths = []
+        for j in range(stations):
+            layout = random_layout(np.random.default_rng(100 + j))
+            station = build_station(layout, DamageConfig(n_sites=4, tier=tier), seed=j)
+            for site in station.sites:
+                q = find_view(station, site.center_world, site.normal_world, (3.0, 2.0, 4.0))
+                if q is None:
+                    continue
+                station.set_arm(q)
+                scan = lidar.scan(station, rng)
+                for cid in np.unique(scan.component_id[scan.site_id >= 0]):
+                    mine = (scan.site_id >= 0) & (scan.component_id == cid)
+                    component = station.components[cid]
+                    depths.append(-component.signed_distance(scan.points_world[mine]))
+        result[tier] = np.concatenate(depths)
+    return result
+
+
 def run(repeats: int = 50) -> list[str]:
     """Run every benchmark and return the report lines (also printed by the CLI)."""
     lines = ["inspect_env benchmark (gateway-mock, medium damage)"]
@@ -151,4 +182,11 @@ def run(repeats: int = 50) -> list[str]:
         f"build_station, 3 damage sites: median {build.median * 1e3:.0f} ms "
         f"(IQR {build.q25 * 1e3:.0f}-{build.q75 * 1e3:.0f} ms)"
     )
+    lines.append("depth of damage returns below nominal (default LiDAR, 8 random stations):")
+    for tier, depth in damage_depth_figures().items():
+        p10, p50, p90 = 1000 * np.percentile(depth, [10, 50, 90])
+        lines.append(
+            f"  {tier:<6} {len(depth):>5} returns: median {p50:.1f} mm "
+            f"(10th-90th percentile {p10:.1f}-{p90:.1f} mm)"
+        )
     return lines
