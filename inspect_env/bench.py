@@ -161,6 +161,56 @@ def damage_depth_figures(stations: int = 8) -> dict[str, np.ndarray]:
     return result
 
 
+def nominal_ceiling(stations: int = 24, top_k: int = 10) -> dict[str, tuple[float, float]]:
+    """Detection with the nominal model (true depth below the CAD surface) on captures.
+
+    Segments of held-out capture stations (``CaptureConfig(seed=2)``, the layout of
+    ``inspect_env.captures``) scored by the mean of their ``top_k`` deepest returns: the
+    ceiling a learned detector approaches. Returns (AUROC, recall at 5 % FPR) per tier and
+    ``"per_point"`` (AUROC, nan).
+    """
+    from detector.metrics import auroc, tpr_at_fpr
+    from inspect_env.captures import CaptureConfig, _station, _targets
+    from inspect_env.nominal import nominal_depth
+    from inspect_env.viewpoints import STANDOFFS, TILTS
+
+    config = CaptureConfig(stations=stations, seed=2)
+    lidar = Lidar(config.lidar)
+    scores, damaged, tiers, point_scores, point_labels = [], [], [], [], []
+    for j in range(stations):
+        rng = np.random.default_rng([config.seed, j])
+        station, tier = _station(config, j, rng)
+        for target, normal in _targets(station, config, rng):
+            standoffs = tuple(rng.permutation(STANDOFFS))
+            q = find_view(station, target, normal, standoffs=standoffs, tilts=TILTS[:2])
+            if q is None:
+                continue
+            station.set_arm(q)
+            scan = lidar.scan(station, rng)
+            depth = nominal_depth(station, scan)
+            for cid in np.unique(scan.component_id):
+                mine = scan.component_id == cid
+                n_damage = int((scan.site_id[mine] >= 0).sum())
+                if mine.sum() < config.min_points or 0 < n_damage < config.min_damage_points:
+                    continue
+                scores.append(np.sort(depth[mine])[-top_k:].mean())
+                damaged.append(n_damage >= config.min_damage_points)
+                tiers.append(tier)
+                point_scores.append(depth[mine])
+                point_labels.append(scan.site_id[mine] >= 0)
+    s, d, t = np.array(scores), np.array(damaged), np.array(tiers)
+    result = {}
+    for code, name in ((1, "easy"), (2, "medium"), (3, "hard")):
+        keep = ~d | (t == code)
+        if (d & (t == code)).any():
+            result[name] = (auroc(s[keep], d[keep]), tpr_at_fpr(s[keep], d[keep]))
+    result["per_point"] = (
+        auroc(np.concatenate(point_scores), np.concatenate(point_labels)),
+        float("nan"),
+    )
+    return result
+
+
 def run(repeats: int = 50) -> list[str]:
     """Run every benchmark and return the report lines (also printed by the CLI)."""
     lines = ["inspect_env benchmark (gateway-mock, medium damage)"]
@@ -189,4 +239,8 @@ def run(repeats: int = 50) -> list[str]:
             f"  {tier:<6} {len(depth):>5} returns: median {p50:.1f} mm "
             f"(10th-90th percentile {p10:.1f}-{p90:.1f} mm)"
         )
+    lines.append("nominal-model ceiling on held-out capture segments (top-10 depth):")
+    for name, (area, recall) in nominal_ceiling().items():
+        extra = "" if name == "per_point" else f", recall at 5% FPR {recall:.1%}"
+        lines.append(f"  {name:<9} AUROC {area:.4f}{extra}")
     return lines

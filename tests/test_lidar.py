@@ -182,3 +182,14 @@ def test_the_arm_never_blocks_or_returns_points(station):
 def test_config_errors_name_the_field(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):
         LidarConfig(**{field: value})
+
+
+def test_nominal_depth_is_zero_off_damage_and_deep_on_it(station, at_site):
+    from inspect_env.nominal import nominal_depth
+
+    scan = Lidar(IDEAL).scan(station)
+    depth = nominal_depth(station, scan)
+    on = scan.site_id >= 0
+    assert on.sum() >= 10
+    assert depth[~on].max() < 0.001  # facets sit within 0.5 mm of the true curved surfaces
+    assert depth[on].min() >= DAMAGE_MIN_DEPTH - 1e-4
