@@ -170,34 +170,21 @@ def nominal_ceiling(stations: int = 24, top_k: int = 10) -> dict[str, tuple[floa
     ``"per_point"`` (AUROC, nan).
     """
     from detector.metrics import auroc, tpr_at_fpr
-    from inspect_env.captures import CaptureConfig, _station, _targets
+    from inspect_env.captures import CaptureConfig, segments, station_scans
     from inspect_env.nominal import nominal_depth
-    from inspect_env.viewpoints import STANDOFFS, TILTS
 
     config = CaptureConfig(stations=stations, seed=2)
-    lidar = Lidar(config.lidar)
     scores, damaged, tiers, point_scores, point_labels = [], [], [], [], []
     for j in range(stations):
-        rng = np.random.default_rng([config.seed, j])
-        station, tier = _station(config, j, rng)
-        for target, normal in _targets(station, config, rng):
-            standoffs = tuple(rng.permutation(STANDOFFS))
-            q = find_view(station, target, normal, standoffs=standoffs, tilts=TILTS[:2])
-            if q is None:
-                continue
-            station.set_arm(q)
-            scan = lidar.scan(station, rng)
+        for station, scan, tier in station_scans(config, j):
             depth = nominal_depth(station, scan)
-            for cid in np.unique(scan.component_id):
-                mine = scan.component_id == cid
-                n_damage = int((scan.site_id[mine] >= 0).sum())
-                if mine.sum() < config.min_points or 0 < n_damage < config.min_damage_points:
-                    continue
+            for _, mine in segments(config, scan):
+                on_damage = scan.site_id[mine] >= 0
                 scores.append(np.sort(depth[mine])[-top_k:].mean())
-                damaged.append(n_damage >= config.min_damage_points)
+                damaged.append(on_damage.sum() >= config.min_damage_points)
                 tiers.append(tier)
                 point_scores.append(depth[mine])
-                point_labels.append(scan.site_id[mine] >= 0)
+                point_labels.append(on_damage)
     s, d, t = np.array(scores), np.array(damaged), np.array(tiers)
     result = {}
     for code, name in ((1, "easy"), (2, "medium"), (3, "hard")):

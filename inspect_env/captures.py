@@ -27,7 +27,7 @@ import numpy as np
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
 from inspect_env.damage import TIERS as DAMAGE_TIERS
 from inspect_env.damage import DamageConfig
-from inspect_env.lidar import Lidar, LidarConfig
+from inspect_env.lidar import Lidar, LidarConfig, Scan
 from inspect_env.procedural import random_layout
 from inspect_env.progress import progress
 from inspect_env.station import Station, build_station
@@ -97,8 +97,11 @@ def _targets(station: Station, config: CaptureConfig, rng: np.random.Generator):
             yield surface.points_world[k].astype(float), surface.normals_world[k].astype(float)
 
 
-def capture_station(config: CaptureConfig, j: int) -> Iterator[CloudRecord]:
-    """The records of station ``j`` of a capture, in order (deterministic)."""
+def station_scans(config: CaptureConfig, j: int) -> Iterator[tuple[Station, Scan, int]]:
+    """Station ``j`` of a capture scanned from each of its views: (station, scan, tier code).
+
+    The station's arm is at the scan's pose while the tuple is current (deterministic).
+    """
     rng = np.random.default_rng([config.seed, j])
     station, tier = _station(config, j, rng)
     lidar = Lidar(config.lidar)
@@ -108,23 +111,35 @@ def capture_station(config: CaptureConfig, j: int) -> Iterator[CloudRecord]:
         if q is None:
             continue
         station.set_arm(q)
-        scan = lidar.scan(station, rng)
+        yield station, lidar.scan(station, rng), tier
+
+
+def segments(config: CaptureConfig, scan: Scan) -> Iterator[tuple[int, np.ndarray]]:
+    """(component id, point mask) of each usable per-component segment of ``scan``.
+
+    Segments with fewer than ``min_points`` returns, or with some but fewer than
+    ``min_damage_points`` returns on damage (ambiguous), are skipped.
+    """
+    for cid in np.unique(scan.component_id):
+        mine = scan.component_id == cid
+        n_damage = int((scan.site_id[mine] >= 0).sum())
+        if mine.sum() >= config.min_points and not 0 < n_damage < config.min_damage_points:
+            yield int(cid), mine
+
+
+def capture_station(config: CaptureConfig, j: int) -> Iterator[CloudRecord]:
+    """The records of station ``j`` of a capture, in order (deterministic)."""
+    for station, scan, tier in station_scans(config, j):
         position, rotation = station.sensor_pose()
         pose = np.eye(4, dtype=np.float32)
         pose[:3, :3], pose[:3, 3] = rotation, position
-        for cid in np.unique(scan.component_id):
-            mine = scan.component_id == cid
-            if mine.sum() < config.min_points:
-                continue
+        for cid, mine in segments(config, scan):
             mask = scan.site_id[mine] >= 0
-            n_damage = int(mask.sum())
-            if 0 < n_damage < config.min_damage_points:
-                continue  # ambiguous: a sliver of damage
             yield CloudRecord(
                 points=scan.points_sensor[mine],
                 damage_mask=mask,
                 label=LABELS.index(station.components[cid].shape),
-                damaged=n_damage >= config.min_damage_points,
+                damaged=bool(mask.sum() >= config.min_damage_points),
                 sensor_pose=pose,
                 source=0,
                 tier=tier,
