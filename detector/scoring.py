@@ -143,7 +143,7 @@ def patch_point_scores(
     patches = extract_patches(sampled, config)
     b, p, k, _ = patches.local.shape
     context = config.context(patches.local.reshape(b * p, k, 3))
-    heights = net(context).reshape(b, p, *net_grid(net))
+    heights = net(context).reshape(b, p, net.config.grid, net.config.grid)
     assigned = nearest_patch(points, patches)
     local = to_patch_frame(points, patches, assigned)
     surface = grid_height_at(heights, assigned, local[..., :2])
@@ -172,10 +172,6 @@ def grid_height_at(heights: torch.Tensor, patch: torch.Tensor, xy: torch.Tensor)
     top = corner(0, 0) * (1 - fx) + corner(0, 1) * fx
     bottom = corner(1, 0) * (1 - fx) + corner(1, 1) * fx
     return top * (1 - fy) + bottom * fy
-
-
-def net_grid(net: PatchAE) -> tuple[int, int]:
-    return net.config.grid, net.config.grid
 
 
 class Detector:

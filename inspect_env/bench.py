@@ -137,6 +137,7 @@ def damage_depth_figures(stations: int = 8) -> dict[str, np.ndarray]:
     Random stations (layout seeds 100...), 4 sites each, every site viewed once from a
     reachable stand-off with the default (noisy) LiDAR: how visible each tier is.
     """
+    from inspect_env.nominal import nominal_depth
     from inspect_env.procedural import random_layout
 
     rng = np.random.default_rng(0)
@@ -153,10 +154,7 @@ def damage_depth_figures(stations: int = 8) -> dict[str, np.ndarray]:
                     continue
                 station.set_arm(q)
                 scan = lidar.scan(station, rng)
-                for cid in np.unique(scan.component_id[scan.site_id >= 0]):
-                    mine = (scan.site_id >= 0) & (scan.component_id == cid)
-                    component = station.components[cid]
-                    depths.append(-component.signed_distance(scan.points_world[mine]))
+                depths.append(nominal_depth(station, scan)[scan.site_id >= 0])
         result[tier] = np.concatenate(depths)
     return result
 

@@ -10,6 +10,7 @@ the same validation as a hand-written one. Same generator state, same station.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from inspect_env.layout import (
     OVERLAP_TOLERANCE,
@@ -27,8 +28,6 @@ MOUNT_HEIGHT = 0.1
 
 def _quat_z_to(direction: np.ndarray, roll: float) -> list[float]:
     """Quaternion [w, x, y, z] turning local +z onto ``direction``, then rolling about it."""
-    from scipy.spatial.transform import Rotation
-
     direction = direction / np.linalg.norm(direction)
     z = np.array([0.0, 0.0, 1.0])
     axis = np.cross(z, direction)

@@ -75,8 +75,7 @@ def primitive_mesh(
     size : the shape's size vector (see the module table), metres.
     edge : target triangle edge length, metres.
     """
-    check_shape(shape, size)
-    return _cached_mesh(shape, tuple(float(s) for s in np.ravel(size)), float(edge)).copy()
+    return cached_mesh(shape, tuple(np.ravel(size)), edge).copy()
 
 
 @lru_cache(maxsize=256)

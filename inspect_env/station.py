@@ -19,7 +19,7 @@ import trimesh
 from inspect_env.damage import Crater, DamageConfig, damage_mesh, sample_crater
 from inspect_env.kinematics import ARM_JOINTS, ARM_XML, LIDAR_SITE, ArmKinematics, IKConfig
 from inspect_env.layout import Component, Layout, surface_points
-from inspect_env.shapes import primitive_mesh, sample_surface
+from inspect_env.shapes import cached_mesh, primitive_mesh, sample_surface
 
 STATION_GROUP = 0
 """MuJoCo geom group of the station's (damaged) meshes: the LiDAR sees only this group."""
@@ -304,7 +304,7 @@ def surface_samples(layout: Layout, density: float = SURFACE_DENSITY) -> Surface
 def _cached_samples(layout: Layout, density: float) -> SurfaceSamples:
     points, normals, ids = [], [], []
     for i, component in enumerate(layout.components):
-        area = primitive_mesh(component.shape, component.size).area
+        area = cached_mesh(component.shape, component.size).area
         p, n = surface_points(component, max(1, int(round(area * density))), seed=1000 + i)
         probe = p + 0.03 * n
         free = np.ones(len(p), dtype=bool)
