@@ -19,7 +19,10 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--patience", type=int, default=5, help="early-stopping patience")
     train.add_argument("--max-minutes", type=float, default=30.0)
     train.add_argument("--base-width", type=int, default=32, help="PointNet base width")
-    train.add_argument("--points", type=int, default=1024, help="points per cloud")
+    train.add_argument("--points", type=int, default=1024, help="points per cloud for patches")
+    train.add_argument(
+        "--classifier-points", type=int, default=512, help="points per cloud for the classifier"
+    )
     train.add_argument("--seed", type=int, default=0)
 
     ev = sub.add_parser("eval", help="metrics JSON, markdown table and plots for a dataset")
@@ -39,7 +42,9 @@ def main(argv: list[str] | None = None) -> int:
             from detector.train import TrainConfig, train
 
             model = ModelConfig(
-                classifier=PointNetConfig(n_points=args.points, base_width=args.base_width),
+                classifier=PointNetConfig(
+                    n_points=args.classifier_points, base_width=args.base_width
+                ),
                 scoring=ScoringConfig(n_points=args.points),
             )
             config = TrainConfig(

@@ -197,13 +197,13 @@ def _plots(s: dict, result: dict, out: Path) -> None:
     plt.close(fig)
 
     fig, axes = plt.subplots(1, len(LABELS), figsize=(12, 3), sharey=False)
-    bins = np.linspace(0, np.quantile(s["score"], 0.995) * 1000 + 1e-9, 40)
+    bins = np.linspace(s["score"].min(), s["score"].max() + 1e-9, 40)
     for code, (ax, name) in enumerate(zip(axes, LABELS, strict=True)):
         keep = s["label"] == code
-        ax.hist(1000 * s["score"][keep & ~damaged], bins, alpha=0.6, label="normal")
-        ax.hist(1000 * s["score"][keep & damaged], bins, alpha=0.6, label="damaged")
-        ax.axvline(1000 * result["thresholds"]["default"], color="k", lw=0.8)
-        ax.set(title=name, xlabel="score (mm)")
+        ax.hist(s["score"][keep & ~damaged], bins, alpha=0.6, label="normal")
+        ax.hist(s["score"][keep & damaged], bins, alpha=0.6, label="damaged")
+        ax.axvline(result["thresholds"]["default"], color="k", lw=0.8)
+        ax.set(title=name, xlabel="anomaly score", yscale="log")
     axes[0].legend()
     fig.tight_layout()
     fig.savefig(out / "scores.png", dpi=120)

@@ -225,16 +225,16 @@ def _stack(c_in: int, widths: Sequence[int], momentum: float, activation: str) -
     )
 
 
-_Fused = list[tuple[Tensor, Tensor]]
+Fused = list[tuple[Tensor, Tensor]]
 
 
-def _apply_fused(x: Tensor, layers: _Fused, activation: str) -> Tensor:
+def apply_fused(x: Tensor, layers: Fused, activation: str) -> Tensor:
     for weight, bias in layers:
         x = _activate_(torch.addmm(bias, x, weight), activation)
     return x
 
 
-def _shared_max_fused(x: Tensor, layers: _Fused, activation: str) -> Tensor:
+def shared_max_fused(x: Tensor, layers: Fused, activation: str) -> Tensor:
     """Fused shared layers on (c, N, C) then the max over points -> (c, C_out).
 
     The last layer's bias and activation come after the max: ``max act(h W + b)`` equals
@@ -246,7 +246,7 @@ def _shared_max_fused(x: Tensor, layers: _Fused, activation: str) -> Tensor:
     pooled: Tensor | None = None
     for start in range(0, n, block):
         h = x[:, start : start + block].reshape(-1, c_in)
-        h = _apply_fused(h, hidden, activation)
+        h = apply_fused(h, hidden, activation)
         m = torch.mm(h, w_last).view(c, -1, w_last.shape[1]).amax(1)
         pooled = m if pooled is None else torch.maximum(pooled, m)
     assert pooled is not None
@@ -285,12 +285,12 @@ class TNet(nn.Module):
             h = layer(h)
         return self.out(h).view(b, k, k)
 
-    def fused_params(self) -> tuple[_Fused, _Fused]:
+    def fused_params(self) -> tuple[Fused, Fused]:
         return [m.fused() for m in self.shared], [m.fused() for m in self.head]
 
-    def forward_fused(self, x: Tensor, params: tuple[_Fused, _Fused], activation: str) -> Tensor:
+    def forward_fused(self, x: Tensor, params: tuple[Fused, Fused], activation: str) -> Tensor:
         shared, head = params
-        g = _apply_fused(_shared_max_fused(x, shared, activation), head, activation)
+        g = apply_fused(shared_max_fused(x, shared, activation), head, activation)
         return torch.addmm(self.out.bias, g, self.out.weight.t()).view(-1, self.k, self.k)
 
 
@@ -442,20 +442,20 @@ class PointNet(nn.Module):
                 reg = reg + _orthogonality(t)
             if self.feature_tnet is not None and tfeat is not None:
                 c = x.shape[0]
-                h = _apply_fused(x.reshape(c * n, 3), convs[:2], act).view(c, n, -1)
+                h = apply_fused(x.reshape(c * n, 3), convs[:2], act).view(c, n, -1)
                 t = self.feature_tnet.forward_fused(h, tfeat, act)
                 h = torch.bmm(h, t)
                 reg = reg + _orthogonality(t)
-                pooled.append(_shared_max_fused(h, convs[2:], act))
+                pooled.append(shared_max_fused(h, convs[2:], act))
             else:
-                pooled.append(_shared_max_fused(x, convs, act))
+                pooled.append(shared_max_fused(x, convs, act))
         g = pooled[0] if len(pooled) == 1 else torch.cat(pooled)
 
-        c = _apply_fused(g, [m.fused() for m in self.classifier], act)
+        c = apply_fused(g, [m.fused() for m in self.classifier], act)
         logits = torch.addmm(self.logits.bias, c, self.logits.weight.t())
         rec = None
         if self.decoder is not None and self.reconstruction is not None:
-            d = _apply_fused(g, [m.fused() for m in self.decoder], act)
+            d = apply_fused(g, [m.fused() for m in self.decoder], act)
             out = self.reconstruction
             rec = torch.addmm(out.bias, d, out.weight.t()).view(b, cfg.n_points, 3)
         return PointNetOutput(logits, rec, g, reg * (cfg.tnet_reg / b))

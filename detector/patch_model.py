@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from detector.model import Fused, shared_max_fused
+
 
 @dataclass(frozen=True)
 class PatchAEConfig:
@@ -47,7 +49,8 @@ class PatchAEConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-def _mlp(widths: list[int], norm: bool) -> nn.Sequential:
+def mlp(widths: list[int], norm: bool) -> nn.Sequential:
+    """Linear layers of the given widths, each followed by (batch norm and) ReLU."""
     layers: list[nn.Module] = []
     for a, b in zip(widths[:-1], widths[1:], strict=True):
         layers.append(nn.Linear(a, b))
@@ -57,6 +60,34 @@ def _mlp(widths: list[int], norm: bool) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def fused_layers(layers: nn.Sequential) -> Fused:
+    """(weight (C_in, C_out), bias) per linear layer of an :func:`mlp`, eval-mode BN folded in."""
+    modules, fused, i = list(layers), [], 0
+    while i < len(modules):
+        linear = modules[i]
+        weight, bias = linear.weight, linear.bias
+        if i + 1 < len(modules) and isinstance(modules[i + 1], nn.BatchNorm1d):
+            bn = modules[i + 1]
+            scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+            weight, bias = weight * scale[:, None], (bias - bn.running_mean) * scale + bn.bias
+            i += 1
+        fused.append((weight.t().contiguous(), bias))
+        i += 2  # the ReLU
+    return fused
+
+
+def shared_max(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """An :func:`mlp` applied to every point of sets (M, K, C), then the max over K: (M, C_out).
+
+    Without gradients in eval mode it takes the fused path (batch norm folded into the linear
+    layers, the last bias and ReLU after the max), which gives the same values faster.
+    """
+    m, k, c = x.shape
+    if layers.training or torch.is_grad_enabled():
+        return layers(x.reshape(m * k, c)).reshape(m, k, -1).amax(dim=1)
+    return shared_max_fused(x, fused_layers(layers), "relu")
+
+
 class PatchAE(nn.Module):
     """Encode patches (M, K, 3) and decode height grids (M, grid, grid), metres."""
 
@@ -64,20 +95,16 @@ class PatchAE(nn.Module):
         super().__init__()
         self.config = config or PatchAEConfig()
         c = self.config
-        self.encoder = _mlp([3, *c.widths], norm=True)
+        self.encoder = mlp([3, *c.widths], norm=True)
         self.to_latent = nn.Linear(c.widths[-1], c.latent)
         self.decoder = nn.Sequential(
-            _mlp([c.latent, *c.decoder_widths], norm=False),
+            mlp([c.latent, *c.decoder_widths], norm=False),
             nn.Linear(c.decoder_widths[-1], c.grid * c.grid),
         )
 
     def forward(self, local: torch.Tensor) -> torch.Tensor:
-        m, k, _ = local.shape
-        features = self.encoder[0](local.reshape(m * k, 3))
-        for layer in list(self.encoder)[1:]:
-            features = layer(features)
-        code = self.to_latent(features.reshape(m, k, -1).amax(dim=1))
-        return self.decoder(code).reshape(m, self.config.grid, self.config.grid)
+        code = self.to_latent(shared_max(self.encoder, local))
+        return self.decoder(code).reshape(len(local), self.config.grid, self.config.grid)
 
     def reconstruction_points(self, heights: torch.Tensor) -> torch.Tensor:
         """The decoded grids as points (M, grid**2, 3) in unit-square patch coordinates."""

@@ -6,9 +6,13 @@ A :class:`Detector` holds two networks:
   normalised to unit size: the component's class, and the thesis's reconstruction score
   (Chamfer distance between the cloud and its decoded reconstruction, in normalised units);
 * the patch autoencoder (:class:`detector.patch_model.PatchAE`) at metric scale: every input
-  point is taken into the frame of its nearest patch and scored by how far (metres) it lies
-  below the reconstructed surface there. The cloud's anomaly score is the mean of its
-  ``top_k`` highest point scores, so a small crater is not averaged away by a large clean skin.
+  point is taken into the frame of its nearest patch and its residual is how far (metres) it
+  lies below the reconstructed surface there;
+* the point head (:class:`detector.point_head.PointHead`): from a point's residual, its place
+  in the patch and a summary of the patch, the probability that the point lies on damage.
+
+The cloud's anomaly score is the sigmoid of the mean of its ``top_k`` highest point logits, so
+a small crater is not averaged away by a large clean skin.
 
 Clouds are (N, 3) float arrays in a sensor frame (the sensor at the origin, metres), N >= 16.
 Scores do not depend on point order: each cloud is sorted lexicographically before it is
@@ -26,8 +30,15 @@ from torch import nn
 
 from detector.chamfer import chamfer_distance
 from detector.model import LABELS, PointNet, PointNetConfig, normalize_clouds
-from detector.patch_model import PatchAE, PatchAEConfig
-from detector.patches import PatchConfig, extract_patches, nearest_patch, to_patch_frame
+from detector.patch_model import PatchAE, PatchAEConfig, surface_height
+from detector.patches import (
+    PatchConfig,
+    Patches,
+    extract_patches,
+    nearest_patch,
+    to_patch_frame,
+)
+from detector.point_head import PointHead, PointHeadConfig, point_features
 
 MIN_POINTS = 16
 
@@ -55,12 +66,14 @@ class ModelConfig:
 
     classifier: PointNetConfig = field(default_factory=lambda: PointNetConfig(n_points=1024))
     patch_ae: PatchAEConfig = field(default_factory=PatchAEConfig)
+    point_head: PointHeadConfig = field(default_factory=PointHeadConfig)
     scoring: ScoringConfig = field(default_factory=lambda: ScoringConfig(n_points=1024))
 
     def to_dict(self) -> dict:
         return {
             "classifier": self.classifier.to_dict(),
             "patch_ae": self.patch_ae.to_dict(),
+            "point_head": self.point_head.to_dict(),
             "scoring": {**asdict(self.scoring), "patches": asdict(self.scoring.patches)},
         }
 
@@ -71,6 +84,7 @@ class ModelConfig:
         return cls(
             classifier=PointNetConfig(**data["classifier"]),
             patch_ae=PatchAEConfig.from_dict(data["patch_ae"]),
+            point_head=PointHeadConfig.from_dict(data["point_head"]),
             scoring=ScoringConfig(**scoring),
         )
 
@@ -84,10 +98,12 @@ class DamageScore:
     class_probs: np.ndarray = field(repr=False)
     """(4,) softmax probabilities over cone, cube, cylinder, pyramid."""
     score: float
-    """Anomaly score: mean of the ``top_k`` largest point scores, metres."""
+    """Anomaly score in (0, 1): sigmoid of the mean of the ``top_k`` largest point logits."""
     is_damaged: bool
     """``score > threshold``."""
     point_scores: np.ndarray = field(repr=False)
+    """(N,) per input point: probability that it lies on damage."""
+    point_depths: np.ndarray = field(repr=False)
     """(N,) per input point: depth below the reconstructed local surface, metres (>= 0)."""
     reconstruction_score: float
     """The thesis's score: Chamfer distance to the decoded cloud, normalised units."""
@@ -105,6 +121,7 @@ class DetectorNet(nn.Module):
         self.config = config
         self.classifier = PointNet(config.classifier)
         self.patch_ae = PatchAE(config.patch_ae)
+        self.point_head = PointHead(config.point_head)
 
 
 def canonical_resample(points: np.ndarray, n_points: int) -> np.ndarray:
@@ -115,6 +132,18 @@ def canonical_resample(points: np.ndarray, n_points: int) -> np.ndarray:
     order = np.lexsort(points.T[::-1])
     pick = np.linspace(0, len(points), n_points, endpoint=False).astype(int) % len(points)
     return points[order[pick]]
+
+
+def classifier_input(sampled: torch.Tensor, n_points: int) -> torch.Tensor:
+    """Evenly strided ``n_points`` of resampled clouds (B, n, 3), normalised to unit size.
+
+    The classifier may use fewer points than the patches; striding a canonical (or random)
+    resample keeps it canonical (or random).
+    """
+    n = sampled.shape[1]
+    if n_points < n:
+        sampled = sampled[:, torch.linspace(0, n - 1, n_points).long()]
+    return normalize_clouds(sampled)[0]
 
 
 def _as_cloud(points: np.ndarray | torch.Tensor, index: int) -> np.ndarray:
@@ -128,27 +157,38 @@ def _as_cloud(points: np.ndarray | torch.Tensor, index: int) -> np.ndarray:
     return cloud
 
 
-def patch_point_scores(
-    net: PatchAE,
-    points: torch.Tensor,
-    valid: torch.Tensor,
-    sampled: torch.Tensor,
-    config: PatchConfig,
-) -> torch.Tensor:
-    """Depth (B, N) of every point below the reconstructed surface of its nearest patch.
-
-    ``sampled`` (B, n, 3) are the resampled clouds the patches are cut from; ``points``
-    (B, N, 3) with mask ``valid`` are all the input points to score.
-    """
+def patch_surfaces(
+    net: DetectorNet, sampled: torch.Tensor, config: PatchConfig
+) -> tuple[Patches, torch.Tensor]:
+    """Patches of clouds ``sampled`` (B, n, 3) and their reconstructed height grids (B, P, G, G)."""
     patches = extract_patches(sampled, config)
     b, p, k, _ = patches.local.shape
     context = config.context(patches.local.reshape(b * p, k, 3))
-    heights = net(context).reshape(b, p, net.config.grid, net.config.grid)
+    g = net.patch_ae.config.grid
+    return patches, net.patch_ae(context).reshape(b, p, g, g)
+
+
+def point_outputs(
+    net: DetectorNet, patches: Patches, heights: torch.Tensor, points: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Residuals (B, N), metres below the surface, and damage logits (B, N) of ``points``.
+
+    Every point (B, N, 3) is taken into the frame of the patch with the nearest centre; its
+    residual is the reconstructed height there minus its own (positive below the surface).
+    """
+    b, p, k, _ = patches.local.shape
+    g = heights.shape[-1]
+    scale = net.point_head.config.height_scale
+    member_surface = surface_height(
+        heights.reshape(b * p, g, g), patches.local[..., :2].reshape(b * p, k, 2)
+    ).reshape(b, p, k)
+    member_features = point_features(patches.local, member_surface - patches.local[..., 2], scale)
+    codes = net.point_head.patch_codes(member_features, patches.radius)
     assigned = nearest_patch(points, patches)
     local = to_patch_frame(points, patches, assigned)
-    surface = grid_height_at(heights, assigned, local[..., :2])
-    depth = (surface - local[..., 2]).clamp_min(0.0)
-    return depth * valid
+    residual = grid_height_at(heights, assigned, local[..., :2]) - local[..., 2]
+    logits = net.point_head(point_features(local, residual, scale), codes, assigned)
+    return residual, logits
 
 
 def grid_height_at(heights: torch.Tensor, patch: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -204,33 +244,37 @@ class Detector:
         sampled = torch.from_numpy(np.stack([canonical_resample(a, n) for a in arrays]))
         longest = max(len(a) for a in arrays)
         points = torch.zeros(len(arrays), longest, 3)
-        valid = torch.zeros(len(arrays), longest, dtype=torch.bool)
         for i, a in enumerate(arrays):
             points[i, : len(a)] = torch.from_numpy(a)
-            valid[i, : len(a)] = True
-        normalized, _, _ = normalize_clouds(sampled)
+        normalized = classifier_input(sampled, self.net.config.classifier.n_points)
         out = self.net.classifier(normalized)
         probs = torch.softmax(out.logits, dim=-1).numpy()
         if out.reconstruction is not None and self.config.reconstruction_score:
             recon = chamfer_distance(normalized, out.reconstruction).numpy()
         else:
             recon = np.full(len(arrays), np.nan)
-        depth = patch_point_scores(
-            self.net.patch_ae, points, valid, sampled, self.config.patches
-        ).numpy()
+        patches, heights = patch_surfaces(self.net, sampled, self.config.patches)
+        residual, logits = point_outputs(self.net, patches, heights, points)
+        depth = residual.clamp_min(0.0).numpy()
+        logits = logits.numpy()
         results = []
         for i, a in enumerate(arrays):
-            point_scores = depth[i, : len(a)].astype(np.float32)
+            point_logits = logits[i, : len(a)]
             k = min(self.config.top_k, len(a))
-            score = float(np.sort(point_scores)[-k:].mean())
+            score = float(_sigmoid(np.sort(point_logits)[-k:].mean()))
             results.append(
                 DamageScore(
                     label=int(probs[i].argmax()),
                     class_probs=probs[i],
                     score=score,
                     is_damaged=score > self.threshold,
-                    point_scores=point_scores,
+                    point_scores=_sigmoid(point_logits).astype(np.float32),
+                    point_depths=depth[i, : len(a)].astype(np.float32),
                     reconstruction_score=float(recon[i]),
                 )
             )
         return results
+
+
+def _sigmoid(x: np.ndarray | float) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(x, dtype=np.float64)))

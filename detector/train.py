@@ -6,7 +6,10 @@ the ``inspect-clouds`` format:
 * classifier loss: cross-entropy over the four shapes (all clouds) + ``chamfer_weight`` x the
   thesis's Chamfer reconstruction loss (undamaged clouds, normalised to unit size);
 * patch loss: mean absolute height error of the patch autoencoder on the patches of undamaged
-  clouds (metric scale), with random in-plane rotations and mirror flips as augmentation.
+  clouds (metric scale), with random in-plane rotations and mirror flips as augmentation;
+* point loss: binary cross-entropy of the point head's damage logits against the per-point
+  damage masks (all clouds), on the autoencoder's residuals (no gradient into the autoencoder,
+  which learns normal surface only).
 
 The last ``val_fraction`` of the records (whole stations, since captures are written station by
 station) is held out: it drives early stopping and calibrates the threshold (the
@@ -34,7 +37,14 @@ from detector.metrics import threshold_at_fpr, threshold_mean_std, threshold_per
 from detector.model import PointNet, PointNetConfig, normalize_clouds
 from detector.patch_model import surface_height
 from detector.patches import extract_patches
-from detector.scoring import Detector, DetectorNet, ModelConfig
+from detector.scoring import (
+    Detector,
+    DetectorNet,
+    ModelConfig,
+    classifier_input,
+    patch_surfaces,
+    point_outputs,
+)
 
 
 @dataclass(frozen=True)
@@ -49,6 +59,10 @@ class TrainConfig:
     val_fraction: float = 0.2
     target_fpr: float = 0.05
     jitter: float = 0.0005
+    point_weight: float = 1.0
+    """Weight of the point head's cross-entropy in the loss."""
+    damage_pos_weight: float = 5.0
+    """Weight of damaged points in that cross-entropy (they are a few per cent of points)."""
     seed: int = 0
     max_minutes: float = 30.0
     """Stop after this much wall time (the epoch in progress finishes)."""
@@ -63,6 +77,8 @@ class TrainConfig:
             "val_fraction": 0.0 < self.val_fraction < 1.0,
             "target_fpr": 0.0 < self.target_fpr < 1.0,
             "jitter": self.jitter >= 0,
+            "point_weight": self.point_weight >= 0,
+            "damage_pos_weight": self.damage_pos_weight > 0,
             "max_minutes": self.max_minutes > 0,
         }
         for name, ok in checks.items():
@@ -70,15 +86,45 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} is out of range: {getattr(self, name)!r}")
 
 
-def _random_resample(cloud: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    return cloud[rng.choice(len(cloud), size=n, replace=len(cloud) < n)]
+def _random_pick(count: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    return rng.choice(count, size=n, replace=count < n)
+
+
+def _masked_batch(
+    clouds: list[np.ndarray],
+    masks: list[np.ndarray],
+    n: int,
+    rng: np.random.Generator,
+    jitter: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random resamples (B, n, 3) of clouds with their damage masks (B, n)."""
+    picks = [_random_pick(len(c), n, rng) for c in clouds]
+    sampled = np.stack([c[i] for c, i in zip(clouds, picks, strict=True)]).astype(np.float32)
+    if jitter > 0:
+        sampled += rng.normal(0.0, jitter, sampled.shape).astype(np.float32)
+    mask = np.stack([m[i] for m, i in zip(masks, picks, strict=True)])
+    return torch.from_numpy(sampled), torch.from_numpy(mask)
 
 
 def _batch(clouds: list[np.ndarray], n: int, rng: np.random.Generator, jitter: float):
-    sampled = np.stack([_random_resample(c, n, rng) for c in clouds]).astype(np.float32)
-    if jitter > 0:
-        sampled += rng.normal(0.0, jitter, sampled.shape).astype(np.float32)
-    return torch.from_numpy(sampled)
+    """Random resamples (B, n, 3) of clouds."""
+    return _masked_batch(clouds, [np.zeros(len(c), bool) for c in clouds], n, rng, jitter)[0]
+
+
+def point_loss(
+    net: DetectorNet,
+    sampled: torch.Tensor,
+    mask: torch.Tensor,
+    config: ModelConfig,
+    pos_weight: float,
+) -> torch.Tensor:
+    """Cross-entropy of the point head's logits on clouds (B, n, 3) against masks (B, n)."""
+    with torch.no_grad():
+        patches, heights = patch_surfaces(net, sampled, config.scoring.patches)
+    _, logits = point_outputs(net, patches, heights, sampled)
+    return F.binary_cross_entropy_with_logits(
+        logits, mask.float(), pos_weight=torch.tensor(pos_weight)
+    )
 
 
 def patch_loss(
@@ -109,7 +155,7 @@ def classifier_loss(
     chamfer_weight: float,
 ) -> tuple[torch.Tensor, float]:
     """Cross-entropy (+ Chamfer on normal clouds) and the batch's accuracy."""
-    normalized, _, _ = normalize_clouds(sampled)
+    normalized = classifier_input(sampled, classifier.config.n_points)
     out = classifier(normalized)
     loss = F.cross_entropy(out.logits, labels) + out.regularizer
     if out.reconstruction is not None and chamfer_weight > 0 and normal.any():
@@ -122,9 +168,11 @@ def classifier_loss(
     return loss, accuracy
 
 
-def _load(dataset: Dataset) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    clouds = [np.asarray(dataset[i].points, dtype=np.float32) for i in range(len(dataset))]
-    return clouds, np.asarray(dataset.labels, dtype=np.int64), np.asarray(dataset.damaged)
+def _load(dataset: Dataset):
+    records = [dataset[i] for i in range(len(dataset))]
+    clouds = [np.asarray(r.points, dtype=np.float32) for r in records]
+    masks = [np.asarray(r.damage_mask, dtype=bool) for r in records]
+    return clouds, masks, np.asarray(dataset.labels, dtype=np.int64), np.asarray(dataset.damaged)
 
 
 def train(
@@ -143,7 +191,7 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     dataset = Dataset(data)
-    clouds, labels, damaged = _load(dataset)
+    clouds, masks, labels, damaged = _load(dataset)
     n_val = max(2, int(round(len(clouds) * config.val_fraction)))
     train_idx = np.arange(len(clouds) - n_val)
     val_idx = np.arange(len(clouds) - n_val, len(clouds))
@@ -163,10 +211,12 @@ def train(
         order = rng.permutation(train_idx)
         steps = [order[i : i + config.batch_size] for i in range(0, len(order), config.batch_size)]
         steps = [s for s in steps if len(s) >= 2]
-        totals = np.zeros(3)
+        totals = np.zeros(4)
         bar = tqdm(steps, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not show_progress)
         for batch in bar:
-            sampled = _batch([clouds[i] for i in batch], n, rng, config.jitter)
+            sampled, mask = _masked_batch(
+                [clouds[i] for i in batch], [masks[i] for i in batch], n, rng, config.jitter
+            )
             normal = torch.from_numpy(~damaged[batch])
             c_loss, accuracy = classifier_loss(
                 net.classifier,
@@ -176,17 +226,20 @@ def train(
                 config.chamfer_weight,
             )
             p_loss = patch_loss(net, sampled[normal], model) if normal.any() else torch.zeros(())
-            loss = c_loss + 100.0 * p_loss  # patch error is in metres: ~1 mm -> 0.1
+            h_loss = point_loss(net, sampled, mask, model, config.damage_pos_weight)
+            # patch error is in metres: ~1 mm -> 0.1
+            loss = c_loss + 100.0 * p_loss + config.point_weight * h_loss
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-            totals += [c_loss.item(), p_loss.item(), accuracy]
+            totals += [c_loss.item(), p_loss.item(), accuracy, h_loss.item()]
             bar.set_postfix(
                 cls=f"{totals[0] / (bar.n + 1):.3f}",
                 patch_mm=f"{1000 * totals[1] / (bar.n + 1):.2f}",
+                point=f"{totals[3] / (bar.n + 1):.3f}",
             )
         net.eval()
-        val = _validate(net, clouds, labels, damaged, val_idx, model, config)
+        val = _validate(net, clouds, masks, labels, damaged, val_idx, model, config)
         train_means = totals / max(len(steps), 1)
         improved = val["loss"] < best
         best, stale = (val["loss"], 0) if improved else (best, stale + 1)
@@ -195,6 +248,7 @@ def train(
             "train_classifier_loss": train_means[0],
             "train_patch_mae_m": train_means[1],
             "train_accuracy": train_means[2],
+            "train_point_loss": train_means[3],
             **{f"val_{k}": v for k, v in val.items()},
             "minutes": minutes_before + (time.monotonic() - started) / 60,
         }
@@ -225,14 +279,20 @@ def train(
 
 
 @torch.inference_mode()
-def _validate(net, clouds, labels, damaged, val_idx, model: ModelConfig, config: TrainConfig):
+def _validate(
+    net, clouds, masks, labels, damaged, val_idx, model: ModelConfig, config: TrainConfig
+):
     rng = np.random.default_rng(config.seed + 1)
     gen = torch.Generator().manual_seed(config.seed + 1)
-    c_losses, p_losses, correct = [], [], 0
+    c_losses, p_losses, h_losses, correct = [], [], [], 0
     for i in range(0, len(val_idx), config.batch_size):
         batch = val_idx[i : i + config.batch_size]
-        sampled = _batch([clouds[j] for j in batch], model.scoring.n_points, rng, 0.0)
+        sampled, mask = _masked_batch(
+            [clouds[j] for j in batch], [masks[j] for j in batch], model.scoring.n_points, rng, 0.0
+        )
         normal = torch.from_numpy(~damaged[batch])
+        h_loss = point_loss(net, sampled, mask, model, config.damage_pos_weight)
+        h_losses.append(float(h_loss) * len(batch))
         c_loss, accuracy = classifier_loss(
             net.classifier, sampled, torch.from_numpy(labels[batch]), normal, config.chamfer_weight
         )
@@ -243,10 +303,12 @@ def _validate(net, clouds, labels, damaged, val_idx, model: ModelConfig, config:
     n_normal = max(int((~damaged[val_idx]).sum()), 1)
     c = sum(c_losses) / len(val_idx)
     p = sum(p_losses) / n_normal
+    h = sum(h_losses) / len(val_idx)
     return {
-        "loss": c + 100.0 * p,
+        "loss": c + 100.0 * p + config.point_weight * h,
         "classifier_loss": c,
         "patch_mae_m": p,
+        "point_loss": h,
         "accuracy": correct / len(val_idx),
     }
 

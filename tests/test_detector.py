@@ -192,3 +192,17 @@ def test_context_hides_the_patch_middle_from_the_encoder():
     np.testing.assert_allclose(context.numpy(), patches.local[..., 10:, :].numpy())
     with pytest.raises(ValueError, match="hole_points"):
         PatchConfig(patch_points=32, hole_points=30)
+
+
+def test_fused_shared_max_matches_the_layer_stack():
+    from detector.patch_model import PatchAE
+
+    torch.manual_seed(0)
+    ae = PatchAE(PatchAEConfig(widths=(16, 32), latent=4, decoder_widths=(8,), grid=3))
+    x = torch.randn(20, 24, 3)
+    for _ in range(3):
+        ae(x)  # moves the batch-norm statistics away from their initial values
+    ae.eval()
+    with torch.no_grad():
+        fused = ae(x)
+    torch.testing.assert_close(fused, ae(x).detach(), atol=1e-5, rtol=1e-5)
