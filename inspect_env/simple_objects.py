@@ -69,6 +69,16 @@ MIN_SLICE_FRACTION = 0.25
 DAMAGE_POINT_FRACTION = 0.1
 """A point is on damage where its inward displacement exceeds this fraction of the deepest."""
 
+THESIS_DAMAGE_DEPTH_FRACTION = 0.3
+"""Whole-object damage depth scale for the ``damaged`` style, fraction of the diagonal.
+
+The thesis's node group offsets vertices by ``value x normal`` with ``value`` 0.1-0.95 Blender
+units on objects 2 m across, i.e. craters up to about 0.3 of the bounding-box diagonal
+(2.8-3.5 m). With the station's scale instead (``damage.WHOLE_OBJECT_MAX_DEPTH_FRACTION``,
+0.02) no normalised-cloud detector of Ch. 5-6 separates damaged from normal slices (AUROC 0.5
+in the first reproduction run)."""
+"""A point is on damage where its inward displacement exceeds this fraction of the deepest."""
+
 
 @dataclass(frozen=True)
 class SimpleObjectsConfig:
@@ -78,6 +88,8 @@ class SimpleObjectsConfig:
     per_object: int = 250
     n_points: int = 2048
     seed: int = 0
+    damage_depth_fraction: float = THESIS_DAMAGE_DEPTH_FRACTION
+    """``damaged`` style only: crater depth scale, fraction of the object's diagonal."""
 
     def __post_init__(self) -> None:
         if self.style not in STYLES:
@@ -86,6 +98,11 @@ class SimpleObjectsConfig:
             raise ValueError(f"SimpleObjectsConfig.per_object must be >= 1, got {self.per_object}")
         if self.n_points < 16:
             raise ValueError(f"SimpleObjectsConfig.n_points must be >= 16, got {self.n_points}")
+        if not 0 < self.damage_depth_fraction <= 1:
+            raise ValueError(
+                "SimpleObjectsConfig.damage_depth_fraction must be in (0, 1], "
+                f"got {self.damage_depth_fraction}"
+            )
 
 
 def hidden_point_removal(points: np.ndarray, camera: np.ndarray, radius: float) -> np.ndarray:
@@ -138,7 +155,12 @@ def _resample(n_available: int, n_points: int, rng: np.random.Generator) -> np.n
 
 
 def simple_object_cloud(
-    shape: str, style: str, rng: np.random.Generator, n_points: int = 2048, view: int = 0
+    shape: str,
+    style: str,
+    rng: np.random.Generator,
+    n_points: int = 2048,
+    view: int = 0,
+    damage_depth_fraction: float = THESIS_DAMAGE_DEPTH_FRACTION,
 ) -> CloudRecord:
     """One Simple Objects cloud of ``shape`` in ``style`` (``view`` picks the targeted view)."""
     if shape not in SIMPLE_SIZES:
@@ -147,7 +169,9 @@ def simple_object_cloud(
     label, source = LABELS.index(shape), STYLES.index(style)
     displacement = None
     if style == "damaged":
-        damaged, _ = damage_whole_object(mesh, rng, DamageConfig())
+        damaged, _ = damage_whole_object(
+            mesh, rng, DamageConfig(), max_depth_fraction=damage_depth_fraction
+        )
         mesh, vertex_disp = damaged.mesh, damaged.vertex_displacement
     points, faces, bary = sample_surface(mesh, DENSE_POINTS, rng)
     if style == "damaged":
@@ -207,7 +231,10 @@ def generate_simple_objects(
     ) as writer:
         for i in progress(resume_range(writer, total), "simple objects", show_progress, total):
             rng = np.random.default_rng([config.seed, i])
+            shape = LABELS[i % 4]
             writer.append(
-                simple_object_cloud(LABELS[i % 4], config.style, rng, config.n_points, i // 4)
+                simple_object_cloud(
+                    shape, config.style, rng, config.n_points, i // 4, config.damage_depth_fraction
+                )
             )
     return Dataset(root)

@@ -59,7 +59,10 @@ def _clouds(dataset: Dataset) -> list[np.ndarray]:
 
 def _data(out: Path, style: str, per_object: int, seed: int, n_points: int) -> Dataset:
     config = SimpleObjectsConfig(style=style, per_object=per_object, n_points=n_points, seed=seed)
-    return generate_simple_objects(out / "data" / f"{style}-{per_object}-{seed}", config)
+    name = f"{style}-{per_object}-{seed}"
+    if style == "damaged":
+        name += f"-depth{config.damage_depth_fraction}"
+    return generate_simple_objects(out / "data" / name, config)
 
 
 def reproduce(out: str | Path, config: ThesisConfig | None = None) -> dict:
