@@ -3,6 +3,9 @@
 The simulation core: station layouts (:func:`load_layout`, :func:`random_layout`), damage
 synthesis (:class:`DamageConfig`), the arm and the world (:func:`build_station`) and the LiDAR
 (:class:`Lidar`, :class:`LidarConfig`). Off-screen rendering uses EGL on headless Linux.
+
+The Gymnasium environment: ``import inspect_env`` registers ``InspectStation-v0``
+(:class:`InspectStationEnv`, configured by :class:`InspectStationConfig`).
 """
 
 import os
@@ -12,17 +15,37 @@ if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first `import mujoco`
 
 from inspect_env.damage import TIERS, DamageConfig  # noqa: E402
+from inspect_env.env import InspectStationConfig, InspectStationEnv  # noqa: E402
 from inspect_env.kinematics import ARM_JOINTS, IKConfig  # noqa: E402
 from inspect_env.layout import Layout, layout_from_dict, load_layout, shipped_layouts  # noqa: E402
 from inspect_env.lidar import Lidar, LidarConfig, Scan  # noqa: E402
 from inspect_env.procedural import random_layout  # noqa: E402
 from inspect_env.station import DamageSite, Station, SurfaceSamples, build_station  # noqa: E402
 
+ENV_ID = "InspectStation-v0"
+
+
+def _register() -> None:
+    import gymnasium as gym
+
+    if ENV_ID not in gym.registry:
+        gym.register(
+            id=ENV_ID,
+            entry_point="inspect_env.env.environment:InspectStationEnv",
+            max_episode_steps=None,
+        )
+
+
+_register()
+
 __all__ = [
     "ARM_JOINTS",
     "TIERS",
     "DamageConfig",
     "DamageSite",
+    "ENV_ID",
+    "InspectStationConfig",
+    "InspectStationEnv",
     "IKConfig",
     "Layout",
     "Lidar",

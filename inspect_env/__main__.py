@@ -1,4 +1,5 @@
-"""Command line: ``python -m inspect_env {demo,bench,capture,simple-objects,thesis,layouts}``."""
+"""Command line: ``python -m inspect_env {demo,bench,bench-env,record,replay,capture,simple-objects,
+thesis,layouts}``."""
 
 from __future__ import annotations
 
@@ -23,6 +24,27 @@ def main(argv: list[str] | None = None) -> int:
 
     bench = sub.add_parser("bench", help="print LiDAR and station-build benchmark figures")
     bench.add_argument("--repeats", type=int, default=50)
+
+    bench_env = sub.add_parser("bench-env", help="print InspectStation-v0 benchmark figures")
+    bench_env.add_argument("--steps", type=int, default=2000, help="steps per timing")
+    bench_env.add_argument("--resets", type=int, default=30, help="resets per timing")
+    bench_env.add_argument("--random-resets", type=int, default=3, help="station='random' resets")
+
+    record = sub.add_parser("record", help="run an InspectStation-v0 episode and record it")
+    record.add_argument("--out", default="runs/episodes", help="folder for episode-NNNN.npz")
+    record.add_argument("--seed", type=int, default=0)
+    record.add_argument("--detector", default="oracle", help="pointnet, oracle, nominal or a path")
+    record.add_argument("--station", default="gateway-mock")
+    record.add_argument("--action-mode", default="viewpoint", help="viewpoint or joint")
+    record.add_argument("--budget", type=int, default=20, help="scan budget")
+
+    replay = sub.add_parser("replay", help="re-render a recorded episode to MP4 or GIF")
+    replay.add_argument("episode", help="an episode .npz file (see `record`)")
+    replay.add_argument("--out", default="replay.mp4", help="output .mp4 or .gif")
+    replay.add_argument("--fps", type=int, default=20)
+    replay.add_argument("--speedup", type=float, default=20.0, help="x real time for moves")
+    replay.add_argument("--width", type=int, default=None)
+    replay.add_argument("--height", type=int, default=None)
 
     cap = sub.add_parser("capture", help="LiDAR segments of random stations (detector dataset)")
     cap.add_argument("--stations", type=int, default=20)
@@ -65,6 +87,26 @@ def main(argv: list[str] | None = None) -> int:
 
             for line in run(args.repeats):
                 print(line)
+        elif args.command == "bench-env":
+            from inspect_env.env.bench import run as run_env_bench
+
+            for line in run_env_bench(args.steps, args.resets, args.random_resets):
+                print(line, flush=True)
+        elif args.command == "record":
+            from inspect_env.env.replay import record_random_episode
+
+            path = record_random_episode(
+                args.out, args.seed, args.detector, args.station, args.action_mode, args.budget
+            )
+            print(f"wrote {path}")
+        elif args.command == "replay":
+            from inspect_env.env.replay import load_episode, render_episode
+
+            episode = load_episode(args.episode)
+            out = render_episode(
+                episode, args.out, args.fps, args.speedup, width=args.width, height=args.height
+            )
+            print(f"wrote {out} ({len(episode)} steps)")
         elif args.command == "capture":
             from inspect_env.captures import CaptureConfig, capture
 

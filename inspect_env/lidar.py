@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from inspect_env.station import STATION_GROUP, Station
 
@@ -38,6 +39,12 @@ class LidarConfig:
     """Probability that a return is lost at random."""
     max_incidence: float = math.radians(80.0)
     """Returns whose angle between ray and surface normal exceeds this are lost (grazing)."""
+    pose_error_position: float = 0.0
+    """Standard deviation of the sensor's true position about the pose the arm reports, per
+    axis, metres (the arm's kinematic uncertainty; 0 = the reported pose is exact)."""
+    pose_error_angle: float = 0.0
+    """Standard deviation of the sensor's true orientation about the reported one, per axis
+    of a small rotation vector, radians."""
 
     def __post_init__(self) -> None:
         for name in ("rows", "cols"):
@@ -62,6 +69,14 @@ class LidarConfig:
                 f"LidarConfig.max_incidence must be in (0, pi/2] radians, "
                 f"got {self.max_incidence!r}"
             )
+        for name in ("pose_error_position", "pose_error_angle"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"LidarConfig.{name} must be a finite number >= 0, got {value!r}")
+
+    @property
+    def has_pose_error(self) -> bool:
+        return self.pose_error_position > 0 or self.pose_error_angle > 0
 
     @property
     def n_rays(self) -> int:
@@ -81,6 +96,10 @@ class Scan:
     """One LiDAR scan: the returns that survived, with per-point ground truth.
 
     ``component_id`` and ``site_id`` are ground truth, for rewards and evaluation only.
+    ``sensor_position`` / ``sensor_rotation`` are the pose the arm *reports*; with a sensor
+    pose error (``LidarConfig.pose_error_*``) the rays were cast from the true pose
+    (``true_sensor_position`` / ``true_sensor_rotation``), so ``points_world`` (where the
+    returns really are) differs from the reported pose applied to ``points_sensor``.
     """
 
     points_world: np.ndarray  # (N, 3) float32
@@ -93,9 +112,27 @@ class Scan:
     sensor_position: np.ndarray = field(repr=False)  # (3,) world
     sensor_rotation: np.ndarray = field(repr=False)  # (3, 3) sensor -> world
     config: LidarConfig = field(repr=False)
+    true_sensor_position: np.ndarray | None = field(default=None, repr=False)
+    true_sensor_rotation: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.true_sensor_position is None:
+            object.__setattr__(self, "true_sensor_position", self.sensor_position)
+        if self.true_sensor_rotation is None:
+            object.__setattr__(self, "true_sensor_rotation", self.sensor_rotation)
 
     def __len__(self) -> int:
         return len(self.ranges)
+
+
+@dataclass(frozen=True)
+class RayHits:
+    """Raw ``mj_multiRay`` results for some of a LiDAR's rays (before losses and noise)."""
+
+    index: np.ndarray  # (M,) int32, which rays (row * cols + col)
+    geom_id: np.ndarray  # (M,) int32, geom hit, -1 for none
+    dist: np.ndarray  # (M,) float64, distance along the ray, metres
+    normal: np.ndarray  # (M, 3) float64, surface normal at the hit, world frame
 
 
 class Lidar:
@@ -105,6 +142,7 @@ class Lidar:
         self.config = config or LidarConfig()
         self.directions_sensor = self.config.ray_directions()
         n = self.config.n_rays
+        self._all = np.arange(n, dtype=np.int32)
         self._geomid = np.empty(n, dtype=np.int32)
         self._dist = np.empty(n, dtype=np.float64)
         self._normal = np.empty(3 * n, dtype=np.float64)
@@ -118,41 +156,92 @@ class Lidar:
         Parameters
         ----------
         station : the world, with the arm where it should scan from.
-        rng : source of range noise and dropout. ``None`` gives an ideal scan (no noise, no
-            random dropout; range limits and grazing losses still apply).
+        rng : source of range noise, dropout and sensor pose error. ``None`` gives an ideal
+            scan (no noise, no random dropout, no pose error; range limits and grazing losses
+            still apply).
+        """
+        origin, rotation = station.sensor_pose()
+        true_origin, true_rotation = self.true_pose(origin, rotation, rng)
+        hits = self.cast(station, true_origin, true_rotation)
+        return self.finish(station, hits, true_origin, true_rotation, rng, origin, rotation)
+
+    def true_pose(
+        self, origin: np.ndarray, rotation: np.ndarray, rng: np.random.Generator | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The sensor's true pose about a reported one (the same without pose error or rng)."""
+        cfg = self.config
+        if rng is None or not cfg.has_pose_error:
+            return origin, rotation
+        offset = rng.normal(0.0, cfg.pose_error_position, 3)
+        turn = Rotation.from_rotvec(rng.normal(0.0, cfg.pose_error_angle, 3)).as_matrix()
+        return origin + offset, turn @ rotation
+
+    def cast(
+        self,
+        station: Station,
+        origin: np.ndarray,
+        rotation: np.ndarray,
+        index: np.ndarray | None = None,
+    ) -> RayHits:
+        """One ``mj_multiRay`` call for all rays, or for the rays ``index``, from a pose.
+
+        ``rotation`` is sensor -> world. Returns copies (the buffers are reused).
+        """
+        index = self._all if index is None else np.asarray(index, dtype=np.int32)
+        n = len(index)
+        vec = self.directions_sensor[index] @ rotation.T
+        geomid, dist, normal = self._geomid[:n], self._dist[:n], self._normal[: 3 * n]
+        if n:
+            mujoco.mj_multiRay(
+                station.model,
+                station.data,
+                origin,
+                vec.ravel(),
+                self._geomgroup,
+                1,
+                -1,
+                geomid,
+                dist,
+                normal,
+                n,
+                self.config.max_range,
+            )
+        return RayHits(index, geomid.copy(), dist.copy(), normal.reshape(-1, 3).copy())
+
+    def finish(
+        self,
+        station: Station,
+        hits: RayHits,
+        origin: np.ndarray,
+        rotation: np.ndarray,
+        rng: np.random.Generator | None = None,
+        reported_position: np.ndarray | None = None,
+        reported_rotation: np.ndarray | None = None,
+    ) -> Scan:
+        """Turn the hits of *all* rays cast from the true pose (``origin``, ``rotation``) into
+        a :class:`Scan`: range limits, grazing and random losses, range noise, ground truth.
+
+        ``reported_*`` is the pose the arm reports (default: the true one).
         """
         cfg = self.config
-        origin, rotation = station.sensor_pose()
+        if len(hits.index) != cfg.n_rays:
+            raise ValueError(f"hits must hold all {cfg.n_rays} rays, got {len(hits.index)}")
         vec = self.directions_sensor @ rotation.T
-        mujoco.mj_multiRay(
-            station.model,
-            station.data,
-            origin,
-            vec.ravel(),
-            self._geomgroup,
-            1,
-            -1,
-            self._geomid,
-            self._dist,
-            self._normal,
-            cfg.n_rays,
-            cfg.max_range,
-        )
-        normal = self._normal.reshape(-1, 3)
+        geomid, dist, normal = hits.geom_id, hits.dist, hits.normal
         cos_incidence = -np.einsum("ij,ij->i", normal, vec)
-        keep = (self._geomid >= 0) & (self._dist >= cfg.min_range) & (self._dist <= cfg.max_range)
+        keep = (geomid >= 0) & (dist >= cfg.min_range) & (dist <= cfg.max_range)
         keep &= cos_incidence >= self._cos_incidence
         if rng is not None and cfg.dropout > 0:
             keep &= rng.random(cfg.n_rays) >= cfg.dropout
         index = np.flatnonzero(keep).astype(np.int32)
-        true_range = self._dist[index]
+        true_range = dist[index]
         ranges = true_range
         if rng is not None and cfg.range_noise > 0:
             ranges = true_range + rng.normal(0.0, cfg.range_noise, len(index))
         directions = self.directions_sensor[index]
         points_sensor = directions * ranges[:, None]
         points_world = origin + vec[index] * ranges[:, None]
-        component_id = station.geom_component[self._geomid[index]]
+        component_id = station.geom_component[geomid[index]]
         normals_world = normal[index]
         site_id = _label_sites(
             station, origin + vec[index] * true_range[:, None], normals_world, component_id
@@ -165,9 +254,11 @@ class Lidar:
             component_id=component_id,
             site_id=site_id,
             ray_index=index,
-            sensor_position=origin,
-            sensor_rotation=rotation,
+            sensor_position=origin if reported_position is None else reported_position,
+            sensor_rotation=rotation if reported_rotation is None else reported_rotation,
             config=cfg,
+            true_sensor_position=origin,
+            true_sensor_rotation=rotation,
         )
 
 

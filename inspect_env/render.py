@@ -7,6 +7,7 @@ objects holding a renderer can be pickled or sent to worker processes before the
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -14,9 +15,6 @@ import numpy as np
 
 from inspect_env.lidar import Scan
 from inspect_env.station import Station
-
-POINT_RADIUS = 0.035
-"""Radius of the spheres that draw scan points, metres."""
 
 DAMAGE_RGBA = np.array([0.95, 0.15, 0.1, 1.0], dtype=np.float32)
 SURFACE_RGBA = np.array([0.1, 0.75, 0.95, 1.0], dtype=np.float32)
@@ -55,10 +53,14 @@ class CameraView:
 class StationRenderer:
     """Renders RGB frames of a station; the GL context is made lazily on first use."""
 
-    def __init__(self, width: int = 640, height: int = 480, max_points: int = 8192) -> None:
+    def __init__(
+        self, width: int = 640, height: int = 480, max_points: int = 8192, shadows: bool = True
+    ) -> None:
         if width < 16 or height < 16:
             raise ValueError(f"render size must be at least 16 x 16, got {width} x {height}")
         self.width, self.height, self.max_points = width, height, max_points
+        self.shadows = shadows
+        """Shadows and reflections (about 3x the frame time with software OpenGL)."""
         self._renderer: mujoco.Renderer | None = None
         self._model: mujoco.MjModel | None = None
 
@@ -68,19 +70,25 @@ class StationRenderer:
         scan: Scan | None = None,
         view: CameraView | None = None,
         point_rgba: np.ndarray | None = None,
+        overlay: Callable[[mujoco.MjvScene], None] | None = None,
+        points_world: np.ndarray | None = None,
     ) -> np.ndarray:
         """An RGB frame (height, width, 3) uint8 of the station with the arm and ``scan``.
 
-        Scan points are drawn as small spheres: red on damage, blue elsewhere, unless
-        ``point_rgba`` (N, 4) gives each point's colour.
+        Scan points (or ``points_world`` (N, 3) when given) are splatted into the frame as
+        small discs, hidden where the scene is in front of them (depth test against the
+        rendered depth): red on damage, blue elsewhere, unless ``point_rgba`` (N, 4) gives
+        each point's colour. ``overlay`` may add geoms to the scene (see :func:`add_frustum`,
+        :func:`add_spheres`) before it is drawn.
         """
         if self._renderer is None or self._model is not station.model:
             self.close()
             self._ensure_framebuffer(station.model)
-            self._renderer = mujoco.Renderer(
-                station.model, self.height, self.width, max_geom=self.max_points + 2000
-            )
+            self._renderer = mujoco.Renderer(station.model, self.height, self.width, max_geom=2000)
             self._model = station.model
+            flags = self._renderer.scene.flags
+            flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
+            flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = self.shadows
         view = view or CameraView()
         camera = mujoco.MjvCamera()
         camera.type = mujoco.mjtCamera.mjCAMERA_FREE
@@ -92,28 +100,36 @@ class StationRenderer:
             else view.distance
         )
         camera.azimuth, camera.elevation = view.azimuth, view.elevation
-        self._renderer.update_scene(station.data, camera)
-        if scan is not None and len(scan):
-            self._draw_points(scan, point_rgba)
-        return self._renderer.render()
-
-    def _draw_points(self, scan: Scan, point_rgba: np.ndarray | None) -> None:
-        scene = self._renderer.scene
-        room = min(len(scan), scene.maxgeom - scene.ngeom, self.max_points)
-        keep = np.linspace(0, len(scan) - 1, room).astype(int) if room < len(scan) else None
-        points = scan.points_world if keep is None else scan.points_world[keep]
+        renderer = self._renderer
+        renderer.update_scene(station.data, camera)
+        if overlay is not None:
+            overlay(renderer.scene)
+        frame = renderer.render()
+        if points_world is None and scan is not None:
+            points_world = scan.points_world
+            if point_rgba is None:
+                point_rgba = np.where((scan.site_id >= 0)[:, None], DAMAGE_RGBA, SURFACE_RGBA)
+        if points_world is None or len(points_world) == 0:
+            return frame
         if point_rgba is None:
-            sites = scan.site_id if keep is None else scan.site_id[keep]
-            colours = np.where((sites >= 0)[:, None], DAMAGE_RGBA, SURFACE_RGBA)
-        else:
-            colours = np.asarray(point_rgba, dtype=np.float32)
-            colours = colours if keep is None else colours[keep]
-        size = np.array([POINT_RADIUS, 0.0, 0.0])
-        eye = np.eye(3).ravel()
-        for point, rgba in zip(points, colours, strict=True):
-            geom = scene.geoms[scene.ngeom]
-            mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_SPHERE, size, point, eye, rgba)
-            scene.ngeom += 1
+            point_rgba = np.broadcast_to(SURFACE_RGBA, (len(points_world), 4))
+        renderer.enable_depth_rendering()
+        depth = renderer.render()
+        renderer.disable_depth_rendering()
+        keep = np.linspace(0, len(points_world) - 1, min(len(points_world), self.max_points))
+        keep = keep.astype(int)
+        return splat_points(
+            frame.copy(),
+            depth,
+            renderer.scene.camera[0],
+            np.asarray(points_world, dtype=np.float64)[keep],
+            np.asarray(point_rgba, dtype=np.float32)[keep],
+        )
+
+    @property
+    def scene(self) -> mujoco.MjvScene | None:
+        """The scene of the last frame (None before the first render)."""
+        return None if self._renderer is None else self._renderer.scene
 
     @staticmethod
     def _ensure_framebuffer(model: mujoco.MjModel) -> None:
@@ -132,3 +148,109 @@ class StationRenderer:
         state["_renderer"] = None
         state["_model"] = None
         return state
+
+
+DEPTH_TOLERANCE = 0.05
+"""A splatted point shows when it is at most this far behind the rendered surface, metres."""
+
+
+def splat_points(
+    frame: np.ndarray,
+    depth: np.ndarray,
+    gl_camera: mujoco.MjvGLCamera,
+    points_world: np.ndarray,
+    rgba: np.ndarray,
+    radius_px: int | None = None,
+) -> np.ndarray:
+    """Draw points (N, 3) into ``frame`` (H, W, 3) as discs of ``radius_px`` pixels (default:
+    1 per 240 rows), nearest on top, skipping points hidden behind the ``depth`` (H, W) image
+    (metres along the view axis, as ``mujoco.Renderer`` returns it) of camera ``gl_camera``."""
+    h, w = depth.shape
+    pos = np.asarray(gl_camera.pos, dtype=np.float64)
+    forward = np.asarray(gl_camera.forward, dtype=np.float64)
+    up = np.asarray(gl_camera.up, dtype=np.float64)
+    right = np.cross(forward, up)
+    d = points_world - pos
+    z = d @ forward
+    front = z > gl_camera.frustum_near
+    d, z, rgba = d[front], z[front], rgba[front]
+    near = gl_camera.frustum_near
+    bottom, top = gl_camera.frustum_bottom, gl_camera.frustum_top
+    half_w = (top - bottom) / 2 * w / h
+    center = gl_camera.frustum_center
+    xn, yn = (d @ right) * near / z, (d @ up) * near / z
+    col = ((xn - (center - half_w)) / (2 * half_w) * w).astype(int)
+    row = ((1 - (yn - bottom) / (top - bottom)) * h).astype(int)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    col, row, z, rgba = col[inside], row[inside], z[inside], rgba[inside]
+    shown = z <= depth[row, col] + DEPTH_TOLERANCE
+    col, row, z, rgba = col[shown], row[shown], z[shown], rgba[shown]
+    order = np.argsort(-z)  # far first, so nearer points are drawn over them
+    col, row = col[order], row[order]
+    colour = (np.clip(rgba[order, :3], 0, 1) * 255).astype(np.uint8)
+    r = max(1, h // 240) if radius_px is None else radius_px
+    for dr in range(-r, r + 1):
+        for dc in range(-r, r + 1):
+            if dr * dr + dc * dc > r * r + r:
+                continue
+            rr, cc = np.clip(row + dr, 0, h - 1), np.clip(col + dc, 0, w - 1)
+            frame[rr, cc] = colour
+    return frame
+
+
+FRUSTUM_RGBA = np.array([1.0, 0.85, 0.2, 0.9], dtype=np.float32)
+FOUND_RGBA = np.array([0.2, 0.95, 0.3, 0.45], dtype=np.float32)
+
+
+def add_frustum(
+    scene: mujoco.MjvScene,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    h_fov: float,
+    v_fov: float,
+    length: float,
+    rgba: np.ndarray = FRUSTUM_RGBA,
+) -> None:
+    """Draw a sensor's field of view: lines from ``position`` to the corners at ``length``
+    metres along the boresight (sensor +z; ``rotation`` is sensor -> world) and the far rim."""
+    tx, ty = np.tan(h_fov / 2), np.tan(v_fov / 2)
+    corners_sensor = np.array([[tx, ty, 1.0], [-tx, ty, 1.0], [-tx, -ty, 1.0], [tx, -ty, 1.0]])
+    corners = position + length * corners_sensor @ np.asarray(rotation).T
+    segments = [(position, c) for c in corners]
+    segments += [(corners[i], corners[(i + 1) % 4]) for i in range(4)]
+    for start, end in segments:
+        if scene.ngeom >= scene.maxgeom:
+            return
+        geom = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(
+            geom, mujoco.mjtGeom.mjGEOM_LINE, np.zeros(3), np.zeros(3), np.eye(3).ravel(), rgba
+        )
+        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_LINE, 3.0, start, end)
+        scene.ngeom += 1
+
+
+def add_spheres(
+    scene: mujoco.MjvScene, centers: np.ndarray, radii: np.ndarray, rgba: np.ndarray = FOUND_RGBA
+) -> None:
+    """Draw translucent spheres (e.g. found damage sites) at ``centers`` (M, 3)."""
+    for center, radius in zip(np.asarray(centers), np.asarray(radii), strict=True):
+        if scene.ngeom >= scene.maxgeom:
+            return
+        geom = scene.geoms[scene.ngeom]
+        size = np.array([radius, 0.0, 0.0])
+        mujoco.mjv_initGeom(
+            geom, mujoco.mjtGeom.mjGEOM_SPHERE, size, center, np.eye(3).ravel(), rgba
+        )
+        scene.ngeom += 1
+
+
+def score_colours(evidence: np.ndarray) -> np.ndarray:
+    """RGBA (N, 4) for damage evidence in [0, 1] (blue -> yellow -> red); NaN (unscored) grey."""
+    e = np.clip(np.nan_to_num(np.asarray(evidence, dtype=np.float32), nan=0.0), 0.0, 1.0)
+    rgba = np.empty((len(e), 4), dtype=np.float32)
+    rgba[:, 0] = np.clip(2 * e, 0, 1) * 0.95 + 0.05
+    rgba[:, 1] = np.where(e < 0.5, 0.45 + 0.5 * e, 1.4 - 1.3 * e)
+    rgba[:, 2] = np.clip(1 - 2 * e, 0, 1) * 0.9
+    rgba[:, 3] = 1.0
+    rgba[np.isnan(evidence)] = (0.55, 0.55, 0.55, 1.0)
+    return rgba

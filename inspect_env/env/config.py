@@ -1,0 +1,200 @@
+"""The environment's one config dataclass: every option of ``InspectStation-v0``, validated.
+
+Every field is also a ``gym.make("InspectStation-v0", ...)`` keyword argument. A bad value
+raises ``ValueError`` naming the field and the allowed values.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from inspect_env.damage import TIERS, DamageConfig
+from inspect_env.env.detectors import DETECTOR_NAMES
+from inspect_env.layout import shipped_layouts
+from inspect_env.lidar import LidarConfig
+
+ACTION_MODES = ("viewpoint", "joint")
+OBS_MODES = ("state", "pointcloud")
+RANDOM_STATION = "random"
+
+
+@dataclass(frozen=True)
+class InspectStationConfig:
+    """All options of ``InspectStation-v0`` (see the README's tables for each field)."""
+
+    station: str = "gateway-mock"
+    """A shipped layout name, a path to a layout JSON file, or ``"random"`` (a new procedural
+    station at every reset)."""
+    damage_sites: int | tuple[int, int] = (1, 4)
+    """Damage sites per episode, or an inclusive (lo, hi) range drawn per reset; 0 allowed."""
+    damage_tier: str = "medium"
+    """Damage size tier: easy, medium or hard."""
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    """The LiDAR (a :class:`~inspect_env.lidar.LidarConfig` or a dict of its fields)."""
+    detector: Any = "pointnet"
+    """``"pointnet"`` (the shipped model), ``"oracle"``, ``"nominal"``, a checkpoint path, or
+    an object with the detector protocol's ``score_batch``."""
+    scan_budget: int = 20
+    """Scans per episode (one per step); the episode is truncated when they are spent."""
+    action_mode: str = "viewpoint"
+    """``"viewpoint"``: Discrete(n_viewpoints) over the library; ``"joint"``: Box(7) deltas."""
+    obs_mode: str = "state"
+    """``"state"`` or ``"pointcloud"`` (adds the last scan as a fixed-size cloud)."""
+    max_components: int = 16
+    """Length of the per-component observation entries (padded, with a mask)."""
+    n_viewpoints: int = 96
+    """K, the size of the viewpoint library (and of the Discrete action space)."""
+    viewpoint_standoffs: tuple[float, ...] = (2.0, 3.5, 5.0)
+    """Sensor-to-surface distances of the library's viewpoints, metres."""
+    joint_step: float = 0.2
+    """Joint mode: radians per unit of action (the largest move of a joint per step)."""
+    obs_points: int = 1024
+    """Pointcloud mode: N, the number of points of the observed cloud."""
+    min_site_returns: int = 10
+    """Returns a damage site needs in one scan to be found (with a flagged segment)."""
+    min_segment_points: int = 16
+    """Segments with fewer returns are not scored (the learned detector needs 16)."""
+    nominal_sigmas: float = 4.0
+    """The nominal detector's threshold in units of the LiDAR range noise (plus 0.5 mm)."""
+    reward_found: float = 1.0
+    """Reward per damage site found."""
+    reward_false_alarm: float = 0.25
+    """Penalty per flagged segment without damage."""
+    reward_motion: float = 0.005
+    """Penalty per second of arm motion."""
+    reward_scan: float = 0.01
+    """Penalty per scan."""
+    reward_collision: float = 0.1
+    """Penalty per refused (colliding) move."""
+    render_width: int = 640
+    render_height: int = 480
+
+    def __post_init__(self) -> None:
+        if isinstance(self.lidar, dict):
+            try:
+                object.__setattr__(self, "lidar", LidarConfig(**self.lidar))
+            except TypeError as error:
+                raise ValueError(f"InspectStationConfig.lidar: {error}") from None
+        if not isinstance(self.lidar, LidarConfig):
+            raise ValueError("InspectStationConfig.lidar must be a LidarConfig or a dict of it")
+        _check_station(self.station)
+        try:
+            DamageConfig(n_sites=self.damage_sites)
+        except ValueError as error:
+            raise ValueError(f"InspectStationConfig.damage_sites: {error}") from None
+        if isinstance(self.damage_sites, list):
+            object.__setattr__(self, "damage_sites", tuple(self.damage_sites))
+        _check_choice("damage_tier", self.damage_tier, tuple(sorted(TIERS)))
+        _check_detector(self.detector)
+        _check_choice("action_mode", self.action_mode, ACTION_MODES)
+        _check_choice("obs_mode", self.obs_mode, OBS_MODES)
+        for name, minimum in (
+            ("scan_budget", 1),
+            ("max_components", 1),
+            ("n_viewpoints", 1),
+            ("obs_points", 1),
+            ("min_site_returns", 1),
+            ("min_segment_points", 1),
+            ("render_width", 16),
+            ("render_height", 16),
+        ):
+            _check_int(name, getattr(self, name), minimum)
+        standoffs = tuple(self.viewpoint_standoffs)
+        if not standoffs or not all(_real(s) and 0.5 <= s <= 8.0 for s in standoffs):
+            raise ValueError(
+                "InspectStationConfig.viewpoint_standoffs must be a non-empty sequence of "
+                f"distances in [0.5, 8] metres, got {self.viewpoint_standoffs!r}"
+            )
+        object.__setattr__(self, "viewpoint_standoffs", tuple(float(s) for s in standoffs))
+        for name in ("joint_step", "nominal_sigmas"):
+            value = getattr(self, name)
+            if not (_real(value) and value > 0):
+                raise ValueError(
+                    f"InspectStationConfig.{name} must be a finite number > 0, got {value!r}"
+                )
+        for name in (
+            "reward_found",
+            "reward_false_alarm",
+            "reward_motion",
+            "reward_scan",
+            "reward_collision",
+        ):
+            value = getattr(self, name)
+            if not (_real(value) and value >= 0):
+                raise ValueError(
+                    f"InspectStationConfig.{name} must be a finite number >= 0, got {value!r}"
+                )
+
+    @property
+    def damage(self) -> DamageConfig:
+        return DamageConfig(n_sites=self.damage_sites, tier=self.damage_tier)
+
+    @classmethod
+    def from_kwargs(cls, base: InspectStationConfig | None = None, **overrides: Any):
+        """``base`` (default: the defaults) with ``overrides``; unknown names raise."""
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(overrides) - set(names))
+        if unknown:
+            raise ValueError(
+                f"InspectStation-v0 has no option {', '.join(map(repr, unknown))}; "
+                f"allowed: {', '.join(names)}"
+            )
+        return replace(base or cls(), **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready fields (a detector object is recorded by its class name)."""
+        data = {f.name: getattr(self, f.name) for f in fields(self)}
+        data["lidar"] = asdict(self.lidar)
+        data["damage_sites"] = (
+            list(self.damage_sites) if isinstance(self.damage_sites, tuple) else self.damage_sites
+        )
+        data["viewpoint_standoffs"] = list(self.viewpoint_standoffs)
+        if not isinstance(self.detector, str | Path):
+            data["detector"] = f"<object {type(self.detector).__name__}>"
+        else:
+            data["detector"] = str(self.detector)
+        return data
+
+
+def _real(value: object) -> bool:
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(float(value))
+    )
+
+
+def _check_int(name: str, value: object, minimum: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(
+            f"InspectStationConfig.{name} must be an integer >= {minimum}, got {value!r}"
+        )
+
+
+def _check_choice(name: str, value: object, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"InspectStationConfig.{name} is {value!r}; allowed: {', '.join(allowed)}")
+
+
+def _check_station(value: object) -> None:
+    if isinstance(value, str | Path):
+        if value == RANDOM_STATION or value in shipped_layouts() or Path(value).is_file():
+            return
+    raise ValueError(
+        f"InspectStationConfig.station is {value!r}; allowed: a shipped layout "
+        f"({', '.join(shipped_layouts())}), a path to a layout JSON file, or 'random'"
+    )
+
+
+def _check_detector(value: object) -> None:
+    if hasattr(value, "score_batch"):
+        return
+    if isinstance(value, str | Path) and (value in DETECTOR_NAMES or Path(value).is_file()):
+        return
+    raise ValueError(
+        f"InspectStationConfig.detector is {value!r}; allowed: {', '.join(DETECTOR_NAMES)}, "
+        "a detector checkpoint path, or an object with score_batch(clouds)"
+    )

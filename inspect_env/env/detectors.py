@@ -1,0 +1,195 @@
+"""Detectors the environment can use, behind one segment-scoring interface.
+
+The environment splits each scan into per-component segments (by the component each return
+hit) and asks a :class:`SegmentDetector` to score them. Three kinds:
+
+* ``"pointnet"`` (default): the shipped learned detector, ``detector.load()``; a checkpoint
+  path loads another; any object with the detector protocol's ``score_batch(clouds)`` (clouds
+  of ``(N, 3)`` float32 points in the sensor frame -> objects with ``score``, ``is_damaged``,
+  ``point_scores``) is used as it is (:class:`BatchDetector`). Segments with fewer than 16
+  returns are not scored.
+* ``"oracle"`` (:class:`OracleDetector`): ground truth; flags a segment exactly when some damage
+  site has at least ``min_site_returns`` returns in it.
+* ``"nominal"`` (:class:`NominalDetector`): deviation from the undamaged CAD model, the
+  physically-informed reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from inspect_env.lidar import Scan
+from inspect_env.shapes import SAGITTA
+from inspect_env.station import Station
+
+DETECTOR_NAMES = ("pointnet", "oracle", "nominal")
+"""Detector names the config accepts (besides a checkpoint path or a detector object)."""
+
+MIN_DETECTOR_POINTS = 16
+"""The learned detector cannot score clouds with fewer points."""
+
+NOMINAL_TOP_K = 10
+"""The nominal detector's segment score is the mean of its this many deepest returns."""
+
+
+@dataclass(frozen=True)
+class Segment:
+    """The returns of one scan that hit one component."""
+
+    component_id: int
+    index: np.ndarray
+    """(M,) indices into the scan's arrays, in ray order."""
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+
+@dataclass(frozen=True)
+class SegmentScore:
+    """A detector's verdict on one segment."""
+
+    score: float
+    is_damaged: bool
+    point_scores: np.ndarray
+    """(M,) per return, in the detector's units (``SegmentDetector.point_scale`` = 1 flag)."""
+
+
+class SegmentDetector(Protocol):
+    """What the environment needs from a detector."""
+
+    name: str
+    min_points: int
+    """Segments with fewer returns are not scored."""
+    point_scale: float
+    """Point score that counts as full damage evidence (for colouring renders)."""
+
+    def score_segments(
+        self, station: Station, scan: Scan, segments: list[Segment]
+    ) -> list[SegmentScore]:
+        """One score per segment (all have at least ``min_points`` returns)."""
+        ...
+
+
+def split_segments(scan: Scan) -> list[Segment]:
+    """Per-component segments of ``scan``, by component index."""
+    order = np.argsort(scan.component_id, kind="stable")
+    ids, starts, counts = np.unique(scan.component_id[order], return_index=True, return_counts=True)
+    return [Segment(int(c), order[s : s + n]) for c, s, n in zip(ids, starts, counts, strict=True)]
+
+
+class OracleDetector:
+    """Ground truth: flags a segment holding at least ``min_site_returns`` returns of a site.
+
+    Score: the fraction of the segment's returns on damage; point scores: 1 on damage, else 0.
+    """
+
+    name = "oracle"
+    point_scale = 1.0
+
+    def __init__(self, min_site_returns: int, min_points: int = 1) -> None:
+        self.min_site_returns = min_site_returns
+        self.min_points = min_points
+
+    def score_segments(
+        self, station: Station, scan: Scan, segments: list[Segment]
+    ) -> list[SegmentScore]:
+        out = []
+        for segment in segments:
+            sites = scan.site_id[segment.index]
+            on_damage = sites >= 0
+            counts = np.bincount(sites[on_damage]) if on_damage.any() else np.zeros(1, int)
+            out.append(
+                SegmentScore(
+                    score=float(on_damage.mean()),
+                    is_damaged=bool(counts.max() >= self.min_site_returns),
+                    point_scores=on_damage.astype(np.float32),
+                )
+            )
+        return out
+
+
+class NominalDetector:
+    """Per-return depth below the undamaged component, thresholded against the LiDAR noise.
+
+    Returns are placed in the world with the pose the arm *reports* (so a sensor pose error,
+    ``LidarConfig.pose_error_*``, shows up as deviation); a return's point score is its depth
+    below the nominal surface of its component (analytic signed distance of the four
+    primitives), metres, >= 0. A segment's score is the mean of its :data:`NOMINAL_TOP_K`
+    deepest returns; it is flagged above ``sigmas`` x the range noise plus the facets' largest
+    deviation from curved surfaces (:data:`inspect_env.shapes.SAGITTA`).
+    """
+
+    name = "nominal"
+
+    def __init__(self, range_noise: float, sigmas: float, min_points: int = 1) -> None:
+        self.threshold = sigmas * range_noise + SAGITTA
+        self.point_scale = self.threshold
+        self.min_points = min_points
+
+    def score_segments(
+        self, station: Station, scan: Scan, segments: list[Segment]
+    ) -> list[SegmentScore]:
+        out = []
+        for segment in segments:
+            points = scan.points_sensor[segment.index].astype(np.float64)
+            world = points @ scan.sensor_rotation.T + scan.sensor_position
+            component = station.components[segment.component_id]
+            depth = np.maximum(-component.signed_distance(world), 0.0).astype(np.float32)
+            k = min(NOMINAL_TOP_K, len(depth))
+            score = float(np.partition(depth, len(depth) - k)[-k:].mean())
+            out.append(SegmentScore(score, score > self.threshold, depth))
+        return out
+
+
+class BatchDetector:
+    """Adapter for any object with the detector protocol's ``score_batch`` (sensor frame)."""
+
+    def __init__(self, model: Any, name: str = "pointnet") -> None:
+        self.model = model
+        self.name = name
+        self.min_points = MIN_DETECTOR_POINTS
+        threshold = float(getattr(model, "threshold", 0.0) or 0.0)
+        self.point_scale = threshold if threshold > 0 else 1.0
+
+    def score_segments(
+        self, station: Station, scan: Scan, segments: list[Segment]
+    ) -> list[SegmentScore]:
+        if not segments:
+            return []
+        clouds = [scan.points_sensor[s.index] for s in segments]
+        results = self.model.score_batch(clouds)
+        return [
+            SegmentScore(
+                float(r.score),
+                bool(r.is_damaged),
+                np.asarray(r.point_scores, dtype=np.float32).reshape(len(s)),
+            )
+            for r, s in zip(results, segments, strict=True)
+        ]
+
+
+def resolve_detector(
+    value: Any, min_site_returns: int, range_noise: float, nominal_sigmas: float
+) -> SegmentDetector:
+    """The detector a config's ``detector`` field names (see the module docstring)."""
+    if hasattr(value, "score_batch"):
+        return BatchDetector(value, name=type(value).__name__)
+    if value == "oracle":
+        return OracleDetector(min_site_returns)
+    if value == "nominal":
+        return NominalDetector(range_noise, nominal_sigmas)
+    import detector
+
+    if value == "pointnet":
+        try:
+            return BatchDetector(detector.load(), name="pointnet")
+        except FileNotFoundError as error:
+            raise FileNotFoundError(
+                f"{error}. Until the shipped detector exists, pass detector='oracle' or "
+                "detector='nominal' (or a checkpoint path) to InspectStation-v0"
+            ) from None
+    return BatchDetector(detector.load(Path(value)), name=str(value))

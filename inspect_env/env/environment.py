@@ -1,0 +1,509 @@
+"""``InspectStation-v0``: find damage on a mock space station with an arm-mounted LiDAR."""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from inspect_env.env.config import RANDOM_STATION, InspectStationConfig
+from inspect_env.env.coverage import Coverage
+from inspect_env.env.detectors import Segment, SegmentScore, resolve_detector, split_segments
+from inspect_env.env.motion import JOINT_SPEEDS, path_time, path_travel, segment_is_free
+from inspect_env.env.scanning import Scanner
+from inspect_env.env.viewpoint_library import ViewpointLibrary, get_library
+from inspect_env.kinematics import ARM_JOINTS, ARM_XML
+from inspect_env.layout import Layout, load_layout
+from inspect_env.lidar import Lidar, Scan
+from inspect_env.procedural import random_layout
+from inspect_env.station import Station, build_station, surface_samples
+
+VISITED_DISTANCE = 0.25
+"""Joint mode: a scan visits a library viewpoint when the sensor is this close to it, metres,"""
+VISITED_ANGLE = np.radians(10.0)
+"""... and its boresight within this angle of the viewpoint's."""
+
+REWARD_TERMS = ("found", "false_alarm", "motion", "scan", "collision")
+
+MAX_SCORE_BOUND = 1000.0
+"""Upper bound of the ``max_score`` observation (scores are clipped to it; real detector
+scores are metres or fractions, far below)."""
+
+
+class InspectStationEnv(gym.Env):
+    """Find damage on a mock space station with a 7-DoF arm carrying a LiDAR.
+
+    Description
+    -----------
+    A Canadarm-like arm stands on a station built from cubes, cylinders, cones and pyramids,
+    some of whose surfaces carry crater damage. Each step moves the arm, takes one LiDAR scan,
+    splits it into per-component segments, scores them with a damage detector, and counts the
+    damage sites found. The episode rewards finding damage quickly and without false alarms.
+
+    Action Space
+    ------------
+    ``action_mode="viewpoint"`` (default): ``Discrete(n_viewpoints)``, an index into the
+    layout's viewpoint library (``env.unwrapped.viewpoints``); the arm moves straight in joint
+    space, or through the home pose when the straight move would collide.
+    ``action_mode="joint"``: ``Box(-1, 1, (7,), float32)``, joint deltas in units of
+    ``joint_step`` radians (joint order: shoulder roll, yaw, pitch, elbow pitch, wrist pitch,
+    yaw, roll), clipped to the joint limits; a move that would collide is refused.
+
+    Observation Space
+    -----------------
+    ``Dict``: ``qpos`` (7,) joint angles (rad); ``coverage`` (max_components,) fraction of each
+    component's surface seen; ``max_score`` (max_components,) highest detector score so far;
+    ``flagged`` (max_components,) flagged at least once; ``component_mask`` (max_components,)
+    real components; ``visited`` (n_viewpoints,) viewpoints scanned from; ``scans_left`` (1,).
+    ``obs_mode="pointcloud"`` adds ``points`` (obs_points, 3), the last scan in the sensor frame,
+    and ``points_mask`` (obs_points,). Nothing comes from ground truth.
+
+    Rewards
+    -------
+    ``reward = found + false_alarm + motion + scan + collision`` with
+    ``found = reward_found * new sites found``,
+    ``false_alarm = -reward_false_alarm * flagged segments without damage``,
+    ``motion = -reward_motion * motion time (s)``, ``scan = -reward_scan`` and
+    ``collision = -reward_collision * refused moves``; each term as it entered the reward is in
+    ``info["reward_components"]``.
+
+    Starting State
+    --------------
+    The arm at its home pose; a new damage draw (and in ``station="random"`` a new station)
+    from the reset's seed.
+
+    Episode End
+    -----------
+    Termination: every damage site found (``info["status"] == "all_found"``; never with 0
+    sites). Truncation: ``scan_budget`` scans taken (``"budget"``).
+
+    Arguments
+    ---------
+    The fields of :class:`~inspect_env.env.config.InspectStationConfig`, as keyword arguments
+    or as ``config=``; plus ``render_mode`` (``"rgb_array"`` or ``"human"``).
+
+    Version History
+    ---------------
+    v0: initial version.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 4}
+
+    def __init__(
+        self,
+        config: InspectStationConfig | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        self.config = cfg = InspectStationConfig.from_kwargs(config, **overrides)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(
+                f"render_mode is {render_mode!r}; allowed: None, "
+                f"{', '.join(self.metadata['render_modes'])}"
+            )
+        if render_mode == "human" and not _has_display():
+            raise RuntimeError(
+                "render_mode='human' opens the MuJoCo viewer and needs a display, but none is "
+                "available (DISPLAY is not set); use render_mode='rgb_array' for off-screen frames"
+            )
+        self.render_mode = render_mode
+        self.joint_speeds = JOINT_SPEEDS.copy()
+        self._lidar = Lidar(cfg.lidar)
+        self._detector = resolve_detector(
+            cfg.detector, cfg.min_site_returns, cfg.lidar.range_noise, cfg.nominal_sigmas
+        )
+        self._min_points = max(cfg.min_segment_points, self._detector.min_points)
+        self._lower, self._upper = _joint_limits()
+        self.action_space = (
+            spaces.Discrete(cfg.n_viewpoints)
+            if cfg.action_mode == "viewpoint"
+            else spaces.Box(-1.0, 1.0, (len(ARM_JOINTS),), np.float32)
+        )
+        self.observation_space = self._observation_space()
+
+        self.layout: Layout | None = None
+        self.library: ViewpointLibrary | None = None
+        self.station: Station | None = None
+        self.last_scan: Scan | None = None
+        self.last_point_evidence: np.ndarray | None = None
+        """Per return of ``last_scan``: detector point score / the detector's point scale
+        (1 = full evidence of damage), NaN where the segment was not scored."""
+        self.last_waypoints: list[np.ndarray] = []
+        self.episode_seed: int | None = None
+        self._renderer = None
+        self._viewer = None
+        if cfg.station != RANDOM_STATION:
+            self._set_layout(load_layout(cfg.station))
+
+    # ------------------------------------------------------------------ spaces
+    def _observation_space(self) -> spaces.Dict:
+        cfg = self.config
+        m, k = cfg.max_components, cfg.n_viewpoints
+        entries: dict[str, spaces.Space] = {
+            "qpos": spaces.Box(self._lower.astype(np.float32), self._upper.astype(np.float32)),
+            "coverage": spaces.Box(0.0, 1.0, (m,), np.float32),
+            "max_score": spaces.Box(0.0, MAX_SCORE_BOUND, (m,), np.float32),
+            "flagged": spaces.MultiBinary(m),
+            "component_mask": spaces.MultiBinary(m),
+            "visited": spaces.MultiBinary(k),
+            "scans_left": spaces.Box(0.0, float(cfg.scan_budget), (1,), np.float32),
+        }
+        if cfg.obs_mode == "pointcloud":
+            r = float(cfg.lidar.max_range)
+            entries["points"] = spaces.Box(-r, r, (cfg.obs_points, 3), np.float32)
+            entries["points_mask"] = spaces.MultiBinary(cfg.obs_points)
+        return spaces.Dict(entries)
+
+    # ------------------------------------------------------------------ geometry attributes
+    def _set_layout(self, layout: Layout) -> None:
+        cfg = self.config
+        if len(layout.components) > cfg.max_components:
+            raise ValueError(
+                f"station {layout.name!r} has {len(layout.components)} components, more than "
+                f"InspectStationConfig.max_components={cfg.max_components}; raise max_components"
+            )
+        self.layout = layout
+        self.library = get_library(layout, cfg.n_viewpoints, cfg.viewpoint_standoffs, cfg.lidar)
+        self._coverage = Coverage(surface_samples(layout))
+        self._scanner = Scanner(self._lidar, self._coverage)
+        self._sample_counts = np.bincount(
+            self._coverage.sample_component, minlength=len(layout.components)
+        )
+
+    @property
+    def viewpoints(self):
+        """The viewpoint library: entries with ``qpos``, ``position``, ``look_at``, ``component``,
+        ``standoff`` (see :class:`~inspect_env.env.viewpoint_library.Viewpoint`)."""
+        return None if self.library is None else self.library.viewpoints
+
+    @property
+    def visibility(self) -> np.ndarray | None:
+        """(K, S) bool: surface samples each viewpoint sees on the undamaged layout."""
+        return None if self.library is None else self.library.visibility
+
+    @property
+    def sample_component(self) -> np.ndarray | None:
+        """(S,) component index of each ground-truth surface sample."""
+        return None if self.layout is None else self._coverage.sample_component
+
+    @property
+    def component_names(self) -> tuple[str, ...]:
+        return () if self.layout is None else tuple(self.layout.component_names)
+
+    # ------------------------------------------------------------------ reset / step
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode. ``options={"episode_seed": s}`` replays the episode drawn with
+        ``s`` (``info["episode_seed"]`` of any reset), whatever the generator's state."""
+        super().reset(seed=seed)
+        cfg = self.config
+        episode_seed = (options or {}).get("episode_seed")
+        if episode_seed is None:
+            episode_seed = int(self.np_random.integers(2**62))
+        self.episode_seed = int(episode_seed)
+        rng = np.random.default_rng(self.episode_seed)
+        if cfg.station == RANDOM_STATION:
+            self._set_layout(random_layout(rng, name=f"random-{self.episode_seed}"))
+        self.station = build_station(self.layout, cfg.damage, seed=int(rng.integers(2**31)))
+        self._rng = rng
+        n = len(self.layout.components)
+        self.seen = np.zeros(self._coverage.n_samples, dtype=bool)
+        self._max_score = np.zeros(cfg.max_components, dtype=np.float32)
+        self._flagged = np.zeros(cfg.max_components, dtype=np.int8)
+        self._mask = np.zeros(cfg.max_components, dtype=np.int8)
+        self._mask[:n] = 1
+        self._visited = np.zeros(cfg.n_viewpoints, dtype=np.int8)
+        self._scans = 0
+        self._found: set[int] = set()
+        self._false_alarms = 0
+        self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
+        self._done = False
+        self.last_scan = None
+        self.last_point_evidence = None
+        self.last_waypoints = [self.station.arm_q]
+        self._points_obs = None
+        info = self._info(_empty_step(), "running")
+        info["episode_seed"] = self.episode_seed
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), info
+
+    def step(self, action: Any):
+        if self.station is None:
+            raise RuntimeError("call reset() before step()")
+        if self._done:
+            raise RuntimeError("the episode is over (terminated or truncated); call reset()")
+        cfg, station = self.config, self.station
+        move = self._move(action)
+        station.set_arm(move["waypoints"][-1])
+        self.last_waypoints = move["waypoints"]
+        k = move["viewpoint"]
+        if k is None:
+            scan, seen = self._scanner.scan(station, self._rng)
+        else:
+            lib = self.library
+            scan, seen = self._scanner.scan(
+                station, self._rng, lib.nominal_hits(k), lib.nominal_samples(k)
+            )
+        self.seen[seen] = True
+        self.last_scan = scan
+        self._scans += 1
+        segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
+        scores = self._detector.score_segments(station, scan, segments)
+        result = self._judge(scan, segments, scores)
+        self._mark_visited(move["viewpoint"])
+
+        step = {**move, **result}
+        terms = {
+            "found": cfg.reward_found * len(result["new_found"]),
+            "false_alarm": 0.0 - cfg.reward_false_alarm * len(result["new_false_alarms"]),
+            "motion": 0.0 - cfg.reward_motion * move["motion_time"],
+            "scan": 0.0 - cfg.reward_scan,
+            "collision": 0.0 - cfg.reward_collision * float(move["collided"]),
+        }
+        step["reward_components"] = terms
+        reward = float(sum(terms.values()))
+        n_sites = len(station.sites)
+        terminated = n_sites > 0 and len(self._found) == n_sites
+        truncated = not terminated and self._scans >= cfg.scan_budget
+        status = "all_found" if terminated else "budget" if truncated else "running"
+        self._done = terminated or truncated
+        self._points_obs = None
+        info = self._info(step, status)
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), reward, terminated, truncated, info
+
+    def _move(self, action: Any) -> dict[str, Any]:
+        """Validate ``action`` and plan the arm's move (not yet applied)."""
+        cfg, station = self.config, self.station
+        q_now = station.arm_q
+        if cfg.action_mode == "viewpoint":
+            k = _viewpoint_action(action, cfg.n_viewpoints)
+            waypoints = self.library.path(station, self._at, k)
+            waypoints = [q_now, *waypoints[1:]]
+            self._at = k
+            collided = False
+        else:
+            delta = _joint_action(action)
+            target = np.clip(q_now + cfg.joint_step * delta, self._lower, self._upper)
+            collided = not segment_is_free(station, q_now, target)
+            waypoints = [q_now] if collided else [q_now, target]
+            k = None
+        return {
+            "viewpoint": k,
+            "waypoints": waypoints,
+            "collided": collided,
+            "motion_time": path_time(waypoints) if len(waypoints) > 1 else 0.0,
+            "joint_travel": path_travel(waypoints) if len(waypoints) > 1 else 0.0,
+        }
+
+    def _judge(
+        self, scan: Scan, segments: list[Segment], scores: list[SegmentScore]
+    ) -> dict[str, Any]:
+        """Found sites, false alarms and per-component scores of one scan."""
+        station, names = self.station, self.layout.component_names
+        evidence = np.full(len(scan), np.nan, dtype=np.float32)
+        scale = self._detector.point_scale
+        new_found, new_false, seg_info, comp_scores = [], [], [], {}
+        for segment, score in zip(segments, scores, strict=True):
+            c = segment.component_id
+            evidence[segment.index] = score.point_scores / scale
+            self._max_score[c] = min(max(self._max_score[c], score.score), MAX_SCORE_BOUND)
+            sites = scan.site_id[segment.index]
+            on_damage = sites >= 0
+            seg_info.append(
+                {
+                    "component": names[c],
+                    "n_points": len(segment),
+                    "score": float(score.score),
+                    "is_damaged": bool(score.is_damaged),
+                }
+            )
+            comp_scores[names[c]] = float(score.score)
+            if not score.is_damaged:
+                continue
+            self._flagged[c] = 1
+            if not on_damage.any():
+                new_false.append(names[c])
+                continue
+            counts = np.bincount(sites[on_damage])
+            for sid in np.flatnonzero(counts >= self.config.min_site_returns):
+                if int(sid) in self._found:
+                    continue
+                self._found.add(int(sid))
+                site = station.sites[int(sid)]
+                new_found.append(
+                    {
+                        "site_id": int(sid),
+                        "component": site.component,
+                        "center_world": [float(x) for x in site.center_world],
+                        "score": float(score.score),
+                    }
+                )
+        self._false_alarms += len(new_false)
+        self.last_point_evidence = evidence
+        return {
+            "new_found": new_found,
+            "new_false_alarms": new_false,
+            "segments": seg_info,
+            "component_scores": comp_scores,
+        }
+
+    def _mark_visited(self, k: int | None) -> None:
+        if k is not None:
+            self._visited[k] = 1
+            return
+        position, rotation = self.station.sensor_pose()
+        lib = self.library
+        close = np.linalg.norm(lib.positions - position, axis=1) < VISITED_DISTANCE
+        aligned = lib.boresights @ rotation[:, 2] > np.cos(VISITED_ANGLE)
+        self._visited[close & aligned] = 1
+
+    # ------------------------------------------------------------------ observation / info
+    def _observation(self) -> dict[str, np.ndarray]:
+        cfg = self.config
+        n = len(self.layout.components)
+        seen = np.bincount(self._coverage.sample_component[self.seen], minlength=n)
+        coverage = np.zeros(cfg.max_components, dtype=np.float32)
+        coverage[:n] = seen / np.maximum(self._sample_counts, 1)
+        obs = {
+            "qpos": self.station.arm_q.astype(np.float32),
+            "coverage": coverage,
+            "max_score": self._max_score.copy(),
+            "flagged": self._flagged.copy(),
+            "component_mask": self._mask.copy(),
+            "visited": self._visited.copy(),
+            "scans_left": np.array([cfg.scan_budget - self._scans], dtype=np.float32),
+        }
+        if cfg.obs_mode == "pointcloud":
+            obs["points"], obs["points_mask"] = self._point_observation()
+        return obs
+
+    def _point_observation(self) -> tuple[np.ndarray, np.ndarray]:
+        size = self.config.obs_points
+        points = np.zeros((size, 3), dtype=np.float32)
+        mask = np.zeros(size, dtype=np.int8)
+        scan = self.last_scan
+        if scan is not None and len(scan):
+            if len(scan) > size:
+                pick = np.linspace(0, len(scan) - 1, size).astype(int)
+            else:
+                pick = np.arange(len(scan))
+            r = float(self.config.lidar.max_range)
+            points[: len(pick)] = np.clip(scan.points_sensor[pick], -r, r)
+            mask[: len(pick)] = 1
+        return points, mask
+
+    def _info(self, step: dict[str, Any], status: str) -> dict[str, Any]:
+        position, rotation = self.station.sensor_pose()
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, rotation.ravel())
+        return {
+            "reward_components": step["reward_components"],
+            "status": status,
+            "coverage": float(self.seen.mean()),
+            "found_sites": len(self._found),
+            "total_sites": len(self.station.sites),
+            "false_alarms": self._false_alarms,
+            "component_scores": step["component_scores"],
+            "segments": step["segments"],
+            "new_found": step["new_found"],
+            "new_false_alarms": step["new_false_alarms"],
+            "viewpoint": step["viewpoint"],
+            "sensor_pose": {"position": position.tolist(), "quaternion": quat.tolist()},
+            "joint_travel": float(step["joint_travel"]),
+            "motion_time": float(step["motion_time"]),
+            "collided": bool(step["collided"]),
+        }
+
+    # ------------------------------------------------------------------ rendering
+    def render(self) -> np.ndarray | None:
+        """``rgb_array``: an off-screen frame (H, W, 3) uint8; ``human``: updates the viewer."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode=...")
+            return None
+        if self.station is None:
+            raise RuntimeError("call reset() before render()")
+        if self.render_mode == "human":
+            self._render_human()
+            return None
+        from inspect_env.env.frames import EnvFrames
+
+        if self._renderer is None:
+            self._renderer = EnvFrames(self.config.render_width, self.config.render_height)
+        return self._renderer.frame(self)
+
+    def _render_human(self) -> None:
+        import mujoco.viewer
+
+        if self._viewer is None:
+            self._viewer = mujoco.viewer.launch_passive(self.station.model, self.station.data)
+        self._viewer.sync()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        state["_viewer"] = None
+        return state
+
+
+def _empty_step() -> dict[str, Any]:
+    return {
+        "reward_components": dict.fromkeys(REWARD_TERMS, 0.0),
+        "component_scores": {},
+        "segments": [],
+        "new_found": [],
+        "new_false_alarms": [],
+        "viewpoint": None,
+        "joint_travel": 0.0,
+        "motion_time": 0.0,
+        "collided": False,
+    }
+
+
+def _viewpoint_action(action: Any, k: int) -> int:
+    value = np.asarray(action)
+    if value.shape not in ((), (1,)) or not np.issubdtype(value.dtype, np.integer):
+        raise ValueError(f"action must be an integer viewpoint index in [0, {k}), got {action!r}")
+    index = int(value.reshape(()))
+    if not 0 <= index < k:
+        raise ValueError(f"action must be an integer viewpoint index in [0, {k}), got {index}")
+    return index
+
+
+def _joint_action(action: Any) -> np.ndarray:
+    value = np.asarray(action, dtype=np.float64)
+    if value.shape != (len(ARM_JOINTS),):
+        raise ValueError(f"action must be 7 joint deltas in [-1, 1], got shape {value.shape}")
+    if not np.all(np.isfinite(value)):
+        raise ValueError(f"action must be finite joint deltas in [-1, 1], got {value.tolist()}")
+    if np.any(np.abs(value) > 1.0 + 1e-6):
+        raise ValueError(f"action must be joint deltas in [-1, 1], got {value.tolist()}")
+    return np.clip(value, -1.0, 1.0)
+
+
+def _joint_limits() -> tuple[np.ndarray, np.ndarray]:
+    model = mujoco.MjModel.from_xml_path(str(ARM_XML))
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in ARM_JOINTS]
+    return model.jnt_range[ids, 0].copy(), model.jnt_range[ids, 1].copy()
+
+
+def _has_display() -> bool:
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))

@@ -1,0 +1,241 @@
+"""InspectStation-v0: API checks, determinism, pickling, vector envs, rewards, termination."""
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import inspect_env  # noqa: F401  (registers the env)
+from inspect_env import InspectStationConfig, InspectStationEnv, LidarConfig
+
+FAST = {"detector": "oracle", "n_viewpoints": 24, "lidar": LidarConfig(rows=32, cols=32)}
+"""A small library and raster: same code paths, a fraction of the cost."""
+
+MODES = [(a, o) for a in ("viewpoint", "joint") for o in ("state", "pointcloud")]
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+@pytest.mark.parametrize("action_mode,obs_mode", MODES)
+def test_gymnasium_and_sb3_checkers_pass(action_mode, obs_mode):
+    env = gym.make(
+        "InspectStation-v0", action_mode=action_mode, obs_mode=obs_mode, scan_budget=4, **FAST
+    )
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*unconventional shape.*")  # (N, 3) cloud
+        check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(env.unwrapped)
+    env.close()
+
+
+def test_default_library_has_at_least_64_viewpoints_on_gateway():
+    env = InspectStationEnv(detector="oracle")
+    assert env.action_space.n == len(env.unwrapped.viewpoints) >= 64
+    assert env.visibility.shape == (env.action_space.n, len(env.sample_component))
+    assert {v.standoff for v in env.viewpoints} == set(env.config.viewpoint_standoffs)
+    assert all(v.duplicate_of < 0 for v in env.viewpoints)
+    assert set(env.component_names) == {v.component for v in env.viewpoints}
+
+
+@pytest.mark.parametrize("action_mode", ["viewpoint", "joint"])
+def test_same_seed_same_episode_other_seed_differs(action_mode):
+    def rollout(seed):
+        env = gym.make("InspectStation-v0", action_mode=action_mode, scan_budget=50, **FAST)
+        env.action_space.seed(123)
+        out = [env.reset(seed=seed)]
+        for _ in range(50):
+            out.append(env.step(env.action_space.sample()))
+        return out
+
+    first, again, other = rollout(7), rollout(7), rollout(8)
+    assert _equal(first, again)
+    assert not _equal(first, other)
+
+
+def test_env_pickles_mid_episode():
+    env = gym.make("InspectStation-v0", **FAST)
+    env.reset(seed=3)
+    env.step(2)
+    clone = pickle.loads(pickle.dumps(env))
+    for action in (5, 11, 0):
+        assert _equal(env.step(action), clone.step(action))
+
+
+def test_async_vector_env_steps_and_renders():
+    envs = gym.vector.AsyncVectorEnv(
+        [
+            lambda: gym.make(
+                "InspectStation-v0", render_mode="rgb_array", render_width=64, render_height=48,
+                **FAST,
+            )
+        ]
+        * 2
+    )
+    envs.reset(seed=0)
+    obs, reward, terminated, truncated, info = envs.step(np.array([1, 2]))
+    frames = envs.render()
+    envs.close()
+    assert obs["qpos"].shape == (2, 7) and reward.shape == (2,)
+    assert len(frames) == 2 and frames[0].shape == (48, 64, 3) and frames[0].std() > 0
+
+
+@pytest.mark.parametrize("action_mode", ["viewpoint", "joint"])
+def test_500_random_actions_never_crash(action_mode):
+    env = gym.make("InspectStation-v0", action_mode=action_mode, scan_budget=25, **FAST)
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    statuses = set()
+    for _ in range(500):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and np.isfinite(reward)
+        statuses.add(info["status"])
+        if terminated or truncated:
+            env.reset()
+    assert statuses >= {"running", "budget"}
+
+
+@pytest.mark.parametrize(
+    "action_mode,action",
+    [
+        ("viewpoint", 24),
+        ("viewpoint", -1),
+        ("viewpoint", 1.5),
+        ("joint", np.full(7, np.nan)),
+        ("joint", np.full(7, 1.5)),
+        ("joint", np.zeros(6)),
+    ],
+)
+def test_bad_actions_raise_clear_errors(action_mode, action):
+    env = InspectStationEnv(action_mode=action_mode, **FAST)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action must be"):
+        env.step(action)
+
+
+def test_reward_is_the_sum_of_its_terms_and_info_has_the_contract_keys():
+    env = InspectStationEnv(damage_sites=3, scan_budget=30, **FAST)
+    _, info0 = env.reset(seed=1)
+    keys = {
+        "reward_components", "status", "coverage", "found_sites", "total_sites",
+        "false_alarms", "component_scores", "segments", "new_found", "new_false_alarms",
+        "viewpoint", "sensor_pose", "joint_travel", "motion_time", "collided",
+    }  # fmt: skip
+    assert keys <= info0.keys() and info0["found_sites"] == 0
+    for k in range(24):
+        _, reward, terminated, truncated, info = env.step(k)
+        assert keys <= info.keys()
+        assert set(info["reward_components"]) == {
+            "found", "false_alarm", "motion", "scan", "collision"
+        }  # fmt: skip
+        assert reward == pytest.approx(sum(info["reward_components"].values()))
+        assert info["reward_components"]["found"] == len(info["new_found"]) * 1.0
+        if terminated or truncated:
+            break
+    assert info["coverage"] > 0 and info["total_sites"] == 3
+
+
+def test_oracle_finds_every_site_it_scans():
+    env = InspectStationEnv(damage_sites=3, damage_tier="easy", scan_budget=24, **FAST)
+    env.reset(seed=4)
+    samples = env.station.surface.points_world
+    near_sites = [
+        k
+        for site in env.station.sites
+        for k in np.flatnonzero(
+            env.visibility[:, np.linalg.norm(samples - site.center_world, axis=1) < 0.3].any(1)
+        )
+    ]
+    assert near_sites, "no library viewpoint sees a damage site"
+    found_any = False
+    for k in dict.fromkeys(near_sites):
+        _, _, terminated, _, info = env.step(k)
+        scan = env.last_scan
+        counts = np.bincount(scan.site_id[scan.site_id >= 0], minlength=3)
+        for sid in np.flatnonzero(counts >= env.config.min_site_returns):
+            assert sid in env._found
+            found_any = True
+        assert info["false_alarms"] == 0
+        if terminated:
+            assert info["status"] == "all_found"
+            break
+    assert found_any
+
+
+def test_no_damage_means_nothing_found_and_budget_ends_it():
+    env = InspectStationEnv(damage_sites=0, scan_budget=6, **FAST)
+    env.reset(seed=0)
+    for k in range(6):
+        _, _, terminated, truncated, info = env.step(k)
+        assert info["found_sites"] == 0 and info["total_sites"] == 0 and not terminated
+    assert truncated and info["status"] == "budget"
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(0)
+
+
+def test_joint_mode_refuses_colliding_moves_and_pays_for_them():
+    env = InspectStationEnv(action_mode="joint", joint_step=1.0, scan_budget=60, **FAST)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        before = env.station.arm_q
+        _, _, _, _, info = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+        if info["collided"]:
+            assert np.array_equal(env.station.arm_q, before)
+            assert info["reward_components"]["collision"] == -env.config.reward_collision
+            assert info["motion_time"] == 0.0
+            return
+    pytest.fail("no refused move in 60 large random joint moves")
+
+
+def test_observation_has_no_ground_truth_and_fixed_spaces_on_random_stations():
+    env = InspectStationEnv(station="random", **{**FAST, "n_viewpoints": 8})
+    space = env.observation_space
+    obs, _ = env.reset(seed=0)
+    assert space.contains(obs)
+    n_first = int(obs["component_mask"].sum())
+    obs, _ = env.reset(seed=1)
+    assert env.observation_space is space and space.contains(obs)
+    assert set(obs) == {
+        "qpos", "coverage", "max_score", "flagged", "component_mask", "visited", "scans_left"
+    }  # fmt: skip
+    assert n_first >= 2 and int(obs["component_mask"].sum()) >= 2
+
+
+@pytest.mark.parametrize(
+    "field,value,allowed",
+    [
+        ("station", "nowhere", "gateway-mock"),
+        ("detector", "magic", "oracle"),
+        ("action_mode", "teleport", "joint"),
+        ("obs_mode", "pixels", "pointcloud"),
+        ("damage_tier", "extreme", "medium"),
+        ("damage_sites", -1, ">= 0"),
+        ("scan_budget", 0, ">= 1"),
+        ("viewpoint_standoffs", (), "0.5, 8"),
+    ],
+)
+def test_bad_config_values_name_the_field_and_allowed_values(field, value, allowed):
+    with pytest.raises(ValueError, match=field) as error:
+        InspectStationConfig(**{field: value})
+    assert allowed in str(error.value)
+
+
+def test_unknown_option_and_gym_make_kwargs():
+    with pytest.raises(ValueError, match="no option 'colour'"):
+        gym.make("InspectStation-v0", colour="red", **FAST)
+    env = gym.make("InspectStation-v0", scan_budget=7, lidar={"rows": 32, "cols": 32},
+                   detector="oracle", n_viewpoints=24)  # fmt: skip
+    assert env.unwrapped.config.scan_budget == 7
+    assert env.unwrapped.config.lidar.n_rays == 1024
