@@ -1,0 +1,131 @@
+"""Command line: ``python -m agents {survey,train,evaluate}``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _sites(text: str) -> int | tuple[int, int]:
+    """``"3"`` -> 3, ``"1-4"`` -> (1, 4)."""
+    if "-" in text:
+        lo, hi = text.split("-", 1)
+        return int(lo), int(hi)
+    return int(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agents", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sv = sub.add_parser("survey", help="survey a station with one policy; write a report")
+    sv.add_argument(
+        "--policy", default="greedy", help="random, sweep, greedy, confirm, ppo, or a .zip"
+    )
+    sv.add_argument("--station", default="gateway-mock", help="shipped name, JSON path or 'random'")
+    sv.add_argument("--seed", type=int, default=0)
+    sv.add_argument("--out", default="runs/demo", help="output folder")
+    sv.add_argument("--detector", default="pointnet", help="pointnet, oracle, nominal or a .pt")
+    sv.add_argument("--tier", default="medium", help="damage tier: easy, medium or hard")
+    sv.add_argument("--sites", type=_sites, default=3, help="damage sites: N or LO-HI")
+    sv.add_argument("--budget", type=int, default=20, help="scan budget")
+    sv.add_argument("--no-video", action="store_true", help="skip replay.mp4")
+
+    tr = sub.add_parser("train", help="train a stable-baselines3 policy (resumes)")
+    tr.add_argument("--algo", default="ppo", help="ppo or dqn")
+    tr.add_argument("--timesteps", type=int, default=20_000, help="total env steps")
+    tr.add_argument("--n-envs", type=int, default=2)
+    tr.add_argument("--station", default="random")
+    tr.add_argument("--detector", default="pointnet")
+    tr.add_argument("--arch", default="viewpoint", help="viewpoint (shared scorer) or mlp")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--out", default="runs/train", help="run folder (resumes from its checkpoints)")
+    tr.add_argument("--eval-freq", type=int, default=2_000)
+    tr.add_argument("--checkpoint-freq", type=int, default=2_000)
+    tr.add_argument("--pool-size", type=int, default=16, help="procedural training stations")
+    tr.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
+
+    ev = sub.add_parser("evaluate", help="compare policies on the same stations and seeds")
+    ev.add_argument("--policies", default="random,sweep,greedy,confirm,ppo")
+    ev.add_argument("--episodes", type=int, default=20)
+    ev.add_argument("--stations", default="held-out", help="held-out, or an env station value")
+    ev.add_argument("--detector", default="pointnet")
+    ev.add_argument("--tier", default="medium")
+    ev.add_argument("--sites", type=_sites, default=(1, 4))
+    ev.add_argument("--budget", type=int, default=20)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--out", default="runs/compare")
+
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "survey":
+            from agents.survey import SurveyConfig, survey
+
+            report = survey(
+                SurveyConfig(
+                    policy=args.policy,
+                    station=args.station,
+                    seed=args.seed,
+                    out=args.out,
+                    detector=args.detector,
+                    damage_tier=args.tier,
+                    damage_sites=args.sites,
+                    scan_budget=args.budget,
+                    video=not args.no_video,
+                )
+            )
+            print(json.dumps(report["summary"], indent=2))
+            print(f"report: {args.out}/report.md")
+        elif args.command == "train":
+            from agents.rl import TrainConfig, train
+
+            final = train(
+                TrainConfig(
+                    algo=args.algo,
+                    timesteps=args.timesteps,
+                    n_envs=args.n_envs,
+                    station=args.station,
+                    detector=args.detector,
+                    arch=args.arch,
+                    seed=args.seed,
+                    out=args.out,
+                    eval_freq=args.eval_freq,
+                    checkpoint_freq=args.checkpoint_freq,
+                    resume=not args.fresh,
+                    pool_size=args.pool_size,
+                )
+            )
+            print(f"model: {final}")
+        else:
+            from agents.evaluate import evaluate, table, write_results
+
+            policies = [p for p in args.policies.split(",") if p]
+            env_kwargs = {
+                "detector": args.detector,
+                "damage_tier": args.tier,
+                "damage_sites": args.sites,
+                "scan_budget": args.budget,
+            }
+            results = evaluate(policies, args.episodes, args.stations, args.seed, env_kwargs)
+            print(table(results))
+            meta = {"args": vars(args), "description": _describe(args)}
+            write_results(results, args.out, meta)
+            print(f"written: {args.out}/comparison.md")
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _describe(args) -> str:
+    return (
+        f"{args.episodes} episodes per policy on `{args.stations}` stations, detector "
+        f"`{args.detector}`, {args.tier} damage, {args.sites} sites, budget {args.budget} scans, "
+        f"seed {args.seed}: `python -m agents evaluate --policies {args.policies} --episodes "
+        f"{args.episodes} --stations {args.stations} --detector {args.detector} --seed {args.seed}`"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""Compare policies on the same held-out stations and seeds: a table and the curves."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from agents.episode import EpisodeRecord, run_episode
+from agents.metrics import METRIC_NAMES, EpisodeMetrics, episode_metrics
+from agents.pool import StationPool, pool_layouts
+from agents.rl import HELD_OUT_SEED
+from agents.stats import Summary, summarize
+
+TABLE_METRICS: tuple[tuple[str, str], ...] = (
+    ("recall", "recall @ budget"),
+    ("recall_at_10", "recall @ 10 scans"),
+    ("scans_to_all", "scans to find all"),
+    ("auc_found", "AUC found"),
+    ("auc_coverage", "AUC coverage"),
+    ("false_alarms", "false alarms"),
+    ("reported_false_alarms", "reported false alarms"),
+    ("arm_travel", "arm travel (rad)"),
+)
+"""Columns of the comparison table: metric field and heading."""
+
+HELD_OUT_STATIONS = 10
+"""Procedural layouts (seeds ``HELD_OUT_SEED ..``) the held-out comparison cycles through."""
+
+
+@dataclass(frozen=True)
+class PolicyResult:
+    """Every episode of one policy, its per-episode metrics and their summaries."""
+
+    policy: str
+    seeds: list[int]
+    metrics: list[EpisodeMetrics]
+    found_curves: np.ndarray  # (episodes, budget + 1) fraction of sites found
+    coverage_curves: np.ndarray  # (episodes, budget + 1)
+    summaries: dict[str, Summary]
+    solved_fraction: float
+    """Fraction of episodes (with damage) in which every site was found."""
+
+
+def episode_plan(stations: str, episodes: int, seed: int = 0) -> list[tuple[int, int | None]]:
+    """(reset seed, layout index or None) of every episode for a ``--stations`` choice.
+
+    ``held-out``: episode ``i`` runs on held-out layout ``i % HELD_OUT_STATIONS`` with reset
+    seed ``HELD_OUT_SEED + seed * episodes + i`` (a new damage draw each time); any other
+    value is one env ``station`` with reset seeds ``seed * episodes + i``.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if stations == "held-out":
+        start = HELD_OUT_SEED + seed * episodes
+        return [(start + i, i % HELD_OUT_STATIONS) for i in range(episodes)]
+    start = seed * episodes
+    return [(start + i, None) for i in range(episodes)]
+
+
+def make_eval_env(stations: str, env_kwargs: dict, layouts_dir: str = "runs/layouts"):
+    """The env of a comparison: the held-out station pool, or one env ``station``."""
+    import gymnasium as gym
+
+    import inspect_env  # noqa: F401  (registers the env)
+
+    if stations == "held-out":
+        paths = pool_layouts(HELD_OUT_STATIONS, Path(layouts_dir), first_seed=HELD_OUT_SEED)
+        return StationPool(paths, **env_kwargs)
+    return gym.make("InspectStation-v0", station=stations, **env_kwargs)
+
+
+def evaluate(
+    policies: list[str],
+    episodes: int = 20,
+    stations: str = "held-out",
+    seed: int = 0,
+    env_kwargs: dict | None = None,
+    show_progress: bool = True,
+) -> list[PolicyResult]:
+    """Run every policy on the same stations and seeds; summarise each metric.
+
+    Parameters
+    ----------
+    policies
+        Names for :func:`agents.policies.make_policy` (scripted, ``ppo``, or a model path).
+    episodes
+        Episodes per policy.
+    stations
+        ``"held-out"`` (procedural stations from seeds the training never uses, see
+        :func:`episode_plan`) or an env ``station`` value.
+    seed
+        Picks the block of episode seeds; also seeds the bootstrap.
+    env_kwargs
+        Further ``InspectStation-v0`` options (detector, damage, budget, ...).
+    """
+    from agents.policies import make_policy
+
+    plan = episode_plan(stations, episodes, seed)
+    loaded = [make_policy(name) for name in policies]  # bad names fail before any episode
+    env = make_eval_env(stations, dict(env_kwargs or {}))
+    results = []
+    try:
+        for name, policy in zip(policies, loaded, strict=True):
+            records: list[EpisodeRecord] = []
+            metrics: list[EpisodeMetrics] = []
+            for s, layout in tqdm(
+                plan, desc=f"evaluate {name}", unit="ep", disable=not show_progress
+            ):
+                options = None if layout is None else {"layout_index": layout}
+                record = run_episode(env, policy, s, options=options)
+                damaged = {site.component for site in env.unwrapped.station.sites}
+                records.append(record)
+                metrics.append(episode_metrics(record, damaged))
+            results.append(_result(name, [s for s, _ in plan], records, metrics, seed))
+    finally:
+        env.close()
+    return results
+
+
+def _result(name, seeds, records, metrics, seed) -> PolicyResult:
+    found = np.array([r.found_curve() / max(r.total_sites, 1) for r in records])
+    has_damage = np.array([r.total_sites > 0 for r in records])
+    cover = np.array([r.coverage_curve() for r in records])
+    summaries = {
+        field: summarize(np.array([getattr(m, field) for m in metrics], float), seed=seed)
+        for field in METRIC_NAMES
+    }
+    solved = [np.isfinite(m.scans_to_all) for m, d in zip(metrics, has_damage, strict=True) if d]
+    return PolicyResult(
+        policy=name,
+        seeds=list(seeds),
+        metrics=metrics,
+        found_curves=found[has_damage] if has_damage.any() else found,
+        coverage_curves=cover,
+        summaries=summaries,
+        solved_fraction=float(np.mean(solved)) if solved else float("nan"),
+    )
+
+
+def table(results: list[PolicyResult]) -> str:
+    """A Markdown table: IQM [95 % CI] of each metric, plus medians in a second table."""
+    head = "| policy | " + " | ".join(h for _, h in TABLE_METRICS) + " | all found |"
+    sep = "| --- " * (len(TABLE_METRICS) + 2) + "|"
+    rows = [head, sep]
+    for r in results:
+        cells = [
+            r.summaries[f].format(2 if "recall" in f or "auc" in f else 1) for f, _ in TABLE_METRICS
+        ]
+        rows.append(
+            f"| {r.policy} | " + " | ".join(cells) + f" | {100 * r.solved_fraction:.0f} % |"
+        )
+    med = [
+        "",
+        "Medians [95 % CI]:",
+        "",
+        head.replace(" | all found |", " |"),
+        "| --- " * (len(TABLE_METRICS) + 1) + "|",
+    ]
+    for r in results:
+        cells = []
+        for f, _ in TABLE_METRICS:
+            s = r.summaries[f]
+            cells.append(f"{s.median:.2f} [{s.median_ci[0]:.2f}, {s.median_ci[1]:.2f}]")
+        med.append(f"| {r.policy} | " + " | ".join(cells) + " |")
+    return "\n".join(rows + med) + "\n"
+
+
+def write_results(results: list[PolicyResult], out: Path, meta: dict[str, Any]) -> list[Path]:
+    """Write ``comparison.md``, ``comparison.json`` and ``curves.png`` into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = (
+        f"# Policy comparison\n\n{meta.get('description', '')}\n\n"
+        "IQM [95 % bootstrap CI] over episodes (recall and AUC as fractions).\n\n"
+        + table(results)
+        + "\n![curves](curves.png)\n"
+    )
+    (out / "comparison.md").write_text(md)
+    data = {
+        "meta": meta,
+        "policies": {
+            r.policy: {
+                "seeds": r.seeds,
+                "summaries": {k: v.to_dict() for k, v in r.summaries.items()},
+                "solved_fraction": r.solved_fraction,
+                "episodes": [m.to_dict() for m in r.metrics],
+                "mean_found_curve": r.found_curves.mean(axis=0).tolist(),
+                "mean_coverage_curve": r.coverage_curves.mean(axis=0).tolist(),
+            }
+            for r in results
+        },
+    }
+    (out / "comparison.json").write_text(json.dumps(data, indent=2))
+    plot_curves(results, out / "curves.png")
+    return [out / "comparison.md", out / "comparison.json", out / "curves.png"]
+
+
+def plot_curves(results: list[PolicyResult], path: Path) -> None:
+    """Fraction of damage found and coverage against scans: mean and 25-75 % band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for r in results:
+        for ax, curves in ((a, r.found_curves), (b, r.coverage_curves)):
+            x = np.arange(curves.shape[1])
+            (line,) = ax.plot(x, curves.mean(axis=0), label=r.policy)
+            lo, hi = np.percentile(curves, [25, 75], axis=0)
+            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.12)
+    a.set(xlabel="scans", ylabel="fraction of damage sites found", ylim=(0, 1.02))
+    b.set(xlabel="scans", ylabel="surface coverage", ylim=(0, 1.0))
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    a.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

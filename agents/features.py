@@ -1,0 +1,114 @@
+"""Per-viewpoint features for learned planners (an observation wrapper).
+
+The raw observation says what has been seen per component but not what each viewpoint would
+add; on a new random station the action indices mean new poses. :class:`ViewpointFeatures`
+turns the observation plus the station's geometry (never ground truth) into a table with one
+row per library viewpoint, so a network can score viewpoints with shared weights and transfer
+across stations.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from agents.policies.planner import ViewpointPlanner, detector_threshold
+
+VIEWPOINT_FEATURES: tuple[str, ...] = (
+    "gain_rel",  # expected new samples / the largest over viewpoints
+    "gain_abs",  # expected new samples / samples of the station, x 10
+    "travel",  # joint travel time from the arm's pose / 60 s
+    "standoff",  # stand-off / 5 m
+    "comp_coverage",  # coverage of the viewpoint's component (observation)
+    "comp_score",  # max detector score of the component so far / threshold
+    "comp_flagged",  # the detector has flagged the component
+    "comp_seen_here",  # fraction of what the viewpoint sees that is already seen
+    "available",  # a real, unvisited viewpoint (1) or not (0): the action mask
+)
+AVAILABLE = VIEWPOINT_FEATURES.index("available")
+
+GLOBAL_FEATURES: tuple[str, ...] = ("scans_left", "coverage", "flagged_fraction")
+
+FEATURE_CLIP = 5.0
+
+
+class ViewpointFeatures(gym.ObservationWrapper):
+    """Observation ``{"viewpoints": (K, F), "global": (G,)}`` for ``action_mode="viewpoint"``.
+
+    Feature names are :data:`VIEWPOINT_FEATURES` and :data:`GLOBAL_FEATURES`; every entry is
+    scaled to about [0, 1] and clipped to [0, 5].
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        config: Any = env.unwrapped.config
+        if config.action_mode != "viewpoint":
+            raise ValueError(
+                f"action_mode must be 'viewpoint' for ViewpointFeatures, got {config.action_mode!r}"
+            )
+        self.n_actions = int(env.action_space.n)
+        self.budget = float(config.scan_budget)
+        self.observation_space = spaces.Dict(
+            {
+                "viewpoints": spaces.Box(
+                    0.0, FEATURE_CLIP, (self.n_actions, len(VIEWPOINT_FEATURES)), np.float32
+                ),
+                "global": spaces.Box(0.0, FEATURE_CLIP, (len(GLOBAL_FEATURES),), np.float32),
+            }
+        )
+        self._planner = ViewpointPlanner()
+        self._threshold: float | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.refresh()
+        return self.observation(obs), info
+
+    def refresh(self) -> None:
+        """Read the geometry of the station the env holds now (after every reset)."""
+        self._planner.reset(self.env)
+        self._threshold = detector_threshold(self.env)
+
+    def observation(self, obs: dict) -> dict[str, np.ndarray]:
+        g = self._planner.geometry
+        k = g.n_viewpoints
+        visited = self._planner.visited(obs)
+        seen = self._planner.expected_seen(visited)
+        vis = g.visibility
+        seen_by = vis[:, seen].sum(axis=1).astype(float)
+        total_by = vis.sum(axis=1).astype(float)
+        gain = total_by - seen_by
+        n_samples = max(vis.shape[1], 1)
+        mask = np.asarray(obs["component_mask"], dtype=bool)
+        coverage = np.asarray(obs["coverage"], dtype=float)
+        scores = np.asarray(obs["max_score"], dtype=float)
+        if self._threshold:
+            scores = scores / self._threshold
+        flagged = np.asarray(obs["flagged"], dtype=float)
+        table = np.zeros((self.n_actions, len(VIEWPOINT_FEATURES)), dtype=np.float32)
+        c = g.component
+        table[:k, 0] = gain / max(gain.max(), 1.0)
+        table[:k, 1] = 10.0 * gain / n_samples
+        table[:k, 2] = g.travel_time(np.asarray(obs["qpos"], float)) / 60.0
+        table[:k, 3] = g.standoff / 5.0
+        table[:k, 4] = coverage[c]
+        table[:k, 5] = scores[c]
+        table[:k, 6] = flagged[c]
+        table[:k, 7] = seen_by / np.maximum(total_by, 1.0)
+        table[:k, AVAILABLE] = ~visited
+        n_comp = max(int(mask.sum()), 1)
+        glob = np.array(
+            [
+                float(np.asarray(obs["scans_left"]).ravel()[0]) / self.budget,
+                float(coverage[mask].mean()) if mask.any() else 0.0,
+                float(flagged[mask].sum()) / n_comp,
+            ],
+            dtype=np.float32,
+        )
+        return {
+            "viewpoints": np.clip(table, 0.0, FEATURE_CLIP),
+            "global": np.clip(glob, 0.0, FEATURE_CLIP),
+        }

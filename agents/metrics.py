@@ -1,0 +1,89 @@
+"""Per-episode figures of merit for scan planning."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from agents.episode import EpisodeRecord
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """What the comparison table reports for one episode.
+
+    ``recall`` and the damage AUC are NaN for an episode without damage (nothing to find);
+    ``scans_to_all`` is NaN where not every site was found within the budget.
+    """
+
+    recall: float
+    """Fraction of the damage sites found within the scan budget."""
+    recall_at_10: float
+    """Fraction found within the first 10 scans."""
+    scans_to_all: float
+    auc_found: float
+    """Mean over scans 1..budget of the fraction of sites found so far (1 = all at once)."""
+    auc_coverage: float
+    """Mean over scans 1..budget of the station coverage so far."""
+    coverage: float
+    false_alarms: int
+    """Detector false alarms the env counted (flagged segments with no damage)."""
+    reported_false_alarms: int
+    """Components the policy reports as damaged that carry no found damage."""
+    arm_travel: float
+    """Total joint travel, radians."""
+    motion_time: float
+    scans: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+METRIC_NAMES: tuple[str, ...] = tuple(EpisodeMetrics.__dataclass_fields__)
+
+
+def episode_metrics(episode: EpisodeRecord, damaged_components: set[str]) -> EpisodeMetrics:
+    """Figures of one episode.
+
+    Parameters
+    ----------
+    episode
+        The record from :func:`agents.episode.run_episode`.
+    damaged_components
+        Names of the components that carry damage (ground truth, known to the evaluator only),
+        used to score what the policy reported.
+    """
+    total = episode.total_sites
+    found = episode.found_curve()
+    cover = episode.coverage_curve()
+    if total > 0:
+        frac = found / total
+        recall = float(frac[-1])
+        recall10 = float(frac[min(10, episode.budget)])
+        auc_found = float(frac[1:].mean())
+        hit = np.flatnonzero(found >= total)
+        scans_to_all = float(hit[0]) if len(hit) else float("nan")
+    else:
+        recall = recall10 = auc_found = scans_to_all = float("nan")
+    return EpisodeMetrics(
+        recall=recall,
+        recall_at_10=recall10,
+        scans_to_all=scans_to_all,
+        auc_found=auc_found,
+        auc_coverage=float(cover[1:].mean()),
+        coverage=float(cover[-1]),
+        false_alarms=episode.false_alarms,
+        reported_false_alarms=len(set(reported_components(episode)) - damaged_components),
+        arm_travel=episode.arm_travel,
+        motion_time=episode.motion_time,
+        scans=episode.scans,
+    )
+
+
+def reported_components(episode: EpisodeRecord) -> list[str]:
+    """Components the policy reports as damaged: its own list, or every flagged one."""
+    if episode.reported is not None:
+        return list(episode.reported)
+    flagged = {s["component"] for step in episode.steps for s in step.segments if s["is_damaged"]}
+    return sorted(flagged)

@@ -1,0 +1,94 @@
+"""A viewpoint-scoring actor-critic for stable-baselines3 (shared weights over viewpoints).
+
+Every viewpoint row of :class:`agents.features.ViewpointFeatures` goes through one small MLP
+(with the global features appended); the actor's logit for a viewpoint is a linear read-out
+of its embedding, so the policy does not depend on how the library is ordered and carries
+over to new stations. Viewpoints already visited are masked out of the distribution. The
+critic reads mean- and max-pooled embeddings. Use it as ``PPO(ViewpointPolicy, env)``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import torch
+from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+from agents.features import AVAILABLE
+
+MASKED_LOGIT = -1e6
+
+
+class ViewpointExtractor(BaseFeaturesExtractor):
+    """Embeds each viewpoint row: output ``[embeddings (K*H), available (K), pooled (2H)]``."""
+
+    def __init__(self, observation_space: gym.spaces.Dict, hidden: int = 64) -> None:
+        k, f = observation_space["viewpoints"].shape
+        g = observation_space["global"].shape[0]
+        super().__init__(observation_space, features_dim=k * hidden + k + 2 * hidden)
+        self.k, self.hidden = k, hidden
+        self.embed = nn.Sequential(
+            nn.Linear(f + g, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()
+        )
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        rows, glob = obs["viewpoints"], obs["global"]
+        x = torch.cat([rows, glob[:, None, :].expand(-1, self.k, -1)], dim=-1)
+        h = self.embed(x)  # (B, K, H)
+        available = rows[..., AVAILABLE]
+        weight = available[..., None]
+        n = weight.sum(dim=1).clamp(min=1.0)
+        mean = (h * weight).sum(dim=1) / n
+        peak = (h - 1e4 * (1.0 - weight)).max(dim=1).values.clamp(min=0.0)
+        return torch.cat([h.flatten(1), available, mean, peak], dim=1)
+
+
+class ViewpointHeads(nn.Module):
+    """Stands in for SB3's ``mlp_extractor``: actor logits (B, K) and a critic latent."""
+
+    def __init__(self, k: int, hidden: int, critic_hidden: int = 64) -> None:
+        super().__init__()
+        self.k, self.hidden = k, hidden
+        self.score = nn.Linear(hidden, 1)
+        self.critic = nn.Sequential(nn.Linear(2 * hidden, critic_hidden), nn.Tanh())
+        self.latent_dim_pi = k
+        self.latent_dim_vf = critic_hidden
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.forward_actor(features), self.forward_critic(features)
+
+    def forward_actor(self, features: torch.Tensor) -> torch.Tensor:
+        kh = self.k * self.hidden
+        h = features[:, :kh].reshape(-1, self.k, self.hidden)
+        available = features[:, kh : kh + self.k]
+        logits = self.score(h).squeeze(-1)
+        none_left = available.sum(dim=1, keepdim=True) < 0.5
+        masked = (available < 0.5) & ~none_left
+        return logits.masked_fill(masked, MASKED_LOGIT)
+
+    def forward_critic(self, features: torch.Tensor) -> torch.Tensor:
+        return self.critic(features[:, self.k * self.hidden + self.k :])
+
+
+class ViewpointPolicy(MultiInputActorCriticPolicy):
+    """``MultiInputActorCriticPolicy`` whose actor scores viewpoints with shared weights."""
+
+    def __init__(self, *args, hidden: int = 64, **kwargs) -> None:
+        self._hidden = hidden
+        kwargs.setdefault("features_extractor_class", ViewpointExtractor)
+        kwargs.setdefault("features_extractor_kwargs", {"hidden": hidden})
+        super().__init__(*args, **kwargs)
+
+    def _build_mlp_extractor(self) -> None:
+        k = self.observation_space["viewpoints"].shape[0]
+        self.mlp_extractor = ViewpointHeads(k, self._hidden)
+
+    def _build(self, lr_schedule) -> None:
+        super()._build(lr_schedule)
+        self.action_net = nn.Identity()  # the heads already give the logits
+        nn.init.orthogonal_(self.mlp_extractor.score.weight, gain=0.01)
+        nn.init.zeros_(self.mlp_extractor.score.bias)
+        self.optimizer = self.optimizer_class(
+            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )

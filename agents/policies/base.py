@@ -1,0 +1,115 @@
+"""The policy interface and the station geometry a planner may use.
+
+A policy sees the environment's observation plus geometry computed from the layout (the
+viewpoint library, its visibility of the station's surface samples, joint speeds); it never
+reads damage sites, scan labels or anything else that is ground truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import gymnasium as gym
+import numpy as np
+
+Observation = dict[str, np.ndarray]
+Action = int | np.ndarray
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """One interface for scripted and learned planners.
+
+    ``reset(env, seed)`` is called after every ``env.reset`` (the station may have changed);
+    ``act(obs)`` returns an action in ``env.action_space``; ``observe(obs, info)`` is called
+    after every step (a planner may read the detector's verdicts there, never ground truth).
+    """
+
+    name: str
+
+    def reset(self, env: gym.Env, seed: int | None = None) -> None: ...
+
+    def act(self, obs: Observation) -> Action: ...
+
+    def observe(self, obs: Observation, info: dict) -> None: ...
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """What a planner may know about the station: geometry only, no ground truth.
+
+    Attributes
+    ----------
+    qpos
+        (K, 7) joint vectors of the viewpoint library, radians.
+    standoff
+        (K,) stand-off distance of each viewpoint, metres.
+    component
+        (K,) index of the component each viewpoint looks at (into ``component_names``).
+    visibility
+        (K, S) bool: which surface samples each viewpoint sees on the undamaged layout.
+    sample_component
+        (S,) component index of each surface sample.
+    joint_speeds
+        (7,) joint speeds, rad/s.
+    component_names
+        Names of the station's components, in index order.
+    valid
+        (K,) bool: False for entries that repeat another (a station with fewer views than K).
+    n_actions
+        Size of the discrete action space.
+    """
+
+    qpos: np.ndarray
+    standoff: np.ndarray
+    component: np.ndarray
+    visibility: np.ndarray
+    sample_component: np.ndarray
+    joint_speeds: np.ndarray
+    component_names: tuple[str, ...]
+    valid: np.ndarray
+    n_actions: int
+
+    @property
+    def n_viewpoints(self) -> int:
+        return len(self.qpos)
+
+    @classmethod
+    def from_env(cls, env: gym.Env) -> Geometry:
+        """Read the geometry of the station ``env`` holds now (call after each reset)."""
+        base: Any = env.unwrapped
+        names = tuple(base.component_names)
+        index = {name: i for i, name in enumerate(names)}
+        vps = list(base.viewpoints)
+        qpos = np.array([vp.qpos for vp in vps], dtype=float).reshape(len(vps), 7)
+        n_actions = int(base.config.n_viewpoints)
+        return cls(
+            qpos=qpos,
+            standoff=np.array([vp.standoff for vp in vps], dtype=float),
+            component=np.array([index[vp.component] for vp in vps], dtype=np.int64),
+            visibility=np.asarray(base.visibility, dtype=bool)[: len(vps)],
+            sample_component=np.asarray(base.sample_component, dtype=np.int64),
+            joint_speeds=np.asarray(base.joint_speeds, dtype=float),
+            component_names=names,
+            valid=np.array([getattr(vp, "duplicate_of", -1) < 0 for vp in vps], dtype=bool),
+            n_actions=n_actions,
+        )
+
+    def travel_time(self, q: np.ndarray) -> np.ndarray:
+        """(K,) joint-space travel time from ``q`` to every viewpoint, seconds.
+
+        Joints move together, so a move takes as long as its slowest joint:
+        ``max_i |dq_i| / speed_i``.
+        """
+        return np.max(np.abs(self.qpos - np.asarray(q, float)[None, :]) / self.joint_speeds, axis=1)
+
+
+def segment_flagged(segment: dict) -> bool:
+    """Whether the detector flagged one of ``info["segments"]`` (its verdict, not the truth)."""
+    return bool(segment["is_damaged"])
+
+
+def action_mode(env: gym.Env) -> str:
+    """The env's action mode, ``"viewpoint"`` or ``"joint"``."""
+    return str(env.unwrapped.config.action_mode)

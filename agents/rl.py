@@ -1,0 +1,237 @@
+"""Reinforcement learning with stable-baselines3: PPO and DQN on ``InspectStation-v0``.
+
+With ``station="random"`` training draws its stations from a pool of procedural layouts with
+seeds ``0 .. pool_size - 1`` (:class:`agents.pool.StationPool`); the periodic evaluation uses
+the pool layouts ``VALIDATION_SEED ..`` and the comparison's held-out stations come from the
+env's own ``"random"`` stations reset with seeds from :data:`HELD_OUT_SEED` on, so training
+never sees either.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from tqdm import tqdm
+
+from agents.features import ViewpointFeatures
+from agents.pool import StationPool, pool_layouts
+
+HELD_OUT_SEED = 1_000_000
+"""First seed of the held-out stations the comparison uses."""
+VALIDATION_SEED = 2_000_000
+"""First seed of the stations the periodic evaluation during training uses."""
+
+ALGOS = ("ppo", "dqn")
+ARCHS = ("viewpoint", "mlp")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Options of ``python -m agents train`` (all validated)."""
+
+    algo: str = "ppo"
+    timesteps: int = 20_000
+    n_envs: int = 2
+    station: str = "random"
+    detector: str = "pointnet"
+    arch: str = "viewpoint"
+    seed: int = 0
+    out: str = "runs/train"
+    eval_freq: int = 2_000
+    eval_episodes: int = 8
+    pool_size: int = 16
+    layouts_dir: str = "runs/layouts"
+    checkpoint_freq: int = 2_000
+    resume: bool = True
+    env_kwargs: dict = field(default_factory=dict)
+    learning_rate: float = 3e-4
+    n_steps: int = 256
+    batch_size: int = 128
+    gamma: float = 0.98
+    ent_coef: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
+        for name in (
+            "timesteps",
+            "n_envs",
+            "eval_freq",
+            "eval_episodes",
+            "checkpoint_freq",
+            "pool_size",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
+            raise ValueError("batch_size must divide n_envs * n_steps")
+
+
+def make_env(
+    station: str,
+    detector: str,
+    arch: str = "viewpoint",
+    pool: list[Path] | None = None,
+    **env_kwargs: Any,
+) -> gym.Env:
+    """One training env: ``InspectStation-v0`` (or a pool of stations) + features + statistics."""
+    import inspect_env  # noqa: F401  (registers the env)
+
+    if pool:
+        env: gym.Env = StationPool(pool, detector=detector, **env_kwargs)
+    else:
+        env = gym.make("InspectStation-v0", station=station, detector=detector, **env_kwargs)
+    if arch == "viewpoint":
+        env = ViewpointFeatures(env)
+    return Monitor(env)
+
+
+def train(config: TrainConfig, progress: bool = True) -> Path:
+    """Train (or resume) a policy; returns the path of the final model ``final.zip``.
+
+    Writes under ``config.out``: ``train.json`` (the config), ``tb/`` (TensorBoard logs),
+    ``checkpoints/`` (every ``checkpoint_freq`` steps, with the replay buffer for DQN),
+    ``eval/`` (periodic evaluation on validation stations, ``best_model.zip``) and
+    ``final.zip``. With ``resume``, training continues from the newest checkpoint and stops
+    at ``timesteps`` in total.
+    """
+    from stable_baselines3 import DQN, PPO
+    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from agents.networks import ViewpointPolicy
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train.json").write_text(json.dumps(asdict(config), indent=2))
+    n = config.n_envs
+    pool = val_pool = None
+    if config.station == "random":
+        pool = pool_layouts(config.pool_size, Path(config.layouts_dir))
+        val_pool = pool_layouts(4, Path(config.layouts_dir), first_seed=VALIDATION_SEED)
+    vec_cls = SubprocVecEnv if n > 1 else DummyVecEnv
+    venv = vec_cls([_env_fn(config, pool) for _ in range(n)])
+    venv.seed(config.seed)
+    eval_env = DummyVecEnv([_env_fn(config, val_pool)])
+    eval_env.seed(VALIDATION_SEED)
+    algo_cls = PPO if config.algo == "ppo" else DQN
+    checkpoint = latest_checkpoint(out / "checkpoints") if config.resume else None
+    if checkpoint is not None:
+        model = algo_cls.load(checkpoint, env=venv, tensorboard_log=str(out / "tb"))
+        buffer = checkpoint.with_name(checkpoint.name.replace("model_", "model_replay_buffer_"))
+        buffer = buffer.with_suffix(".pkl")
+        if config.algo == "dqn" and buffer.exists():
+            model.load_replay_buffer(buffer)
+    else:
+        model = _new_model(config, algo_cls, ViewpointPolicy, venv, out)
+    remaining = config.timesteps - model.num_timesteps
+    callbacks = [
+        CheckpointCallback(
+            max(config.checkpoint_freq // n, 1),
+            str(out / "checkpoints"),
+            name_prefix="model",
+            save_replay_buffer=config.algo == "dqn",
+        ),
+        EvalCallback(
+            eval_env,
+            n_eval_episodes=config.eval_episodes,
+            eval_freq=max(config.eval_freq // n, 1),
+            best_model_save_path=str(out / "eval"),
+            log_path=str(out / "eval"),
+            deterministic=True,
+        ),
+    ]
+    if progress:
+        callbacks.append(TqdmProgress(config.timesteps, model.num_timesteps))
+    if remaining > 0:
+        model.learn(
+            remaining,
+            callback=callbacks,
+            reset_num_timesteps=checkpoint is None,
+            progress_bar=False,
+            tb_log_name=config.algo,
+        )
+    final = out / "final.zip"
+    model.save(final)
+    venv.close()
+    eval_env.close()
+    return final
+
+
+class TqdmProgress(BaseCallback):
+    """A tqdm bar over the total timesteps (a resumed run starts where it stopped)."""
+
+    def __init__(self, total: int, done: int) -> None:
+        super().__init__()
+        self._bar = tqdm(total=total, initial=done, desc="train", unit="step", dynamic_ncols=True)
+        self._last = done
+
+    def _on_step(self) -> bool:
+        self._bar.update(self.num_timesteps - self._last)
+        self._last = self.num_timesteps
+        return True
+
+    def _on_training_end(self) -> None:
+        self._bar.close()
+
+
+def _env_fn(config: TrainConfig, pool: list[Path] | None):
+    def make() -> gym.Env:
+        return make_env(config.station, config.detector, config.arch, pool, **config.env_kwargs)
+
+    return make
+
+
+def _new_model(config: TrainConfig, algo_cls, viewpoint_policy, venv, out: Path):
+    policy = (
+        viewpoint_policy
+        if (config.arch == "viewpoint" and config.algo == "ppo")
+        else ("MultiInputPolicy")
+    )
+    common = dict(
+        learning_rate=config.learning_rate,
+        gamma=config.gamma,
+        seed=config.seed,
+        tensorboard_log=str(out / "tb"),
+        verbose=0,
+        device="cpu",
+    )
+    if config.algo == "ppo":
+        return algo_cls(
+            policy,
+            venv,
+            n_steps=config.n_steps,
+            batch_size=config.batch_size,
+            ent_coef=config.ent_coef,
+            n_epochs=10,
+            **common,
+        )
+    return algo_cls(
+        policy,
+        venv,
+        buffer_size=50_000,
+        learning_starts=min(1_000, config.timesteps // 4),
+        batch_size=config.batch_size,
+        train_freq=4,
+        target_update_interval=500,
+        exploration_fraction=0.3,
+        **common,
+    )
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The checkpoint ``model_<steps>_steps.zip`` with the most steps in ``folder``, or None."""
+    folder = Path(folder)
+    found = sorted(
+        folder.glob("model_*_steps.zip"),
+        key=lambda p: int(p.stem.split("_")[1]),
+    )
+    return found[-1] if found else None

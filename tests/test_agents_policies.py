@@ -1,0 +1,95 @@
+"""Every policy runs full episodes on the default and a random station, in both action modes."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import inspect_env  # noqa: F401
+from agents.episode import run_episode
+from agents.policies import SCRIPTED, ConfirmPolicy, GreedyPolicy, make_policy
+
+BUDGET = 6
+
+
+@pytest.fixture(scope="module")
+def default_env():
+    env = gym.make("InspectStation-v0", detector="nominal", scan_budget=BUDGET)
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("name", sorted(SCRIPTED))
+def test_policy_runs_a_full_episode_on_the_default_station(default_env, name):
+    record = run_episode(default_env, make_policy(name), seed=3)
+    assert record.policy == name
+    assert 1 <= record.scans <= BUDGET
+    assert record.steps[-1].status in ("all_found", "budget")
+    views = [s.viewpoint for s in record.steps]
+    assert len(set(views)) == len(views), "a scripted planner never repeats a viewpoint"
+    assert all(default_env.action_space.contains(s.action) for s in record.steps)
+
+
+def test_policies_are_deterministic_under_a_seed(default_env):
+    a = run_episode(default_env, make_policy("random"), seed=5)
+    b = run_episode(default_env, make_policy("random"), seed=5)
+    c = run_episode(default_env, make_policy("random"), seed=6)
+    assert [s.action for s in a.steps] == [s.action for s in b.steps]
+    assert [s.action for s in a.steps] != [s.action for s in c.steps]
+
+
+def test_greedy_beats_sweep_on_coverage_and_takes_the_largest_gain(default_env):
+    greedy = GreedyPolicy()
+    g = run_episode(default_env, greedy, seed=1)
+    s = run_episode(default_env, make_policy("sweep"), seed=1)
+    assert g.coverage_curve()[-1] > s.coverage_curve()[-1]
+    obs, _ = default_env.reset(seed=1)
+    greedy.reset(default_env, seed=1)
+    utility = greedy.utility(obs, greedy.visited(obs))
+    assert greedy.act(obs) == int(np.argmax(utility))
+
+
+@pytest.mark.parametrize("flag_again", [True, False])
+def test_confirm_rescans_a_flagged_component_closer(default_env, flag_again):
+    """A flagged component is re-scanned next, no farther away, over what the first view saw;
+    the re-scan's verdict confirms or dismisses it in the policy's report."""
+    env, policy = default_env, ConfirmPolicy()
+    obs, _ = env.reset(seed=2)
+    policy.reset(env, seed=2)
+    first = policy.act(obs)
+    obs, *_ = env.step(first)
+    u = env.unwrapped
+    comp = u.viewpoints[first].component
+    c = u.component_names.index(comp)
+
+    def verdict(flag):  # the detector's verdict on one segment (isolates the policy's logic)
+        return {
+            "segments": [{"component": comp, "n_points": 500, "score": 1.0, "is_damaged": flag}]
+        }
+
+    policy.observe(obs, verdict(True))
+    second = policy.act(obs)
+    assert second != first
+    assert u.viewpoints[second].standoff <= u.viewpoints[first].standoff
+    target = u.visibility[first] & (u.sample_component == c)
+    assert (u.visibility[second] & target).any()
+    obs, *_ = env.step(second)
+    policy.observe(obs, verdict(flag_again))
+    assert (comp in policy.reported()) is flag_again
+    third = policy.act(obs)
+    assert third == GreedyPolicy.choose(policy, obs, policy.visited(obs))  # back to greedy
+
+
+def test_policies_run_on_a_random_station_and_in_joint_mode():
+    env = gym.make(
+        "InspectStation-v0", station="random", detector="oracle", scan_budget=4, n_viewpoints=12
+    )
+    for name in sorted(SCRIPTED):
+        record = run_episode(env, make_policy(name), seed=11)
+        assert record.scans >= 1 and record.station.startswith("random")
+    env.close()
+    joint = gym.make("InspectStation-v0", detector="oracle", action_mode="joint", scan_budget=4)
+    record = run_episode(joint, make_policy("greedy"), seed=0)
+    assert record.scans == 4
+    assert all(joint.action_space.contains(np.asarray(s.action, np.float32)) for s in record.steps)
+    assert record.arm_travel > 0
+    joint.close()

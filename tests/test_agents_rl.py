@@ -1,0 +1,76 @@
+"""Training with stable-baselines3 runs, checkpoints, resumes; the trained policy acts."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import inspect_env  # noqa: F401
+from agents.episode import run_episode
+from agents.features import AVAILABLE, VIEWPOINT_FEATURES, ViewpointFeatures
+from agents.rl import TrainConfig, latest_checkpoint, train
+from agents.rl_policy import SB3Policy
+
+ENV = {"scan_budget": 4}
+
+
+def _config(tmp_path, algo="ppo", timesteps=128):
+    return TrainConfig(
+        algo=algo,
+        timesteps=timesteps,
+        n_envs=1,
+        station="gateway-mock",
+        detector="oracle",
+        out=str(tmp_path / algo),
+        eval_freq=64,
+        eval_episodes=1,
+        checkpoint_freq=64,
+        n_steps=64,
+        batch_size=32,
+        env_kwargs=ENV,
+    )
+
+
+def test_features_mask_visited_viewpoints():
+    env = ViewpointFeatures(gym.make("InspectStation-v0", detector="oracle", **ENV))
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert obs["viewpoints"].shape == (env.action_space.n, len(VIEWPOINT_FEATURES))
+    obs, *_ = env.step(7)
+    assert obs["viewpoints"][7, AVAILABLE] == 0 and obs["viewpoints"][8, AVAILABLE] == 1
+    env.close()
+
+
+def test_ppo_trains_checkpoints_and_resumes(tmp_path, torch_one_thread):
+    first = _config(tmp_path, timesteps=128)
+    final = train(first, progress=False)
+    assert latest_checkpoint(tmp_path / "ppo" / "checkpoints").name == "model_128_steps.zip"
+    assert (tmp_path / "ppo" / "eval" / "evaluations.npz").exists()
+    assert any((tmp_path / "ppo" / "tb").rglob("events.out.tfevents*"))
+    resumed = train(_config(tmp_path, timesteps=256), progress=False)
+    assert latest_checkpoint(tmp_path / "ppo" / "checkpoints").name == "model_256_steps.zip"
+    policy = SB3Policy.load(str(resumed))
+    assert type(policy.model).__name__ == "PPO" and policy.model.num_timesteps == 256
+    env = gym.make("InspectStation-v0", detector="oracle", **ENV)
+    record = run_episode(env, policy, seed=0)
+    views = [s.viewpoint for s in record.steps]
+    assert len(set(views)) == len(views)  # visited viewpoints are masked out
+    env.close()
+    assert final.exists()
+
+
+def test_dqn_trains_on_the_discrete_mode(tmp_path, torch_one_thread):
+    final = train(_config(tmp_path, algo="dqn", timesteps=96), progress=False)
+    policy = SB3Policy.load(str(final))
+    assert type(policy.model).__name__ == "DQN"
+    env = gym.make("InspectStation-v0", detector="oracle", **ENV)
+    obs, _ = env.reset(seed=1)
+    policy.reset(env, seed=1)
+    assert env.action_space.contains(np.int64(policy.act(obs)))
+    env.close()
+
+
+def test_train_config_is_validated():
+    with pytest.raises(ValueError, match="algo"):
+        TrainConfig(algo="a2c")
+    with pytest.raises(ValueError, match="timesteps"):
+        TrainConfig(timesteps=0)
