@@ -448,6 +448,8 @@ class InspectStationEnv(gym.Env):
         self._viewer.sync()
 
     def close(self) -> None:
+        if self.library is not None:
+            self.library.save_paths()
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

@@ -6,7 +6,7 @@ away from every site hits the damaged station at the same place, and only rays w
 hit lies on a damaged component within :data:`RECAST_FACTOR` x the site radius (plus
 :data:`RECAST_MARGIN`) of a site centre need casting again. The result equals a full
 :meth:`inspect_env.lidar.Lidar.scan` (same generator, same draws) up to floating-point rounding
-of the ranges (``tests/test_env_scanning.py``), at a fraction of the cost; the samples the
+of the ranges (``tests/test_env_parts.py``), at a fraction of the cost; the samples the
 reused rays see (coverage) come from a table computed with the library.
 """
 

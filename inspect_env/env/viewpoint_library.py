@@ -15,7 +15,9 @@ A candidate is kept when the sensor position is at least :data:`SENSOR_CLEARANCE
 component, inverse kinematics reaches it without collision, the target is in the line of sight
 (the boresight ray hits the target's component within 5 cm of it), and the straight joint-space
 move from the home pose to it is collision-free (so every viewpoint can be reached from every
-other one, through home if need be). Components whose targets run out leave their share to the
+other one, through home if need be). Whether the straight move between two viewpoints is free
+is checked on first use and kept (``*.paths.npz`` beside the library, written on ``close()``).
+Components whose targets run out leave their share to the
 others; if the whole station yields fewer than ``K`` views, the list is repeated cyclically
 (``Viewpoint.duplicate_of`` says which).
 
@@ -32,6 +34,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import zipfile
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -101,6 +105,9 @@ class ViewpointLibrary:
         self._hit_geom, self._hit_dist, self._hit_normal = hit_geom, hit_dist, hit_normal
         self._hit_samples = hit_samples
         self._paths: dict[tuple[int, int], bool] = {}
+        self._paths_saved = 0
+        self.paths_file: Path | None = None
+        """Where :meth:`save_paths` keeps the checked moves (set by :func:`get_library`)."""
         self.qpos = np.stack([v.qpos for v in viewpoints])
         self.positions = np.stack([v.position for v in viewpoints])
         axes = np.stack([v.look_at - v.position for v in viewpoints])
@@ -141,6 +148,37 @@ class ViewpointLibrary:
             direct = self._paths[pair] = segment_is_free(station, q_start, q_goal)
         return [q_start, q_goal] if direct else [q_start, home, q_goal]
 
+    def warm_paths(self, station: Station) -> int:
+        """Check every pair of viewpoints now (instead of on first use); returns the count."""
+        for a in range(len(self)):
+            for b in range(a + 1, len(self)):
+                self.path(station, a, b)
+        return len(self._paths)
+
+    def load_paths(self) -> None:
+        """Merge the moves checked by earlier runs (``paths_file``), if any."""
+        if self.paths_file is None or not self.paths_file.exists():
+            return
+        try:
+            with np.load(self.paths_file) as data:
+                pairs, free = data["pairs"], data["free"]
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            return
+        for (a, b), ok in zip(pairs.tolist(), free.tolist(), strict=True):
+            self._paths.setdefault((a, b), bool(ok))
+        self._paths_saved = len(self._paths)
+
+    def save_paths(self) -> None:
+        """Write the checked moves to ``paths_file`` (merged with what is there), if new."""
+        if self.paths_file is None or len(self._paths) <= self._paths_saved:
+            return
+        self.load_paths()
+        pairs = np.array(list(self._paths), dtype=np.int32).reshape(-1, 2)
+        tmp = self.paths_file.with_name(self.paths_file.name + f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, pairs=pairs, free=np.array(list(self._paths.values()), dtype=bool))
+        tmp.replace(self.paths_file)
+        self._paths_saved = len(self._paths)
+
     # ------------------------------------------------------------------ persistence
     def save(self, path: Path) -> Path:
         """Write the library to ``path`` (``.npz``) atomically."""
@@ -157,7 +195,7 @@ class ViewpointLibrary:
                 for v in self.viewpoints
             ],
         }
-        tmp = path.with_name(path.name + ".tmp.npz")
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
         np.savez_compressed(
             tmp,
             meta=np.array(json.dumps(meta)),
@@ -248,12 +286,13 @@ def get_library(
     if key in _memory:
         _memory.move_to_end(key)
         return _memory[key]
-    path = cache_dir() / f"{layout.name}-{key[:20]}.npz"
+    safe_name = re.sub(r"[^A-Za-z0-9_.-]", "_", layout.name)[:60]
+    path = cache_dir() / f"{safe_name}-{key[:20]}.npz"
     library = None
     if path.exists():
         try:
             library = ViewpointLibrary.load(path)
-        except (OSError, ValueError, KeyError):
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             library = None  # a damaged cache file: rebuild it
         if library is not None and library.key != key:
             library = None
@@ -261,6 +300,8 @@ def get_library(
         library = build_library(layout, n_viewpoints, standoffs, lidar, show_progress=show_progress)
         path.parent.mkdir(parents=True, exist_ok=True)
         library.save(path)
+    library.paths_file = path.with_name(path.stem + ".paths.npz")
+    library.load_paths()
     _memory[key] = library
     while len(_memory) > _MEMORY_CACHE:
         _memory.popitem(last=False)

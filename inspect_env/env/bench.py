@@ -1,0 +1,142 @@
+"""``python -m inspect_env bench-env``: InspectStation-v0 speed, measured side by side in one run.
+
+On ``gateway-mock`` with 4,096 rays per scan (the default LiDAR), uniformly random actions:
+steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists), the oracle and
+the nominal-model detector, in viewpoint mode (moves between viewpoints already checked, see
+below) and joint mode; reset time on the fixed layout with new damage, and with
+``station="random"``; rgb_array frames/s; and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm)
+steps/s on the same machine as the reference.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+
+import gymnasium as gym
+import numpy as np
+
+from inspect_env.env import viewpoint_library
+from inspect_env.env.environment import InspectStationEnv
+from inspect_env.station import build_station
+
+
+def _steps_per_second(env: gym.Env, steps: int, seed: int = 0) -> float:
+    """Random-action steps/s, resets excluded."""
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    elapsed = 0.0
+    for _ in range(steps):
+        action = env.action_space.sample()
+        start = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(action)
+        elapsed += time.perf_counter() - start
+        if terminated or truncated:
+            env.reset()
+    return steps / elapsed
+
+
+def _median_iqr(times: list[float]) -> str:
+    q1, med, q3 = np.percentile(np.asarray(times) * 1e3, [25, 50, 75])
+    return f"{med:.0f} ms median (IQR {q1:.0f}-{q3:.0f})"
+
+
+def _timed(fn: Callable[[], object], repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - start)
+    return out
+
+
+@contextlib.contextmanager
+def _cache_at(folder: str) -> Iterator[None]:
+    """Point the viewpoint-library cache at ``folder`` (memory cache too) for a while."""
+    old = os.environ.get("INSPECT_ENV_CACHE")
+    os.environ["INSPECT_ENV_CACHE"] = folder
+    saved = dict(viewpoint_library._memory)
+    viewpoint_library._memory.clear()
+    try:
+        yield
+    finally:
+        viewpoint_library._memory.clear()
+        viewpoint_library._memory.update(saved)
+        if old is None:
+            os.environ.pop("INSPECT_ENV_CACHE")
+        else:
+            os.environ["INSPECT_ENV_CACHE"] = old
+
+
+def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator[str]:
+    """Yield the benchmark's report lines."""
+    yield f"InspectStation-v0 on gateway-mock, 4,096 rays per scan, {steps} random steps each"
+    start = time.perf_counter()
+    env = InspectStationEnv(detector="oracle", scan_budget=10**6)
+    built = time.perf_counter() - start
+    yield f"env construction (library from the disk cache or built): {built:.1f} s"
+    env.reset(seed=0)
+    lib = env.library
+    start = time.perf_counter()
+    before = len(lib._paths)
+    pairs = lib.warm_paths(env.station)
+    lib.save_paths()
+    if pairs > before:
+        per_pair = (time.perf_counter() - start) / (pairs - before) * 1e3
+        yield f"checking the straight moves between viewpoints: {pairs - before} new pairs, " \
+              f"{per_pair:.1f} ms each (cached on disk once checked)"  # fmt: skip
+
+    oracle = _steps_per_second(env, steps)
+    yield f"steps/s, oracle detector, viewpoint mode: {oracle:.0f}"
+    nominal = _steps_per_second(InspectStationEnv(detector="nominal", scan_budget=10**6), steps)
+    yield f"steps/s, nominal detector, viewpoint mode: {nominal:.0f}"
+    joint = _steps_per_second(
+        InspectStationEnv(detector="oracle", action_mode="joint", scan_budget=10**6), steps // 4
+    )
+    yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
+    try:
+        shipped = InspectStationEnv(detector="pointnet", scan_budget=10**6)
+    except FileNotFoundError:
+        yield "steps/s, shipped detector: not measured (assets/detector/detector.pt not there yet)"
+    else:
+        rate = _steps_per_second(shipped, max(50, steps // 4))
+        yield f"steps/s, shipped detector, viewpoint mode: {rate:.0f}"
+
+    times = _timed(lambda: env.reset(), resets)
+    yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"
+    seeds = iter(range(resets))
+    times = _timed(lambda: build_station(env.layout, env.config.damage, seed=next(seeds)), resets)
+    yield f"  of which build_station (damage + MjSpec compile), alone: {_median_iqr(times)}"
+    if random_resets:
+        rnd = InspectStationEnv(detector="oracle", station="random")
+        with tempfile.TemporaryDirectory() as cache, _cache_at(cache):
+            seeds = iter(range(random_resets))
+            times = _timed(lambda: rnd.reset(seed=next(seeds)), random_resets)
+            yield (
+                f"reset, station='random', new layout (builds its library: IK for "
+                f"{env.config.n_viewpoints} views, home-move checks, ideal scans): "
+                f"{_median_iqr(times)} over {random_resets}"
+            )
+            viewpoint_library._memory.clear()
+            seeds = iter(range(random_resets))
+            times = _timed(lambda: rnd.reset(seed=next(seeds)), random_resets)
+            yield f"reset, station='random', layout seen before (library from disk): " \
+                  f"{_median_iqr(times)}"  # fmt: skip
+
+    frames = InspectStationEnv(detector="oracle", render_mode="rgb_array", scan_budget=10**6)
+    frames.reset(seed=0)
+    frames.step(0)
+    frames.render()  # GL context
+    k = iter(range(1, 10**6))
+    times = _timed(lambda: (frames.step(next(k) % frames.action_space.n), frames.render()), 10)
+    step_time = 1.0 / oracle
+    render = [t - step_time for t in times]
+    yield f"render, rgb_array 640x480 with the scan: {1.0 / np.median(render):.1f} frames/s"
+    frames.close()
+
+    pusher = gym.make("Pusher-v5")
+    yield f"reference: Gymnasium Pusher-v5 steps/s: {_steps_per_second(pusher, steps * 5):.0f}"
+    env.close()
