@@ -23,7 +23,16 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument(
         "--classifier-points", type=int, default=512, help="points per cloud for the classifier"
     )
+    train.add_argument(
+        "--top-k", type=int, default=20, help="highest point scores averaged into a cloud's score"
+    )
     train.add_argument("--seed", type=int, default=0)
+    train.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: torch's; 1 is faster when other jobs share the cores)",
+    )
 
     ev = sub.add_parser("eval", help="metrics JSON, markdown table and plots for a dataset")
     ev.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
@@ -41,11 +50,15 @@ def main(argv: list[str] | None = None) -> int:
             from detector.scoring import ModelConfig, ScoringConfig
             from detector.train import TrainConfig, train
 
+            if args.threads:
+                import torch
+
+                torch.set_num_threads(args.threads)
             model = ModelConfig(
                 classifier=PointNetConfig(
                     n_points=args.classifier_points, base_width=args.base_width
                 ),
-                scoring=ScoringConfig(n_points=args.points),
+                scoring=ScoringConfig(n_points=args.points, top_k=args.top_k),
             )
             config = TrainConfig(
                 epochs=args.epochs,

@@ -65,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     thesis.add_argument("--per-object", type=int, default=250, help="training clouds per object")
     thesis.add_argument("--epochs", type=int, default=12)
     thesis.add_argument("--seed", type=int, default=0)
+    thesis.add_argument(
+        "--threads", type=int, default=2, help="torch CPU threads (1 when other jobs share cores)"
+    )
 
     layouts = sub.add_parser("layouts", help="list shipped layouts, or write a random one")
     layouts.add_argument(
@@ -135,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
                 autoencoder_epochs=args.epochs,
                 seed=args.seed,
             )
-            reproduce(args.out, config)
+            reproduce(args.out, config, threads=args.threads)
             print((Path(args.out) / "README.md").read_text())
         else:
             from inspect_env import random_layout, shipped_layouts

@@ -65,11 +65,11 @@ def _data(out: Path, style: str, per_object: int, seed: int, n_points: int) -> D
     return generate_simple_objects(out / "data" / name, config)
 
 
-def reproduce(out: str | Path, config: ThesisConfig | None = None) -> dict:
+def reproduce(out: str | Path, config: ThesisConfig | None = None, threads: int = 2) -> dict:
     """Run every experiment; write ``results.json`` and ``README.md`` under ``out``."""
     config = config or ThesisConfig()
     out = Path(out)
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     n = config.classifier_points
     train = {
         s: _data(out, s, config.train_per_object, config.seed, n)
