@@ -94,7 +94,7 @@ class DamageScore:
     """The detector's verdict on one cloud."""
 
     label: int
-    """Predicted component class (index into :data:`detector.model.LABELS`)."""
+    """Predicted component class (index into :data:`detector.model.LABELS`); -1 if not asked."""
     class_probs: np.ndarray = field(repr=False)
     """(4,) softmax probabilities over cone, cube, cylinder, pyramid."""
     score: float
@@ -110,7 +110,7 @@ class DamageScore:
 
     @property
     def label_name(self) -> str:
-        return LABELS[self.label]
+        return LABELS[self.label] if self.label >= 0 else "unclassified"
 
 
 class DetectorNet(nn.Module):
@@ -235,8 +235,15 @@ class Detector:
         return self.score_batch([points])[0]
 
     @torch.inference_mode()
-    def score_batch(self, clouds: Sequence[np.ndarray]) -> list[DamageScore]:
-        """Score clouds of any sizes together (one batched forward pass)."""
+    def score_batch(
+        self, clouds: Sequence[np.ndarray], classify: bool = True
+    ) -> list[DamageScore]:
+        """Score clouds of any sizes together (one batched forward pass).
+
+        ``classify=False`` skips the classifier and the thesis's Chamfer score (about a third
+        of the time), for callers that need only the damage scores: ``label`` is then -1 and
+        ``class_probs`` and ``reconstruction_score`` are NaN.
+        """
         if len(clouds) == 0:
             return []
         arrays = [_as_cloud(c, i) for i, c in enumerate(clouds)]
@@ -246,13 +253,14 @@ class Detector:
         points = torch.zeros(len(arrays), longest, 3)
         for i, a in enumerate(arrays):
             points[i, : len(a)] = torch.from_numpy(a)
-        normalized = classifier_input(sampled, self.net.config.classifier.n_points)
-        out = self.net.classifier(normalized)
-        probs = torch.softmax(out.logits, dim=-1).numpy()
-        if out.reconstruction is not None and self.config.reconstruction_score:
-            recon = chamfer_distance(normalized, out.reconstruction).numpy()
-        else:
-            recon = np.full(len(arrays), np.nan)
+        probs = np.full((len(arrays), len(LABELS)), np.nan, dtype=np.float32)
+        recon = np.full(len(arrays), np.nan)
+        if classify:
+            normalized = classifier_input(sampled, self.net.config.classifier.n_points)
+            out = self.net.classifier(normalized)
+            probs = torch.softmax(out.logits, dim=-1).numpy()
+            if out.reconstruction is not None and self.config.reconstruction_score:
+                recon = chamfer_distance(normalized, out.reconstruction).numpy()
         patches, heights = patch_surfaces(self.net, sampled, self.config.patches)
         residual, logits = point_outputs(self.net, patches, heights, points)
         depth = residual.clamp_min(0.0).numpy()
@@ -264,7 +272,7 @@ class Detector:
             score = float(_sigmoid(np.sort(point_logits)[-k:].mean()))
             results.append(
                 DamageScore(
-                    label=int(probs[i].argmax()),
+                    label=int(probs[i].argmax()) if classify else -1,
                     class_probs=probs[i],
                     score=score,
                     is_damaged=score > self.threshold,

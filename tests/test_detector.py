@@ -206,3 +206,13 @@ def test_fused_shared_max_matches_the_layer_stack():
     with torch.no_grad():
         fused = ae(x)
     torch.testing.assert_close(fused, ae(x).detach(), atol=1e-5, rtol=1e-5)
+
+
+def test_scoring_without_the_classifier_gives_the_same_damage_scores():
+    det = Detector(DetectorNet(TINY), threshold=0.5)
+    points, _ = skin(np.random.default_rng(4), n=300, dent=0.03)
+    full, fast = det.score(points), det.score_batch([points], classify=False)[0]
+    assert fast.score == full.score
+    np.testing.assert_array_equal(fast.point_scores, full.point_scores)
+    assert fast.label == -1 and fast.label_name == "unclassified"
+    assert np.isnan(fast.class_probs).all() and np.isnan(fast.reconstruction_score)

@@ -149,8 +149,12 @@ class BatchDetector:
     """Adapter for any object with the detector protocol's ``score_batch`` (sensor frame)."""
 
     def __init__(self, model: Any, name: str = "pointnet") -> None:
+        from detector.scoring import Detector
+
         self.model = model
         self.name = name
+        # The env needs damage scores only: skip the shipped detector's classifier.
+        self._options = {"classify": False} if isinstance(model, Detector) else {}
         self.min_points = MIN_DETECTOR_POINTS
         threshold = float(getattr(model, "threshold", 0.0) or 0.0)
         self.point_scale = threshold if threshold > 0 else 1.0
@@ -161,7 +165,7 @@ class BatchDetector:
         if not segments:
             return []
         clouds = [scan.points_sensor[s.index] for s in segments]
-        results = self.model.score_batch(clouds)
+        results = self.model.score_batch(clouds, **self._options)
         return [
             SegmentScore(
                 float(r.score),
