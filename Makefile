@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 demo: $(STAMP)
-	$(PY) -m inspect_env demo --out $(OUT)
+	$(PY) -m agents survey --out $(OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest

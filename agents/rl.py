@@ -49,6 +49,8 @@ class TrainConfig:
     layouts_dir: str = "runs/layouts"
     checkpoint_freq: int = 2_000
     resume: bool = True
+    threads: int = 1
+    """Torch threads: one is much faster than two when other jobs share the two cores."""
     env_kwargs: dict = field(default_factory=dict)
     learning_rate: float = 3e-4
     n_steps: int = 256
@@ -68,6 +70,7 @@ class TrainConfig:
             "eval_episodes",
             "checkpoint_freq",
             "pool_size",
+            "threads",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -103,12 +106,14 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     ``final.zip``. With ``resume``, training continues from the newest checkpoint and stops
     at ``timesteps`` in total.
     """
+    import torch
     from stable_baselines3 import DQN, PPO
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     from agents.networks import ViewpointPolicy
 
+    torch.set_num_threads(config.threads)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "train.json").write_text(json.dumps(asdict(config), indent=2))

@@ -49,7 +49,10 @@ class GreedyPolicy(ViewpointPlanner):
         ``sum_s visibility[k, s] * max(0, w_k - q_s) * exp(-t_k / travel_scale)``
 
     with ``t_k`` the joint-space travel time from the arm's pose (seconds). Visibility comes
-    from the layout alone (the undamaged station).
+    from the layout alone (the undamaged station). The defaults were chosen on the validation
+    stations (procedural seeds 2,000,000-2,000,003, oracle detector), never on the held-out
+    ones: a short travel scale keeps consecutive views near each other, and counting views up
+    to 3.5 m as fully resolving beat 2 m (too few close views fit in 20 scans) and 5 m.
 
     Parameters
     ----------
@@ -64,7 +67,7 @@ class GreedyPolicy(ViewpointPlanner):
     name = "greedy"
 
     def __init__(
-        self, travel_scale: float = 60.0, resolve_standoff: float = 2.0, power: float = 2.0
+        self, travel_scale: float = 15.0, resolve_standoff: float = 3.5, power: float = 2.0
     ) -> None:
         super().__init__()
         for field, value in (
@@ -134,8 +137,8 @@ class ConfirmPolicy(GreedyPolicy):
 
     def __init__(
         self,
-        travel_scale: float = 60.0,
-        resolve_standoff: float = 2.0,
+        travel_scale: float = 15.0,
+        resolve_standoff: float = 3.5,
         power: float = 2.0,
         suspect_fraction: float = 0.6,
     ) -> None:
