@@ -221,6 +221,8 @@ def generate_simple_objects(
     """
     total = 4 * config.per_object
     generator = {"name": "simple_objects", **asdict(config)}
+    if config.style != "damaged":
+        del generator["damage_depth_fraction"]  # it only shapes damaged clouds
     with DatasetWriter(
         root,
         chunk_size=chunk_size,
