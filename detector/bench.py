@@ -1,7 +1,14 @@
-"""Inference benchmark of a detector (``python -m detector bench``): batched and single cloud."""
+"""Inference benchmark of a detector (``python -m detector bench``): batched and single cloud.
+
+Every figure is measured in the same run for 1 and 2 torch threads, with the full output
+(classifier, thesis Chamfer score, damage scores) and with damage scores only
+(``classify=False``, what the environment asks for). The load average is printed first: on a
+machine shared with other jobs two threads can be several times slower than one.
+"""
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -17,25 +24,46 @@ def _synthetic_cloud(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.column_stack([xy, z]).astype(np.float32)
 
 
-def run(detector: Detector, n_points: int = 2048, batch: int = 64, repeats: int = 5) -> list[str]:
-    """Clouds/s of ``score_batch`` on ``batch`` clouds and the latency of ``score``."""
-    torch.set_num_threads(2)
-    rng = np.random.default_rng(0)
-    clouds = [_synthetic_cloud(rng, n_points) for _ in range(batch)]
-    detector.score_batch(clouds[:4])
+def _timings(
+    detector: Detector, clouds: list[np.ndarray], classify: bool, repeats: int
+) -> tuple[float, float, float]:
+    """(clouds/s batched, median and p90 single-cloud latency in ms)."""
+    detector.score_batch(clouds[:4], classify=classify)
     batched = []
     for _ in range(repeats):
         start = time.perf_counter()
-        detector.score_batch(clouds)
+        detector.score_batch(clouds, classify=classify)
         batched.append(time.perf_counter() - start)
     single = []
     for cloud in clouds[:20]:
         start = time.perf_counter()
-        detector.score(cloud)
+        detector.score_batch([cloud], classify=classify)
         single.append(time.perf_counter() - start)
-    return [
-        f"detector inference, {n_points} points per cloud, {torch.get_num_threads()} threads",
-        f"batched ({batch} clouds): {batch / np.median(batched):,.0f} clouds/s",
-        f"single cloud: median {1000 * np.median(single):.1f} ms "
-        f"(p90 {1000 * np.percentile(single, 90):.1f} ms)",
+    return (
+        len(clouds) / float(np.median(batched)),
+        1000 * float(np.median(single)),
+        1000 * float(np.percentile(single, 90)),
+    )
+
+
+def run(detector: Detector, n_points: int = 2048, batch: int = 64, repeats: int = 5) -> list[str]:
+    """Printable lines: clouds/s of ``score_batch`` on ``batch`` clouds and single-cloud latency."""
+    rng = np.random.default_rng(0)
+    clouds = [_synthetic_cloud(rng, n_points) for _ in range(batch)]
+    threads_before = torch.get_num_threads()
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    lines = [
+        f"detector inference, {n_points} points per cloud, batches of {batch}; "
+        f"load average {load} on {os.cpu_count()} cores",
+        "| threads | output | batched clouds/s | single cloud median ms | p90 ms |",
+        "| --- | --- | --- | --- | --- |",
     ]
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for classify, label in ((True, "full"), (False, "damage only")):
+                rate, median, p90 = _timings(detector, clouds, classify, repeats)
+                lines.append(f"| {threads} | {label} | {rate:,.0f} | {median:.1f} | {p90:.1f} |")
+    finally:
+        torch.set_num_threads(threads_before)
+    return lines

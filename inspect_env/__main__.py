@@ -68,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     thesis.add_argument(
         "--threads", type=int, default=2, help="torch CPU threads (1 when other jobs share cores)"
     )
+    thesis.add_argument(
+        "--skip-ch4", action="store_true", help="rerun Ch. 5-6 only, keep Ch. 4 from results.json"
+    )
 
     layouts = sub.add_parser("layouts", help="list shipped layouts, or write a random one")
     layouts.add_argument(
@@ -138,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
                 autoencoder_epochs=args.epochs,
                 seed=args.seed,
             )
-            reproduce(args.out, config, threads=args.threads)
+            reproduce(args.out, config, threads=args.threads, chapter4=not args.skip_ch4)
             print((Path(args.out) / "README.md").read_text())
         else:
             from inspect_env import random_layout, shipped_layouts

@@ -65,11 +65,23 @@ def _data(out: Path, style: str, per_object: int, seed: int, n_points: int) -> D
     return generate_simple_objects(out / "data" / name, config)
 
 
-def reproduce(out: str | Path, config: ThesisConfig | None = None, threads: int = 2) -> dict:
-    """Run every experiment; write ``results.json`` and ``README.md`` under ``out``."""
+def reproduce(
+    out: str | Path,
+    config: ThesisConfig | None = None,
+    threads: int = 2,
+    chapter4: bool = True,
+) -> dict:
+    """Run the experiments; write ``results.json`` and ``README.md`` under ``out``.
+
+    ``chapter4=False`` reruns only Ch. 5-6 (training just the random-scan classifier that
+    Ch. 5.1 needs) and keeps the Ch. 4 table of an earlier ``results.json`` in ``out``.
+    """
     config = config or ThesisConfig()
     out = Path(out)
     torch.set_num_threads(threads)
+    earlier = out / "results.json"
+    if not chapter4 and not earlier.exists():
+        raise ValueError(f"chapter4=False needs an earlier {earlier} to take Ch. 4 from")
     n = config.classifier_points
     train = {
         s: _data(out, s, config.train_per_object, config.seed, n)
@@ -79,9 +91,11 @@ def reproduce(out: str | Path, config: ThesisConfig | None = None, threads: int 
     damaged = _data(out, "damaged", config.damaged_per_object, config.seed + 2, n)
     test_clouds, test_labels = _clouds(test), np.asarray(test.labels)
     results: dict = {"config": asdict(config), "ch4": {}}
+    if not chapter4:
+        results["ch4"] = json.loads(earlier.read_text())["ch4"]
 
     classifiers = {}
-    for style in ("full", "targeted", "random", "mixed"):
+    for style in ("full", "targeted", "random", "mixed") if chapter4 else ("random",):
         parts = ("full", "random") if style == "mixed" else (style,)
         clouds = [c for p in parts for c in _clouds(train[p])]
         labels = np.concatenate([train[p].labels for p in parts])
@@ -94,7 +108,9 @@ def reproduce(out: str | Path, config: ThesisConfig | None = None, threads: int 
             seed=config.seed,
         )
         probs, _ = predict_pointnet(model, test_clouds)
-        results["ch4"][style] = float((probs.argmax(1) == test_labels).mean())
+        accuracy = float((probs.argmax(1) == test_labels).mean())
+        if chapter4:
+            results["ch4"][style] = accuracy
         classifiers[style] = (model, clouds, labels)
 
     eval_clouds = test_clouds + _clouds(damaged)
