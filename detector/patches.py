@@ -71,10 +71,10 @@ def farthest_point_sample(points: torch.Tensor, count: int, valid: torch.Tensor)
     distance = torch.where(valid, torch.inf, -torch.inf).to(points.dtype)
     current = valid.to(torch.int8).argmax(dim=1)
     rows = torch.arange(b, device=points.device)
-    for i in range(count):
+    for i in range(count):  # padding stays at -inf: min(-inf, d) = -inf
         chosen[:, i] = current
-        step = ((points - points[rows, current][:, None]) ** 2).sum(-1)
-        distance = torch.minimum(distance, torch.where(valid, step, -torch.inf))
+        step = (points - points[rows, current][:, None]).square_().sum(-1)
+        distance = torch.minimum(distance, step)
         current = distance.argmax(dim=1)
     return chosen
 

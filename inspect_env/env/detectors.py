@@ -32,6 +32,12 @@ DETECTOR_NAMES = ("pointnet", "oracle", "nominal")
 MIN_DETECTOR_POINTS = 16
 """The learned detector cannot score clouds with fewer points."""
 
+DETECTOR_THREADS = 1
+"""torch threads while the learned detector scores a step's segments. A step scores a few small
+clouds, where a second thread gains little, and where other processes share the cores (vector
+envs, training) two threads stall on each other: ``bench-env`` measured 93 steps/s with one
+thread and 7 with two on the 2-core development machine under load."""
+
 NOMINAL_TOP_K = 10
 """The nominal detector's segment score is the mean of its this many deepest returns."""
 
@@ -165,7 +171,14 @@ class BatchDetector:
         if not segments:
             return []
         clouds = [scan.points_sensor[s.index] for s in segments]
-        results = self.model.score_batch(clouds, **self._options)
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(DETECTOR_THREADS)
+        try:
+            results = self.model.score_batch(clouds, **self._options)
+        finally:
+            torch.set_num_threads(threads)
         return [
             SegmentScore(
                 float(r.score),
