@@ -201,7 +201,8 @@ def write_results(results: list[PolicyResult], out: Path, meta: dict[str, Any]) 
 
 
 def plot_curves(results: list[PolicyResult], path: Path) -> None:
-    """Fraction of damage found and coverage against scans: mean and 25-75 % band."""
+    """Fraction of damage found and coverage against scans: the mean over episodes and its
+    95 % bootstrap interval."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -212,13 +213,16 @@ def plot_curves(results: list[PolicyResult], path: Path) -> None:
         for ax, curves in ((a, r.found_curves), (b, r.coverage_curves)):
             x = np.arange(curves.shape[1])
             (line,) = ax.plot(x, curves.mean(axis=0), label=r.policy)
-            lo, hi = np.percentile(curves, [25, 75], axis=0)
-            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.12)
+            rng = np.random.default_rng(0)
+            idx = rng.integers(0, len(curves), size=(1000, len(curves)))
+            lo, hi = np.percentile(curves[idx].mean(axis=1), [2.5, 97.5], axis=0)
+            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.15)
     a.set(xlabel="scans", ylabel="fraction of damage sites found", ylim=(0, 1.02))
     b.set(xlabel="scans", ylabel="surface coverage", ylim=(0, 1.0))
     for ax in (a, b):
         ax.grid(alpha=0.3)
-    a.legend(loc="lower right")
+    a.legend(loc="upper left")
+    fig.suptitle("mean over episodes, 95 % bootstrap interval")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
