@@ -20,8 +20,19 @@ from torch import nn
 from detector.model import Fused, shared_max_fused
 
 
+class TupleFields:
+    """Dataclass mixin: a plain-JSON ``to_dict`` (tuples as lists) and its ``from_dict``."""
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
 @dataclass(frozen=True)
-class PatchAEConfig:
+class PatchAEConfig(TupleFields):
     """Patch autoencoder shape (validated)."""
 
     widths: tuple[int, ...] = (64, 64, 128)
@@ -40,13 +51,6 @@ class PatchAEConfig:
             )
         if self.grid < 2:
             raise ValueError(f"PatchAEConfig.grid must be >= 2, got {self.grid}")
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> PatchAEConfig:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 def mlp(widths: list[int], norm: bool) -> nn.Sequential:

@@ -15,18 +15,18 @@ Inputs per point: ``x, y`` (patch frame, unit disc), ``z`` and the residual (met
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from detector.patch_model import mlp, shared_max
+from detector.patch_model import TupleFields, mlp, shared_max
 
 N_POINT_FEATURES = 5
 
 
 @dataclass(frozen=True)
-class PointHeadConfig:
+class PointHeadConfig(TupleFields):
     """Damage head shape (validated)."""
 
     context_widths: tuple[int, ...] = (32, 64)
@@ -41,13 +41,6 @@ class PointHeadConfig:
                 raise ValueError(f"PointHeadConfig.{name} must be positive ints, got {widths}")
         if self.height_scale <= 0:
             raise ValueError(f"PointHeadConfig.height_scale must be > 0, got {self.height_scale}")
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> PointHeadConfig:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 def point_features(local: torch.Tensor, depth: torch.Tensor, height_scale: float) -> torch.Tensor:

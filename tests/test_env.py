@@ -74,6 +74,8 @@ def test_env_pickles_mid_episode():
 
 
 def test_async_vector_env_steps_and_renders():
+    # forkserver (SB3's SubprocVecEnv default): a plain fork after this test process made an
+    # EGL context in earlier tests hangs the workers' first render in the inherited EGL state.
     envs = gym.vector.AsyncVectorEnv(
         [
             lambda: gym.make(
@@ -81,7 +83,8 @@ def test_async_vector_env_steps_and_renders():
                 **FAST,
             )
         ]
-        * 2
+        * 2,
+        context="forkserver",
     )
     envs.reset(seed=0)
     obs, reward, terminated, truncated, info = envs.step(np.array([1, 2]))
