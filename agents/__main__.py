@@ -29,7 +29,12 @@ def main(argv: list[str] | None = None) -> int:
     sv.add_argument("--detector", default="pointnet", help="pointnet, oracle, nominal or a .pt")
     sv.add_argument("--tier", default="medium", help="damage tier: easy, medium or hard")
     sv.add_argument("--sites", type=_sites, default=3, help="damage sites: N or LO-HI")
-    sv.add_argument("--budget", type=int, default=20, help="scan budget")
+    sv.add_argument(
+        "--budget",
+        type=int,
+        default=60,
+        help="scan budget (60: a survey of the whole station; the benchmark budget is 20)",
+    )
     sv.add_argument("--no-video", action="store_true", help="skip replay.mp4")
 
     tr = sub.add_parser("train", help="train a stable-baselines3 policy (resumes)")
