@@ -151,3 +151,14 @@ def test_human_mode_without_display_says_so(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RuntimeError, match="needs a display"):
         InspectStationEnv(render_mode="human", **FAST)
+
+
+def test_env_exposes_its_detector_and_threshold():
+    import detector
+
+    oracle = InspectStationEnv(**FAST)
+    assert oracle.detector.name == "oracle" and oracle.detector.threshold is None
+    nominal = InspectStationEnv(**{**FAST, "detector": "nominal"})
+    assert nominal.detector.threshold == pytest.approx(4.0 * 0.0015 + 0.0005)
+    learned = InspectStationEnv(**{**FAST, "detector": detector.load()})
+    assert learned.detector.threshold == pytest.approx(detector.load().threshold)

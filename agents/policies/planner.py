@@ -106,12 +106,8 @@ class ViewpointPlanner:
 
 def detector_threshold(env: gym.Env) -> float | None:
     """The env's detector flag threshold on segment scores, or None where it has none."""
-    det = getattr(env.unwrapped, "detector", None) or getattr(env.unwrapped, "_detector", None)
-    for holder in (det, getattr(det, "model", None)):
-        value = getattr(holder, "threshold", None)
-        if value is not None and float(value) > 0:
-            return float(value)
-    return None
+    threshold = env.unwrapped.detector.threshold
+    return None if threshold is None else float(threshold)
 
 
 def joint_delta_scale(env: gym.Env) -> np.ndarray:

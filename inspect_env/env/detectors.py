@@ -72,6 +72,8 @@ class SegmentDetector(Protocol):
     """Segments with fewer returns are not scored."""
     point_scale: float
     """Point score that counts as full damage evidence (for colouring renders)."""
+    threshold: float | None
+    """Segment score above which a segment is flagged; None where another rule flags."""
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
@@ -95,6 +97,7 @@ class OracleDetector:
 
     name = "oracle"
     point_scale = 1.0
+    threshold = None
 
     def __init__(self, min_site_returns: int, min_points: int = 1) -> None:
         self.min_site_returns = min_site_returns
@@ -163,6 +166,7 @@ class BatchDetector:
         self._options = {"classify": False} if isinstance(model, Detector) else {}
         self.min_points = MIN_DETECTOR_POINTS
         threshold = float(getattr(model, "threshold", 0.0) or 0.0)
+        self.threshold = threshold if threshold > 0 else None
         self.point_scale = threshold if threshold > 0 else 1.0
 
     def score_segments(

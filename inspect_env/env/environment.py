@@ -13,7 +13,13 @@ from gymnasium import spaces
 
 from inspect_env.env.config import RANDOM_STATION, InspectStationConfig
 from inspect_env.env.coverage import Coverage
-from inspect_env.env.detectors import Segment, SegmentScore, resolve_detector, split_segments
+from inspect_env.env.detectors import (
+    Segment,
+    SegmentDetector,
+    SegmentScore,
+    resolve_detector,
+    split_segments,
+)
 from inspect_env.env.motion import JOINT_SPEEDS, path_time, path_travel, segment_is_free
 from inspect_env.env.scanning import Scanner
 from inspect_env.env.viewpoint_library import ViewpointLibrary, get_library
@@ -303,6 +309,11 @@ class InspectStationEnv(gym.Env):
             "motion_time": path_time(waypoints) if len(waypoints) > 1 else 0.0,
             "joint_travel": path_travel(waypoints) if len(waypoints) > 1 else 0.0,
         }
+
+    @property
+    def detector(self) -> SegmentDetector:
+        """The detector scoring this env's segments (``name``, ``threshold``, ...)."""
+        return self._detector
 
     def _judge(
         self, scan: Scan, segments: list[Segment], scores: list[SegmentScore]
