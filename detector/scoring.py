@@ -235,9 +235,7 @@ class Detector:
         return self.score_batch([points])[0]
 
     @torch.inference_mode()
-    def score_batch(
-        self, clouds: Sequence[np.ndarray], classify: bool = True
-    ) -> list[DamageScore]:
+    def score_batch(self, clouds: Sequence[np.ndarray], classify: bool = True) -> list[DamageScore]:
         """Score clouds of any sizes together (one batched forward pass).
 
         ``classify=False`` skips the classifier and the thesis's Chamfer score (about a third

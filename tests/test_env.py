@@ -79,7 +79,10 @@ def test_async_vector_env_steps_and_renders():
     envs = gym.vector.AsyncVectorEnv(
         [
             lambda: gym.make(
-                "InspectStation-v0", render_mode="rgb_array", render_width=64, render_height=48,
+                "InspectStation-v0",
+                render_mode="rgb_array",
+                render_width=64,
+                render_height=48,
                 **FAST,
             )
         ]
