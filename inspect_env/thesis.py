@@ -223,4 +223,50 @@ def _write(out: Path, results: dict) -> None:
         "are the threshold-free comparison.",
         "",
     ]
+    lines += ["![ours beside the thesis](results.png)", ""]
     (out / "README.md").write_text("\n".join(lines))
+    _plot(out, results)
+
+
+def _plot(out: Path, results: dict) -> None:
+    """``results.png``: Ch. 4 accuracy, Ch. 5-6 recall and specificity, ours beside the thesis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    styles = ("full", "targeted", "random", "mixed")
+    x = np.arange(len(styles))
+    left.bar(x - 0.2, [results["ch4"][k] for k in styles], 0.4, label="ours")
+    left.bar(x + 0.2, [THESIS["ch4"][k] for k in styles], 0.4, label="thesis")
+    left.set(xticks=x, xticklabels=styles, ylim=(0, 1), ylabel="accuracy on random scans")
+    left.set_title("Ch. 4: training style")
+    left.legend()
+    thesis_rows = {
+        "ch5.1": (THESIS["ch5.1"]["recall"], np.nan),
+        "ch5.2": (THESIS["ch5.2"]["recall"], 1 - THESIS["ch5.2"]["fpr"]),
+        "ch6": (THESIS["ch6"]["recall"], THESIS["ch6"]["specificity"]),
+    }
+    chapters = list(thesis_rows)
+    x = np.arange(len(chapters))
+    for offset, key, index, label in (
+        (-0.3, "recall", 0, "recall"),
+        (0.1, "specificity", 1, "specificity"),
+    ):
+        right.bar(x + offset, [results[c][key] for c in chapters], 0.2, label=f"{label}, ours")
+        right.bar(
+            x + offset + 0.2,
+            [thesis_rows[c][index] for c in chapters],
+            0.2,
+            label=f"{label}, thesis",
+            alpha=0.5,
+        )
+    for i, c in enumerate(chapters):
+        right.text(i, 1.02, f"AUROC {results[c]['auroc']:.2f}", ha="center", fontsize=8)
+    right.set(xticks=x, xticklabels=["5.1 Z-score", "5.2 original", "6 tuned"], ylim=(0, 1.1))
+    right.set_title("Ch. 5-6: damage detection at the thesis's thresholds")
+    right.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.1))
+    fig.tight_layout()
+    fig.savefig(out / "results.png", dpi=110)
+    plt.close(fig)

@@ -30,3 +30,6 @@ def test_reproduction_writes_every_table(tmp_path):
     assert saved["ch4"] == results["ch4"]
     text = (tmp_path / "README.md").read_text()
     assert "| mixed |" in text and "97.8%" in text and "Ch. 6 tuned" in text
+    assert (tmp_path / "results.png").stat().st_size > 0 and "results.png" in text
+    again = reproduce(tmp_path, config, chapter4=False)  # Ch. 5-6 only, Ch. 4 kept
+    assert again["ch4"] == results["ch4"]
