@@ -229,6 +229,7 @@ def test_observation_has_no_ground_truth_and_fixed_spaces_on_random_stations():
         ("damage_tier", "extreme", "medium"),
         ("damage_sites", -1, ">= 0"),
         ("scan_budget", 0, ">= 1"),
+        ("detector_threads", 0, ">= 1"),
         ("viewpoint_standoffs", (), "0.5, 8"),
     ],
 )

@@ -59,6 +59,10 @@ class InspectStationConfig:
     """Segments with fewer returns are not scored (the learned detector needs 16)."""
     nominal_sigmas: float = 4.0
     """The nominal detector's threshold in units of the LiDAR range noise (plus 0.5 mm)."""
+    detector_threads: int = 1
+    """torch threads while a learned detector scores a step's segments. 1 is the robust choice
+    where other processes share the cores (vector envs, training): two threads measured
+    7 steps/s against 93 under load; on an idle 2-core machine 2 gave 119 against 96."""
     reward_found: float = 1.0
     """Reward per damage site found."""
     reward_false_alarm: float = 0.25
@@ -98,6 +102,7 @@ class InspectStationConfig:
             ("obs_points", 1),
             ("min_site_returns", 1),
             ("min_segment_points", 1),
+            ("detector_threads", 1),
             ("render_width", 16),
             ("render_height", 16),
         ):

@@ -32,12 +32,6 @@ DETECTOR_NAMES = ("pointnet", "oracle", "nominal")
 MIN_DETECTOR_POINTS = 16
 """The learned detector cannot score clouds with fewer points."""
 
-DETECTOR_THREADS = 1
-"""torch threads while the learned detector scores a step's segments. A step scores a few small
-clouds, where a second thread gains little, and where other processes share the cores (vector
-envs, training) two threads stall on each other: ``bench-env`` measured 93 steps/s with one
-thread and 7 with two on the 2-core development machine under load."""
-
 NOMINAL_TOP_K = 10
 """The nominal detector's segment score is the mean of its this many deepest returns."""
 
@@ -157,11 +151,13 @@ class NominalDetector:
 class BatchDetector:
     """Adapter for any object with the detector protocol's ``score_batch`` (sensor frame)."""
 
-    def __init__(self, model: Any, name: str = "pointnet") -> None:
+    def __init__(self, model: Any, name: str = "pointnet", threads: int = 1) -> None:
         from detector.scoring import Detector
 
         self.model = model
         self.name = name
+        self.threads = threads
+        """torch threads while scoring (``InspectStationConfig.detector_threads``)."""
         # The env needs damage scores only: skip the shipped detector's classifier.
         self._options = {"classify": False} if isinstance(model, Detector) else {}
         self.min_points = MIN_DETECTOR_POINTS
@@ -178,7 +174,7 @@ class BatchDetector:
         import torch
 
         threads = torch.get_num_threads()
-        torch.set_num_threads(DETECTOR_THREADS)
+        torch.set_num_threads(self.threads)
         try:
             results = self.model.score_batch(clouds, **self._options)
         finally:
@@ -194,11 +190,15 @@ class BatchDetector:
 
 
 def resolve_detector(
-    value: Any, min_site_returns: int, range_noise: float, nominal_sigmas: float
+    value: Any,
+    min_site_returns: int,
+    range_noise: float,
+    nominal_sigmas: float,
+    threads: int = 1,
 ) -> SegmentDetector:
     """The detector a config's ``detector`` field names (see the module docstring)."""
     if hasattr(value, "score_batch"):
-        return BatchDetector(value, name=type(value).__name__)
+        return BatchDetector(value, name=type(value).__name__, threads=threads)
     if value == "oracle":
         return OracleDetector(min_site_returns)
     if value == "nominal":
@@ -207,10 +207,10 @@ def resolve_detector(
 
     if value == "pointnet":
         try:
-            return BatchDetector(detector.load(), name="pointnet")
+            return BatchDetector(detector.load(), name="pointnet", threads=threads)
         except FileNotFoundError as error:
             raise FileNotFoundError(
                 f"{error}. Until the shipped detector exists, pass detector='oracle' or "
                 "detector='nominal' (or a checkpoint path) to InspectStation-v0"
             ) from None
-    return BatchDetector(detector.load(Path(value)), name=str(value))
+    return BatchDetector(detector.load(Path(value)), name=str(value), threads=threads)

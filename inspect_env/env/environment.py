@@ -121,7 +121,11 @@ class InspectStationEnv(gym.Env):
         self.joint_speeds = JOINT_SPEEDS.copy()
         self._lidar = Lidar(cfg.lidar)
         self._detector = resolve_detector(
-            cfg.detector, cfg.min_site_returns, cfg.lidar.range_noise, cfg.nominal_sigmas
+            cfg.detector,
+            cfg.min_site_returns,
+            cfg.lidar.range_noise,
+            cfg.nominal_sigmas,
+            cfg.detector_threads,
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._lower, self._upper = _joint_limits()
