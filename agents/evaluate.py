@@ -12,8 +12,7 @@ from tqdm import tqdm
 
 from agents.episode import EpisodeRecord, run_episode
 from agents.metrics import METRIC_NAMES, EpisodeMetrics, episode_metrics
-from agents.pool import StationPool, pool_layouts
-from agents.rl import HELD_OUT_SEED
+from agents.pool import HELD_OUT_SEED, StationPool, pool_layouts
 from agents.stats import Summary, summarize
 
 TABLE_METRICS: tuple[tuple[str, str], ...] = (

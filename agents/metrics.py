@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from agents.episode import EpisodeRecord
+from agents.policies.base import segment_flagged
 
 
 @dataclass(frozen=True)
@@ -85,5 +86,7 @@ def reported_components(episode: EpisodeRecord) -> list[str]:
     """Components the policy reports as damaged: its own list, or every flagged one."""
     if episode.reported is not None:
         return list(episode.reported)
-    flagged = {s["component"] for step in episode.steps for s in step.segments if s["is_damaged"]}
+    flagged = {
+        s["component"] for step in episode.steps for s in step.segments if segment_flagged(s)
+    }
     return sorted(flagged)

@@ -18,6 +18,11 @@ import numpy as np
 
 from inspect_env import random_layout
 
+HELD_OUT_SEED = 1_000_000
+"""First seed of the held-out stations the comparison uses."""
+VALIDATION_SEED = 2_000_000
+"""First seed of the stations the periodic evaluation during training uses."""
+
 
 def pool_layouts(n: int, folder: Path, first_seed: int = 0) -> list[Path]:
     """Write (or reuse) the JSON files of the procedural layouts ``first_seed .. + n - 1``."""

@@ -3,8 +3,8 @@
 With ``station="random"`` training draws its stations from a pool of procedural layouts with
 seeds ``0 .. pool_size - 1`` (:class:`agents.pool.StationPool`); the periodic evaluation uses
 the pool layouts ``VALIDATION_SEED ..`` and the comparison's held-out stations come from the
-env's own ``"random"`` stations reset with seeds from :data:`HELD_OUT_SEED` on, so training
-never sees either.
+env's own ``"random"`` stations reset with seeds from :data:`agents.pool.HELD_OUT_SEED` on, so
+training never sees either.
 """
 
 from __future__ import annotations
@@ -20,12 +20,7 @@ from stable_baselines3.common.monitor import Monitor
 from tqdm import tqdm
 
 from agents.features import ViewpointFeatures
-from agents.pool import StationPool, pool_layouts
-
-HELD_OUT_SEED = 1_000_000
-"""First seed of the held-out stations the comparison uses."""
-VALIDATION_SEED = 2_000_000
-"""First seed of the stations the periodic evaluation during training uses."""
+from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
 
 ALGOS = ("ppo", "dqn")
 ARCHS = ("viewpoint", "mlp")
@@ -111,8 +106,6 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    from agents.networks import ViewpointPolicy
-
     torch.set_num_threads(config.threads)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -136,7 +129,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         if config.algo == "dqn" and buffer.exists():
             model.load_replay_buffer(buffer)
     else:
-        model = _new_model(config, algo_cls, ViewpointPolicy, venv, out)
+        model = _new_model(config, algo_cls, venv, out)
     remaining = config.timesteps - model.num_timesteps
     callbacks = [
         CheckpointCallback(
@@ -195,12 +188,11 @@ def _env_fn(config: TrainConfig, pool: list[Path] | None):
     return make
 
 
-def _new_model(config: TrainConfig, algo_cls, viewpoint_policy, venv, out: Path):
-    policy = (
-        viewpoint_policy
-        if (config.arch == "viewpoint" and config.algo == "ppo")
-        else ("MultiInputPolicy")
-    )
+def _new_model(config: TrainConfig, algo_cls, venv, out: Path):
+    from agents.networks import ViewpointPolicy
+
+    use_viewpoint = config.arch == "viewpoint" and config.algo == "ppo"
+    policy = ViewpointPolicy if use_viewpoint else "MultiInputPolicy"
     common = dict(
         learning_rate=config.learning_rate,
         gamma=config.gamma,

@@ -169,18 +169,45 @@ def save_checkpoint(
         raise ValueError(f"model must be a PointNet, got {type(model).__name__}")
     if config is not None and config != model.config:
         raise ValueError(f"config {config!r} differs from model.config {model.config!r}")
-    cfg = model.config
-    payload = {
+    payload = _payload(
+        model,
+        model.config.to_dict(),
+        _check_label_map(label_map, model.config.n_classes),
+        normalization,
+        _thresholds(threshold),
+        metadata,
+    )
+    return _write_atomic(Path(path), payload)
+
+
+def _payload(
+    module: torch.nn.Module,
+    config: Mapping[str, Any],
+    label_map: Mapping[str, int],
+    normalization: Mapping[str, Any],
+    thresholds: dict[str, float],
+    metadata: Mapping[str, Any],
+) -> dict:
+    """The entries every checkpoint holds (see the module docstring)."""
+    return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "config": _to_plain(cfg.to_dict(), "config"),
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "label_map": _check_label_map(label_map, cfg.n_classes),
+        "config": _to_plain(dict(config), "config"),
+        "state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+        "label_map": dict(label_map),
         "normalization": _to_plain(dict(normalization), "normalization"),
-        "thresholds": _thresholds(threshold),
+        "thresholds": thresholds,
         "metadata": _to_plain({**metadata, "torch_version": torch.__version__}, "metadata"),
     }
-    return _write_atomic(Path(path), payload)
+
+
+def _load_state(path: Path, module: torch.nn.Module, state_dict: Any) -> None:
+    """Load ``state_dict`` into ``module`` strictly, or raise :class:`CheckpointError`."""
+    try:
+        module.load_state_dict(state_dict, strict=True)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        detail = " ".join(str(e).split())
+        raise _incompatible(path, f"state dict does not match the config: {detail}") from e
 
 
 def _write_atomic(path: Path, payload: dict) -> Path:
@@ -240,11 +267,7 @@ def load_checkpoint(
     except (TypeError, ValueError) as e:
         raise _incompatible(path, f"config rejected: {e}") from e
     model = PointNet(config)
-    try:
-        model.load_state_dict(data["state_dict"], strict=True)
-    except (RuntimeError, TypeError, AttributeError) as e:
-        detail = " ".join(str(e).split())
-        raise _incompatible(path, f"state dict does not match the config: {detail}") from e
+    _load_state(path, model, data["state_dict"])
     try:
         label_map = _check_label_map(data["label_map"], config.n_classes)
         thresholds = _thresholds(data["thresholds"])
@@ -318,20 +341,19 @@ def save_detector(
     :func:`load_training_state`; a shipped model leaves them out.
     """
     net = detector.net
-    payload = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "kind": "detector",
-        "config": _to_plain(net.config.to_dict(), "config"),
-        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
-        "label_map": dict(LABEL_MAP),
-        "normalization": {
-            "classifier": "unit_sphere (centroid, farthest point at 1)",
-            "patches": "metric, sensor frame",
-        },
-        "thresholds": _thresholds(detector.thresholds),
-        "metadata": _to_plain({**metadata, "torch_version": torch.__version__}, "metadata"),
+    normalization = {
+        "classifier": "unit_sphere (centroid, farthest point at 1)",
+        "patches": "metric, sensor frame",
     }
+    payload = _payload(
+        net,
+        net.config.to_dict(),
+        LABEL_MAP,
+        normalization,
+        _thresholds(detector.thresholds),
+        metadata,
+    )
+    payload["kind"] = "detector"
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
         payload["training"] = _to_plain(dict(training or {}), "training")
@@ -346,11 +368,7 @@ def _detector_payload(path: Path, map_location: str | torch.device) -> tuple[dic
         net = DetectorNet(ModelConfig.from_dict(data["config"]))
     except (KeyError, TypeError, ValueError) as e:
         raise _incompatible(path, f"config rejected: {e}") from e
-    try:
-        net.load_state_dict(data["state_dict"], strict=True)
-    except (RuntimeError, TypeError, AttributeError) as e:
-        detail = " ".join(str(e).split())
-        raise _incompatible(path, f"state dict does not match the config: {detail}") from e
+    _load_state(path, net, data["state_dict"])
     return data, net
 
 

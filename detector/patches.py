@@ -14,7 +14,7 @@ unit square; ``z`` stays in metres.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -59,6 +59,10 @@ class Patches:
     frame: torch.Tensor  # (B, P, 3, 3): rows = patch axes (u, v, n) in the cloud frame
     radius: torch.Tensor  # (B, P): largest in-plane distance of a member, metres
     members: torch.Tensor  # (B, P, K) long: indices of the member points in their cloud
+
+    def rows(self, index: torch.Tensor) -> Patches:
+        """The patches of the clouds ``index`` selects (a bool mask or indices over B)."""
+        return Patches(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 
 def farthest_point_sample(points: torch.Tensor, count: int, valid: torch.Tensor) -> torch.Tensor:

@@ -162,10 +162,15 @@ def patch_surfaces(
 ) -> tuple[Patches, torch.Tensor]:
     """Patches of clouds ``sampled`` (B, n, 3) and their reconstructed height grids (B, P, G, G)."""
     patches = extract_patches(sampled, config)
+    return patches, patch_heights(net, patches, config)
+
+
+def patch_heights(net: DetectorNet, patches: Patches, config: PatchConfig) -> torch.Tensor:
+    """Height grids (B, P, G, G) the patch autoencoder reconstructs for ``patches``."""
     b, p, k, _ = patches.local.shape
     context = config.context(patches.local.reshape(b * p, k, 3))
     g = net.patch_ae.config.grid
-    return patches, net.patch_ae(context).reshape(b, p, g, g)
+    return net.patch_ae(context).reshape(b, p, g, g)
 
 
 def point_outputs(

@@ -36,13 +36,13 @@ from detector.dataset import LABELS, Dataset
 from detector.metrics import threshold_at_fpr, threshold_mean_std, threshold_percentile
 from detector.model import PointNet, PointNetConfig, normalize_clouds
 from detector.patch_model import surface_height
-from detector.patches import extract_patches
+from detector.patches import Patches, extract_patches
 from detector.scoring import (
     Detector,
     DetectorNet,
     ModelConfig,
     classifier_input,
-    patch_surfaces,
+    patch_heights,
     point_outputs,
 )
 
@@ -113,14 +113,18 @@ def _batch(clouds: list[np.ndarray], n: int, rng: np.random.Generator, jitter: f
 
 def point_loss(
     net: DetectorNet,
+    patches: Patches,
     sampled: torch.Tensor,
     mask: torch.Tensor,
     config: ModelConfig,
     pos_weight: float,
 ) -> torch.Tensor:
-    """Cross-entropy of the point head's logits on clouds (B, n, 3) against masks (B, n)."""
+    """Cross-entropy of the point head's logits on clouds (B, n, 3) against masks (B, n).
+
+    ``patches`` are the clouds' patches; the autoencoder's heights get no gradient.
+    """
     with torch.no_grad():
-        patches, heights = patch_surfaces(net, sampled, config.scoring.patches)
+        heights = patch_heights(net, patches, config.scoring.patches)
     _, logits = point_outputs(net, patches, heights, sampled)
     return F.binary_cross_entropy_with_logits(
         logits, mask.float(), pos_weight=torch.tensor(pos_weight)
@@ -129,12 +133,11 @@ def point_loss(
 
 def patch_loss(
     net: DetectorNet,
-    sampled: torch.Tensor,
+    patches: Patches,
     config: ModelConfig,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """Mean absolute height error of the patch autoencoder on clouds (B, n, 3), metres."""
-    patches = extract_patches(sampled, config.scoring.patches)
+    """Mean absolute height error of the patch autoencoder on ``patches``, metres."""
     b, p, k, _ = patches.local.shape
     local = patches.local.reshape(b * p, k, 3)
     angle = torch.rand(b * p, generator=generator) * (2 * math.pi)
@@ -225,8 +228,11 @@ def train(
                 normal,
                 config.chamfer_weight,
             )
-            p_loss = patch_loss(net, sampled[normal], model) if normal.any() else torch.zeros(())
-            h_loss = point_loss(net, sampled, mask, model, config.damage_pos_weight)
+            patches = extract_patches(sampled, model.scoring.patches)
+            p_loss = torch.zeros(())
+            if normal.any():
+                p_loss = patch_loss(net, patches.rows(normal), model)
+            h_loss = point_loss(net, patches, sampled, mask, model, config.damage_pos_weight)
             # patch error is in metres: ~1 mm -> 0.1
             loss = c_loss + 100.0 * p_loss + config.point_weight * h_loss
             optimizer.zero_grad()
@@ -291,7 +297,8 @@ def _validate(
             [clouds[j] for j in batch], [masks[j] for j in batch], model.scoring.n_points, rng, 0.0
         )
         normal = torch.from_numpy(~damaged[batch])
-        h_loss = point_loss(net, sampled, mask, model, config.damage_pos_weight)
+        patches = extract_patches(sampled, model.scoring.patches)
+        h_loss = point_loss(net, patches, sampled, mask, model, config.damage_pos_weight)
         h_losses.append(float(h_loss) * len(batch))
         c_loss, accuracy = classifier_loss(
             net.classifier, sampled, torch.from_numpy(labels[batch]), normal, config.chamfer_weight
@@ -299,7 +306,8 @@ def _validate(
         c_losses.append(float(c_loss) * len(batch))
         correct += accuracy * len(batch)
         if normal.any():
-            p_losses.append(float(patch_loss(net, sampled[normal], model, gen)) * int(normal.sum()))
+            p_loss = float(patch_loss(net, patches.rows(normal), model, gen))
+            p_losses.append(p_loss * int(normal.sum()))
     n_normal = max(int((~damaged[val_idx]).sum()), 1)
     c = sum(c_losses) / len(val_idx)
     p = sum(p_losses) / n_normal

@@ -170,11 +170,11 @@ def splat_points(
     forward = np.asarray(gl_camera.forward, dtype=np.float64)
     up = np.asarray(gl_camera.up, dtype=np.float64)
     right = np.cross(forward, up)
+    near = gl_camera.frustum_near
     d = points_world - pos
     z = d @ forward
-    front = z > gl_camera.frustum_near
+    front = z > near
     d, z, rgba = d[front], z[front], rgba[front]
-    near = gl_camera.frustum_near
     bottom, top = gl_camera.frustum_bottom, gl_camera.frustum_top
     half_w = (top - bottom) / 2 * w / h
     center = gl_camera.frustum_center
@@ -219,14 +219,10 @@ def add_frustum(
     segments = [(position, c) for c in corners]
     segments += [(corners[i], corners[(i + 1) % 4]) for i in range(4)]
     for start, end in segments:
-        if scene.ngeom >= scene.maxgeom:
+        geom = _add_geom(scene, mujoco.mjtGeom.mjGEOM_LINE, np.zeros(3), np.zeros(3), rgba)
+        if geom is None:
             return
-        geom = scene.geoms[scene.ngeom]
-        mujoco.mjv_initGeom(
-            geom, mujoco.mjtGeom.mjGEOM_LINE, np.zeros(3), np.zeros(3), np.eye(3).ravel(), rgba
-        )
         mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_LINE, 3.0, start, end)
-        scene.ngeom += 1
 
 
 def add_spheres(
@@ -234,14 +230,21 @@ def add_spheres(
 ) -> None:
     """Draw translucent spheres (e.g. found damage sites) at ``centers`` (M, 3)."""
     for center, radius in zip(np.asarray(centers), np.asarray(radii), strict=True):
-        if scene.ngeom >= scene.maxgeom:
-            return
-        geom = scene.geoms[scene.ngeom]
         size = np.array([radius, 0.0, 0.0])
-        mujoco.mjv_initGeom(
-            geom, mujoco.mjtGeom.mjGEOM_SPHERE, size, center, np.eye(3).ravel(), rgba
-        )
-        scene.ngeom += 1
+        if _add_geom(scene, mujoco.mjtGeom.mjGEOM_SPHERE, size, center, rgba) is None:
+            return
+
+
+def _add_geom(
+    scene: mujoco.MjvScene, kind: int, size: np.ndarray, pos: np.ndarray, rgba: np.ndarray
+) -> mujoco.MjvGeom | None:
+    """Initialise the scene's next free geom (unrotated); None when the scene is full."""
+    if scene.ngeom >= scene.maxgeom:
+        return None
+    geom = scene.geoms[scene.ngeom]
+    mujoco.mjv_initGeom(geom, kind, size, pos, np.eye(3).ravel(), rgba)
+    scene.ngeom += 1
+    return geom
 
 
 def score_colours(evidence: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ from detector.dataset import Dataset
 from detector.metrics import auroc, tpr_at_fpr
 from detector.model import PointNetConfig
 from detector.patch_model import PatchAEConfig
-from detector.patches import PatchConfig
+from detector.patches import PatchConfig, extract_patches
 from detector.scoring import Detector, DetectorNet, ModelConfig, ScoringConfig
 from detector.train import _batch, patch_loss
 
@@ -57,7 +57,7 @@ def main() -> None:
     start, steps, loss = time.monotonic(), 0, torch.zeros(())
     while time.monotonic() - start < 60 * args.minutes:
         batch = _batch([normal[i] for i in rng.choice(len(normal), 32)], args.cloud_points, rng, 0)
-        loss = patch_loss(net, batch, model)
+        loss = patch_loss(net, extract_patches(batch, model.scoring.patches), model)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -8,7 +8,7 @@ import pytest
 from agents.episode import EpisodeRecord, StepRecord
 from agents.evaluate import HELD_OUT_STATIONS, episode_plan, evaluate, table, write_results
 from agents.metrics import episode_metrics
-from agents.rl import HELD_OUT_SEED
+from agents.pool import HELD_OUT_SEED
 
 ENV = {"detector": "nominal", "scan_budget": 3}
 

@@ -46,17 +46,14 @@ class ViewpointPlanner:
     def visited(self, obs: Observation) -> np.ndarray:
         """(K,) bool: viewpoints already scanned from this episode, or repeats of another."""
         g = self._geom
+        seen = np.asarray(obs["visited"][: g.n_viewpoints], dtype=bool)
         if self.mode == "joint":
-            seen = self._visited_joint | np.asarray(obs["visited"][: g.n_viewpoints], dtype=bool)
-        else:
-            seen = np.asarray(obs["visited"][: g.n_viewpoints], dtype=bool)
+            seen = seen | self._visited_joint
         return seen | ~g.valid
 
     def expected_seen(self, visited: np.ndarray) -> np.ndarray:
         """(S,) bool: surface samples the visited viewpoints see on the nominal layout."""
         g = self._geom
-        if not visited.any():
-            return np.zeros(g.visibility.shape[1], dtype=bool)
         use = visited & g.valid
         if not use.any():
             return np.zeros(g.visibility.shape[1], dtype=bool)

@@ -14,11 +14,11 @@ import contextlib
 import os
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import gymnasium as gym
-import numpy as np
 
+from inspect_env.bench import Timing, time_calls
 from inspect_env.env import viewpoint_library
 from inspect_env.env.environment import InspectStationEnv
 from inspect_env.station import build_station
@@ -39,18 +39,9 @@ def _steps_per_second(env: gym.Env, steps: int, seed: int = 0) -> float:
     return steps / elapsed
 
 
-def _median_iqr(times: list[float]) -> str:
-    q1, med, q3 = np.percentile(np.asarray(times) * 1e3, [25, 50, 75])
+def _median_iqr(times: Timing) -> str:
+    q1, med, q3 = times.q25 * 1e3, times.median * 1e3, times.q75 * 1e3
     return f"{med:.0f} ms median (IQR {q1:.0f}-{q3:.0f})"
-
-
-def _timed(fn: Callable[[], object], repeats: int) -> list[float]:
-    out = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return out
 
 
 @contextlib.contextmanager
@@ -97,24 +88,29 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
         InspectStationEnv(detector="oracle", action_mode="joint", scan_budget=10**6), steps // 4
     )
     yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
-    try:
-        shipped = InspectStationEnv(detector="pointnet", scan_budget=10**6)
-    except FileNotFoundError:
-        yield "steps/s, shipped detector: not measured (assets/detector/detector.pt not there yet)"
-    else:
+    for threads in (1, 2):
+        try:
+            shipped = InspectStationEnv(
+                detector="pointnet", scan_budget=10**6, detector_threads=threads
+            )
+        except FileNotFoundError:
+            yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"
+            break
         rate = _steps_per_second(shipped, max(50, steps // 4))
-        yield f"steps/s, shipped detector, viewpoint mode: {rate:.0f}"
+        yield f"steps/s, shipped detector, viewpoint mode, detector_threads={threads}: {rate:.0f}"
 
-    times = _timed(lambda: env.reset(), resets)
+    times = time_calls(lambda: env.reset(), resets, warmup=0)
     yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"
     seeds = iter(range(resets))
-    times = _timed(lambda: build_station(env.layout, env.config.damage, seed=next(seeds)), resets)
+    times = time_calls(
+        lambda: build_station(env.layout, env.config.damage, seed=next(seeds)), resets, warmup=0
+    )
     yield f"  of which build_station (damage + MjSpec compile), alone: {_median_iqr(times)}"
     if random_resets:
         rnd = InspectStationEnv(detector="oracle", station="random")
         with tempfile.TemporaryDirectory() as cache, _cache_at(cache):
             seeds = iter(range(random_resets))
-            times = _timed(lambda: rnd.reset(seed=next(seeds)), random_resets)
+            times = time_calls(lambda: rnd.reset(seed=next(seeds)), random_resets, warmup=0)
             yield (
                 f"reset, station='random', new layout (builds its library: IK for "
                 f"{env.config.n_viewpoints} views, home-move checks, ideal scans): "
@@ -122,7 +118,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
             )
             viewpoint_library._memory.clear()
             seeds = iter(range(random_resets))
-            times = _timed(lambda: rnd.reset(seed=next(seeds)), random_resets)
+            times = time_calls(lambda: rnd.reset(seed=next(seeds)), random_resets, warmup=0)
             yield f"reset, station='random', layout seen before (library from disk): " \
                   f"{_median_iqr(times)}"  # fmt: skip
 
@@ -131,10 +127,11 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     frames.step(0)
     frames.render()  # GL context
     k = iter(range(1, 10**6))
-    times = _timed(lambda: (frames.step(next(k) % frames.action_space.n), frames.render()), 10)
-    step_time = 1.0 / oracle
-    render = [t - step_time for t in times]
-    yield f"render, rgb_array 640x480 with the scan: {1.0 / np.median(render):.1f} frames/s"
+    times = time_calls(
+        lambda: (frames.step(next(k) % frames.action_space.n), frames.render()), 10, warmup=0
+    )
+    render = times.median - 1.0 / oracle  # less the step
+    yield f"render, rgb_array 640x480 with the scan: {1.0 / render:.1f} frames/s"
     frames.close()
 
     pusher = gym.make("Pusher-v5")

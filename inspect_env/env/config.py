@@ -62,7 +62,7 @@ class InspectStationConfig:
     detector_threads: int = 1
     """torch threads while a learned detector scores a step's segments. 1 is the robust choice
     where other processes share the cores (vector envs, training): two threads measured
-    7 steps/s against 93 under load; on an idle 2-core machine 2 gave 119 against 96."""
+    7 steps/s against 93 under load; on an idle 2-core machine 2 gave 112 against 93."""
     reward_found: float = 1.0
     """Reward per damage site found."""
     reward_false_alarm: float = 0.25
@@ -86,11 +86,10 @@ class InspectStationConfig:
             raise ValueError("InspectStationConfig.lidar must be a LidarConfig or a dict of it")
         _check_station(self.station)
         try:
-            DamageConfig(n_sites=self.damage_sites)
+            n_sites = DamageConfig(n_sites=self.damage_sites).n_sites  # a list becomes a tuple
         except ValueError as error:
             raise ValueError(f"InspectStationConfig.damage_sites: {error}") from None
-        if isinstance(self.damage_sites, list):
-            object.__setattr__(self, "damage_sites", tuple(self.damage_sites))
+        object.__setattr__(self, "damage_sites", n_sites)
         _check_choice("damage_tier", self.damage_tier, tuple(sorted(TIERS)))
         _check_detector(self.detector)
         _check_choice("action_mode", self.action_mode, ACTION_MODES)
@@ -115,11 +114,7 @@ class InspectStationConfig:
             )
         object.__setattr__(self, "viewpoint_standoffs", tuple(float(s) for s in standoffs))
         for name in ("joint_step", "nominal_sigmas"):
-            value = getattr(self, name)
-            if not (_real(value) and value > 0):
-                raise ValueError(
-                    f"InspectStationConfig.{name} must be a finite number > 0, got {value!r}"
-                )
+            _check_real(name, getattr(self, name), positive=True)
         for name in (
             "reward_found",
             "reward_false_alarm",
@@ -127,11 +122,7 @@ class InspectStationConfig:
             "reward_scan",
             "reward_collision",
         ):
-            value = getattr(self, name)
-            if not (_real(value) and value >= 0):
-                raise ValueError(
-                    f"InspectStationConfig.{name} must be a finite number >= 0, got {value!r}"
-                )
+            _check_real(name, getattr(self, name), positive=False)
 
     @property
     def damage(self) -> DamageConfig:
@@ -176,6 +167,14 @@ def _check_int(name: str, value: object, minimum: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         raise ValueError(
             f"InspectStationConfig.{name} must be an integer >= {minimum}, got {value!r}"
+        )
+
+
+def _check_real(name: str, value: object, positive: bool) -> None:
+    if not (_real(value) and (value > 0 if positive else value >= 0)):
+        bound = "> 0" if positive else ">= 0"
+        raise ValueError(
+            f"InspectStationConfig.{name} must be a finite number {bound}, got {value!r}"
         )
 
 

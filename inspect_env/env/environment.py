@@ -237,7 +237,6 @@ class InspectStationEnv(gym.Env):
         self.last_scan = None
         self.last_point_evidence = None
         self.last_waypoints = [self.station.arm_q]
-        self._points_obs = None
         info = self._info(_empty_step(), "running")
         info["episode_seed"] = self.episode_seed
         if self.render_mode == "human":
@@ -267,7 +266,7 @@ class InspectStationEnv(gym.Env):
         segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
         scores = self._detector.score_segments(station, scan, segments)
         result = self._judge(scan, segments, scores)
-        self._mark_visited(move["viewpoint"])
+        self._mark_visited(k)
 
         step = {**move, **result}
         terms = {
@@ -284,7 +283,6 @@ class InspectStationEnv(gym.Env):
         truncated = not terminated and self._scans >= cfg.scan_budget
         status = "all_found" if terminated else "budget" if truncated else "running"
         self._done = terminated or truncated
-        self._points_obs = None
         info = self._info(step, status)
         if self.render_mode == "human":
             self.render()
@@ -310,8 +308,8 @@ class InspectStationEnv(gym.Env):
             "viewpoint": k,
             "waypoints": waypoints,
             "collided": collided,
-            "motion_time": path_time(waypoints) if len(waypoints) > 1 else 0.0,
-            "joint_travel": path_travel(waypoints) if len(waypoints) > 1 else 0.0,
+            "motion_time": path_time(waypoints),
+            "joint_travel": path_travel(waypoints),
         }
 
     @property
@@ -331,8 +329,6 @@ class InspectStationEnv(gym.Env):
             c = segment.component_id
             evidence[segment.index] = score.point_scores / scale
             self._max_score[c] = min(max(self._max_score[c], score.score), MAX_SCORE_BOUND)
-            sites = scan.site_id[segment.index]
-            on_damage = sites >= 0
             seg_info.append(
                 {
                     "component": names[c],
@@ -345,6 +341,8 @@ class InspectStationEnv(gym.Env):
             if not score.is_damaged:
                 continue
             self._flagged[c] = 1
+            sites = scan.site_id[segment.index]
+            on_damage = sites >= 0
             if not on_damage.any():
                 new_false.append(names[c])
                 continue

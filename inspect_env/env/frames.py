@@ -4,6 +4,7 @@ sites found so far (green spheres). Used by ``render()`` and by replays."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,7 +17,7 @@ from inspect_env.render import (
     add_spheres,
     score_colours,
 )
-from inspect_env.station import Station
+from inspect_env.station import DamageSite, Station
 
 if TYPE_CHECKING:
     from inspect_env.env.environment import InspectStationEnv
@@ -38,11 +39,13 @@ class EnvFrames:
         lidar: LidarConfig,
         points_world: np.ndarray | None,
         evidence: np.ndarray | None,
-        found_centers: np.ndarray,
-        found_radii: np.ndarray,
+        found: Sequence[DamageSite],
     ) -> np.ndarray:
-        """A frame (H, W, 3) uint8 of ``station`` as it is now with the given overlays."""
+        """A frame (H, W, 3) uint8 of ``station`` as it is now with the given overlays
+        (``found``: the damage sites to mark as found)."""
         position, rotation = station.sensor_pose()
+        found_centers = np.array([s.center_world for s in found]).reshape(-1, 3)
+        found_radii = np.array([s.radius for s in found])
 
         def overlay(scene) -> None:
             add_frustum(scene, position, rotation, lidar.h_fov, lidar.v_fov, FRUSTUM_LENGTH)
@@ -56,18 +59,13 @@ class EnvFrames:
 
     def frame(self, env: InspectStationEnv) -> np.ndarray:
         """The environment's current frame."""
-        station = env.station
-        found = [station.sites[i] for i in sorted(env._found)]
-        centers = np.array([s.center_world for s in found]).reshape(-1, 3)
-        radii = np.array([s.radius for s in found])
-        scan = env.last_scan
+        station, scan = env.station, env.last_scan
         return self.draw(
             station,
             env.config.lidar,
             None if scan is None else scan.points_world,
             env.last_point_evidence,
-            centers,
-            radii,
+            [station.sites[i] for i in sorted(env._found)],
         )
 
     def close(self) -> None:

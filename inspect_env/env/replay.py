@@ -221,7 +221,7 @@ def render_episode(
     if out.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"out must end in .mp4 or .gif, got {str(out)!r}")
     config = episode.config
-    damage = DamageConfig(n_sites=_sites(config["damage_sites"]), tier=config["damage_tier"])
+    damage = DamageConfig(n_sites=config["damage_sites"], tier=config["damage_tier"])
     station = build_station(
         layout_from_dict(episode.layout, check_visibility=False), damage, seed=episode.station_seed
     )
@@ -237,26 +237,16 @@ def render_episode(
             n_move = max(4, int(np.ceil(path_time(waypoints) / speedup * fps)))
             for q in interpolate(waypoints, n_move):
                 station.set_arm(q)
-                writer.append_data(_draw(frames, station, lidar, points, evidence, found))
+                writer.append_data(frames.draw(station, lidar, points, evidence, found))
             points, evidence = episode.points_world[t], episode.evidence[t]
             found = [station.sites[i] for i in episode.found[t]]
-            still = _draw(frames, station, lidar, points, evidence, found)
+            still = frames.draw(station, lidar, points, evidence, found)
             for _ in range(max(1, int(round(hold * fps)))):
                 writer.append_data(still)
     finally:
         writer.close()
         frames.close()
     return out
-
-
-def _sites(value: Any) -> int | tuple[int, int]:
-    return tuple(value) if isinstance(value, list) else value
-
-
-def _draw(frames: EnvFrames, station, lidar, points, evidence, found) -> np.ndarray:
-    centers = np.array([s.center_world for s in found]).reshape(-1, 3)
-    radii = np.array([s.radius for s in found])
-    return frames.draw(station, lidar, points, evidence, centers, radii)
 
 
 def record_random_episode(

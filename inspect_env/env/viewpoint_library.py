@@ -38,7 +38,7 @@ import re
 import zipfile
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -384,24 +384,11 @@ def _generate(
         raise ValueError(
             f"station {station.layout.name!r}: no reachable viewpoint at standoffs {standoffs}"
         )
-    out = []
-    for k in range(n_viewpoints):
-        v = views[k % len(views)]
-        dup = -1 if k < len(views) else k % len(views)
-        out.append(
-            Viewpoint(
-                k,
-                v.qpos,
-                v.position,
-                v.look_at,
-                v.component,
-                v.component_id,
-                v.standoff,
-                v.tilt,
-                dup,
-            )
-        )
-    return out
+    n = len(views)
+    return [
+        replace(views[k % n], index=k, duplicate_of=-1 if k < n else k % n)
+        for k in range(n_viewpoints)
+    ]
 
 
 def _apportion(total: int, weights: np.ndarray) -> np.ndarray:
