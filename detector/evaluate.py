@@ -16,7 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from detector.dataset import LABELS, TIERS
-from detector.metrics import auroc, binary_report, confusion_matrix, roc_curve
+from detector.metrics import (
+    auroc,
+    binary_report,
+    confusion_matrix,
+    roc_curve,
+    threshold_at_fpr,
+)
 from detector.scoring import Detector
 
 
@@ -42,7 +48,44 @@ def score_dataset(detector: Detector, dataset, batch: int = 64) -> dict[str, np.
         "tier": np.asarray(dataset.tiers, int),
         "point_scores": np.concatenate(point_scores),
         "point_mask": np.concatenate(masks),
+        "damage_points": np.array([int(m.sum()) for m in masks]),
     }
+
+
+DAMAGE_POINT_BINS = (10, 30, 100, 300)
+"""Lower edges of the bins of :func:`recall_by_damage_points` (returns on damage per cloud)."""
+
+
+def recall_by_damage_points(s: dict, fpr: float = 0.05) -> dict:
+    """Per tier and bin of damage returns per cloud: damaged clouds and recall at ``fpr``.
+
+    The threshold flags ``fpr`` of all normal clouds, as for ``tpr_at_5_fpr``; the bins show how
+    recall grows with the evidence a segment holds (a segment grazing a site has few returns).
+    """
+    threshold = threshold_at_fpr(s["score"][~s["damaged"]], fpr)
+    out: dict = {}
+    for code, tier in enumerate(TIERS):
+        rows = {}
+        for name, lo, hi in _damage_bins():
+            keep = s["damaged"] & (s["tier"] == code) & (s["damage_points"] >= lo)
+            keep &= s["damage_points"] < hi
+            if keep.any():
+                rows[name] = {
+                    "n": int(keep.sum()),
+                    "recall": float((s["score"][keep] > threshold).mean()),
+                }
+        if rows:
+            out[tier] = rows
+    return out
+
+
+def _damage_bins() -> list[tuple[str, float, float]]:
+    """(name, lower, upper) of each bin of :data:`DAMAGE_POINT_BINS`."""
+    edges = (*DAMAGE_POINT_BINS, np.inf)
+    return [
+        (f"{lo}+" if hi == np.inf else f"{lo}-{int(hi) - 1}", lo, hi)
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True)
+    ]
 
 
 def zscore_confidence(confidence: np.ndarray, pred: np.ndarray, stats: dict) -> np.ndarray:
@@ -88,6 +131,7 @@ def evaluate(detector: Detector, dataset) -> dict:
             keep = s["label"] == code
             if damaged[keep].any() and not damaged[keep].all():
                 result["per_class_auroc"][name] = auroc(s["score"][keep], damaged[keep])
+        result["recall_by_damage_points"] = recall_by_damage_points(s)
         stats = detector.metadata.get("confidence_stats")
         if stats:
             z = zscore_confidence(s["confidence"], s["pred"], stats)
@@ -150,6 +194,20 @@ def _markdown(result: dict, title: str) -> str:
                 f"| {tier} | {r['n_damaged']} | {r['auroc']:.4f} | "
                 f"{r['tpr_at_5_fpr']:.2%} | {r['recall']:.2%} |"
             )
+    if result.get("recall_by_damage_points"):
+        lines += [
+            "",
+            "Recall at 5% FPR by returns on damage per segment (damaged segments in brackets):",
+            "",
+            "| tier | " + " | ".join(name for name, _, _ in _damage_bins()) + " |",
+            "| --- |" + " --- |" * len(DAMAGE_POINT_BINS),
+        ]
+        bins = [name for name, _, _ in _damage_bins()]
+        for tier, rows in result["recall_by_damage_points"].items():
+            cells = [
+                f"{rows[b]['recall']:.0%} ({rows[b]['n']})" if b in rows else "-" for b in bins
+            ]
+            lines.append(f"| {tier} | " + " | ".join(cells) + " |")
     if "per_point_auroc" in result:
         lines += ["", f"Per-point AUROC (localisation): **{result['per_point_auroc']:.4f}**"]
     lines += ["", "![confusion](confusion.png) ![roc](roc.png)", "", "![scores](scores.png)", ""]

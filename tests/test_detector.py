@@ -216,3 +216,19 @@ def test_scoring_without_the_classifier_gives_the_same_damage_scores():
     np.testing.assert_array_equal(fast.point_scores, full.point_scores)
     assert fast.label == -1 and fast.label_name == "unclassified"
     assert np.isnan(fast.class_probs).all() and np.isnan(fast.reconstruction_score)
+
+
+def test_recall_by_damage_points_bins_every_damaged_cloud():
+    from detector.evaluate import recall_by_damage_points
+
+    rng = np.random.default_rng(0)
+    damaged = np.array([False] * 40 + [True] * 6)
+    s = {
+        "score": np.concatenate([rng.uniform(0, 0.5, 40), [0.9, 0.1, 0.9, 0.9, 0.1, 0.95]]),
+        "damaged": damaged,
+        "tier": np.where(damaged, 2, 0),
+        "damage_points": np.array([0] * 40 + [12, 15, 40, 50, 120, 400]),
+    }
+    rows = recall_by_damage_points(s)["medium"]
+    assert {k: v["n"] for k, v in rows.items()} == {"10-29": 2, "30-99": 2, "100-299": 1, "300+": 1}
+    assert rows["10-29"]["recall"] == 0.5 and rows["100-299"]["recall"] == 0.0
