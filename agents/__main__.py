@@ -15,6 +15,16 @@ def _sites(text: str) -> int | tuple[int, int]:
     return int(text)
 
 
+def _env_options(text: str) -> dict:
+    try:
+        options = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"--env must be a JSON object: {err}") from None
+    if not isinstance(options, dict):
+        raise argparse.ArgumentTypeError(f"--env must be a JSON object, got {text!r}")
+    return options
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -61,6 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--budget", type=int, default=20)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", default="runs/compare")
+    ev.add_argument(
+        "--env",
+        type=_env_options,
+        default={},
+        help='more InspectStation-v0 options, JSON: \'{"lidar": {"rows": 64, "cols": 64}}\'',
+    )
 
     args = parser.parse_args(argv)
     try:
@@ -111,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                 "damage_tier": args.tier,
                 "damage_sites": args.sites,
                 "scan_budget": args.budget,
+                **args.env,
             }
             results = evaluate(policies, args.episodes, args.stations, args.seed, env_kwargs)
             print(table(results))
@@ -124,11 +141,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _describe(args) -> str:
+    sites = "-".join(map(str, args.sites)) if isinstance(args.sites, tuple) else args.sites
+    command = (
+        f"python -m agents evaluate --policies {args.policies} --episodes {args.episodes} "
+        f"--stations {args.stations} --detector {args.detector} --tier {args.tier} "
+        f"--sites {sites} --budget {args.budget} --seed {args.seed}"
+    )
+    if args.env:
+        command += f" --env '{json.dumps(args.env)}'"
     return (
         f"{args.episodes} episodes per policy on `{args.stations}` stations, detector "
-        f"`{args.detector}`, {args.tier} damage, {args.sites} sites, budget {args.budget} scans, "
-        f"seed {args.seed}: `python -m agents evaluate --policies {args.policies} --episodes "
-        f"{args.episodes} --stations {args.stations} --detector {args.detector} --seed {args.seed}`"
+        f"`{args.detector}`, {args.tier} damage, {sites} sites, budget {args.budget} scans, "
+        f"seed {args.seed}: `{command}`"
     )
 
 

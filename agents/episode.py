@@ -48,6 +48,9 @@ class EpisodeRecord:
     steps: list[StepRecord] = field(repr=False)
     reported: list[str] | None = None
     """Components the policy itself reports as damaged (None: every flagged component)."""
+    findable_sites: tuple[int, ...] | None = None
+    """Ids of the sites some library viewpoint can find (``env.findable_sites()``; ground
+    truth, read after the episode), or None where the env does not say."""
 
     @property
     def scans(self) -> int:
@@ -78,6 +81,11 @@ class EpisodeRecord:
     @property
     def found_sites(self) -> int:
         return self.steps[-1].found_sites if self.steps else 0
+
+    @property
+    def found_site_ids(self) -> set[int]:
+        """Ids of the sites found in the episode."""
+        return {int(f["site_id"]) for s in self.steps for f in s.new_found}
 
 
 def _held(values: list, budget: int) -> np.ndarray:
@@ -129,6 +137,7 @@ def run_episode(
         done = bool(terminated or truncated)
     bar.close()
     reported = getattr(policy, "reported", None)
+    findable = getattr(base, "findable_sites", None)
     return EpisodeRecord(
         policy=policy.name,
         seed=seed,
@@ -138,6 +147,7 @@ def run_episode(
         budget=budget,
         steps=steps,
         reported=reported() if callable(reported) else None,
+        findable_sites=tuple(int(i) for i in findable()) if callable(findable) else None,
     )
 
 

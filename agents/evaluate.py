@@ -18,6 +18,7 @@ from agents.stats import Summary, summarize
 TABLE_METRICS: tuple[tuple[str, str], ...] = (
     ("recall", "recall @ budget"),
     ("recall_at_10", "recall @ 10 scans"),
+    ("findable_recall", "recall of findable"),
     ("scans_to_all", "scans to find all"),
     ("auc_found", "AUC found"),
     ("auc_coverage", "AUC coverage"),

@@ -15,7 +15,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from agents.policies.planner import ViewpointPlanner, detector_threshold
+from agents.policies.planner import detector_threshold
+from agents.policies.scripted import GreedyPolicy
 
 VIEWPOINT_FEATURES: tuple[str, ...] = (
     "gain_rel",  # expected new samples / the largest over viewpoints
@@ -26,6 +27,7 @@ VIEWPOINT_FEATURES: tuple[str, ...] = (
     "comp_score",  # max detector score of the component so far / threshold
     "comp_flagged",  # the detector has flagged the component
     "comp_seen_here",  # fraction of what the viewpoint sees that is already seen
+    "nbv_utility",  # the greedy planner's utility (resolution gain x travel) / the largest
     "available",  # a real, unvisited viewpoint (1) or not (0): the action mask
 )
 AVAILABLE = VIEWPOINT_FEATURES.index("available")
@@ -59,7 +61,7 @@ class ViewpointFeatures(gym.ObservationWrapper):
                 "global": spaces.Box(0.0, FEATURE_CLIP, (len(GLOBAL_FEATURES),), np.float32),
             }
         )
-        self._planner = ViewpointPlanner()
+        self._planner = GreedyPolicy()
         self._threshold: float | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -98,6 +100,8 @@ class ViewpointFeatures(gym.ObservationWrapper):
         table[:k, 5] = scores[c]
         table[:k, 6] = flagged[c]
         table[:k, 7] = seen_by / np.maximum(total_by, 1.0)
+        utility = np.where(visited, 0.0, self._planner.utility(obs, visited))
+        table[:k, 8] = utility / max(float(utility.max()), 1e-9)
         table[:k, AVAILABLE] = ~visited
         n_comp = max(int(mask.sum()), 1)
         glob = np.array(

@@ -22,6 +22,9 @@ class EpisodeMetrics:
     """Fraction of the damage sites found within the scan budget."""
     recall_at_10: float
     """Fraction found within the first 10 scans."""
+    findable_recall: float
+    """Fraction of the *findable* sites found within the budget: those some library viewpoint
+    can find (``env.findable_sites()``); NaN where none is findable or the env does not say."""
     scans_to_all: float
     auc_found: float
     """Mean over scans 1..budget of the fraction of sites found so far (1 = all at once)."""
@@ -67,9 +70,14 @@ def episode_metrics(episode: EpisodeRecord, damaged_components: set[str]) -> Epi
         scans_to_all = float(hit[0]) if len(hit) else float("nan")
     else:
         recall = recall10 = auc_found = scans_to_all = float("nan")
+    findable = set(episode.findable_sites or ())
+    findable_recall = (
+        len(episode.found_site_ids & findable) / len(findable) if findable else float("nan")
+    )
     return EpisodeMetrics(
         recall=recall,
         recall_at_10=recall10,
+        findable_recall=findable_recall,
         scans_to_all=scans_to_all,
         auc_found=auc_found,
         auc_coverage=float(cover[1:].mean()),

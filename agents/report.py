@@ -59,6 +59,7 @@ def build_report(episode: EpisodeRecord, truth: StationTruth, meta: dict) -> dic
         for site in step.new_found:
             found.append({**site, "scan": step.scan})
     found_ids = {f["site_id"] for f in found}
+    findable = None if episode.findable_sites is None else set(episode.findable_sites)
     false_alarms = [
         {"scan": step.scan, "component": c} for step in episode.steps for c in step.new_false_alarms
     ]
@@ -70,6 +71,7 @@ def build_report(episode: EpisodeRecord, truth: StationTruth, meta: dict) -> dic
             "coverage": episode.steps[-1].coverage if episode.steps else 0.0,
             "found_sites": episode.found_sites,
             "total_sites": episode.total_sites,
+            "findable_sites": None if findable is None else len(findable),
             "false_alarms": episode.false_alarms,
             "reported_damaged_components": reported_components(episode),
             "arm_travel_rad": episode.arm_travel,
@@ -79,7 +81,11 @@ def build_report(episode: EpisodeRecord, truth: StationTruth, meta: dict) -> dic
         },
         "metrics": metrics.to_dict(),
         "found_sites": found,
-        "missed_sites": [s for s in truth.sites if s["site_id"] not in found_ids],
+        "missed_sites": [
+            {**s, "findable": None if findable is None else s["site_id"] in findable}
+            for s in truth.sites
+            if s["site_id"] not in found_ids
+        ],
         "false_alarms": false_alarms,
         "scans": [asdict(step) for step in episode.steps],
         "curves": {
@@ -87,6 +93,11 @@ def build_report(episode: EpisodeRecord, truth: StationTruth, meta: dict) -> dic
             "coverage": episode.coverage_curve().tolist(),
         },
     }
+
+
+def _findable(summary: dict) -> str:
+    n = summary.get("findable_sites")
+    return "" if n is None else f" ({n} findable from the viewpoint library)"
 
 
 def write_report(report: dict, truth: StationTruth, out: Path) -> list[Path]:
@@ -108,7 +119,7 @@ def markdown(report: dict) -> str:
         "",
         "| | |",
         "| --- | --- |",
-        f"| damage found | **{s['found_sites']} of {s['total_sites']}** sites |",
+        f"| damage found | **{s['found_sites']} of {s['total_sites']}** sites{_findable(s)} |",
         f"| false alarms (detector) | {s['false_alarms']} |",
         f"| reported damaged components | {', '.join(s['reported_damaged_components']) or '-'} |",
         f"| scans used | {s['scans_used']} of {s['scan_budget']} ({s['status']}) |",
@@ -133,10 +144,14 @@ def markdown(report: dict) -> str:
         lines.append("None.")
     lines += ["", "## Missed damage (ground truth)", ""]
     if report["missed_sites"]:
-        lines += ["| site | component | location (m) |", "| --- | --- | --- |"]
+        lines += [
+            "| site | component | location (m) | findable from the library |",
+            "| --- | --- | --- | --- |",
+        ]
         for f in report["missed_sites"]:
             xyz = ", ".join(f"{v:.2f}" for v in f["center_world"])
-            lines.append(f"| {f['site_id']} | {f['component']} | ({xyz}) |")
+            can = {True: "yes", False: "no", None: "-"}[f.get("findable")]
+            lines.append(f"| {f['site_id']} | {f['component']} | ({xyz}) | {can} |")
     else:
         lines.append("None: every site was found.")
     lines += ["", "## False alarms", ""]

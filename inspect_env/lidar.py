@@ -27,8 +27,8 @@ Above the facets' largest deviation from curved surfaces (0.5 mm, ``shapes.SAGIT
 class LidarConfig:
     """LiDAR settings, validated on construction (angles in radians, distances in metres)."""
 
-    rows: int = 64
-    cols: int = 64
+    rows: int = 128
+    cols: int = 128
     h_fov: float = math.radians(40.0)
     v_fov: float = math.radians(40.0)
     min_range: float = 0.3

@@ -72,3 +72,23 @@ def test_metrics_of_a_known_episode():
     assert m.auc_found == pytest.approx(np.mean([0, 0.5, 1, 1]))  # held after the episode ends
     assert m.auc_coverage == pytest.approx(np.mean([0.1, 0.2, 0.3, 0.3]))
     assert m.arm_travel == 3.0 and m.motion_time == 6.0
+
+
+def test_cli_passes_env_options_and_records_them(tmp_path, capsys):
+    from agents.__main__ import main
+
+    out = tmp_path / "cmp"
+    env = '{"lidar": {"rows": 16, "cols": 16}, "n_viewpoints": 12}'
+    argv = ["evaluate", "--policies", "random", "--episodes", "1", "--stations", "gateway-mock"]
+    argv += ["--detector", "oracle", "--budget", "2", "--out", str(out), "--env", env]
+    assert main(argv) == 0
+    meta = json.loads((out / "comparison.json").read_text())["meta"]
+    assert meta["args"]["env"] == {"lidar": {"rows": 16, "cols": 16}, "n_viewpoints": 12}
+    assert "--budget 2" in meta["description"] and "--env" in meta["description"]
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--env", "[1]"])
+    assert "--env must be a JSON object" in capsys.readouterr().err
+    bad = ["evaluate", "--policies", "random", "--stations", "gateway-mock"]
+    bad += ["--env", '{"lidar": 3}']
+    assert main(bad) == 2
+    assert "lidar" in capsys.readouterr().err

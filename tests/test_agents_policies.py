@@ -93,3 +93,15 @@ def test_policies_run_on_a_random_station_and_in_joint_mode():
     assert all(joint.action_space.contains(np.asarray(s.action, np.float32)) for s in record.steps)
     assert record.arm_travel > 0
     joint.close()
+
+
+def test_the_shipped_ppo_policy_runs_full_episodes(default_env):
+    """The shipped model fits the env's default spaces, on the default and a random station."""
+    policy = make_policy("ppo")
+    record = run_episode(default_env, policy, seed=3)
+    views = [s.viewpoint for s in record.steps]
+    assert 1 <= record.scans <= BUDGET and len(set(views)) == len(views)
+    env = gym.make("InspectStation-v0", station="random", detector="oracle", scan_budget=3)
+    record = run_episode(env, policy, seed=11)
+    assert record.scans == 3 and record.station.startswith("random")
+    env.close()

@@ -7,6 +7,7 @@ import pytest
 import inspect_env  # noqa: F401
 from agents.episode import run_episode
 from agents.features import AVAILABLE, VIEWPOINT_FEATURES, ViewpointFeatures
+from agents.policies.scripted import GreedyPolicy
 from agents.rl import TrainConfig, latest_checkpoint, train
 from agents.rl_policy import SB3Policy
 
@@ -37,6 +38,22 @@ def test_features_mask_visited_viewpoints():
     assert obs["viewpoints"].shape == (env.action_space.n, len(VIEWPOINT_FEATURES))
     obs, *_ = env.step(7)
     assert obs["viewpoints"][7, AVAILABLE] == 0 and obs["viewpoints"][8, AVAILABLE] == 1
+    env.close()
+
+
+def test_nbv_utility_feature_points_at_the_greedy_choice():
+    env = gym.make("InspectStation-v0", detector="oracle", **ENV)
+    features, greedy = ViewpointFeatures(env), GreedyPolicy()
+    column = VIEWPOINT_FEATURES.index("nbv_utility")
+    obs, _ = env.reset(seed=0)
+    features.refresh()
+    greedy.reset(env)
+    for _ in range(3):
+        utility = features.observation(obs)["viewpoints"][:, column]
+        choice = greedy.act(obs)
+        assert int(np.argmax(utility)) == choice and utility[choice] == pytest.approx(1.0)
+        obs, *_ = env.step(choice)
+        assert features.observation(obs)["viewpoints"][choice, column] == 0.0  # visited
     env.close()
 
 

@@ -40,6 +40,10 @@ def test_report_numbers_agree_with_the_env(report_dir):
     assert s["arm_travel_rad"] == pytest.approx(sum(x["joint_travel"] for x in report["scans"]))
     assert len(report["found_sites"]) + len(report["missed_sites"]) == s["total_sites"]
     assert report["curves"]["found"][-1] == s["found_sites"]
+    findable = set(env.unwrapped.findable_sites().tolist())
+    assert s["findable_sites"] == len(findable)
+    assert {f["site_id"] for f in report["found_sites"]} <= findable
+    assert all(m["findable"] == (m["site_id"] in findable) for m in report["missed_sites"])
     env.close()
 
 

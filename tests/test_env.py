@@ -246,3 +246,28 @@ def test_unknown_option_and_gym_make_kwargs():
                    detector="oracle", n_viewpoints=24)  # fmt: skip
     assert env.unwrapped.config.scan_budget == 7
     assert env.unwrapped.config.lidar.n_rays == 1024
+
+
+def test_findable_sites_are_what_scanning_every_viewpoint_finds():
+    lidar = LidarConfig(rows=64, cols=64, dropout=0.0)  # dropout alone could lose a find
+    env = InspectStationEnv(
+        **{**FAST, "lidar": lidar}, damage_sites=4, scan_budget=24, min_site_returns=5
+    )
+    obs, _ = env.reset(seed=3)
+    findable = env.findable_sites()
+    after, _ = env.reset(seed=3)
+    assert _equal(obs, after)
+    assert _equal(env.findable_sites(), findable)  # deterministic
+    q = env.station.arm_q.copy()
+    env.findable_sites()
+    assert np.array_equal(env.station.arm_q, q)  # the arm is put back
+    found = []
+    for k in range(24):
+        *_, terminated, truncated, info = env.step(k)
+        found += [site["site_id"] for site in info["new_found"]]
+        if terminated or truncated:
+            break
+    found.sort()
+    assert 0 < len(findable) < 4  # this draw has a site no viewpoint puts 5 returns on
+    assert found == sorted(findable.tolist())
+    env.close()

@@ -1,6 +1,6 @@
 """``python -m inspect_env bench-env``: InspectStation-v0 speed, measured side by side in one run.
 
-On ``gateway-mock`` with 4,096 rays per scan (the default LiDAR), uniformly random actions:
+On ``gateway-mock`` with the default LiDAR (128 x 128 rays), uniformly random actions:
 steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists), the oracle and
 the nominal-model detector, in viewpoint mode (moves between viewpoints already checked, see
 below) and joint mode; reset time on the fixed layout with new damage, and with
@@ -64,10 +64,11 @@ def _cache_at(folder: str) -> Iterator[None]:
 
 def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator[str]:
     """Yield the benchmark's report lines."""
-    yield f"InspectStation-v0 on gateway-mock, 4,096 rays per scan, {steps} random steps each"
     start = time.perf_counter()
     env = InspectStationEnv(detector="oracle", scan_budget=10**6)
     built = time.perf_counter() - start
+    rays = env.config.lidar.n_rays
+    yield f"InspectStation-v0 on gateway-mock, {rays:,} rays per scan, {steps} random steps each"
     yield f"env construction (library from the disk cache or built): {built:.1f} s"
     env.reset(seed=0)
     lib = env.library

@@ -231,6 +231,7 @@ class InspectStationEnv(gym.Env):
         self._visited = np.zeros(cfg.n_viewpoints, dtype=np.int8)
         self._scans = 0
         self._found: set[int] = set()
+        self._best_returns: np.ndarray | None = None
         self._false_alarms = 0
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
         self._done = False
@@ -287,6 +288,39 @@ class InspectStationEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return self._observation(), reward, terminated, truncated, info
+
+    def site_best_returns(self) -> np.ndarray:
+        """(n_sites,) the most returns any library viewpoint's noise-free scan puts on each
+        damage site of the episode.
+
+        Ground truth, for evaluation, never for policies. Computed once per episode (a scan
+        from every library viewpoint, about 0.3 s); the arm and the episode's state are left
+        as they were.
+        """
+        if self.station is None:
+            raise RuntimeError("call reset() before site_best_returns()")
+        if self._best_returns is None:
+            station, lib = self.station, self.library
+            most = np.zeros(len(station.sites), dtype=np.int64)
+            q_now = station.arm_q
+            for k, viewpoint in enumerate(lib.viewpoints):
+                if viewpoint.duplicate_of >= 0 or not len(most):
+                    continue
+                station.set_arm(viewpoint.qpos)
+                scan, _ = self._scanner.scan(
+                    station, None, lib.nominal_hits(k), lib.nominal_samples(k)
+                )
+                on_site = scan.site_id[scan.site_id >= 0]
+                most = np.maximum(most, np.bincount(on_site, minlength=len(most)))
+            station.set_arm(q_now)
+            self._best_returns = most
+        return self._best_returns.copy()
+
+    def findable_sites(self) -> np.ndarray:
+        """Ids of the damage sites some library viewpoint can find: its noise-free scan puts
+        at least ``min_site_returns`` returns on the site (what a perfect detector could find
+        from the library, whatever the budget; see :meth:`site_best_returns`)."""
+        return np.flatnonzero(self.site_best_returns() >= self.config.min_site_returns)
 
     def _move(self, action: Any) -> dict[str, Any]:
         """Validate ``action`` and plan the arm's move (not yet applied)."""
