@@ -60,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--checkpoint-freq", type=int, default=2_000)
     tr.add_argument("--pool-size", type=int, default=16, help="procedural training stations")
     tr.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
+    tr.add_argument("--env", type=_env_options, default={}, help="more env options, JSON")
 
     ev = sub.add_parser("evaluate", help="compare policies on the same stations and seeds")
     ev.add_argument("--policies", default="random,sweep,greedy,confirm,ppo")
@@ -115,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                     checkpoint_freq=args.checkpoint_freq,
                     resume=not args.fresh,
                     pool_size=args.pool_size,
+                    env_kwargs=args.env,
                 )
             )
             print(f"model: {final}")

@@ -252,10 +252,6 @@ class Detector:
         arrays = [_as_cloud(c, i) for i, c in enumerate(clouds)]
         n = self.config.n_points
         sampled = torch.from_numpy(np.stack([canonical_resample(a, n) for a in arrays]))
-        longest = max(len(a) for a in arrays)
-        points = torch.zeros(len(arrays), longest, 3)
-        for i, a in enumerate(arrays):
-            points[i, : len(a)] = torch.from_numpy(a)
         probs = np.full((len(arrays), len(LABELS)), np.nan, dtype=np.float32)
         recon = np.full(len(arrays), np.nan)
         if classify:
@@ -265,12 +261,17 @@ class Detector:
             if out.reconstruction is not None and self.config.reconstruction_score:
                 recon = chamfer_distance(normalized, out.reconstruction).numpy()
         patches, heights = patch_surfaces(self.net, sampled, self.config.patches)
-        residual, logits = point_outputs(self.net, patches, heights, points)
-        depth = residual.clamp_min(0.0).numpy()
-        logits = logits.numpy()
         results = []
         for i, a in enumerate(arrays):
-            point_logits = logits[i, : len(a)]
+            # every return of cloud i, unpadded: clouds of a batch differ in size by 10-100x
+            residual, logits = point_outputs(
+                self.net,
+                patches.rows(slice(i, i + 1)),
+                heights[i : i + 1],
+                torch.from_numpy(a)[None],
+            )
+            point_logits = logits[0].numpy()
+            point_depths = residual[0].clamp_min(0.0).numpy()
             k = min(self.config.top_k, len(a))
             score = float(_sigmoid(np.sort(point_logits)[-k:].mean()))
             results.append(
@@ -280,7 +281,7 @@ class Detector:
                     score=score,
                     is_damaged=score > self.threshold,
                     point_scores=_sigmoid(point_logits).astype(np.float32),
-                    point_depths=depth[i, : len(a)].astype(np.float32),
+                    point_depths=point_depths.astype(np.float32),
                     reconstruction_score=float(recon[i]),
                 )
             )

@@ -91,3 +91,20 @@ def test_train_config_is_validated():
         TrainConfig(algo="a2c")
     with pytest.raises(ValueError, match="timesteps"):
         TrainConfig(timesteps=0)
+
+
+def test_train_cli_passes_env_options(monkeypatch, tmp_path):
+    import agents.rl
+    from agents.__main__ import main
+
+    seen = {}
+
+    def fake_train(config, progress=True):  # isolates the CLI: real training is tested above
+        seen["config"] = config
+        return tmp_path / "final.zip"
+
+    monkeypatch.setattr(agents.rl, "train", fake_train)
+    argv = ["train", "--timesteps", "64", "--out", str(tmp_path), "--env"]
+    assert main([*argv, '{"reward_motion": 0.0005}']) == 0
+    assert seen["config"].env_kwargs == {"reward_motion": 0.0005}
+    assert seen["config"].timesteps == 64
