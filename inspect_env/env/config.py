@@ -62,7 +62,8 @@ class InspectStationConfig:
     detector_threads: int = 1
     """torch threads while a learned detector scores a step's segments. 1 is the robust choice
     where other processes share the cores (vector envs, training): two threads measured
-    7 steps/s against 93 under load; on an idle 2-core machine 2 gave 112 against 93."""
+    7 steps/s against 93 under load (64 x 64 raster); on an idle 2-core machine 2 give 64
+    against 52 (128 x 128, ``python -m inspect_env bench-env``)."""
     reward_found: float = 1.0
     """Reward per damage site found."""
     reward_false_alarm: float = 0.25
