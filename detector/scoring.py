@@ -241,7 +241,8 @@ class Detector:
 
     @torch.inference_mode()
     def score_batch(self, clouds: Sequence[np.ndarray], classify: bool = True) -> list[DamageScore]:
-        """Score clouds of any sizes together (one batched forward pass).
+        """Score clouds of any sizes together: the resampled clouds go through the networks as
+        one batch, then every return of each cloud is scored against its own patches.
 
         ``classify=False`` skips the classifier and the thesis's Chamfer score (about a third
         of the time), for callers that need only the damage scores: ``label`` is then -1 and

@@ -40,6 +40,9 @@ MAX_SCORE_BOUND = 1000.0
 """Upper bound of the ``max_score`` observation (scores are clipped to it; real detector
 scores are metres or fractions, far below)."""
 
+BEST_RETURNS_KEPT = 256
+"""Episodes whose :meth:`InspectStationEnv.site_best_returns` an env keeps (oldest dropped)."""
+
 
 class InspectStationEnv(gym.Env):
     """Find damage on a mock space station with a 7-DoF arm carrying a LiDAR.
@@ -128,6 +131,7 @@ class InspectStationEnv(gym.Env):
             cfg.detector_threads,
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
+        self._best_returns: dict[int, np.ndarray] = {}  # episode seed -> site_best_returns
         self._lower, self._upper = _joint_limits()
         self.action_space = (
             spaces.Discrete(cfg.n_viewpoints)
@@ -231,7 +235,6 @@ class InspectStationEnv(gym.Env):
         self._visited = np.zeros(cfg.n_viewpoints, dtype=np.int8)
         self._scans = 0
         self._found: set[int] = set()
-        self._best_returns: np.ndarray | None = None
         self._false_alarms = 0
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
         self._done = False
@@ -293,28 +296,33 @@ class InspectStationEnv(gym.Env):
         """(n_sites,) the most returns any library viewpoint's noise-free scan puts on each
         damage site of the episode.
 
-        Ground truth, for evaluation, never for policies. Computed once per episode (a scan
-        from every library viewpoint, about 0.3 s); the arm and the episode's state are left
-        as they were.
+        Ground truth, for evaluation, never for policies. A scan from every library viewpoint
+        (about 0.3 s), kept per episode seed: a comparison replays the same episodes once per
+        policy. The arm and the episode's state are left as they were.
         """
         if self.station is None:
             raise RuntimeError("call reset() before site_best_returns()")
-        if self._best_returns is None:
-            station, lib = self.station, self.library
-            most = np.zeros(len(station.sites), dtype=np.int64)
-            q_now = station.arm_q
-            for k, viewpoint in enumerate(lib.viewpoints):
-                if viewpoint.duplicate_of >= 0 or not len(most):
-                    continue
-                station.set_arm(viewpoint.qpos)
-                scan, _ = self._scanner.scan(
-                    station, None, lib.nominal_hits(k), lib.nominal_samples(k)
-                )
-                on_site = scan.site_id[scan.site_id >= 0]
-                most = np.maximum(most, np.bincount(on_site, minlength=len(most)))
-            station.set_arm(q_now)
-            self._best_returns = most
-        return self._best_returns.copy()
+        if self.episode_seed not in self._best_returns:
+            self._best_returns[self.episode_seed] = self._scan_every_viewpoint()
+            while len(self._best_returns) > BEST_RETURNS_KEPT:
+                self._best_returns.pop(next(iter(self._best_returns)))
+        return self._best_returns[self.episode_seed].copy()
+
+    def _scan_every_viewpoint(self) -> np.ndarray:
+        station, lib = self.station, self.library
+        most = np.zeros(len(station.sites), dtype=np.int64)
+        if not len(most):
+            return most
+        q_now = station.arm_q
+        for k, viewpoint in enumerate(lib.viewpoints):
+            if viewpoint.duplicate_of >= 0:
+                continue
+            station.set_arm(viewpoint.qpos)
+            scan, _ = self._scanner.scan(station, None, lib.nominal_hits(k), lib.nominal_samples(k))
+            on_site = scan.site_id[scan.site_id >= 0]
+            most = np.maximum(most, np.bincount(on_site, minlength=len(most)))
+        station.set_arm(q_now)
+        return most
 
     def findable_sites(self) -> np.ndarray:
         """Ids of the damage sites some library viewpoint can find: its noise-free scan puts
