@@ -10,12 +10,16 @@ training never sees either.
 from __future__ import annotations
 
 import json
+import os
+import warnings
+import zipfile
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.monitor import Monitor
 from tqdm import tqdm
 
@@ -103,7 +107,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     """
     import torch
     from stable_baselines3 import DQN, PPO
-    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+    from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     torch.set_num_threads(config.threads)
@@ -121,6 +125,8 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     eval_env = DummyVecEnv([_env_fn(config, val_pool)])
     eval_env.seed(VALIDATION_SEED)
     algo_cls = PPO if config.algo == "ppo" else DQN
+    for orphan in (out / "checkpoints").glob(".*.tmp"):  # left by a kill mid-write
+        orphan.unlink()
     checkpoint = latest_checkpoint(out / "checkpoints") if config.resume else None
     if checkpoint is not None:
         model = algo_cls.load(checkpoint, env=venv, tensorboard_log=str(out / "tb"))
@@ -132,7 +138,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         model = _new_model(config, algo_cls, venv, out)
     remaining = config.timesteps - model.num_timesteps
     callbacks = [
-        CheckpointCallback(
+        AtomicCheckpoint(
             max(config.checkpoint_freq // n, 1),
             str(out / "checkpoints"),
             name_prefix="model",
@@ -181,6 +187,39 @@ class TqdmProgress(BaseCallback):
         self._bar.close()
 
 
+class AtomicCheckpoint(CheckpointCallback):
+    """SB3's :class:`CheckpointCallback`, but every file is written to a temporary file and
+    renamed when complete, so a kill mid-write never leaves a truncated checkpoint.
+
+    The replay buffer (DQN) is written before its model, so a model checkpoint that exists
+    has its buffer beside it.
+    """
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq:
+            return True
+        buffer = getattr(self.model, "replay_buffer", None)
+        if self.save_replay_buffer and buffer is not None:
+            path = self._checkpoint_path("replay_buffer_", extension="pkl")
+            _atomic_save(Path(path), self.model.save_replay_buffer)
+        _atomic_save(Path(self._checkpoint_path(extension="zip")), self.model.save)
+        return True
+
+
+def _atomic_save(path: Path, save: Callable[[Any], None]) -> None:
+    """Call ``save(file)`` on a temporary file beside ``path``, fsync it, rename it to ``path``."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "wb") as file:
+            save(file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def _env_fn(config: TrainConfig, pool: list[Path] | None):
     def make() -> gym.Env:
         return make_env(config.station, config.detector, config.arch, pool, **config.env_kwargs)
@@ -225,10 +264,26 @@ def _new_model(config: TrainConfig, algo_cls, venv, out: Path):
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
-    """The checkpoint ``model_<steps>_steps.zip`` with the most steps in ``folder``, or None."""
-    folder = Path(folder)
+    """The readable checkpoint ``model_<steps>_steps.zip`` with the most steps, or None.
+
+    A newer checkpoint that is not a whole zip file (a kill while an older, non-atomic writer
+    wrote it) is skipped with a warning.
+    """
     found = sorted(
-        folder.glob("model_*_steps.zip"),
+        Path(folder).glob("model_*_steps.zip"),
         key=lambda p: int(p.stem.split("_")[1]),
     )
-    return found[-1] if found else None
+    for path in reversed(found):
+        if _readable_zip(path):
+            return path
+        warnings.warn(f"skipping unreadable checkpoint {path}", RuntimeWarning, stacklevel=2)
+    return None
+
+
+def _readable_zip(path: Path) -> bool:
+    """Whether ``path`` is a zip file whose every member passes its CRC check."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return archive.testzip() is None
+    except (OSError, zipfile.BadZipFile, EOFError):
+        return False

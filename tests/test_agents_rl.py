@@ -8,7 +8,7 @@ import inspect_env  # noqa: F401
 from agents.episode import run_episode
 from agents.features import AVAILABLE, VIEWPOINT_FEATURES, ViewpointFeatures
 from agents.policies.scripted import GreedyPolicy
-from agents.rl import TrainConfig, latest_checkpoint, train
+from agents.rl import AtomicCheckpoint, TrainConfig, latest_checkpoint, train
 from agents.rl_policy import SB3Policy
 
 ENV = {"scan_budget": 4}
@@ -63,8 +63,14 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path, torch_one_thread):
     assert latest_checkpoint(tmp_path / "ppo" / "checkpoints").name == "model_128_steps.zip"
     assert (tmp_path / "ppo" / "eval" / "evaluations.npz").exists()
     assert any((tmp_path / "ppo" / "tb").rglob("events.out.tfevents*"))
-    resumed = train(_config(tmp_path, timesteps=256), progress=False)
+    # A kill while an old, non-atomic writer wrote a newer checkpoint: a 0-byte file.
+    (tmp_path / "ppo" / "checkpoints" / "model_192_steps.zip").write_bytes(b"")
+    orphan = tmp_path / "ppo" / "checkpoints" / ".model_192_steps.zip.tmp"  # a kill mid-write
+    orphan.write_bytes(b"PK")
+    with pytest.warns(RuntimeWarning, match="skipping unreadable checkpoint .*model_192"):
+        resumed = train(_config(tmp_path, timesteps=256), progress=False)
     assert latest_checkpoint(tmp_path / "ppo" / "checkpoints").name == "model_256_steps.zip"
+    assert not orphan.exists()
     policy = SB3Policy.load(str(resumed))
     assert type(policy.model).__name__ == "PPO" and policy.model.num_timesteps == 256
     env = gym.make("InspectStation-v0", detector="oracle", **ENV)
@@ -73,6 +79,25 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path, torch_one_thread):
     assert len(set(views)) == len(views)  # visited viewpoints are masked out
     env.close()
     assert final.exists()
+
+
+def test_checkpoints_are_written_atomically(tmp_path):
+    """A save interrupted part-way leaves neither a checkpoint nor a temporary file."""
+
+    class Model:
+        num_timesteps = 512
+        replay_buffer = None
+
+        def save(self, file):
+            file.write(b"PK\x03\x04 half a zip")
+            raise KeyboardInterrupt
+
+    callback = AtomicCheckpoint(1, str(tmp_path), name_prefix="model")
+    callback.model, callback.n_calls, callback.num_timesteps = Model(), 1, 512
+    with pytest.raises(KeyboardInterrupt):
+        callback.on_step()
+    assert list(tmp_path.iterdir()) == []
+    assert latest_checkpoint(tmp_path) is None
 
 
 def test_dqn_trains_on_the_discrete_mode(tmp_path, torch_one_thread):
