@@ -2,18 +2,24 @@
 
 The file is ``torch.save`` of a plain dict, loadable with ``torch.load(weights_only=True)``::
 
-    {"format": "inspect-detector", "format_version": 1,
+    {"format": "inspect-detector", "format_version": 2,
      "config": {PointNetConfig fields}, "state_dict": {name: tensor},
+     "weights_sha256": {name: hex digest of the tensor's dtype, shape and bytes},
      "label_map": {class name: index}, "normalization": {...},
      "thresholds": {name: float}, "metadata": {..., "torch_version": str}}
 
 Only plain containers (dict, list, tuple), str, int, float, bool, None and tensors are stored;
 numpy scalars and arrays are converted to Python numbers and lists on saving. Files are written
 atomically (a temporary file in the same folder, then ``os.replace``).
+
+On loading every tensor must match its stored hash and be finite, or a :class:`CheckpointError`
+names the file and the tensor. Version 1 files (no hashes) still load: their tensors are checked
+for finiteness and the zip's CRCs for overwritten bytes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import pickle
@@ -34,8 +40,8 @@ from detector.scoring import Detector, DetectorNet, ModelConfig
 FORMAT = "inspect-detector"
 """Marker stored under ``"format"``."""
 
-FORMAT_VERSION = 1
-"""Newest ``format_version`` this code writes and reads."""
+FORMAT_VERSION = 2
+"""Newest ``format_version`` this code writes and reads (2 added ``weights_sha256``)."""
 
 DEFAULT_THRESHOLD = "default"
 """Name under which a single float ``threshold`` is stored."""
@@ -189,16 +195,73 @@ def _payload(
     metadata: Mapping[str, Any],
 ) -> dict:
     """The entries every checkpoint holds (see the module docstring)."""
+    state_dict = {k: v.detach().cpu() for k, v in module.state_dict().items()}
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "config": _to_plain(dict(config), "config"),
-        "state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+        "state_dict": state_dict,
+        "weights_sha256": weights_sha256(state_dict),
         "label_map": dict(label_map),
         "normalization": _to_plain(dict(normalization), "normalization"),
         "thresholds": thresholds,
         "metadata": _to_plain({**metadata, "torch_version": torch.__version__}, "metadata"),
     }
+
+
+def _tensor_sha256(tensor: torch.Tensor) -> str:
+    """Hex SHA-256 of a tensor's dtype, shape and bytes."""
+    flat = tensor.detach().cpu().contiguous().reshape(-1)
+    digest = hashlib.sha256(f"{flat.dtype} {tuple(tensor.shape)}".encode())
+    digest.update(flat.view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def weights_sha256(state_dict: Mapping[str, torch.Tensor]) -> dict[str, str]:
+    """``{tensor name: hex SHA-256}`` of a state dict, as stored under ``"weights_sha256"``."""
+    return {name: _tensor_sha256(t) for name, t in state_dict.items()}
+
+
+def _tensors(value: Any, where: str):
+    """``(name, tensor)`` for every tensor inside nested dicts, lists and tuples."""
+    if isinstance(value, torch.Tensor):
+        yield where, value
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            yield from _tensors(v, f"{where}[{k!r}]" if where else str(k))
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            yield from _tensors(v, f"{where}[{i}]")
+
+
+def _check_tensors(path: Path, data: dict) -> None:
+    """Raise :class:`CheckpointError` for a weight that fails its hash or any non-finite tensor."""
+    state_dict = data["state_dict"]
+    if not isinstance(state_dict, Mapping):
+        raise _incompatible(path, "state_dict is not a dict")
+    if data["format_version"] >= 2:
+        stored = data.get("weights_sha256")
+        if not isinstance(stored, Mapping) or set(stored) != set(state_dict):
+            raise _corrupt(path, "its weights_sha256 does not list exactly the stored tensors")
+        for name, tensor in state_dict.items():
+            if not isinstance(tensor, torch.Tensor) or _tensor_sha256(tensor) != stored[name]:
+                raise _corrupt(path, f"tensor {name!r} does not match its stored SHA-256")
+    for name, tensor in _tensors({k: data.get(k) for k in ("state_dict", "optimizer")}, ""):
+        if tensor.is_floating_point() or tensor.is_complex():
+            bad = int((~torch.isfinite(tensor)).sum())
+            if bad:
+                raise _corrupt(
+                    path, f"tensor {name} has {bad} non-finite values of {tensor.numel()}"
+                )
+    if data["format_version"] < 2:  # no hashes: at least the zip's CRCs catch overwritten bytes
+        with zipfile.ZipFile(path) as archive:
+            member = archive.testzip()
+        if member is not None:
+            raise _corrupt(path, f"zip member {member} fails its CRC check")
+
+
+def _corrupt(path: Path, why: str) -> CheckpointError:
+    return CheckpointError(f"checkpoint {path} is corrupt: {why}")
 
 
 def _load_state(path: Path, module: torch.nn.Module, state_dict: Any) -> None:
@@ -324,6 +387,7 @@ def _read_payload(path: Path, map_location: str | torch.device) -> dict:
     missing = [k for k in _KEYS if k not in data]
     if missing:
         raise _incompatible(path, f"missing entries {missing}")
+    _check_tensors(path, data)
     return data
 
 

@@ -142,6 +142,22 @@ def test_save_load_round_trip_and_clear_errors(trained, tmp_path):
         detector.load(broken)
 
 
+def test_nan_weights_in_the_patch_autoencoder_are_refused(tmp_path):
+    net = DetectorNet(TINY)
+    with torch.no_grad():
+        net.patch_ae.to_latent.bias[0] = float("nan")
+    path = save_detector(tmp_path / "nan.pt", Detector(net, threshold=0.01), {})
+    with pytest.raises(CheckpointError, match=r"nan.pt is corrupt: tensor .*patch_ae.to_latent"):
+        detector.load(path)
+
+
+def test_shipped_detector_carries_weight_hashes():
+    raw = torch.load(detector.SHIPPED_MODEL, weights_only=True)
+    assert set(raw["weights_sha256"]) == set(raw["state_dict"])
+    assert detector.SHIPPED_MODEL.stat().st_size <= 20e6
+    detector.load()
+
+
 def test_training_resumes_from_last_checkpoint(trained):
     root, _ = trained
     lines = (root / "run" / "log.csv").read_text().strip().splitlines()

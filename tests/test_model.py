@@ -15,6 +15,7 @@ from detector.checkpoint import (
     CheckpointError,
     load_checkpoint,
     save_checkpoint,
+    weights_sha256,
 )
 from detector.model import (
     LABEL_MAP,
@@ -357,6 +358,59 @@ def test_incompatible_checkpoints(tmp_path, change, message):
     with pytest.raises(CheckpointError, match="is incompatible") as info:
         load_checkpoint(path)
     assert message in str(info.value)
+
+
+def _overwrite_tensor_bytes(path, tensor: torch.Tensor) -> None:
+    """Overwrite a stored tensor's bytes in place, as a bad disk or a bad copy would."""
+    data, old = path.read_bytes(), tensor.numpy().tobytes()
+    assert data.count(old) == 1
+    path.write_bytes(data.replace(old, bytes(len(old))))
+
+
+def test_overwritten_weight_bytes_fail_the_hash(tmp_path):
+    path = save_checkpoint(tmp_path / "det.pt", _model(), normalization={}, metadata={})
+    weights = torch.load(path, weights_only=True)["state_dict"]
+    name = "decoder.0.linear.weight"
+    assert name in weights
+    _overwrite_tensor_bytes(path, weights[name])
+    with pytest.raises(CheckpointError, match=f"det.pt is corrupt: tensor '{name}' does not"):
+        load_checkpoint(path)
+
+
+def _rewrite(path, change) -> None:
+    payload = torch.load(path, weights_only=True)
+    change(payload)
+    torch.save(payload, path)
+
+
+def test_non_finite_weights_are_refused_naming_the_tensor(tmp_path):
+    path = save_checkpoint(tmp_path / "nan.pt", _model(), normalization={}, metadata={})
+
+    def poison(payload):  # NaN written by a diverged training run: the hash matches
+        payload["state_dict"]["convs.1.linear.bias"][3] = math.nan
+        payload["weights_sha256"] = weights_sha256(payload["state_dict"])
+
+    _rewrite(path, poison)
+    with pytest.raises(CheckpointError, match=r"nan.pt is corrupt: tensor .*convs.1.linear.bias"):
+        load_checkpoint(path)
+
+
+def test_hashless_version_1_files_still_load_with_tensor_and_crc_checks(tmp_path):
+    path = save_checkpoint(tmp_path / "v1.pt", _model(), normalization={}, metadata={})
+
+    def downgrade(payload):
+        payload["format_version"] = 1
+        del payload["weights_sha256"]
+
+    _rewrite(path, downgrade)
+    ckpt = load_checkpoint(path)
+    assert ckpt.format_version == 1
+    _overwrite_tensor_bytes(path, ckpt.model.state_dict()["decoder.0.linear.weight"])
+    with pytest.raises(CheckpointError, match="v1.pt is corrupt: zip member .* CRC"):
+        load_checkpoint(path)
+    _rewrite(path, lambda p: p.update(format_version=2))  # a version 2 file must have hashes
+    with pytest.raises(CheckpointError, match="v1.pt is corrupt: its weights_sha256"):
+        load_checkpoint(path)
 
 
 # --- learning -------------------------------------------------------------------------------
