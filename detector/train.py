@@ -14,14 +14,18 @@ the ``inspect-clouds`` format:
 The last ``val_fraction`` of the records (whole stations, since captures are written station by
 station) is held out: it drives early stopping and calibrates the threshold (the
 ``1 - target_fpr`` quantile of its normal clouds' scores). Every epoch writes ``last.pt`` (with
-the optimiser state, for resuming) and, when validation improves, ``best.pt``; ``log.csv``
-gets a line per epoch. Rerunning the same command resumes from ``last.pt``.
+the optimiser state and the numpy, torch and Python RNG states, for resuming) and, when
+validation improves, ``best.pt``; then ``log.csv`` gets the epoch's line. Rerunning the same
+command resumes from ``last.pt`` bit-identically to a run that was never interrupted; the log is
+first made to end at ``last.pt``'s epoch (a kill between the save and the log line loses no
+line, and none is repeated), and temporary files of an interrupted save are removed.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -201,14 +205,22 @@ def train(
     net = DetectorNet(model)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     start_epoch, best, stale, minutes_before = 0, math.inf, 0, 0.0
+    rng = np.random.default_rng([config.seed, 0])
+    log_path = out / "log.csv"
+    for orphan in out.glob(".*.tmp"):  # left by a kill during an atomic save
+        orphan.unlink()
     if (out / "last.pt").exists():
         state = load_training_state(out / "last.pt", net, optimizer)
         start_epoch, best, stale = state["epoch"] + 1, state["best"], state["stale"]
         minutes_before = state.get("minutes", 0.0)
-    rng = np.random.default_rng([config.seed, start_epoch])
+        if "rng" in state:
+            _set_rng_state(state["rng"], rng)
+        else:  # written before the RNG states were saved
+            rng = np.random.default_rng([config.seed, start_epoch])
+        if "log" in state:
+            _truncate_log(log_path, state["log"])
     started = time.monotonic()
     n = model.scoring.n_points
-    log_path = out / "log.csv"
     for epoch in range(start_epoch, config.epochs):
         net.train()
         order = rng.permutation(train_idx)
@@ -235,6 +247,7 @@ def train(
             h_loss = point_loss(net, patches, sampled, mask, model, config.damage_pos_weight)
             # patch error is in metres: ~1 mm -> 0.1
             loss = c_loss + 100.0 * p_loss + config.point_weight * h_loss
+            _check_finite(loss.item(), epoch, f"training loss (step {bar.n + 1})", config)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -246,6 +259,7 @@ def train(
             )
         net.eval()
         val = _validate(net, clouds, masks, labels, damaged, val_idx, model, config)
+        _check_finite(val["loss"], epoch, "validation loss", config)
         train_means = totals / max(len(steps), 1)
         improved = val["loss"] < best
         best, stale = (val["loss"], 0) if improved else (best, stale + 1)
@@ -258,7 +272,6 @@ def train(
             **{f"val_{k}": v for k, v in val.items()},
             "minutes": minutes_before + (time.monotonic() - started) / 60,
         }
-        _append_csv(log_path, row)
         detector = calibrate(net, clouds, labels, damaged, train_idx, val_idx, config)
         metadata = {
             "data": str(data),
@@ -274,10 +287,18 @@ def train(
             detector,
             metadata,
             optimizer=optimizer,
-            training={"epoch": epoch, "best": best, "stale": stale, "minutes": row["minutes"]},
+            training={
+                "epoch": epoch,
+                "best": best,
+                "stale": stale,
+                "minutes": row["minutes"],
+                "log": row,
+                "rng": _rng_state(rng),
+            },
         )
         if improved:
             save_detector(out / "best.pt", detector, metadata)
+        _append_csv(log_path, row)  # after the save: a resumed run writes no row twice
         timed_out = row["minutes"] > config.max_minutes
         if stale >= config.patience or timed_out:
             break
@@ -360,6 +381,47 @@ def _score_all(detector: Detector, clouds: list[np.ndarray], batch: int = 64):
     for i in range(0, len(clouds), batch):
         results.extend(detector.score_batch(clouds[i : i + batch]))
     return results
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or infinite."""
+
+
+def _check_finite(loss: float, epoch: int, what: str, config: TrainConfig) -> None:
+    if not math.isfinite(loss):
+        raise TrainingDiverged(
+            f"training diverged in epoch {epoch + 1}: {what} is {loss}; lower "
+            f"TrainConfig.learning_rate (now {config.learning_rate}) and train again "
+            "(last.pt and best.pt hold the last finite epoch)"
+        )
+
+
+def _rng_state(rng: np.random.Generator) -> dict:
+    """The numpy, torch and Python RNG states, as plain data a checkpoint can hold."""
+    return {
+        "numpy": rng.bit_generator.state,
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(state: dict, rng: np.random.Generator) -> None:
+    rng.bit_generator.state = state["numpy"]
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+
+
+def _truncate_log(path: Path, last: dict) -> None:
+    """Make ``log.csv`` end with the row of the checkpoint's epoch ``last``, atomically."""
+    rows = []
+    if path.exists():
+        with path.open(newline="") as handle:
+            rows = [r for r in csv.DictReader(handle) if int(r["epoch"]) < last["epoch"]]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    for row in [*rows, last]:
+        _append_csv(tmp, row)
+    tmp.replace(path)
 
 
 def _append_csv(path: Path, row: dict) -> None:

@@ -168,6 +168,52 @@ def test_training_resumes_from_last_checkpoint(trained):
     assert len(lines) == 1 + 16 and lines[-1].startswith("16,")
 
 
+def _train_config(epochs: int) -> TrainConfig:
+    return TrainConfig(epochs=epochs, batch_size=8, learning_rate=3e-3, patience=20)
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("small") / "data"
+    rng = np.random.default_rng(8)
+    write_dataset(
+        root, records(rng, 40, 0.25), generator={"name": "skins"}, seed=0, sources=["synthetic"]
+    )
+    return root
+
+
+def _log_rows(run) -> list[dict]:
+    import csv
+
+    with (run / "log.csv").open(newline="") as handle:
+        return [{k: v for k, v in r.items() if k != "minutes"} for r in csv.DictReader(handle)]
+
+
+def test_resumed_training_is_bit_identical_to_an_uninterrupted_run(small_data, tmp_path):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    train(small_data, straight, TINY, _train_config(3), show_progress=False)
+    train(small_data, resumed, TINY, _train_config(2), show_progress=False)
+    # A kill after epoch 2's checkpoint but before its log row, and one during a later save.
+    log = resumed / "log.csv"
+    log.write_text("".join(log.read_text().splitlines(keepends=True)[:-1]))
+    (resumed / ".last.pt.x1y2z3.tmp").write_bytes(b"half a checkpoint")
+    train(small_data, resumed, TINY, _train_config(3), show_progress=False)
+    assert not list(resumed.glob(".*.tmp"))
+    assert [r["epoch"] for r in _log_rows(resumed)] == ["1", "2", "3"]
+    assert _log_rows(resumed) == _log_rows(straight)
+    a, b = (torch.load(r / "last.pt", weights_only=True) for r in (straight, resumed))
+    assert a["weights_sha256"] == b["weights_sha256"]
+    assert a["thresholds"] == b["thresholds"]
+
+
+def test_diverged_training_says_so(small_data, tmp_path, monkeypatch):
+    from detector import train as train_module
+
+    monkeypatch.setattr(train_module, "patch_loss", lambda *a, **k: torch.tensor(float("nan")))
+    with pytest.raises(RuntimeError, match=r"training diverged in epoch 1: training loss .* nan"):
+        train(small_data, tmp_path / "run", TINY, _train_config(1), show_progress=False)
+
+
 def test_calibration_gives_the_asked_false_positive_rate():
     rng = np.random.default_rng(5)
     normal, damaged = rng.normal(0, 1, 20000), rng.normal(3, 1, 2000)
