@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from agents.features import ViewpointFeatures
 from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from detector.validation import check_finite_fields
 
 ALGOS = ("ppo", "dqn")
 ARCHS = ("viewpoint", "mlp")
@@ -58,6 +59,7 @@ class TrainConfig:
     ent_coef: float = 0.01
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
         if self.arch not in ARCHS:

@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from detector.validation import check_finite_fields
+
 LABELS: tuple[str, ...] = ("cone", "cube", "cylinder", "pyramid")
 """Class names in label order (the thesis's alphabetical map: cone 0, cube 1, cylinder 2,
 pyramid 3)."""
@@ -105,6 +107,7 @@ class PointNetConfig:
     """Activation of every hidden layer: "relu" or "tanh"."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         for name in ("n_points", "base_width"):
             _positive_int(getattr(self, name), name)
         if isinstance(self.n_classes, bool) or not isinstance(self.n_classes, int | np.integer):

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from detector.patch_model import TupleFields, mlp, shared_max
+from detector.validation import check_finite_fields
 
 N_POINT_FEATURES = 5
 
@@ -35,6 +36,7 @@ class PointHeadConfig(TupleFields):
     """Metres to network units for heights and residuals (100: centimetres)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         for name in ("context_widths", "head_widths"):
             widths = getattr(self, name)
             if not widths or min(widths) < 1:

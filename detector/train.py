@@ -49,6 +49,7 @@ from detector.scoring import (
     patch_heights,
     point_outputs,
 )
+from detector.validation import check_finite_fields
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ class TrainConfig:
     """Stop after this much wall time (the epoch in progress finishes)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         checks = {
             "epochs": self.epochs >= 1,
             "batch_size": self.batch_size >= 2,

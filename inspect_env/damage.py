@@ -52,6 +52,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from trimesh.remesh import subdivide
 
+from detector.validation import check_finite_fields
+
 __all__ = [
     "CELL_EDGE_FRACTION",
     "DEFAULT_MAX_FACES",
@@ -176,6 +178,7 @@ class TierSpec:
     max_depth: float
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         lo, hi = _check_range(
             "TierSpec.radius_range", self.radius_range, 0.0, np.inf, low_open=True
         )
@@ -222,6 +225,7 @@ class DamageConfig:
     ramp_position: tuple[float, float] = (0.2, 0.8)
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         object.__setattr__(self, "n_sites", _check_n_sites(self.n_sites))
         if not isinstance(self.tier, str) or self.tier not in TIERS:
             raise ValueError(

@@ -39,15 +39,23 @@ SAMPLING_EDGE = 1.0
 for flat faces; curved ones keep the SAGITTA bound), metres."""
 
 
+def _numbers(entry: dict[str, Any], key: str, where: str) -> np.ndarray:
+    """Field ``key`` of ``entry`` as a float array, or a ValueError naming ``where`` and it."""
+    try:
+        return np.asarray(entry[key], dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: field {key!r} must be numbers, got {entry[key]!r}") from None
+
+
 def _quat_from_entry(entry: dict[str, Any], where: str) -> np.ndarray:
     if "quat" in entry and "euler" in entry:
         raise ValueError(f"{where}: give either field 'euler' or field 'quat', not both")
     if "quat" in entry:
-        quat = np.asarray(entry["quat"], dtype=float)
+        quat = _numbers(entry, "quat", where)
         if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
             raise ValueError(f"{where}: field 'quat' must be 4 finite numbers [w, x, y, z]")
         return quat / np.linalg.norm(quat)
-    euler = np.asarray(entry.get("euler", [0.0, 0.0, 0.0]), dtype=float)
+    euler = _numbers(entry, "euler", where) if "euler" in entry else np.zeros(3)
     if euler.shape != (3,) or not np.all(np.isfinite(euler)):
         raise ValueError(f"{where}: field 'euler' must be 3 finite angles (intrinsic XYZ, rad)")
     x, y, z, w = Rotation.from_euler("XYZ", euler).as_quat()
@@ -57,7 +65,7 @@ def _quat_from_entry(entry: dict[str, Any], where: str) -> np.ndarray:
 def _vector(entry: dict[str, Any], key: str, where: str) -> np.ndarray:
     if key not in entry:
         raise ValueError(f"{where}: missing field {key!r}")
-    value = np.asarray(entry[key], dtype=float)
+    value = _numbers(entry, key, where)
     if value.shape != (3,) or not np.all(np.isfinite(value)):
         raise ValueError(f"{where}: field {key!r} must be 3 finite numbers, got {entry[key]!r}")
     return value
@@ -196,11 +204,12 @@ def parse_component(entry: dict[str, Any], index: int = 0) -> Component:
     for key in ("name", "shape", "size", "pos"):
         if key not in entry:
             raise ValueError(f"{where}: missing field {key!r}")
-    check_shape(entry["shape"], entry["size"], where)
+    size = _numbers(entry, "size", where)
+    check_shape(entry["shape"], size, where)
     return Component(
         name=str(entry["name"]),
         shape=entry["shape"],
-        size=tuple(float(s) for s in entry["size"]),
+        size=tuple(float(s) for s in size),
         pos=_vector(entry, "pos", where),
         quat=_quat_from_entry(entry, where),
     )

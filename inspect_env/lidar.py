@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from detector.validation import check_finite_fields
 from inspect_env.station import STATION_GROUP, Station
 
 DAMAGE_MIN_DEPTH = 0.001
@@ -47,6 +48,7 @@ class LidarConfig:
     of a small rotation vector, radians."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         for name in ("rows", "cols"):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:

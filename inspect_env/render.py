@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from detector.validation import check_finite_fields
 from inspect_env.lidar import Scan
 from inspect_env.station import Station
 
@@ -33,6 +34,9 @@ class CameraView:
     distance_scale: float = 0.9
     lookat: tuple[float, float, float] | None = None
     distance: float | None = None
+
+    def __post_init__(self) -> None:
+        check_finite_fields(self)
 
     @classmethod
     def looking_from(

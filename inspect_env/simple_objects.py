@@ -35,6 +35,7 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from detector.dataset import LABELS, CloudRecord, Dataset, DatasetWriter, resume_range
+from detector.validation import check_finite_fields
 from inspect_env.damage import DamageConfig, damage_whole_object
 from inspect_env.progress import progress
 from inspect_env.shapes import primitive_mesh, sample_surface
@@ -92,6 +93,7 @@ class SimpleObjectsConfig:
     """``damaged`` style only: crater depth scale, fraction of the object's diagonal."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         if self.style not in STYLES:
             raise ValueError(f"SimpleObjectsConfig.style: {self.style!r}; allowed: {STYLES}")
         if self.per_object < 1:

@@ -52,6 +52,11 @@ def test_euler_is_intrinsic_xyz():
         (lambda d: d["components"][6].update(pos=[40.0, 0.0, 0.0]), ["logistics_block", "view"]),
         (lambda d: d["components"][7].update(name="habitat"), ["habitat", "name"]),
         (lambda d: d["components"][0].update(quat=[0, 0, 0, 0]), ["habitat", "quat"]),
+        (lambda d: d["components"][1].update(size="big"), ["power_module", "'size'", "big"]),
+        (lambda d: d["components"][1].update(size=[1.5, "big"]), ["power_module", "'size'"]),
+        (lambda d: d["components"][2].update(pos=[0, "x", 0]), ["thruster_nozzle", "'pos'"]),
+        (lambda d: d["components"][0].update(euler={"x": 1}), ["habitat", "'euler'"]),
+        (lambda d: d["arm_bases"][0].update(quat="up"), ["arm base", "'quat'"]),
     ],
 )
 def test_bad_layouts_name_the_component_and_field(mutate, words):
