@@ -28,7 +28,12 @@ class StepRecord:
     false_alarms: int
     segments: list[dict]
     new_found: list[dict]
-    new_false_alarms: list[str]
+    new_false_alarms: list
+    """Segment rule: component names; map rule: the detections (dicts) judged false."""
+    detections: list[dict]
+    """The evidence map's detections after this scan (``info["detections"]``)."""
+    by_rule: dict
+    """Found sites and false alarms so far under each finding rule (``info["by_rule"]``)."""
     joint_travel: float
     motion_time: float
     collided: bool
@@ -51,6 +56,14 @@ class EpisodeRecord:
     findable_sites: tuple[int, ...] | None = None
     """Ids of the sites some library viewpoint can find (``env.findable_sites()``; ground
     truth, read after the episode), or None where the env does not say."""
+    site_centers: tuple[tuple[float, float, float], ...] = ()
+    """Ground truth, for the evaluator: every site's centre (world, metres) ..."""
+    site_radii: tuple[float, ...] = ()
+    """... and radius."""
+    match_tolerance: float = 0.05
+    """The env's ``evidence.match_tolerance``: how far beyond its radius a site is matched."""
+    finding: str = "map"
+    """The env's finding rule."""
 
     @property
     def scans(self) -> int:
@@ -77,6 +90,16 @@ class EpisodeRecord:
     @property
     def false_alarms(self) -> int:
         return self.steps[-1].false_alarms if self.steps else 0
+
+    def found_curve_by_rule(self, rule: str) -> np.ndarray:
+        """(budget + 1,) sites found after each scan under a finding rule."""
+        counts = [s.by_rule.get(rule, {}).get("found_sites", 0) for s in self.steps]
+        return _held([0, *counts], self.budget)
+
+    @property
+    def detections(self) -> list[dict]:
+        """The detections after the last scan."""
+        return self.steps[-1].detections if self.steps else []
 
     @property
     def found_sites(self) -> int:
@@ -107,7 +130,7 @@ def run_episode(
     Parameters
     ----------
     env
-        An ``InspectStation-v0`` env (possibly wrapped).
+        An ``InspectStation-v1`` env (possibly wrapped).
     policy
         Any :class:`agents.policies.Policy`; it is reset with the same seed.
     seed
@@ -138,6 +161,7 @@ def run_episode(
     bar.close()
     reported = getattr(policy, "reported", None)
     findable = getattr(base, "findable_sites", None)
+    sites = base.station.sites
     return EpisodeRecord(
         policy=policy.name,
         seed=seed,
@@ -148,6 +172,10 @@ def run_episode(
         steps=steps,
         reported=reported() if callable(reported) else None,
         findable_sites=tuple(int(i) for i in findable()) if callable(findable) else None,
+        site_centers=tuple(tuple(float(v) for v in s.center_world) for s in sites),
+        site_radii=tuple(float(s.radius) for s in sites),
+        match_tolerance=float(base.config.evidence.match_tolerance),
+        finding=str(base.config.finding),
     )
 
 
@@ -166,7 +194,9 @@ def _step_record(scan: int, action, obs, reward: float, info: dict) -> StepRecor
         false_alarms=int(info["false_alarms"]),
         segments=[_plain(s) for s in info["segments"]],
         new_found=[_plain(s) for s in info["new_found"]],
-        new_false_alarms=[str(c) for c in info["new_false_alarms"]],
+        new_false_alarms=[_plain(c) for c in info["new_false_alarms"]],
+        detections=[_plain(d) for d in info.get("detections", [])],
+        by_rule=_plain(info.get("by_rule", {})),
         joint_travel=float(info["joint_travel"]),
         motion_time=float(info["motion_time"]),
         collided=bool(info["collided"]),

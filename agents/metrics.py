@@ -8,6 +8,7 @@ import numpy as np
 
 from agents.episode import EpisodeRecord
 from agents.policies.base import segment_flagged
+from inspect_env.env.task import average_precision, match_detections
 
 
 @dataclass(frozen=True)
@@ -19,7 +20,9 @@ class EpisodeMetrics:
     """
 
     recall: float
-    """Fraction of the damage sites found within the scan budget."""
+    """Fraction of the damage sites found within the scan budget (the env's finding rule)."""
+    recall_segment: float
+    """The same under the per-scan segment rule (``finding="segment"``, ``v0``'s)."""
     recall_at_10: float
     """Fraction found within the first 10 scans."""
     findable_recall: float
@@ -32,7 +35,18 @@ class EpisodeMetrics:
     """Mean over scans 1..budget of the station coverage so far."""
     coverage: float
     false_alarms: int
-    """Detector false alarms the env counted (flagged segments with no damage)."""
+    """False alarms the env counted under its rule (map: detections matching no site when
+    first reported; segment: flagged segments with no damage)."""
+    false_alarms_segment: int
+    """Flagged segments with no damage (the segment rule), whatever the env's rule."""
+    precision: float
+    """Fraction of the final detections that match a site; NaN without detections."""
+    average_precision: float
+    """Average precision of the final detections ranked by evidence against the sites
+    (:func:`inspect_env.env.task.average_precision`); NaN without damage."""
+    localisation_error: float
+    """Median distance (m) from each found site's centre to the nearest final detection
+    centre matching it; NaN where none is matched."""
     reported_false_alarms: int
     """Components the policy reports as damaged that carry no found damage."""
     arm_travel: float
@@ -70,12 +84,16 @@ def episode_metrics(episode: EpisodeRecord, damaged_components: set[str]) -> Epi
         scans_to_all = float(hit[0]) if len(hit) else float("nan")
     else:
         recall = recall10 = auc_found = scans_to_all = float("nan")
+    seg = episode.found_curve_by_rule("segment")
+    recall_segment = float(seg[-1] / total) if total > 0 else float("nan")
+    detection_figures = _detection_figures(episode)
     findable = set(episode.findable_sites or ())
     findable_recall = (
         len(episode.found_site_ids & findable) / len(findable) if findable else float("nan")
     )
     return EpisodeMetrics(
         recall=recall,
+        recall_segment=recall_segment,
         recall_at_10=recall10,
         findable_recall=findable_recall,
         scans_to_all=scans_to_all,
@@ -83,6 +101,12 @@ def episode_metrics(episode: EpisodeRecord, damaged_components: set[str]) -> Epi
         auc_coverage=float(cover[1:].mean()),
         coverage=float(cover[-1]),
         false_alarms=episode.false_alarms,
+        false_alarms_segment=int(
+            episode.steps[-1].by_rule.get("segment", {}).get("false_alarms", 0)
+            if episode.steps
+            else 0
+        ),
+        **detection_figures,
         reported_false_alarms=len(set(reported_components(episode)) - damaged_components),
         arm_travel=episode.arm_travel,
         motion_time=episode.motion_time,
@@ -98,3 +122,20 @@ def reported_components(episode: EpisodeRecord) -> list[str]:
         s["component"] for step in episode.steps for s in step.segments if segment_flagged(s)
     }
     return sorted(flagged)
+
+
+def _detection_figures(episode: EpisodeRecord) -> dict[str, float]:
+    """Precision, average precision and localisation error of the final detections."""
+    detections = episode.detections
+    centers = np.array([d["center_world"] for d in detections], dtype=float).reshape(-1, 3)
+    sites = np.array(episode.site_centers, dtype=float).reshape(-1, 3)
+    match = match_detections(centers, sites, episode.site_radii, episode.match_tolerance)
+    precision = float((match >= 0).mean()) if len(match) else float("nan")
+    evidence = np.array([d["evidence"] for d in detections], dtype=float)
+    ap = average_precision(evidence, match, len(sites))
+    errors = []
+    for site in np.unique(match[match >= 0]):
+        distance = np.linalg.norm(centers[match == site] - sites[site], axis=1)
+        errors.append(distance.min())
+    error = float(np.median(errors)) if errors else float("nan")
+    return {"precision": precision, "average_precision": ap, "localisation_error": error}

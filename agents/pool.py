@@ -40,7 +40,7 @@ def pool_layouts(n: int, folder: Path, first_seed: int = 0) -> list[Path]:
 
 
 class StationPool(gym.Env):
-    """One ``InspectStation-v0`` per layout path; each reset picks one with the reset's seed.
+    """One ``InspectStation-v1`` per layout path; each reset picks one with the reset's seed.
 
     ``reset(options={"layout_index": i})`` picks layout ``i`` instead (the comparison uses
     this to give every policy the same stations). ``unwrapped`` is the env of the current
@@ -63,7 +63,7 @@ class StationPool(gym.Env):
 
     def _env(self, i: int) -> gym.Env:
         if i not in self._envs:
-            self._envs[i] = gym.make("InspectStation-v0", station=self.layouts[i], **self._kwargs)
+            self._envs[i] = gym.make("InspectStation-v1", station=self.layouts[i], **self._kwargs)
         return self._envs[i]
 
     @property

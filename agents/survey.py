@@ -51,7 +51,7 @@ def survey(config: SurveyConfig, show_progress: bool = True) -> dict:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     env = gym.make(
-        "InspectStation-v0",
+        "InspectStation-v1",
         station=config.station,
         detector=config.detector,
         damage_tier=config.damage_tier,

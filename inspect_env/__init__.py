@@ -4,8 +4,9 @@ The simulation core: station layouts (:func:`load_layout`, :func:`random_layout`
 synthesis (:class:`DamageConfig`), the arm and the world (:func:`build_station`) and the LiDAR
 (:class:`Lidar`, :class:`LidarConfig`). Off-screen rendering uses EGL on headless Linux.
 
-The Gymnasium environment: ``import inspect_env`` registers ``InspectStation-v0``
-(:class:`InspectStationEnv`, configured by :class:`InspectStationConfig`).
+The Gymnasium environment: ``import inspect_env`` registers ``InspectStation-v1``
+(:class:`InspectStationEnv`, configured by :class:`InspectStationConfig`), and the deprecated
+``InspectStation-v0`` (the same env with the per-scan segment finding rule).
 """
 
 import os
@@ -22,18 +23,22 @@ from inspect_env.lidar import Lidar, LidarConfig, Scan  # noqa: E402
 from inspect_env.procedural import random_layout  # noqa: E402
 from inspect_env.station import DamageSite, Station, SurfaceSamples, build_station  # noqa: E402
 
-ENV_ID = "InspectStation-v0"
+ENV_ID = "InspectStation-v1"
+DEPRECATED_ENV_IDS = {"InspectStation-v0": {"finding": "segment"}}
+"""Older versions still registered, with the defaults that reproduce them."""
 
 
 def _register() -> None:
     import gymnasium as gym
 
-    if ENV_ID not in gym.registry:
-        gym.register(
-            id=ENV_ID,
-            entry_point="inspect_env.env.environment:InspectStationEnv",
-            max_episode_steps=None,
-        )
+    for env_id, kwargs in ((ENV_ID, {}), *DEPRECATED_ENV_IDS.items()):
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point="inspect_env.env.environment:InspectStationEnv",
+                max_episode_steps=None,
+                kwargs=kwargs,
+            )
 
 
 _register()

@@ -32,7 +32,7 @@ def _config(tmp_path, algo="ppo", timesteps=128):
 
 
 def test_features_mask_visited_viewpoints():
-    env = ViewpointFeatures(gym.make("InspectStation-v0", detector="oracle", **ENV))
+    env = ViewpointFeatures(gym.make("InspectStation-v1", detector="oracle", **ENV))
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs)
     assert obs["viewpoints"].shape == (env.action_space.n, len(VIEWPOINT_FEATURES))
@@ -42,7 +42,7 @@ def test_features_mask_visited_viewpoints():
 
 
 def test_nbv_utility_feature_points_at_the_greedy_choice():
-    env = gym.make("InspectStation-v0", detector="oracle", **ENV)
+    env = gym.make("InspectStation-v1", detector="oracle", **ENV)
     features, greedy = ViewpointFeatures(env), GreedyPolicy()
     column = VIEWPOINT_FEATURES.index("nbv_utility")
     obs, _ = env.reset(seed=0)
@@ -73,7 +73,7 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path, torch_one_thread):
     assert not orphan.exists()
     policy = SB3Policy.load(str(resumed))
     assert type(policy.model).__name__ == "PPO" and policy.model.num_timesteps == 256
-    env = gym.make("InspectStation-v0", detector="oracle", **ENV)
+    env = gym.make("InspectStation-v1", detector="oracle", **ENV)
     record = run_episode(env, policy, seed=0)
     views = [s.viewpoint for s in record.steps]
     assert len(set(views)) == len(views)  # visited viewpoints are masked out
@@ -104,7 +104,7 @@ def test_dqn_trains_on_the_discrete_mode(tmp_path, torch_one_thread):
     final = train(_config(tmp_path, algo="dqn", timesteps=96), progress=False)
     policy = SB3Policy.load(str(final))
     assert type(policy.model).__name__ == "DQN"
-    env = gym.make("InspectStation-v0", detector="oracle", **ENV)
+    env = gym.make("InspectStation-v1", detector="oracle", **ENV)
     obs, _ = env.reset(seed=1)
     policy.reset(env, seed=1)
     assert env.action_space.contains(np.int64(policy.act(obs)))

@@ -1,4 +1,4 @@
-"""InspectStation-v0: API checks, determinism, pickling, vector envs, rewards, termination."""
+"""InspectStation-v1: API checks, determinism, pickling, vector envs, rewards, termination."""
 
 import pickle
 import warnings
@@ -31,7 +31,7 @@ def _equal(a, b) -> bool:
 @pytest.mark.parametrize("action_mode,obs_mode", MODES)
 def test_gymnasium_and_sb3_checkers_pass(action_mode, obs_mode):
     env = gym.make(
-        "InspectStation-v0", action_mode=action_mode, obs_mode=obs_mode, scan_budget=4, **FAST
+        "InspectStation-v1", action_mode=action_mode, obs_mode=obs_mode, scan_budget=4, **FAST
     )
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*unconventional shape.*")  # (N, 3) cloud
@@ -52,7 +52,7 @@ def test_default_library_has_at_least_64_viewpoints_on_gateway():
 @pytest.mark.parametrize("action_mode", ["viewpoint", "joint"])
 def test_same_seed_same_episode_other_seed_differs(action_mode):
     def rollout(seed):
-        env = gym.make("InspectStation-v0", action_mode=action_mode, scan_budget=50, **FAST)
+        env = gym.make("InspectStation-v1", action_mode=action_mode, scan_budget=50, **FAST)
         env.action_space.seed(123)
         out = [env.reset(seed=seed)]
         for _ in range(50):
@@ -65,7 +65,7 @@ def test_same_seed_same_episode_other_seed_differs(action_mode):
 
 
 def test_env_pickles_mid_episode():
-    env = gym.make("InspectStation-v0", **FAST)
+    env = gym.make("InspectStation-v1", **FAST)
     env.reset(seed=3)
     env.step(2)
     clone = pickle.loads(pickle.dumps(env))
@@ -79,7 +79,7 @@ def test_async_vector_env_steps_and_renders():
     envs = gym.vector.AsyncVectorEnv(
         [
             lambda: gym.make(
-                "InspectStation-v0",
+                "InspectStation-v1",
                 render_mode="rgb_array",
                 render_width=64,
                 render_height=48,
@@ -99,7 +99,7 @@ def test_async_vector_env_steps_and_renders():
 
 @pytest.mark.parametrize("action_mode", ["viewpoint", "joint"])
 def test_500_random_actions_never_crash(action_mode):
-    env = gym.make("InspectStation-v0", action_mode=action_mode, scan_budget=25, **FAST)
+    env = gym.make("InspectStation-v1", action_mode=action_mode, scan_budget=25, **FAST)
     env.action_space.seed(0)
     env.reset(seed=0)
     statuses = set()
@@ -170,7 +170,8 @@ def test_oracle_finds_every_site_it_scans():
         scan = env.last_scan
         counts = np.bincount(scan.site_id[scan.site_id >= 0], minlength=3)
         for sid in np.flatnonzero(counts >= env.config.min_site_returns):
-            assert sid in env._found
+            assert sid in env.found_site_ids("segment")
+            assert sid in env.found_site_ids("map")  # fused oracle labels find it too
             found_any = True
         assert info["false_alarms"] == 0
         if terminated:
@@ -241,17 +242,22 @@ def test_bad_config_values_name_the_field_and_allowed_values(field, value, allow
 
 def test_unknown_option_and_gym_make_kwargs():
     with pytest.raises(ValueError, match="no option 'colour'"):
-        gym.make("InspectStation-v0", colour="red", **FAST)
-    env = gym.make("InspectStation-v0", scan_budget=7, lidar={"rows": 32, "cols": 32},
+        gym.make("InspectStation-v1", colour="red", **FAST)
+    env = gym.make("InspectStation-v1", scan_budget=7, lidar={"rows": 32, "cols": 32},
                    detector="oracle", n_viewpoints=24)  # fmt: skip
     assert env.unwrapped.config.scan_budget == 7
     assert env.unwrapped.config.lidar.n_rays == 1024
 
 
-def test_findable_sites_are_what_scanning_every_viewpoint_finds():
+@pytest.mark.parametrize("finding", ["segment", "map"])
+def test_findable_sites_are_what_scanning_every_viewpoint_finds(finding):
     lidar = LidarConfig(rows=64, cols=64, dropout=0.0)  # dropout alone could lose a find
     env = InspectStationEnv(
-        **{**FAST, "lidar": lidar}, damage_sites=4, scan_budget=24, min_site_returns=5
+        **{**FAST, "lidar": lidar},
+        damage_sites=4,
+        scan_budget=24,
+        min_site_returns=5,
+        finding=finding,
     )
     obs, _ = env.reset(seed=3)
     findable = env.findable_sites()

@@ -1,4 +1,4 @@
-"""InspectStation-v0 parts: reused-hit scans, coverage, detectors, sensor pose error, replays,
+"""InspectStation-v1 parts: reused-hit scans, coverage, detectors, sensor pose error, replays,
 rendering."""
 
 import numpy as np
@@ -133,7 +133,7 @@ def test_rgb_frames_show_the_scan_and_work_with_record_video(tmp_path):
     import gymnasium as gym
 
     pytest.importorskip("moviepy")
-    env = gym.make("InspectStation-v0", render_mode="rgb_array", render_width=96,
+    env = gym.make("InspectStation-v1", render_mode="rgb_array", render_width=96,
                    render_height=72, scan_budget=3, **FAST)  # fmt: skip
     env = gym.wrappers.RecordVideo(env, str(tmp_path / "video"), episode_trigger=lambda e: True)
     env.reset(seed=0)

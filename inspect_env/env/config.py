@@ -1,29 +1,32 @@
-"""The environment's one config dataclass: every option of ``InspectStation-v0``, validated.
+"""The environment's one config dataclass: every option of ``InspectStation-v1``, validated.
 
-Every field is also a ``gym.make("InspectStation-v0", ...)`` keyword argument. A bad value
+Every field is also a ``gym.make("InspectStation-v1", ...)`` keyword argument. A bad value
 raises ``ValueError`` naming the field and the allowed values.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from inspect_env.damage import TIERS, DamageConfig
 from inspect_env.env.detectors import DETECTOR_NAMES
+from inspect_env.env.evidence import EvidenceConfig
+from inspect_env.env.task import FINDING_RULES
 from inspect_env.layout import shipped_layouts
 from inspect_env.lidar import LidarConfig
+from inspect_env.validation import check_choice, check_int, check_real, is_real
 
 ACTION_MODES = ("viewpoint", "joint")
-OBS_MODES = ("state", "pointcloud")
+OBS_MODES = ("state", "pointcloud", "map")
 RANDOM_STATION = "random"
+_OWNER = "InspectStationConfig"
 
 
 @dataclass(frozen=True)
 class InspectStationConfig:
-    """All options of ``InspectStation-v0`` (see the README's tables for each field)."""
+    """All options of ``InspectStation-v1`` (see ``docs/environment.md`` for each field)."""
 
     station: str = "gateway-mock"
     """A shipped layout name, a path to a layout JSON file, or ``"random"`` (a new procedural
@@ -42,7 +45,15 @@ class InspectStationConfig:
     action_mode: str = "viewpoint"
     """``"viewpoint"``: Discrete(n_viewpoints) over the library; ``"joint"``: Box(7) deltas."""
     obs_mode: str = "state"
-    """``"state"`` or ``"pointcloud"`` (adds the last scan as a fixed-size cloud)."""
+    """``"state"``; ``"pointcloud"`` adds the last scan as a fixed-size cloud; ``"map"`` adds
+    the evidence map's strongest candidate clusters as a fixed-size, masked table."""
+    finding: str = "map"
+    """When a site counts as found: ``"map"`` (a detection of the fused evidence map lies on
+    it) or ``"segment"`` (``v0``'s rule: one scan's flagged segment puts ``min_site_returns``
+    returns on it); see :mod:`inspect_env.env.task`."""
+    evidence: EvidenceConfig = field(default_factory=EvidenceConfig)
+    """The evidence map (an :class:`~inspect_env.env.evidence.EvidenceConfig` or a dict of
+    its fields): cell size, thresholds, match tolerance, registration."""
     max_components: int = 16
     """Length of the per-component observation entries (padded, with a mask)."""
     n_viewpoints: int = 96
@@ -54,7 +65,8 @@ class InspectStationConfig:
     obs_points: int = 1024
     """Pointcloud mode: N, the number of points of the observed cloud."""
     min_site_returns: int = 10
-    """Returns a damage site needs in one scan to be found (with a flagged segment)."""
+    """``finding="segment"``: returns a damage site needs in one scan to be found (with a
+    flagged segment)."""
     min_segment_points: int = 16
     """Segments with fewer returns are not scored (the learned detector needs 16)."""
     nominal_sigmas: float = 4.0
@@ -67,7 +79,8 @@ class InspectStationConfig:
     reward_found: float = 1.0
     """Reward per damage site found."""
     reward_false_alarm: float = 0.25
-    """Penalty per flagged segment without damage."""
+    """Penalty per false alarm: a detection matching no site (``finding="segment"``: a
+    flagged segment without damage)."""
     reward_motion: float = 0.005
     """Penalty per second of arm motion."""
     reward_scan: float = 0.01
@@ -78,23 +91,26 @@ class InspectStationConfig:
     render_height: int = 480
 
     def __post_init__(self) -> None:
-        if isinstance(self.lidar, dict):
-            try:
-                object.__setattr__(self, "lidar", LidarConfig(**self.lidar))
-            except TypeError as error:
-                raise ValueError(f"InspectStationConfig.lidar: {error}") from None
-        if not isinstance(self.lidar, LidarConfig):
-            raise ValueError("InspectStationConfig.lidar must be a LidarConfig or a dict of it")
+        for name, kind in (("lidar", LidarConfig), ("evidence", EvidenceConfig)):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                try:
+                    object.__setattr__(self, name, kind(**value))
+                except TypeError as error:
+                    raise ValueError(f"{_OWNER}.{name}: {error}") from None
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{_OWNER}.{name} must be a {kind.__name__} or a dict of it")
         _check_station(self.station)
         try:
             n_sites = DamageConfig(n_sites=self.damage_sites).n_sites  # a list becomes a tuple
         except ValueError as error:
             raise ValueError(f"InspectStationConfig.damage_sites: {error}") from None
         object.__setattr__(self, "damage_sites", n_sites)
-        _check_choice("damage_tier", self.damage_tier, tuple(sorted(TIERS)))
+        check_choice(_OWNER, "damage_tier", self.damage_tier, tuple(sorted(TIERS)))
         _check_detector(self.detector)
-        _check_choice("action_mode", self.action_mode, ACTION_MODES)
-        _check_choice("obs_mode", self.obs_mode, OBS_MODES)
+        check_choice(_OWNER, "action_mode", self.action_mode, ACTION_MODES)
+        check_choice(_OWNER, "obs_mode", self.obs_mode, OBS_MODES)
+        check_choice(_OWNER, "finding", self.finding, FINDING_RULES)
         for name, minimum in (
             ("scan_budget", 1),
             ("max_components", 1),
@@ -106,16 +122,20 @@ class InspectStationConfig:
             ("render_width", 16),
             ("render_height", 16),
         ):
-            _check_int(name, getattr(self, name), minimum)
-        standoffs = tuple(self.viewpoint_standoffs)
-        if not standoffs or not all(_real(s) and 0.5 <= s <= 8.0 for s in standoffs):
+            check_int(_OWNER, name, getattr(self, name), minimum)
+        standoffs = (
+            tuple(self.viewpoint_standoffs)
+            if isinstance(self.viewpoint_standoffs, list | tuple)
+            else ()
+        )
+        if not standoffs or not all(is_real(s) and 0.5 <= s <= 8.0 for s in standoffs):
             raise ValueError(
                 "InspectStationConfig.viewpoint_standoffs must be a non-empty sequence of "
                 f"distances in [0.5, 8] metres, got {self.viewpoint_standoffs!r}"
             )
         object.__setattr__(self, "viewpoint_standoffs", tuple(float(s) for s in standoffs))
         for name in ("joint_step", "nominal_sigmas"):
-            _check_real(name, getattr(self, name), positive=True)
+            check_real(_OWNER, name, getattr(self, name), positive=True)
         for name in (
             "reward_found",
             "reward_false_alarm",
@@ -123,7 +143,7 @@ class InspectStationConfig:
             "reward_scan",
             "reward_collision",
         ):
-            _check_real(name, getattr(self, name), positive=False)
+            check_real(_OWNER, name, getattr(self, name), positive=False)
 
     @property
     def damage(self) -> DamageConfig:
@@ -136,7 +156,7 @@ class InspectStationConfig:
         unknown = sorted(set(overrides) - set(names))
         if unknown:
             raise ValueError(
-                f"InspectStation-v0 has no option {', '.join(map(repr, unknown))}; "
+                f"InspectStation-v1 has no option {', '.join(map(repr, unknown))}; "
                 f"allowed: {', '.join(names)}"
             )
         return replace(base or cls(), **overrides)
@@ -145,6 +165,7 @@ class InspectStationConfig:
         """JSON-ready fields (a detector object is recorded by its class name)."""
         data = {f.name: getattr(self, f.name) for f in fields(self)}
         data["lidar"] = asdict(self.lidar)
+        data["evidence"] = asdict(self.evidence)
         data["damage_sites"] = (
             list(self.damage_sites) if isinstance(self.damage_sites, tuple) else self.damage_sites
         )
@@ -154,34 +175,6 @@ class InspectStationConfig:
         else:
             data["detector"] = str(self.detector)
         return data
-
-
-def _real(value: object) -> bool:
-    return (
-        isinstance(value, int | float)
-        and not isinstance(value, bool)
-        and math.isfinite(float(value))
-    )
-
-
-def _check_int(name: str, value: object, minimum: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-        raise ValueError(
-            f"InspectStationConfig.{name} must be an integer >= {minimum}, got {value!r}"
-        )
-
-
-def _check_real(name: str, value: object, positive: bool) -> None:
-    if not (_real(value) and (value > 0 if positive else value >= 0)):
-        bound = "> 0" if positive else ">= 0"
-        raise ValueError(
-            f"InspectStationConfig.{name} must be a finite number {bound}, got {value!r}"
-        )
-
-
-def _check_choice(name: str, value: object, allowed: tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise ValueError(f"InspectStationConfig.{name} is {value!r}; allowed: {', '.join(allowed)}")
 
 
 def _check_station(value: object) -> None:

@@ -12,6 +12,17 @@ hit) and asks a :class:`SegmentDetector` to score them. Three kinds:
   site has at least ``min_site_returns`` returns in it.
 * ``"nominal"`` (:class:`NominalDetector`): deviation from the undamaged CAD model, the
   physically-informed reference.
+
+Every detector also gives each return a log-odds of damage (``SegmentScore.point_log_odds``),
+which the evidence map (:mod:`inspect_env.env.evidence`) fuses over scans:
+
+* learned detector: the logit of its point probability; the map averages a cell's returns of
+  one scan (the point head judges a patch at a time, so its errors are correlated);
+* oracle: ``+ORACLE_LOG_ODDS`` on damage, ``-ORACLE_LOG_ODDS`` elsewhere, averaged likewise;
+* nominal: the Gaussian log-likelihood ratio of the return's signed depth below the CAD
+  surface (damage at :data:`NOMINAL_EVIDENCE_SIGMAS` noise deviations against none), summed
+  over a cell's returns (range noise is independent per return), which is the test on the
+  cell's mean depth over every look.
 """
 
 from __future__ import annotations
@@ -22,6 +33,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from inspect_env.env.evidence import logit
+from inspect_env.env.task import segment_has_findable_site
 from inspect_env.lidar import Scan
 from inspect_env.shapes import SAGITTA
 from inspect_env.station import Station
@@ -34,6 +47,19 @@ MIN_DETECTOR_POINTS = 16
 
 NOMINAL_TOP_K = 10
 """The nominal detector's segment score is the mean of its this many deepest returns."""
+
+POINT_LOG_ODDS_LIMIT = 10.0
+"""A single return's log-odds of damage are kept within this many nats."""
+
+ORACLE_LOG_ODDS = 4.0
+"""The oracle's log-odds of a return on damage (and minus it elsewhere)."""
+
+NOMINAL_EVIDENCE_SIGMAS = 2.0
+"""Depth (in noise deviations) of the damage hypothesis behind the nominal log-odds."""
+
+LEARNED_DETECTION_EVIDENCE = 6.0
+"""A learned detector's default detection threshold (cluster log-odds, nats), where its
+checkpoint stores none; chosen on the validation stations."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +82,10 @@ class SegmentScore:
     is_damaged: bool
     point_scores: np.ndarray
     """(M,) per return, in the detector's units (``SegmentDetector.point_scale`` = 1 flag)."""
+    point_log_odds: np.ndarray
+    """(M,) per return, log-odds of damage (nats), what the evidence map fuses."""
+    point_depths: np.ndarray | None = None
+    """(M,) per return, depth below the expected surface, metres, where the detector has one."""
 
 
 class SegmentDetector(Protocol):
@@ -68,6 +98,10 @@ class SegmentDetector(Protocol):
     """Point score that counts as full damage evidence (for colouring renders)."""
     threshold: float | None
     """Segment score above which a segment is flagged; None where another rule flags."""
+    independent_returns: bool
+    """The evidence map sums a cell's point log-odds (True) or averages them (False)."""
+    detection_evidence: float
+    """Default cluster log-odds at which the evidence map reports a detection."""
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
@@ -92,6 +126,9 @@ class OracleDetector:
     name = "oracle"
     point_scale = 1.0
     threshold = None
+    independent_returns = False
+    detection_evidence = ORACLE_LOG_ODDS
+    """One cell seen on damage in one look is a detection."""
 
     def __init__(self, min_site_returns: int, min_points: int = 1) -> None:
         self.min_site_returns = min_site_returns
@@ -101,15 +138,16 @@ class OracleDetector:
         self, station: Station, scan: Scan, segments: list[Segment]
     ) -> list[SegmentScore]:
         out = []
+        n_sites = len(station.sites)
         for segment in segments:
             sites = scan.site_id[segment.index]
             on_damage = sites >= 0
-            counts = np.bincount(sites[on_damage]) if on_damage.any() else np.zeros(1, int)
             out.append(
                 SegmentScore(
                     score=float(on_damage.mean()),
-                    is_damaged=bool(counts.max() >= self.min_site_returns),
+                    is_damaged=segment_has_findable_site(sites, n_sites, self.min_site_returns),
                     point_scores=on_damage.astype(np.float32),
+                    point_log_odds=np.where(on_damage, ORACLE_LOG_ODDS, -ORACLE_LOG_ODDS),
                 )
             )
         return out
@@ -127,11 +165,16 @@ class NominalDetector:
     """
 
     name = "nominal"
+    independent_returns = True
+    detection_evidence = 8.0
+    """Cluster log-odds to report: one cell at 5 noise deviations, or a few adjacent ones."""
 
     def __init__(self, range_noise: float, sigmas: float, min_points: int = 1) -> None:
         self.threshold = sigmas * range_noise + SAGITTA
         self.point_scale = self.threshold
         self.min_points = min_points
+        self.sigma = float(np.hypot(range_noise, SAGITTA))
+        """Depth noise of one return: range noise and the facets' deviation together."""
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
@@ -141,11 +184,27 @@ class NominalDetector:
             points = scan.points_sensor[segment.index].astype(np.float64)
             world = points @ scan.sensor_rotation.T + scan.sensor_position
             component = station.components[segment.component_id]
-            depth = np.maximum(-component.signed_distance(world), 0.0).astype(np.float32)
+            signed = -component.signed_distance(world)
+            depth = np.maximum(signed, 0.0).astype(np.float32)
             k = min(NOMINAL_TOP_K, len(depth))
             score = float(np.partition(depth, len(depth) - k)[-k:].mean())
-            out.append(SegmentScore(score, score > self.threshold, depth))
+            out.append(
+                SegmentScore(
+                    score,
+                    score > self.threshold,
+                    depth,
+                    self.log_likelihood_ratio(signed),
+                    signed.astype(np.float32),
+                )
+            )
         return out
+
+    def log_likelihood_ratio(self, signed_depth: np.ndarray) -> np.ndarray:
+        """Per return: log p(depth | damage at mu) - log p(depth | none), Gaussian noise."""
+        z = np.asarray(signed_depth, np.float64) / self.sigma
+        mu = NOMINAL_EVIDENCE_SIGMAS
+        llr = mu * z - 0.5 * mu * mu
+        return np.clip(llr, -POINT_LOG_ODDS_LIMIT, POINT_LOG_ODDS_LIMIT)
 
 
 class BatchDetector:
@@ -164,6 +223,11 @@ class BatchDetector:
         threshold = float(getattr(model, "threshold", 0.0) or 0.0)
         self.threshold = threshold if threshold > 0 else None
         self.point_scale = threshold if threshold > 0 else 1.0
+        self.independent_returns = False
+        metadata = getattr(model, "metadata", None) or {}
+        self.detection_evidence = float(
+            metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)
+        )
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
@@ -179,14 +243,33 @@ class BatchDetector:
             results = self.model.score_batch(clouds, **self._options)
         finally:
             torch.set_num_threads(threads)
-        return [
-            SegmentScore(
-                float(r.score),
-                bool(r.is_damaged),
-                np.asarray(r.point_scores, dtype=np.float32).reshape(len(s)),
+        if len(results) != len(segments):
+            raise ValueError(
+                f"detector {self.name!r} returned {len(results)} scores for {len(segments)} clouds"
             )
-            for r, s in zip(results, segments, strict=True)
-        ]
+        return [self._segment_score(r, len(s)) for r, s in zip(results, segments, strict=True)]
+
+    def _segment_score(self, result: Any, n: int) -> SegmentScore:
+        points = np.asarray(result.point_scores, dtype=np.float64).ravel()
+        if len(points) != n:
+            raise ValueError(
+                f"detector {self.name!r} gave {len(points)} point scores for a cloud of {n} points"
+            )
+        if not np.all(np.isfinite(points)) or not np.isfinite(float(result.score)):
+            raise ValueError(f"detector {self.name!r} gave NaN or infinite scores")
+        if points.min(initial=0.0) < 0.0 or points.max(initial=0.0) > 1.0:
+            raise ValueError(
+                f"detector {self.name!r} gave point scores outside [0, 1]; point_scores must be "
+                "probabilities of damage"
+            )
+        depths = getattr(result, "point_depths", None)
+        return SegmentScore(
+            float(result.score),
+            bool(result.is_damaged),
+            points.astype(np.float32),
+            logit(points, POINT_LOG_ODDS_LIMIT),
+            None if depths is None else np.asarray(depths, np.float32).reshape(n),
+        )
 
 
 def resolve_detector(
@@ -211,6 +294,6 @@ def resolve_detector(
         except FileNotFoundError as error:
             raise FileNotFoundError(
                 f"{error}. Until the shipped detector exists, pass detector='oracle' or "
-                "detector='nominal' (or a checkpoint path) to InspectStation-v0"
+                "detector='nominal' (or a checkpoint path) to InspectStation-v1"
             ) from None
     return BatchDetector(detector.load(Path(value)), name=str(value), threads=threads)

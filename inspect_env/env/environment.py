@@ -1,4 +1,4 @@
-"""``InspectStation-v0``: find damage on a mock space station with an arm-mounted LiDAR."""
+"""``InspectStation-v1``: find damage on a mock space station with an arm-mounted LiDAR."""
 
 from __future__ import annotations
 
@@ -20,14 +20,17 @@ from inspect_env.env.detectors import (
     resolve_detector,
     split_segments,
 )
+from inspect_env.env.evidence import Detection, EvidenceMap
 from inspect_env.env.motion import JOINT_SPEEDS, path_time, path_travel, segment_is_free
+from inspect_env.env.registration import register_scan
 from inspect_env.env.scanning import Scanner
+from inspect_env.env.task import match_detections, segment_verdict, site_arrays
 from inspect_env.env.viewpoint_library import ViewpointLibrary, get_library
 from inspect_env.kinematics import ARM_JOINTS, ARM_XML
 from inspect_env.layout import Layout, load_layout
 from inspect_env.lidar import Lidar, Scan
 from inspect_env.procedural import random_layout
-from inspect_env.station import Station, build_station, surface_samples
+from inspect_env.station import SURFACE_DENSITY, Station, build_station, surface_samples
 
 VISITED_DISTANCE = 0.25
 """Joint mode: a scan visits a library viewpoint when the sensor is this close to it, metres,"""
@@ -43,6 +46,15 @@ scores are metres or fractions, far below)."""
 BEST_RETURNS_KEPT = 256
 """Episodes whose :meth:`InspectStationEnv.site_best_returns` an env keeps (oldest dropped)."""
 
+CANDIDATE_FIELDS = ("x", "y", "z", "confidence", "scans", "reported")
+"""Columns of the ``obs_mode="map"`` candidate table (position in the arm-base frame, m)."""
+
+CANDIDATE_BOUND = 100.0
+"""Bound of the candidate table's entries (positions are clipped to it, metres)."""
+
+MAX_DETECTIONS_BOUND = 1000.0
+"""Upper bound of the ``open_detections`` observation entries."""
+
 
 class InspectStationEnv(gym.Env):
     """Find damage on a mock space station with a 7-DoF arm carrying a LiDAR.
@@ -51,8 +63,11 @@ class InspectStationEnv(gym.Env):
     -----------
     A Canadarm-like arm stands on a station built from cubes, cylinders, cones and pyramids,
     some of whose surfaces carry crater damage. Each step moves the arm, takes one LiDAR scan,
-    splits it into per-component segments, scores them with a damage detector, and counts the
-    damage sites found. The episode rewards finding damage quickly and without false alarms.
+    splits it into per-component segments and scores them with a damage detector; every
+    return's damage evidence is fused into one world-frame evidence map of the station
+    (:mod:`inspect_env.env.evidence`), whose clusters of strong evidence are the detections.
+    A site is found when a detection lies on it (:mod:`inspect_env.env.task`). The episode
+    rewards finding damage quickly and without false alarms.
 
     Action Space
     ------------
@@ -66,17 +81,25 @@ class InspectStationEnv(gym.Env):
     Observation Space
     -----------------
     ``Dict``: ``qpos`` (7,) joint angles (rad); ``coverage`` (max_components,) fraction of each
-    component's surface seen; ``max_score`` (max_components,) highest detector score so far;
-    ``flagged`` (max_components,) flagged at least once; ``component_mask`` (max_components,)
-    real components; ``visited`` (n_viewpoints,) viewpoints scanned from; ``scans_left`` (1,).
+    component's surface seen; ``max_score`` (max_components,) highest segment score so far;
+    ``flagged`` (max_components,) segment flagged at least once; ``map_seen``
+    (max_components,) fraction of each component's area the map holds cells of (seen at the
+    map's resolution); ``max_evidence`` (max_components,) the strongest fused cell evidence,
+    log-odds / ``evidence.clamp`` in [0, 1]; ``open_detections`` (max_components,) detections
+    reported; ``component_mask`` (max_components,) real components; ``visited``
+    (n_viewpoints,) viewpoints scanned from; ``scans_left`` (1,).
     ``obs_mode="pointcloud"`` adds ``points`` (obs_points, 3), the last scan in the sensor frame,
-    and ``points_mask`` (obs_points,). Nothing comes from ground truth.
+    and ``points_mask`` (obs_points,). ``obs_mode="map"`` adds ``candidates``
+    (evidence.candidates, 6), the strongest clusters of positive evidence (columns
+    :data:`CANDIDATE_FIELDS`: centre in the arm-base frame, confidence, scans, reported), and
+    ``candidates_mask``. Nothing comes from ground truth.
 
     Rewards
     -------
     ``reward = found + false_alarm + motion + scan + collision`` with
     ``found = reward_found * new sites found``,
-    ``false_alarm = -reward_false_alarm * flagged segments without damage``,
+    ``false_alarm = -reward_false_alarm * new false alarms`` (a detection matching no site,
+    paid once when first reported; ``finding="segment"``: a flagged segment without damage),
     ``motion = -reward_motion * motion time (s)``, ``scan = -reward_scan`` and
     ``collision = -reward_collision * refused moves``; each term as it entered the reward is in
     ``info["reward_components"]``.
@@ -98,7 +121,9 @@ class InspectStationEnv(gym.Env):
 
     Version History
     ---------------
-    v0: initial version.
+    v1: damage is found on the fused evidence map (``finding="map"``), ``info["detections"]``,
+    map entries in the observation, ``obs_mode="map"``.
+    v0 (deprecated): the per-scan segment rule (``finding="segment"``); still registered.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 4}
@@ -131,7 +156,8 @@ class InspectStationEnv(gym.Env):
             cfg.detector_threads,
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
-        self._best_returns: dict[int, np.ndarray] = {}  # episode seed -> site_best_returns
+        self._independent = bool(self._detector.independent_returns)
+        self._best_returns: dict[int, dict[str, np.ndarray]] = {}  # episode seed -> findability
         self._lower, self._upper = _joint_limits()
         self.action_space = (
             spaces.Discrete(cfg.n_viewpoints)
@@ -147,6 +173,13 @@ class InspectStationEnv(gym.Env):
         self.last_point_evidence: np.ndarray | None = None
         """Per return of ``last_scan``: detector point score / the detector's point scale
         (1 = full evidence of damage), NaN where the segment was not scored."""
+        self.last_point_depths: np.ndarray | None = None
+        """Per return of ``last_scan``: the detector's depth residual, metres (NaN: none)."""
+        self.last_point_log_odds: np.ndarray | None = None
+        """Per return of ``last_scan``: the detector's log-odds of damage, what the map fused
+        (0 where the segment was not scored)."""
+        self.evidence_map: EvidenceMap | None = None
+        """The episode's fused evidence map (:class:`~inspect_env.env.evidence.EvidenceMap`)."""
         self.last_waypoints: list[np.ndarray] = []
         self.episode_seed: int | None = None
         self._renderer = None
@@ -163,6 +196,9 @@ class InspectStationEnv(gym.Env):
             "coverage": spaces.Box(0.0, 1.0, (m,), np.float32),
             "max_score": spaces.Box(0.0, MAX_SCORE_BOUND, (m,), np.float32),
             "flagged": spaces.MultiBinary(m),
+            "map_seen": spaces.Box(0.0, 1.0, (m,), np.float32),
+            "max_evidence": spaces.Box(0.0, 1.0, (m,), np.float32),
+            "open_detections": spaces.Box(0.0, MAX_DETECTIONS_BOUND, (m,), np.float32),
             "component_mask": spaces.MultiBinary(m),
             "visited": spaces.MultiBinary(k),
             "scans_left": spaces.Box(0.0, float(cfg.scan_budget), (1,), np.float32),
@@ -171,6 +207,11 @@ class InspectStationEnv(gym.Env):
             r = float(cfg.lidar.max_range)
             entries["points"] = spaces.Box(-r, r, (cfg.obs_points, 3), np.float32)
             entries["points_mask"] = spaces.MultiBinary(cfg.obs_points)
+        if cfg.obs_mode == "map":
+            n = cfg.evidence.candidates
+            b = CANDIDATE_BOUND
+            entries["candidates"] = spaces.Box(-b, b, (n, len(CANDIDATE_FIELDS)), np.float32)
+            entries["candidates_mask"] = spaces.MultiBinary(n)
         return spaces.Dict(entries)
 
     # ------------------------------------------------------------------ geometry attributes
@@ -188,6 +229,7 @@ class InspectStationEnv(gym.Env):
         self._sample_counts = np.bincount(
             self._coverage.sample_component, minlength=len(layout.components)
         )
+        self._areas = np.maximum(self._sample_counts, 1) / SURFACE_DENSITY  # visible m^2
 
     @property
     def viewpoints(self):
@@ -234,12 +276,17 @@ class InspectStationEnv(gym.Env):
         self._mask[:n] = 1
         self._visited = np.zeros(cfg.n_viewpoints, dtype=np.int8)
         self._scans = 0
-        self._found: set[int] = set()
-        self._false_alarms = 0
+        self._found: dict[str, set[int]] = {"map": set(), "segment": set()}
+        self._false_alarms = {"map": 0, "segment": 0}
+        self._judged: dict[int, int] = {}  # detection id -> site matched when first reported
+        self.evidence_map = EvidenceMap(cfg.evidence, self._detector.detection_evidence)
+        self._base_position, self._base_rotation = self._arm_base_pose()
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
         self._done = False
         self.last_scan = None
         self.last_point_evidence = None
+        self.last_point_log_odds = None
+        self.last_point_depths = None
         self.last_waypoints = [self.station.arm_q]
         info = self._info(_empty_step(), "running")
         info["episode_seed"] = self.episode_seed
@@ -264,12 +311,16 @@ class InspectStationEnv(gym.Env):
             scan, seen = self._scanner.scan(
                 station, self._rng, lib.nominal_hits(k), lib.nominal_samples(k)
             )
+        segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
+        scores = self._detector.score_segments(station, scan, segments)
         self.seen[seen] = True
         self.last_scan = scan
         self._scans += 1
-        segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
-        scores = self._detector.score_segments(station, scan, segments)
-        result = self._judge(scan, segments, scores)
+        self._fuse(scan, segments, scores)
+        result = self._judge_segments(scan, segments, scores)
+        map_result = self._judge_map()
+        if cfg.finding == "map":
+            result.update(map_result)
         self._mark_visited(k)
 
         step = {**move, **result}
@@ -283,7 +334,7 @@ class InspectStationEnv(gym.Env):
         step["reward_components"] = terms
         reward = float(sum(terms.values()))
         n_sites = len(station.sites)
-        terminated = n_sites > 0 and len(self._found) == n_sites
+        terminated = n_sites > 0 and len(self._found[cfg.finding]) == n_sites
         truncated = not terminated and self._scans >= cfg.scan_budget
         status = "all_found" if terminated else "budget" if truncated else "running"
         self._done = terminated or truncated
@@ -306,13 +357,20 @@ class InspectStationEnv(gym.Env):
             self._best_returns[self.episode_seed] = self._scan_every_viewpoint()
             while len(self._best_returns) > BEST_RETURNS_KEPT:
                 self._best_returns.pop(next(iter(self._best_returns)))
-        return self._best_returns[self.episode_seed].copy()
+        return self._best_returns[self.episode_seed]["returns"].copy()
 
-    def _scan_every_viewpoint(self) -> np.ndarray:
+    def _scan_every_viewpoint(self) -> dict[str, np.ndarray]:
+        """Per site, the most returns one library scan puts on it, and whether the map rule
+        finds it from oracle labels fused over every library scan."""
+        from inspect_env.env.detectors import OracleDetector
+
         station, lib = self.station, self.library
-        most = np.zeros(len(station.sites), dtype=np.int64)
-        if not len(most):
-            return most
+        n_sites = len(station.sites)
+        most = np.zeros(n_sites, dtype=np.int64)
+        if not n_sites:
+            return {"returns": most, "map": np.zeros(0, bool)}
+        oracle = OracleDetector(self.config.min_site_returns)
+        fused = EvidenceMap(self.config.evidence, oracle.detection_evidence)
         q_now = station.arm_q
         for k, viewpoint in enumerate(lib.viewpoints):
             if viewpoint.duplicate_of >= 0:
@@ -320,15 +378,30 @@ class InspectStationEnv(gym.Env):
             station.set_arm(viewpoint.qpos)
             scan, _ = self._scanner.scan(station, None, lib.nominal_hits(k), lib.nominal_samples(k))
             on_site = scan.site_id[scan.site_id >= 0]
-            most = np.maximum(most, np.bincount(on_site, minlength=len(most)))
+            most = np.maximum(most, np.bincount(on_site, minlength=n_sites))
+            fused.add_scan(
+                scan.points_world,
+                scan.component_id,
+                np.where(scan.site_id >= 0, 1.0, -1.0) * oracle.detection_evidence,
+            )
         station.set_arm(q_now)
-        return most
+        match = self._match(fused.detections)
+        return {"returns": most, "map": np.isin(np.arange(n_sites), match[match >= 0])}
 
-    def findable_sites(self) -> np.ndarray:
-        """Ids of the damage sites some library viewpoint can find: its noise-free scan puts
-        at least ``min_site_returns`` returns on the site (what a perfect detector could find
-        from the library, whatever the budget; see :meth:`site_best_returns`)."""
-        return np.flatnonzero(self.site_best_returns() >= self.config.min_site_returns)
+    def findable_sites(self, finding: str | None = None) -> np.ndarray:
+        """Ids of the damage sites a perfect detector could find from the library, whatever
+        the budget, under the finding rule (default: the env's).
+
+        ``"map"``: the oracle's point labels from every library viewpoint's noise-free scan,
+        fused in one evidence map, give a detection on the site. ``"segment"``: some library
+        viewpoint's noise-free scan puts ``min_site_returns`` returns on it (see
+        :meth:`site_best_returns`). Ground truth, for evaluation only.
+        """
+        rule = finding or self.config.finding
+        if rule == "segment":
+            return np.flatnonzero(self.site_best_returns() >= self.config.min_site_returns)
+        self.site_best_returns()
+        return np.flatnonzero(self._best_returns[self.episode_seed]["map"])
 
     def _move(self, action: Any) -> dict[str, Any]:
         """Validate ``action`` and plan the arm's move (not yet applied)."""
@@ -359,17 +432,69 @@ class InspectStationEnv(gym.Env):
         """The detector scoring this env's segments (``name``, ``threshold``, ...)."""
         return self._detector
 
-    def _judge(
+    def _fuse(self, scan: Scan, segments: list[Segment], scores: list[SegmentScore]) -> None:
+        """Put the scan's returns and their evidence into the map (reported pose)."""
+        n = len(scan)
+        log_odds = np.zeros(n, dtype=np.float64)
+        depths = np.full(n, np.nan, dtype=np.float32)
+        evidence = np.full(n, np.nan, dtype=np.float32)
+        scale = self._detector.point_scale
+        for segment, score in zip(segments, scores, strict=True):
+            log_odds[segment.index] = score.point_log_odds
+            evidence[segment.index] = score.point_scores / scale
+            if score.point_depths is not None:
+                depths[segment.index] = score.point_depths
+        self.last_point_evidence = evidence
+        self.last_point_log_odds = log_odds
+        self.last_point_depths = depths
+        points = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
+        points += scan.sensor_position
+        if self.config.evidence.registration:
+            points = register_scan(points, self.evidence_map)
+        self.evidence_map.add_scan(points, scan.component_id, log_odds, self._independent, depths)
+
+    def _match(self, detections: list[Detection]) -> np.ndarray:
+        centers = np.array([d.center_world for d in detections]).reshape(-1, 3)
+        site_centers, radii = site_arrays(self.station.sites)
+        return match_detections(centers, site_centers, radii, self.config.evidence.match_tolerance)
+
+    def _judge_map(self) -> dict[str, Any]:
+        """The map rule: sites found by the detections, detections that match none."""
+        detections = self.evidence_map.detections
+        new_found, new_false = [], []
+        for det, site_id in zip(detections, self._match(detections), strict=True):
+            if det.id not in self._judged:
+                self._judged[det.id] = int(site_id)
+                if site_id < 0:
+                    new_false.append(self._detection_info(det))
+            if site_id >= 0 and int(site_id) not in self._found["map"]:
+                self._found["map"].add(int(site_id))
+                new_found.append(self._found_info(int(site_id), det.confidence, det.id))
+        self._false_alarms["map"] += len(new_false)
+        return {"new_found": new_found, "new_false_alarms": new_false}
+
+    def _found_info(self, site_id: int, score: float, detection: int | None) -> dict[str, Any]:
+        site = self.station.sites[site_id]
+        return {
+            "site_id": site_id,
+            "component": site.component,
+            "center_world": [float(x) for x in site.center_world],
+            "score": float(score),
+            "detection": detection,
+        }
+
+    def _detection_info(self, det: Detection) -> dict[str, Any]:
+        """A detection as ``info["detections"]`` reports it (no ground truth)."""
+        return {**det.to_dict(), "component": self.layout.component_names[det.component_id]}
+
+    def _judge_segments(
         self, scan: Scan, segments: list[Segment], scores: list[SegmentScore]
     ) -> dict[str, Any]:
-        """Found sites, false alarms and per-component scores of one scan."""
-        station, names = self.station, self.layout.component_names
-        evidence = np.full(len(scan), np.nan, dtype=np.float32)
-        scale = self._detector.point_scale
+        """The segment rule: found sites, false alarms and per-component scores of one scan."""
+        names, n_sites = self.layout.component_names, len(self.station.sites)
         new_found, new_false, seg_info, comp_scores = [], [], [], {}
         for segment, score in zip(segments, scores, strict=True):
             c = segment.component_id
-            evidence[segment.index] = score.point_scores / scale
             self._max_score[c] = min(max(self._max_score[c], score.score), MAX_SCORE_BOUND)
             seg_info.append(
                 {
@@ -380,36 +505,43 @@ class InspectStationEnv(gym.Env):
                 }
             )
             comp_scores[names[c]] = float(score.score)
-            if not score.is_damaged:
-                continue
-            self._flagged[c] = 1
-            sites = scan.site_id[segment.index]
-            on_damage = sites >= 0
-            if not on_damage.any():
+            if score.is_damaged:
+                self._flagged[c] = 1
+            verdict = segment_verdict(
+                scan.site_id[segment.index],
+                score.is_damaged,
+                n_sites,
+                self.config.min_site_returns,
+            )
+            if verdict.false_alarm:
                 new_false.append(names[c])
-                continue
-            counts = np.bincount(sites[on_damage])
-            for sid in np.flatnonzero(counts >= self.config.min_site_returns):
-                if int(sid) in self._found:
-                    continue
-                self._found.add(int(sid))
-                site = station.sites[int(sid)]
-                new_found.append(
-                    {
-                        "site_id": int(sid),
-                        "component": site.component,
-                        "center_world": [float(x) for x in site.center_world],
-                        "score": float(score.score),
-                    }
-                )
-        self._false_alarms += len(new_false)
-        self.last_point_evidence = evidence
+            for sid in verdict.found:
+                if sid not in self._found["segment"]:
+                    self._found["segment"].add(sid)
+                    new_found.append(self._found_info(sid, score.score, None))
+        self._false_alarms["segment"] += len(new_false)
         return {
             "new_found": new_found,
             "new_false_alarms": new_false,
             "segments": seg_info,
             "component_scores": comp_scores,
         }
+
+    def found_site_ids(self, finding: str | None = None) -> list[int]:
+        """Ids of the sites found so far under a finding rule (default: the env's); ground
+        truth, for evaluation and rendering."""
+        return sorted(self._found[finding or self.config.finding])
+
+    def false_alarm_count(self, finding: str | None = None) -> int:
+        """False alarms so far under a finding rule (default: the env's)."""
+        return self._false_alarms[finding or self.config.finding]
+
+    @property
+    def detections(self) -> list[dict[str, Any]]:
+        """The evidence map's detections now (what a policy would report), strongest first."""
+        if self.evidence_map is None:
+            return []
+        return [self._detection_info(d) for d in self.evidence_map.detections]
 
     def _mark_visited(self, k: int | None) -> None:
         if k is not None:
@@ -428,18 +560,52 @@ class InspectStationEnv(gym.Env):
         seen = np.bincount(self._coverage.sample_component[self.seen], minlength=n)
         coverage = np.zeros(cfg.max_components, dtype=np.float32)
         coverage[:n] = seen / np.maximum(self._sample_counts, 1)
+        summary = self.evidence_map.component_summary(n)
+        res = cfg.evidence.resolution
+        map_seen = np.zeros(cfg.max_components, dtype=np.float32)
+        map_seen[:n] = np.minimum(1.0, summary["cells"] * res * res / self._areas)
+        max_evidence = np.zeros(cfg.max_components, dtype=np.float32)
+        max_evidence[:n] = summary["max_log_odds"] / cfg.evidence.clamp
+        open_detections = np.zeros(cfg.max_components, dtype=np.float32)
+        open_detections[:n] = np.minimum(summary["detections"], MAX_DETECTIONS_BOUND)
         obs = {
             "qpos": self.station.arm_q.astype(np.float32),
             "coverage": coverage,
             "max_score": self._max_score.copy(),
             "flagged": self._flagged.copy(),
+            "map_seen": map_seen,
+            "max_evidence": max_evidence,
+            "open_detections": open_detections,
             "component_mask": self._mask.copy(),
             "visited": self._visited.copy(),
             "scans_left": np.array([cfg.scan_budget - self._scans], dtype=np.float32),
         }
         if cfg.obs_mode == "pointcloud":
             obs["points"], obs["points_mask"] = self._point_observation()
+        if cfg.obs_mode == "map":
+            obs["candidates"], obs["candidates_mask"] = self._candidate_observation()
         return obs
+
+    def _candidate_observation(self) -> tuple[np.ndarray, np.ndarray]:
+        size = self.config.evidence.candidates
+        table = np.zeros((size, len(CANDIDATE_FIELDS)), dtype=np.float32)
+        mask = np.zeros(size, dtype=np.int8)
+        top = self.evidence_map.candidates(size)
+        if top:
+            centers = np.array([c.center_world for c in top])
+            local = (centers - self._base_position) @ self._base_rotation
+            table[: len(top), :3] = np.clip(local, -CANDIDATE_BOUND, CANDIDATE_BOUND)
+            table[: len(top), 3] = [c.confidence for c in top]
+            table[: len(top), 4] = np.minimum([c.scans for c in top], CANDIDATE_BOUND)
+            table[: len(top), 5] = [float(c.id >= 0) for c in top]
+            mask[: len(top)] = 1
+        return table, mask
+
+    def _arm_base_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position and rotation (base -> world) of the arm's base body."""
+        model, data = self.station.model, self.station.data
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "arm_base")
+        return data.xpos[body].copy(), data.xmat[body].reshape(3, 3).copy()
 
     def _point_observation(self) -> tuple[np.ndarray, np.ndarray]:
         size = self.config.obs_points
@@ -464,9 +630,14 @@ class InspectStationEnv(gym.Env):
             "reward_components": step["reward_components"],
             "status": status,
             "coverage": float(self.seen.mean()),
-            "found_sites": len(self._found),
+            "found_sites": len(self._found[self.config.finding]),
             "total_sites": len(self.station.sites),
-            "false_alarms": self._false_alarms,
+            "false_alarms": self._false_alarms[self.config.finding],
+            "by_rule": {
+                rule: {"found_sites": len(found), "false_alarms": self._false_alarms[rule]}
+                for rule, found in self._found.items()
+            },
+            "detections": self.detections,
             "component_scores": step["component_scores"],
             "segments": step["segments"],
             "new_found": step["new_found"],

@@ -65,7 +65,7 @@ class EnvFrames:
             env.config.lidar,
             None if scan is None else scan.points_world,
             env.last_point_evidence,
-            [station.sites[i] for i in sorted(env._found)],
+            [station.sites[i] for i in env.found_site_ids()],
         )
 
     def close(self) -> None:

@@ -155,7 +155,7 @@ class RecordEpisode(gym.Wrapper):
         ep.points_world.append(u.last_scan.points_world.copy())
         ep.evidence.append(u.last_point_evidence.copy())
         ep.rewards.append(float(reward))
-        ep.found.append(sorted(u._found))
+        ep.found.append(u.found_site_ids())
         ep.final_qpos = u.station.arm_q
         ep.final_info = _summary(info)
         if terminated or truncated:

@@ -1,0 +1,131 @@
+"""Choose the evidence map's thresholds on the validation stations (never the held-out ones).
+
+``record``: run ``greedy`` (which ignores detections, so the scans do not depend on the
+thresholds) with a detector on the validation stations (procedural seeds 2,000,000-2,000,003,
+reset seeds from 2,000,100) and keep every scan's map input: returns in the world (reported
+pose), their components and the detector's per-return log-odds, plus the sites::
+
+    python experiments/map_calibration.py record --detector pointnet --episodes 24
+
+``sweep``: replay the recorded scans into fresh evidence maps for a grid of settings (point
+log-odds ``scale * (lo - offset)``, cell threshold, detection evidence) and print recall and
+false alarms per episode after the budget, as the env would count them::
+
+    python experiments/map_calibration.py sweep --detector pointnet
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from agents.policies import GreedyPolicy
+from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from inspect_env.env.evidence import EvidenceConfig, EvidenceMap
+from inspect_env.env.task import match_detections
+
+LAYOUTS = 4
+FIRST_SEED = VALIDATION_SEED + 100
+OUT = Path("runs/map_calibration")
+
+
+def record(detector: str, episodes: int, budget: int) -> Path:
+    paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
+    env = StationPool(paths, detector=detector, scan_budget=budget)
+    policy = GreedyPolicy()
+    arrays: dict[str, np.ndarray] = {}
+    for i in range(episodes):
+        obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
+        policy.reset(env, seed=FIRST_SEED + i)
+        u = env.unwrapped
+        sites = u.station.sites
+        arrays[f"e{i}_site_center"] = np.array([s.center_world for s in sites]).reshape(-1, 3)
+        arrays[f"e{i}_site_radius"] = np.array([s.radius for s in sites])
+        done, k = False, 0
+        while not done:
+            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            policy.observe(obs, info)
+            done = terminated or truncated
+            scan = u.last_scan
+            world = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
+            arrays[f"e{i}_s{k}_points"] = (world + scan.sensor_position).astype(np.float32)
+            arrays[f"e{i}_s{k}_component"] = scan.component_id
+            arrays[f"e{i}_s{k}_log_odds"] = u.last_point_log_odds.astype(np.float32)
+            arrays[f"e{i}_s{k}_site"] = scan.site_id
+            arrays[f"e{i}_s{k}_depth"] = u.last_point_depths.astype(np.float32)
+            k += 1
+        arrays[f"e{i}_scans"] = np.array(k)
+        print(f"episode {i}: {len(sites)} sites, found {info['by_rule']}")
+    env.close()
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"{detector}.npz"
+    np.savez_compressed(path, episodes=np.array(episodes), **arrays)
+    return path
+
+
+def replay(data, i: int, config: EvidenceConfig, evidence: float, scale: float, offset: float,
+           independent: bool) -> tuple[int, int, int]:
+    """(sites, found, false alarms) of episode ``i`` under one setting."""
+    centers, radii = data[f"e{i}_site_center"], data[f"e{i}_site_radius"]
+    evidence_map = EvidenceMap(config, evidence)
+    judged: dict[int, int] = {}
+    found: set[int] = set()
+    for k in range(int(data[f"e{i}_scans"])):
+        lo = data[f"e{i}_s{k}_log_odds"].astype(np.float64)
+        scored = lo != 0
+        lo = np.where(scored, scale * (lo - offset), 0.0)
+        evidence_map.add_scan(
+            data[f"e{i}_s{k}_points"], data[f"e{i}_s{k}_component"], lo, independent
+        )
+        dets = evidence_map.detections
+        at = np.array([d.center_world for d in dets]).reshape(-1, 3)
+        for d, m in zip(dets, match_detections(at, centers, radii, config.match_tolerance)):
+            judged.setdefault(d.id, int(m))
+            if m >= 0:
+                found.add(int(m))
+    return len(radii), len(found), sum(1 for m in judged.values() if m < 0)
+
+
+def sweep(detector: str, scales, offsets, cell_thresholds, evidences, independent: bool) -> None:
+    data = np.load(OUT / f"{detector}.npz")
+    n = int(data["episodes"])
+    print("scale offset cell_thr det_evidence | recall  false_alarms/ep")
+    for scale, offset, cell, ev in itertools.product(scales, offsets, cell_thresholds, evidences):
+        config = replace(EvidenceConfig(), cell_threshold=cell)
+        rows = np.array([replay(data, i, config, ev, scale, offset, independent) for i in range(n)])
+        recall = rows[:, 1].sum() / max(rows[:, 0].sum(), 1)
+        print(f"{scale:5.2f} {offset:6.2f} {cell:8.2f} {ev:12.1f} | {recall:6.3f}  {rows[:, 2].mean():6.2f}")
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",")]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    rec = sub.add_parser("record")
+    rec.add_argument("--detector", default="pointnet")
+    rec.add_argument("--episodes", type=int, default=24)
+    rec.add_argument("--budget", type=int, default=20)
+    sw = sub.add_parser("sweep")
+    sw.add_argument("--detector", default="pointnet")
+    sw.add_argument("--scales", type=_floats, default=[1.0])
+    sw.add_argument("--offsets", type=_floats, default=[0.0])
+    sw.add_argument("--cell-thresholds", type=_floats, default=[1.0])
+    sw.add_argument("--evidences", type=_floats, default=[6.0])
+    sw.add_argument("--independent", action="store_true")
+    args = parser.parse_args()
+    if args.command == "record":
+        print(record(args.detector, args.episodes, args.budget))
+    else:
+        sweep(args.detector, args.scales, args.offsets, args.cell_thresholds, args.evidences,
+              args.independent)
+
+
+if __name__ == "__main__":
+    main()
