@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from detector.parallel import add_ray_arguments, from_args
+
 
 def _sites(text: str) -> int | tuple[int, int]:
     """``"3"`` -> 3, ``"1-4"`` -> (1, 4)."""
@@ -72,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--budget", type=int, default=20)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", default="runs/compare")
+    add_ray_arguments(ev)
     ev.add_argument(
         "--env",
         type=_env_options,
@@ -131,9 +134,18 @@ def main(argv: list[str] | None = None) -> int:
                 "scan_budget": args.budget,
                 **args.env,
             }
-            results = evaluate(policies, args.episodes, args.stations, args.seed, env_kwargs)
+            results = evaluate(
+                policies,
+                args.episodes,
+                args.stations,
+                args.seed,
+                env_kwargs,
+                parallel=from_args(args),
+            )
             print(table(results))
-            meta = {"args": vars(args), "description": _describe(args)}
+            ran_on = ("workers", "address")  # how it ran is no part of the result
+            kept = {k: v for k, v in vars(args).items() if k not in ran_on}
+            meta = {"args": kept, "description": _describe(args)}
             write_results(results, args.out, meta)
             print(f"written: {args.out}/comparison.md")
     except (ValueError, FileNotFoundError) as err:

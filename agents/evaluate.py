@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+from contextlib import closing
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +16,7 @@ from agents.episode import EpisodeRecord, run_episode
 from agents.metrics import METRIC_NAMES, EpisodeMetrics, episode_metrics
 from agents.pool import HELD_OUT_SEED, StationPool, pool_layouts
 from agents.stats import Summary, summarize
+from detector.parallel import RayConfig, ordered_map
 
 TABLE_METRICS: tuple[tuple[str, str], ...] = (
     ("recall", "recall @ budget"),
@@ -81,6 +84,7 @@ def evaluate(
     seed: int = 0,
     env_kwargs: dict | None = None,
     show_progress: bool = True,
+    parallel: RayConfig | None = None,
 ) -> list[PolicyResult]:
     """Run every policy on the same stations and seeds; summarise each metric.
 
@@ -97,29 +101,57 @@ def evaluate(
         Picks the block of episode seeds; also seeds the bootstrap.
     env_kwargs
         Further ``InspectStation-v0`` options (detector, damage, budget, ...).
+    parallel
+        Run the episodes as Ray tasks (one env per worker, reused); the results are the
+        same as a serial run's (every episode starts from its own seed).
     """
     from agents.policies import make_policy
 
     plan = episode_plan(stations, episodes, seed)
-    loaded = [make_policy(name) for name in policies]  # bad names fail before any episode
-    env = make_eval_env(stations, dict(env_kwargs or {}))
+    for name in policies:
+        make_policy(name)  # bad names fail before any episode
+    jobs = [(k, s, layout) for k in range(len(policies)) for s, layout in plan]
+    state = partial(EpisodeRunner, policies, stations, dict(env_kwargs or {}))
     results = []
-    try:
-        for name, policy in zip(policies, loaded, strict=True):
+    with closing(ordered_map(_run_job, jobs, parallel or RayConfig(), make_state=state)) as done:
+        for name in policies:
             records: list[EpisodeRecord] = []
             metrics: list[EpisodeMetrics] = []
-            for s, layout in tqdm(
-                plan, desc=f"evaluate {name}", unit="ep", disable=not show_progress
-            ):
-                options = None if layout is None else {"layout_index": layout}
-                record = run_episode(env, policy, s, options=options)
-                damaged = {site.component for site in env.unwrapped.station.sites}
+            for _ in tqdm(plan, desc=f"evaluate {name}", unit="ep", disable=not show_progress):
+                record, metric = next(done)
                 records.append(record)
-                metrics.append(episode_metrics(record, damaged))
+                metrics.append(metric)
             results.append(_result(name, [s for s, _ in plan], records, metrics, seed))
-    finally:
-        env.close()
     return results
+
+
+class EpisodeRunner:
+    """One env and the loaded policies of a comparison: what each worker holds and reuses."""
+
+    def __init__(self, policies: list[str], stations: str, env_kwargs: dict) -> None:
+        from agents.policies import make_policy
+
+        self.policies = [make_policy(name) for name in policies]
+        self.env = make_eval_env(stations, env_kwargs)
+
+    def run(
+        self, policy: int, seed: int, layout: int | None
+    ) -> tuple[EpisodeRecord, EpisodeMetrics]:
+        """One episode of policy number ``policy`` and its metrics."""
+        env = self.env
+        options = None if layout is None else {"layout_index": layout}
+        record = run_episode(env, self.policies[policy], seed, options=options)
+        damaged = {site.component for site in env.unwrapped.station.sites}
+        return record, episode_metrics(record, damaged)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _run_job(
+    runner: EpisodeRunner, job: tuple[int, int, int | None]
+) -> tuple[EpisodeRecord, EpisodeMetrics]:
+    return runner.run(*job)
 
 
 def _result(name, seeds, records, metrics, seed) -> PolicyResult:

@@ -560,7 +560,8 @@ class DatasetWriter:
 
     Notes
     -----
-    Records are buffered and written ``chunk_size`` at a time. :meth:`close` (or leaving the
+    Records are buffered and written ``chunk_size`` at a time (:meth:`flush` writes the
+    buffer earlier, e.g. after each unit of work). :meth:`close` (or leaving the
     ``with`` block normally) writes the last, possibly short chunk and marks the dataset
     complete. Leaving the block by an exception writes nothing more: the dataset keeps its
     complete chunks and a later writer resumes after them. Folders holding something that is
@@ -723,6 +724,19 @@ class DatasetWriter:
             self._write_chunk()
             self._next_chunk += 1
             self._buffer = []
+            self._dirty = False
+
+    def flush(self) -> None:
+        """Write the buffered records now, as the current (possibly short) chunk.
+
+        An interrupt after a flush loses none of them: a later writer resumes from the short
+        chunk. The chunk is rewritten as it fills, so the finished dataset's bytes do not
+        depend on when (or whether) flush was called.
+        """
+        if self._closed:
+            raise RuntimeError(f"DatasetWriter for {self.root} is closed")
+        if self._buffer and self._dirty:
+            self._write_chunk()
             self._dirty = False
 
     def _write_chunk(self) -> None:

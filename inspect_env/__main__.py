@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.parallel import add_ray_arguments, from_args
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m inspect_env", description=__doc__)
@@ -52,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     cap.add_argument("--tiers", default="easy,medium,hard", help="comma-separated damage tiers")
     cap.add_argument("--seed", type=int, default=0)
     cap.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
+    add_ray_arguments(cap)
 
     simple = sub.add_parser("simple-objects", help="thesis Simple Objects clouds (dataset)")
     simple.add_argument("--style", default="random", help="full, targeted, random or damaged")
@@ -122,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                 tiers=tuple(args.tiers.split(",")),
                 seed=args.seed,
             )
-            dataset = capture(args.out, config)
+            dataset = capture(args.out, config, parallel=from_args(args))
             print(f"{len(dataset)} segments ({int(dataset.damaged.sum())} damaged) in {args.out}")
         elif args.command == "simple-objects":
             from inspect_env.simple_objects import SimpleObjectsConfig, generate_simple_objects

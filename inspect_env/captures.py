@@ -10,21 +10,27 @@ its per-point damage mask from the scan's ground truth. A segment is *damaged* w
 ``min_damage_points`` returns on damage; segments with fewer but some damage returns are
 ambiguous and skipped, so that labels mean what they say.
 
-Interrupting a capture keeps the finished chunks; running it again resumes: a small
+Every finished station's records are on disk (the current chunk is rewritten as it fills), so
+interrupting a capture loses at most the station in progress; running it again resumes: a small
 ``capture_progress.json`` beside the data records how many segments each finished station gave,
 so the resumed run regenerates only the station it stopped in and skips what is on disk.
+Stations can run as Ray tasks (``parallel``); the driver writes them in order, so a parallel
+capture is byte-identical to a serial one.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
+from detector.parallel import RayConfig, ordered_map, preflight
 from inspect_env.damage import TIERS as DAMAGE_TIERS
 from inspect_env.damage import DamageConfig
 from inspect_env.lidar import Lidar, LidarConfig, Scan
@@ -146,11 +152,28 @@ def capture_station(config: CaptureConfig, j: int) -> Iterator[CloudRecord]:
             )
 
 
+def _station_task(config: CaptureConfig, _state: None, j: int) -> list[CloudRecord]:
+    """Every record of station ``j``: one unit of capture work (a Ray task when parallel)."""
+    return list(capture_station(config, j))
+
+
 def capture(
-    root: str | Path, config: CaptureConfig, show_progress: bool = True, chunk_size: int = 256
+    root: str | Path,
+    config: CaptureConfig,
+    show_progress: bool = True,
+    chunk_size: int = 256,
+    parallel: RayConfig | None = None,
 ) -> Dataset:
-    """Write (or resume) a LiDAR capture dataset under ``root``; returns it opened."""
+    """Write (or resume) a LiDAR capture dataset under ``root``; returns it opened.
+
+    Each station's records reach disk as soon as it is done (an interrupt loses at most the
+    station in progress). With ``parallel`` enabled the stations are Ray tasks and this
+    process writes their records in station order: the files are the same bytes as a
+    serial capture's (``meta.json`` differs only in its ``created`` time).
+    """
     root = Path(root)
+    parallel = parallel or RayConfig()
+    preflight(parallel)  # a bad --address fails before the dataset folder is made
     with DatasetWriter(
         root,
         chunk_size=chunk_size,
@@ -161,17 +184,17 @@ def capture(
     ) as writer:
         counts = _read_progress(root)
         start, skip = _resume_point(counts, writer.n_done)
-        for j in progress(
-            range(start, config.stations), "stations", show_progress, config.stations
-        ):
-            count = 0
-            for record in capture_station(config, j):
-                count += 1
-                if count > skip:
+        stations = range(start, config.stations)
+        tasks = ordered_map(partial(_station_task, config), stations, parallel)
+        with closing(tasks):  # an interrupt here stops the workers too
+            for j in progress(stations, "stations", show_progress, config.stations):
+                records = next(tasks)
+                for record in records[skip:]:
                     writer.append(record)
-            skip = 0
-            counts = counts[:j] + [count]
-            _write_progress(root, counts)
+                writer.flush()
+                skip = 0
+                counts = counts[:j] + [len(records)]
+                _write_progress(root, counts)
     return Dataset(root)
 
 

@@ -1,0 +1,296 @@
+"""Ray, the one backend for parallel work: how a job gets its workers, and an ordered map.
+
+A job runs serially unless asked: ``--workers N`` starts a local Ray instance for the job
+(``N`` CPUs, loopback only, shut down when the job ends); ``--address HOST:PORT`` (or the
+``RAY_ADDRESS`` variable) joins a running cluster (``ray start --head`` on one node), with
+``--workers`` then capping the tasks in flight. Bad input fails before any work starts:
+``--workers`` below 1, a malformed or unreachable address, Ray missing or too old.
+
+:func:`ordered_map` runs ``work(state, item)`` over items on Ray actors (one ``state`` per
+worker, built once and reused, e.g. an env) and yields the results in item order, so a
+driver that writes them as they come writes the same bytes as a serial run. A worker process
+that dies is restarted and its task retried (:data:`RETRIES` times).
+
+This module sits in the lowest layer that needs Ray (``detector`` sweeps with Ray Tune), so
+that ``inspect_env`` and ``agents`` share it; it imports nothing else of ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import sys
+from collections.abc import Callable, Generator, Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+S = TypeVar("S")
+T = TypeVar("T")
+R = TypeVar("R")
+
+MIN_RAY = (2, 40)
+"""Oldest Ray release this module is tested against."""
+RETRIES = 3
+"""Restarts of a dead worker process, and retries of the task it was running."""
+CONNECT_TIMEOUT_S = 3.0
+"""How long the reachability check of ``--address`` waits for the head node."""
+_CLUSTER_VAR = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+INSTALL_HINT = "install it with `pip install 'ray[tune]'` (or `pip install -e .` in the repo)"
+
+
+class ParallelSetupError(ValueError):
+    """Ray cannot be used as asked (bad flag, unreachable cluster, Ray missing)."""
+
+
+@dataclass(frozen=True)
+class RayConfig:
+    """Where a job's parallel work runs (validated; both None: serially, in this process).
+
+    Attributes
+    ----------
+    workers
+        Local instance with this many CPUs (``address`` None), or the most tasks in flight
+        on a joined cluster (None: one per cluster CPU).
+    address
+        ``HOST:PORT`` of a running cluster's head node (``ray start --head --port PORT``).
+    """
+
+    workers: int | None = None
+    address: str | None = None
+
+    def __post_init__(self) -> None:
+        w = self.workers
+        if w is not None and (isinstance(w, bool) or not isinstance(w, int) or w < 1):
+            raise ParallelSetupError(
+                f"RayConfig.workers (--workers) must be an integer >= 1, or None for a "
+                f"serial run; got {w!r}"
+            )
+        if self.address is not None:
+            _split_address(self.address)
+
+    @property
+    def enabled(self) -> bool:
+        """True when the job runs on Ray."""
+        return self.workers is not None or self.address is not None
+
+    @classmethod
+    def from_flags(
+        cls, workers: int | None = None, address: str | None = None, environ=os.environ
+    ) -> RayConfig:
+        """The config of ``--workers``/``--address``; ``RAY_ADDRESS`` fills a missing address
+        (unless ``--workers`` alone asks for a local instance)."""
+        if address is None and workers is None:
+            address = environ.get("RAY_ADDRESS") or None
+        return cls(workers=workers, address=address)
+
+
+def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--workers`` and ``--address`` to a subcommand (read back by :func:`from_args`)."""
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="run on a local Ray instance with N workers (default: serial)",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="join a Ray cluster at HOST:PORT (`ray start --head`; default: $RAY_ADDRESS)",
+    )
+
+
+def from_args(args: argparse.Namespace) -> RayConfig:
+    """The :class:`RayConfig` of parsed :func:`add_ray_arguments` flags."""
+    return RayConfig.from_flags(args.workers, args.address)
+
+
+def _split_address(address: str) -> tuple[str, int]:
+    host, sep, port = str(address).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ParallelSetupError(
+            f"RayConfig.address (--address / RAY_ADDRESS) must be HOST:PORT of a Ray head node "
+            f"(e.g. 127.0.0.1:6379), got {address!r}"
+        )
+    return host, int(port)
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or :class:`ParallelSetupError` saying how to install it.
+
+    Imported here first, Ray sends no usage statistics.
+    """
+    if "ray" not in sys.modules:
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError as err:
+        raise ParallelSetupError(
+            f"--workers/--address need Ray, which is not installed ({err}); {INSTALL_HINT}"
+        ) from None
+    version = tuple(int(p) for p in ray.__version__.split(".")[:2] if p.isdigit())
+    if version < MIN_RAY:
+        raise ParallelSetupError(
+            f"Ray {ray.__version__} is too old (need >= {'.'.join(map(str, MIN_RAY))}); "
+            f"{INSTALL_HINT}"
+        )
+    return ray
+
+
+def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise :class:`ParallelSetupError` unless something listens at ``HOST:PORT``."""
+    host, port = _split_address(address)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as err:
+        raise ParallelSetupError(
+            f"no Ray head node answers at {address} ({err}); start one there with "
+            f"`ray start --head --port {port}`, or fix --address / RAY_ADDRESS"
+        ) from None
+
+
+def preflight(config: RayConfig) -> None:
+    """Fail now, before any work, if ``config`` cannot run: Ray missing or too old, or no head
+    node at ``address``. Serial configs pass without importing Ray."""
+    if config.enabled:
+        import_ray()
+        if config.address is not None:
+            check_reachable(config.address)
+
+
+@contextmanager
+def ray_session(config: RayConfig) -> Iterator[int]:
+    """Connect Ray for a job; yields how many workers to use (0: serial, Ray untouched).
+
+    Starts a local instance for ``workers`` (loopback only, usage statistics off) or joins
+    ``address``; shuts down only what it started or joined. Inside an already connected
+    driver (a test, a Tune trial) it uses that connection as it is.
+    """
+    if not config.enabled:
+        yield 0
+        return
+    preflight(config)
+    import ray
+
+    if ray.is_initialized():
+        yield config.workers or _cluster_cpus(ray)
+    elif config.address is None:
+        with local_ray(config.workers):
+            yield config.workers
+    else:
+        ray.init(address=config.address, log_to_driver=False, configure_logging=False)
+        try:
+            yield config.workers or _cluster_cpus(ray)
+        finally:
+            ray.shutdown()
+
+
+@contextmanager
+def local_ray(num_cpus: int) -> Iterator[Any]:
+    """A Ray instance of ``num_cpus`` CPUs for this job alone; yields the ``ray`` module.
+
+    It binds loopback addresses only (Ray's single-machine mode, as on macOS and Windows) and
+    is shut down on leaving.
+    """
+    ray = import_ray()
+    constants = ray._private.ray_constants  # the switch is read when Ray picks its address
+    saved = constants.ENABLE_RAY_CLUSTER, os.environ.get(_CLUSTER_VAR)
+    constants.ENABLE_RAY_CLUSTER, os.environ[_CLUSTER_VAR] = False, "0"  # and its processes
+    try:
+        ray.init(
+            address="local",  # a new instance, whatever RAY_ADDRESS says
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+        )
+        yield ray
+    finally:
+        ray.shutdown()
+        constants.ENABLE_RAY_CLUSTER = saved[0]
+        if saved[1] is None:
+            os.environ.pop(_CLUSTER_VAR, None)
+        else:
+            os.environ[_CLUSTER_VAR] = saved[1]
+
+
+def _cluster_cpus(ray: Any) -> int:
+    return max(int(ray.cluster_resources().get("CPU", 1)), 1)
+
+
+class _Worker:
+    """A Ray actor's body: builds ``state`` on its first item, then runs ``work`` on items."""
+
+    def __init__(self, make_state: Callable[[], Any] | None, work: Callable[[Any, Any], Any]):
+        self._make_state, self._work = make_state, work
+        self._state: Any = None
+        self._ready = make_state is None
+
+    def run(self, item: Any) -> Any:
+        if not self._ready:
+            self._state, self._ready = self._make_state(), True
+        return self._work(self._state, item)
+
+
+def ordered_map(
+    work: Callable[[S, T], R],
+    items: Iterable[T],
+    config: RayConfig,
+    make_state: Callable[[], S] | None = None,
+) -> Generator[R, None, None]:
+    """``work(state, item)`` for every item, yielded in item order (a generator: ``close()``
+    it, e.g. with :func:`contextlib.closing`, to stop the workers early).
+
+    Serial (``config`` not enabled): one ``state = make_state()`` (None without it) in this
+    process, closed (its ``close()``, if any) at the end. On Ray: one actor per worker, each
+    with its own state, each kept busy (the next item goes to whichever finishes first) while
+    the results are handed back in order; at most ``4 * workers`` results wait for an earlier
+    one. ``work`` and ``make_state`` must be picklable (module-level functions,
+    :func:`functools.partial` of them). An exception in ``work`` is raised here (as its own
+    type); a dead worker is restarted and its task retried. :func:`preflight` runs at the call,
+    Ray starts at the first result.
+    """
+    preflight(config)
+    return _ordered(work, items, config, make_state)
+
+
+def _ordered(work, items, config: RayConfig, make_state) -> Generator[Any, None, None]:
+    with ray_session(config) as workers:
+        if workers == 0:
+            state = make_state() if make_state is not None else None
+            try:
+                for item in items:
+                    yield work(state, item)
+            finally:
+                getattr(state, "close", lambda: None)()
+            return
+        yield from _ray_map(work, list(items), workers, make_state)
+
+
+def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
+    import ray
+
+    actor_cls = ray.remote(num_cpus=1, max_restarts=RETRIES, max_task_retries=RETRIES)(_Worker)
+    actors = [actor_cls.remote(make_state, work) for _ in range(min(workers, len(items)))]
+    window = 4 * len(actors)
+    pending: dict[Any, tuple[Any, int]] = {}  # future -> (actor, item index)
+    done: dict[int, Any] = {}
+    idle, next_item, next_out = list(actors), 0, 0
+    try:
+        while next_out < len(items):
+            while idle and next_item < len(items) and next_item < next_out + window:
+                actor = idle.pop()
+                pending[actor.run.remote(items[next_item])] = (actor, next_item)
+                next_item += 1
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            actor, index = pending.pop(ready[0])
+            done[index] = ray.get(ready[0])
+            idle.append(actor)
+            while next_out in done:
+                yield done.pop(next_out)
+                next_out += 1
+    finally:
+        for actor in actors:
+            ray.kill(actor)
