@@ -24,6 +24,11 @@ STATIONS_DIR = Path(__file__).resolve().parents[1] / "assets" / "stations"
 ARM_REACH = 8.5
 """Distance from an arm mount that the LiDAR can be brought to, metres (see assets/arm)."""
 
+ARM_SHOULDER_HEIGHT = 0.9
+"""Distance from an arm mount along its outward normal (+z) to the shoulder-pitch joint, metres
+(``assets/arm``: three 0.30 m links). Whatever the joints do, this column is part of the arm, so
+it must be clear of every component."""
+
 OVERLAP_TOLERANCE = 0.02
 """How deep one component's surface may sink into another before they overlap, metres.
 
@@ -256,6 +261,7 @@ def layout_from_dict(data: dict[str, Any], check_visibility: bool = True) -> Lay
                 raise ValueError(f"{kind} {name!r}: field 'name' is used more than once")
     layout = Layout(name=str(data["name"]), components=tuple(components), arm_bases=tuple(bases))
     check_overlaps(layout)
+    check_arm_bases(layout)
     if check_visibility:
         check_viewable(layout)
     return layout
@@ -294,6 +300,33 @@ def check_overlaps(layout: Layout) -> None:
                 raise ValueError(
                     f"component {a.name!r}: field 'pos' places it inside component {b.name!r} "
                     f"(overlap {depth:.3f} m, tolerance {OVERLAP_TOLERANCE} m)"
+                )
+
+
+def check_arm_bases(layout: Layout) -> None:
+    """Raise ``ValueError`` naming an arm base that lies inside a component or faces into one.
+
+    The base point must not sink into a component by more than :data:`OVERLAP_TOLERANCE`, and
+    the shoulder column (:data:`ARM_SHOULDER_HEIGHT` along the base's +z) must be clear of
+    every component: a mount whose +z points into its module leaves no reachable pose.
+    """
+    heights = np.linspace(0.1, ARM_SHOULDER_HEIGHT, 9)
+    for base in layout.arm_bases:
+        column = base.pos + heights[:, None] * rotation_matrix(base.quat)[:, 2]
+        for c in layout.components:
+            depth = -float(c.signed_distance(base.pos[None])[0])
+            if depth > OVERLAP_TOLERANCE:
+                raise ValueError(
+                    f"arm base {base.name!r}: field 'pos' places it inside component "
+                    f"{c.name!r} ({depth:.3f} m deep, tolerance {OVERLAP_TOLERANCE} m)"
+                )
+            blocked = c.signed_distance(column) < -OVERLAP_TOLERANCE
+            if blocked.any():
+                raise ValueError(
+                    f"arm base {base.name!r}: its orientation (field 'euler' or 'quat') points "
+                    f"its +z, the mount's outward normal, into component {c.name!r}: the arm's "
+                    f"first {ARM_SHOULDER_HEIGHT} m along +z must be clear (blocked at "
+                    f"{heights[blocked.argmax()]:.2f} m)"
                 )
 
 
@@ -344,9 +377,11 @@ def check_viewable(layout: Layout) -> None:
 __all__ = [
     "ARM_REACH",
     "SHAPES",
+    "ARM_SHOULDER_HEIGHT",
     "ArmBase",
     "Component",
     "Layout",
+    "check_arm_bases",
     "check_overlaps",
     "check_viewable",
     "is_viewable",

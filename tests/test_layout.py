@@ -57,6 +57,9 @@ def test_euler_is_intrinsic_xyz():
         (lambda d: d["components"][2].update(pos=[0, "x", 0]), ["thruster_nozzle", "'pos'"]),
         (lambda d: d["components"][0].update(euler={"x": 1}), ["habitat", "'euler'"]),
         (lambda d: d["arm_bases"][0].update(quat="up"), ["arm base", "'quat'"]),
+        (lambda d: d["arm_bases"][0].update(pos=[0.5, 0.0, 0.0]), ["base0", "'pos'", "inside"]),
+        (lambda d: d["arm_bases"][0].update(euler=[3.1416, 0, 0]), ["base0", "euler", "into"]),
+        (lambda d: d["arm_bases"][0].update(euler=[2.0, 0, 0]), ["base0", "into", "habitat"]),
     ],
 )
 def test_bad_layouts_name_the_component_and_field(mutate, words):
