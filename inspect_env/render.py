@@ -3,10 +3,15 @@
 Headless Linux uses EGL (``MUJOCO_GL=egl``, set on ``import inspect_env`` unless already set).
 The GL context is created on the first :meth:`StationRenderer.render` call, not before, so
 objects holding a renderer can be pickled or sent to worker processes before they draw.
+
+A GL context does not survive ``fork``: a child forked after its parent made one would hang in
+its first render (the inherited EGL state), so it gets a ``RuntimeError`` instead, saying to start
+workers with the ``"forkserver"`` or ``"spawn"`` method.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -19,6 +24,24 @@ from inspect_env.station import Station
 
 DAMAGE_RGBA = np.array([0.95, 0.15, 0.1, 1.0], dtype=np.float32)
 SURFACE_RGBA = np.array([0.1, 0.75, 0.95, 1.0], dtype=np.float32)
+
+_gl_pid: int | None = None
+"""Id of the process that made this process's first GL context (inherited by forked children)."""
+
+
+def _check_gl_process() -> None:
+    """Raise ``RuntimeError`` in a process forked after its parent made a GL context."""
+    global _gl_pid
+    if _gl_pid is None:
+        _gl_pid = os.getpid()
+    elif _gl_pid != os.getpid() and os.environ.get("MUJOCO_GL") != "osmesa":
+        raise RuntimeError(
+            f"this process (pid {os.getpid()}) was forked from process {_gl_pid} after it made "
+            f"a GL context ({os.environ.get('MUJOCO_GL', 'default')} backend), which hangs the "
+            "first render; start worker processes with the 'forkserver' or 'spawn' start "
+            "method instead (e.g. gym.vector.AsyncVectorEnv(..., context='forkserver'), "
+            "multiprocessing.get_context('spawn'))"
+        )
 
 
 @dataclass(frozen=True)
@@ -85,6 +108,7 @@ class StationRenderer:
         each point's colour. ``overlay`` may add geoms to the scene (see :func:`add_frustum`,
         :func:`add_spheres`) before it is drawn.
         """
+        _check_gl_process()
         if self._renderer is None or self._model is not station.model:
             self.close()
             self._ensure_framebuffer(station.model)
