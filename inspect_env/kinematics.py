@@ -9,10 +9,6 @@ Inverse kinematics is damped least squares (DLS) on the ``lidar`` site with a 5-
 3 position rows (metres) and the 2 orientation rows that tilt the boresight (site +z), expressed
 in the site's x/y axes and weighted by ``IKConfig.orientation_weight`` (metres per radian). Roll
 about the boresight is left free, which gives the 7-DoF arm two redundant degrees of freedom.
-The iterations run on many configurations at once (forward kinematics and Jacobians of the
-serial chain in numpy, read from the compiled model), so one call solves a whole batch of
-targets (:meth:`ArmKinematics.solve_ik_many`); converged solutions are re-checked with MuJoCo's
-own forward kinematics and collision detection.
 """
 
 from __future__ import annotations
@@ -249,7 +245,15 @@ class ArmKinematics:
         self.shoulder_position.setflags(write=False)
         self.max_reach = float(np.linalg.norm(np.diff(anchors, axis=0), axis=1).sum())
 
-        self._init_chain(base_id)
+        # Preallocated work arrays.
+        self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+        self._jac5 = np.zeros((5, 7))
+        self._err5 = np.zeros(5)
+        self._gram = np.zeros((5, 5))
+        self._sol = np.zeros(5)
+        self._dq = np.zeros(7)
+        self._damp_eye = (self.config.damping**2) * np.eye(5)
 
         # Restart configurations: drawn once (so every solve_ik call sees the same ones),
         # uniform within the limits and, where found, collision-free in this model: starts in
@@ -275,67 +279,6 @@ class ArmKinematics:
         if q_arr.shape != (7,) or not np.all(np.isfinite(q_arr)):
             raise ValueError(f"q must be a finite (7,) joint vector, got shape {q_arr.shape}")
         return q_arr
-
-    def _init_chain(self, base_id: int) -> None:
-        """Read the serial chain base -> LiDAR site (one hinge per body) for :meth:`_fk_many`."""
-        m, d = self.model, self._data
-        chain = []
-        body = int(m.site_bodyid[self._site_id])
-        while body != base_id:
-            chain.append(body)
-            body = int(m.body_parentid[body])
-        chain.reverse()
-        joints = [int(m.body_jntadr[b]) for b in chain]
-        if [int(m.body_jntnum[b]) for b in chain] != [1] * len(chain) or joints != list(
-            self._jnt_ids
-        ):
-            raise ValueError(
-                f"the arm must be a serial chain with one hinge per body, {ARM_JOINTS} in order"
-            )
-        mujoco.mj_kinematics(m, d)  # arm_base is welded: its world pose is fixed
-        self._base_pos = d.xpos[base_id].copy()
-        self._base_rot = d.xmat[base_id].reshape(3, 3).copy()
-        self._body_pos = m.body_pos[chain].copy()
-        self._body_rot = np.stack([_quat_to_mat(m.body_quat[b]) for b in chain])
-        self._jnt_pos = m.jnt_pos[joints].copy()
-        axes = m.jnt_axis[joints].astype(np.float64)
-        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-        self._jnt_axis = axes
-        skew = np.zeros((len(joints), 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -axes[:, 2], axes[:, 1], -axes[:, 0]
-        skew -= skew.transpose(0, 2, 1)
-        self._jnt_skew, self._jnt_skew2 = skew, skew @ skew
-        self._qpos0 = m.qpos0[self.qpos_indices].copy()
-        self._site_pos = m.site_pos[self._site_id].copy()
-        self._site_rot = _quat_to_mat(m.site_quat[self._site_id])
-
-    def _fk_many(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Forward kinematics of ``q`` (B, 7) in numpy, as ``mj_kinematics`` computes it.
-
-        Returns the site positions (B, 3) and rotations (B, 3, 3), the joint anchors (B, 7, 3)
-        and axes (B, 7, 3), world frame.
-        """
-        n = len(q)
-        pos = np.broadcast_to(self._base_pos, (n, 3))
-        rot = np.broadcast_to(self._base_rot, (n, 3, 3))
-        anchors = np.empty((n, 7, 3))
-        axes = np.empty((n, 7, 3))
-        angle = q - self._qpos0
-        sin, cos = np.sin(angle), np.cos(angle)
-        eye = np.eye(3)
-        for j in range(7):
-            pos = pos + rot @ self._body_pos[j]
-            rot = rot @ self._body_rot[j]
-            anchors[:, j] = pos + rot @ self._jnt_pos[j]
-            axes[:, j] = rot @ self._jnt_axis[j]
-            local = (
-                eye
-                + sin[:, j, None, None] * self._jnt_skew[j]
-                + (1.0 - cos[:, j, None, None]) * self._jnt_skew2[j]
-            )
-            rot = rot @ local
-            pos = anchors[:, j] - rot @ self._jnt_pos[j]
-        return pos + rot @ self._site_pos, rot @ self._site_rot, anchors, axes
 
     def site_pose(
         self, q: np.ndarray | list[float] | tuple[float, ...]
@@ -517,58 +460,83 @@ class ArmKinematics:
         return [(name(g1), name(g2), dist) for g1, g2, dist in self._contacts()]
 
     # ------------------------------------------------------------------ inverse kinematics
-    def _descend_many(
+    def _descend(
         self, q0: np.ndarray, target: np.ndarray, direction: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """DLS from each row of ``q0`` (B, 7) towards ``target`` / ``direction`` (B, 3), all
-        at once; returns the final configurations and whether each met both tolerances."""
-        cfg = self.config
-        w, max_step = cfg.orientation_weight, cfg.max_step
-        q = np.clip(q0, self.lower, self.upper)
-        done = np.zeros(len(q), dtype=bool)
-        active = np.arange(len(q))
-        best = np.full(len(q), np.inf)
-        best_iter = np.zeros(len(q), dtype=int)
-        damp = cfg.damping**2 * np.eye(5)
+    ) -> np.ndarray | None:
+        """DLS from ``q0``; the final configuration when both tolerances are met, else None.
+
+        The hot loop works on Python floats and preallocated arrays: small-array numpy calls
+        (``np.cross``, ``np.linalg.solve``) cost more than the MuJoCo calls here.
+        """
+        m, d, cfg = self.model, self._data, self.config
+        lo, hi = self.lower, self.upper
+        qidx, didx = self.qpos_indices, self.dof_indices
+        jacp, jacr, jac5, err5 = self._jacp, self._jacr, self._jac5, self._err5
+        gram, sol, dq = self._gram, self._sol, self._dq
+        damp_eye = self._damp_eye
+        sid = self._site_id
+        pos_view = d.site_xpos[sid]
+        rot_view = d.site_xmat[sid].reshape(3, 3)
+        rot_xy_t = rot_view.T[:2]  # rows: site x and y axes in world coordinates
+        w = cfg.orientation_weight
+        ptol, atol = cfg.position_tolerance, cfg.angle_tolerance
+        max_step = cfg.max_step
+        tx, ty, tz = target.tolist()
+        dx, dy, dz = direction.tolist()
+
+        q = np.clip(q0, lo, hi)
+        best = math.inf
+        best_iter = 0
         for it in range(cfg.max_iterations + 1):
-            qa, ta, da = q[active], target[active], direction[active]
-            pos, rot, anchors, axes = self._fk_many(qa)
-            err = ta - pos
-            dist = np.linalg.norm(err, axis=1)
-            cross = np.cross(rot[:, :, 2], da)  # boresight x wanted direction
-            sin_a = np.linalg.norm(cross, axis=1)
-            angle = np.arctan2(sin_a, np.einsum("bi,bi->b", rot[:, :, 2], da))
-            converged = (dist <= cfg.position_tolerance) & (angle <= cfg.angle_tolerance)
-            done[active[converged]] = True
-            total = dist + w * angle  # stall detection on the weighted task error
-            better = total < 0.99 * best[active]
-            best[active[better]] = total[better]
-            best_iter[active[better]] = it
-            stalled = ~better & (it - best_iter[active] >= _STALL_WINDOW)
-            go = ~converged & ~stalled
-            if it == cfg.max_iterations or not go.any():
+            d.qpos[qidx] = q
+            mujoco.mj_kinematics(m, d)
+            px, py, pz = pos_view.tolist()
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot_view.tolist()
+            ex, ey, ez = tx - px, ty - py, tz - pz
+            dist = math.sqrt(ex * ex + ey * ey + ez * ez)
+            # cross(z_site, direction) and the angle between them.
+            cx = r12 * dz - r22 * dy
+            cy = r22 * dx - r02 * dz
+            cz = r02 * dy - r12 * dx
+            sin_a = math.sqrt(cx * cx + cy * cy + cz * cz)
+            angle = math.atan2(sin_a, r02 * dx + r12 * dy + r22 * dz)
+            if dist <= ptol and angle <= atol:
+                return q
+            if it == cfg.max_iterations:
                 break
-            active, err, dist, cross, sin_a, angle = (
-                a[go] for a in (active, err, dist, cross, sin_a, angle)
-            )
-            rot, anchors, axes, pos = rot[go], anchors[go], axes[go], pos[go]
-            # rotation vector turning the boresight onto the direction, in site x / y components
-            # (about site x where they are aligned or anti-parallel)
-            scale = np.where(sin_a > 1e-9, w * angle / np.maximum(sin_a, 1e-300), 0.0)
-            turn = scale[:, None] * np.einsum("bik,bi->bk", rot[:, :, :2], cross)
-            turn[sin_a <= 1e-9] = np.stack([w * angle, 0.0 * angle], 1)[sin_a <= 1e-9]
-            err *= np.minimum(1.0, _MAX_TASK_STEP / np.maximum(dist, 1e-300))[:, None]
-            jac = np.empty((len(active), 5, 7))
-            jac[:, :3] = np.cross(axes, pos[:, None, :] - anchors).transpose(0, 2, 1)
-            jac[:, 3:] = w * np.einsum("bik,bji->bkj", rot[:, :, :2], axes)
-            rhs = np.concatenate([err, turn], axis=1)
-            # dq = J^T (J J^T + lambda^2 I)^-1 e
-            gram = jac @ jac.transpose(0, 2, 1) + damp
-            dq = np.einsum("bkj,bk->bj", jac, np.linalg.solve(gram, rhs[:, :, None])[:, :, 0])
-            step = np.abs(dq).max(axis=1)
-            dq *= np.minimum(1.0, max_step / np.maximum(step, 1e-300))[:, None]
-            q[active] = np.clip(q[active] + dq, self.lower, self.upper)
-        return q, done
+            total = dist + w * angle  # stall detection on the weighted task error
+            if total < 0.99 * best:
+                best, best_iter = total, it
+            elif it - best_iter >= _STALL_WINDOW:
+                break
+            # Rotation vector turning z_site onto direction, in site x / y components.
+            if sin_a > 1e-9:
+                scale = w * angle / sin_a
+                ox = scale * (r00 * cx + r10 * cy + r20 * cz)
+                oy = scale * (r01 * cx + r11 * cy + r21 * cz)
+            else:  # aligned (angle ~ 0) or anti-parallel: rotate about site x
+                ox, oy = w * angle, 0.0
+            if dist > _MAX_TASK_STEP:
+                shrink = _MAX_TASK_STEP / dist
+                ex, ey, ez = ex * shrink, ey * shrink, ez * shrink
+            err5[:] = (ex, ey, ez, ox, oy)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_jacSite(m, d, jacp, jacr, sid)
+            jac5[:3] = jacp[:, didx]
+            np.matmul(rot_xy_t, jacr[:, didx], out=jac5[3:])
+            jac5[3:] *= w
+            # dq = J^T (J J^T + lambda^2 I)^-1 e, Cholesky on the 5x5 Gram matrix.
+            np.matmul(jac5, jac5.T, out=gram)
+            gram += damp_eye
+            mujoco.mju_cholFactor(gram, 0.0)
+            mujoco.mju_cholSolve(sol, gram, err5)
+            np.matmul(jac5.T, sol, out=dq)
+            step = float(np.abs(dq).max())
+            if step > max_step:
+                dq *= max_step / step
+            q = q + dq
+            np.minimum(np.maximum(q, lo, out=q), hi, out=q)
+        return None
 
     def solve_ik(
         self,
@@ -609,56 +577,24 @@ class ArmKinematics:
         norm = float(np.linalg.norm(view)) if view.shape == (3,) else 0.0
         if not math.isfinite(norm) or norm < 1e-12:
             raise ValueError("direction must be a finite, non-zero (3,) vector")
-        first = None if q_init is None else self._check_q(q_init)
-        q, ok = self.solve_ik_many(target[None], view[None] / norm, first)
-        return np.array(q[0], dtype=np.float64) if ok[0] else None
+        view = view / norm
 
-    def solve_ik_many(
-        self, positions: np.ndarray, directions: np.ndarray, q_init: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`solve_ik` for many targets at once: the same starts, order and result per row.
+        cfg = self.config
+        reach = float(np.linalg.norm(target - self.shoulder_position))
+        if reach > self.max_reach + cfg.position_tolerance:
+            return None
 
-        Parameters
-        ----------
-        positions, directions : np.ndarray
-            ``(B, 3)`` finite site positions (metres) and non-zero boresight directions, world
-            frame (normalised here).
-        q_init : np.ndarray, optional
-            ``(7,)`` or ``(B, 7)`` first initial guess(es), radians.
-
-        Returns
-        -------
-        q : np.ndarray
-            ``(B, 7)`` joint angles (rows where ``ok`` is False are undefined).
-        ok : np.ndarray
-            ``(B,)`` bool: whether a start succeeded.
-        """
-        targets = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-        views = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        views = views / np.linalg.norm(views, axis=1, keepdims=True)
-        n = len(targets)
         starts: list[np.ndarray] = []
         if q_init is not None:
-            starts.append(np.broadcast_to(np.asarray(q_init, dtype=np.float64), (n, 7)))
-        starts.extend(np.broadcast_to(q0, (n, 7)) for q0 in (self.home, *self._restarts))
-        out = np.zeros((n, 7))
-        ok = np.zeros(n, dtype=bool)
-        reach = np.linalg.norm(targets - self.shoulder_position, axis=1)
-        pending = np.flatnonzero(reach <= self.max_reach + self.config.position_tolerance)
-        for q0 in starts:  # start by start: a target stops at its first success
-            if not len(pending):
-                break
-            q, converged = self._descend_many(q0[pending], targets[pending], views[pending])
-            candidates = np.flatnonzero(converged)
-            free = ~self.in_collision_many(q[candidates])
-            won = candidates[free]
-            out[pending[won]] = q[won]
-            ok[pending[won]] = True
-            pending = np.delete(pending, won)
-        return out, ok
+            starts.append(self._check_q(q_init))
+        starts.append(self.home)
+        starts.extend(self._restarts)
 
-
-def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=np.float64))
-    return mat.reshape(3, 3)
+        for q0 in starts:
+            q = self._descend(q0, target, view)
+            if q is None:
+                continue
+            self._set_q(q)
+            if not self._contacts(first_only=True):
+                return np.array(q, dtype=np.float64)
+        return None

@@ -1,4 +1,9 @@
-"""A range-limited raster LiDAR on the arm's end effector: one ``mj_multiRay`` call per scan.
+"""A range-limited raster LiDAR on the arm's end effector, cast with ``mj_multiRay``.
+
+A scan's rays are split into :data:`RAY_THREADS` contiguous parts cast at once on threads
+(MuJoCo's Python binding releases the GIL in ``mj_multiRay``; each thread casts on its own
+``MjData`` holding the station's geom poses), so a scan costs about a ``1 / RAY_THREADS`` of one
+call; every ray's hit is the same whatever the split.
 
 Sensor frame (the arm's ``lidar`` site): +z is the boresight, +x the horizontal scan axis,
 +y the vertical one. Ray (row ``i``, col ``j``) has azimuth ``az_j`` about -y and elevation
@@ -9,6 +14,9 @@ Sensor frame (the arm's ``lidar`` site): +z is the boresight, +x the horizontal 
 from __future__ import annotations
 
 import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import mujoco
@@ -17,6 +25,11 @@ from scipy.spatial.transform import Rotation
 
 from detector.validation import check_finite_fields
 from inspect_env.station import STATION_GROUP, Station
+
+RAY_THREADS = min(2, os.cpu_count() or 1)
+"""Threads a full scan is cast on (the parts are joined in ray order)."""
+
+_MIN_RAYS_PER_THREAD = 2048  # smaller casts (recasts near damage) stay on the calling thread
 
 DAMAGE_MIN_DEPTH = 0.001
 """A return counts as damage where the surface lies at least this far below nominal, metres.
@@ -140,8 +153,11 @@ class RayHits:
 class Lidar:
     """Raycasts scans of a :class:`~inspect_env.station.Station` from the arm's LiDAR site."""
 
-    def __init__(self, config: LidarConfig | None = None) -> None:
+    def __init__(self, config: LidarConfig | None = None, threads: int = RAY_THREADS) -> None:
+        if not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"Lidar threads must be a positive integer, got {threads!r}")
         self.config = config or LidarConfig()
+        self.threads = threads
         self.directions_sensor = self.config.ray_directions()
         n = self.config.n_rays
         self._all = np.arange(n, dtype=np.int32)
@@ -185,29 +201,46 @@ class Lidar:
         rotation: np.ndarray,
         index: np.ndarray | None = None,
     ) -> RayHits:
-        """One ``mj_multiRay`` call for all rays, or for the rays ``index``, from a pose.
+        """Cast all rays, or the rays ``index``, from a pose (``mj_multiRay``, on up to
+        :attr:`threads` threads for large casts).
 
         ``rotation`` is sensor -> world. Returns copies (the buffers are reused).
         """
         index = self._all if index is None else np.asarray(index, dtype=np.int32)
         n = len(index)
-        vec = self.directions_sensor[index] @ rotation.T
+        vec = (self.directions_sensor[index] @ rotation.T).ravel()
         geomid, dist, normal = self._geomid[:n], self._dist[:n], self._normal[: 3 * n]
-        if n:
-            mujoco.mj_multiRay(
-                station.model,
-                station.data,
-                origin,
-                vec.ravel(),
-                self._geomgroup,
-                1,
-                -1,
-                geomid,
-                dist,
-                normal,
-                n,
-                self.config.max_range,
-            )
+        parts = max(1, min(self.threads, n // _MIN_RAYS_PER_THREAD))
+        bounds = np.linspace(0, n, parts + 1).astype(int)
+        datas = [station.data]
+
+        def cast_part(k: int) -> None:
+            lo, hi = bounds[k], bounds[k + 1]
+            if hi > lo:
+                mujoco.mj_multiRay(
+                    station.model,
+                    datas[k],
+                    origin,
+                    vec[3 * lo : 3 * hi],
+                    self._geomgroup,
+                    1,
+                    -1,
+                    geomid[lo:hi],
+                    dist[lo:hi],
+                    normal[3 * lo : 3 * hi],
+                    hi - lo,
+                    self.config.max_range,
+                )
+
+        if parts == 1:
+            cast_part(0)
+        else:
+            with _lock:
+                datas = [station.data, *_worker_data(station, parts - 1)]
+                futures = [_pool(parts - 1).submit(cast_part, k) for k in range(1, parts)]
+                cast_part(0)
+                for future in futures:
+                    future.result()
         return RayHits(index, geomid.copy(), dist.copy(), normal.reshape(-1, 3).copy())
 
     def finish(
@@ -262,6 +295,36 @@ class Lidar:
             true_sensor_position=origin,
             true_sensor_rotation=rotation,
         )
+
+
+_pools: dict[tuple[int, int], ThreadPoolExecutor] = {}
+_workers: dict[int, tuple[mujoco.MjModel, list[mujoco.MjData]]] = {}
+_lock = threading.Lock()  # one threaded cast at a time: they share the worker MjData
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """This process's ray-casting threads (made on first use, again after a fork)."""
+    key = (os.getpid(), workers)
+    if key not in _pools:
+        _pools[key] = ThreadPoolExecutor(workers, thread_name_prefix="lidar")
+    return _pools[key]
+
+
+def _worker_data(station: Station, count: int) -> list[mujoco.MjData]:
+    """``count`` private ``MjData`` of the station's model holding its current geom and body
+    poses (all ``mj_multiRay`` reads), for casting on other threads."""
+    if count == 0:
+        return []
+    model, datas = _workers.get(count, (None, []))
+    if model is not station.model:
+        datas = [mujoco.MjData(station.model) for _ in range(count)]
+        _workers.clear()  # one station at a time: the last one scanned
+        _workers[count] = (station.model, datas)
+    source = station.data
+    for data in datas:
+        for name in ("geom_xpos", "geom_xmat", "xpos", "xmat", "xipos", "ximat"):
+            getattr(data, name)[:] = getattr(source, name)
+    return datas
 
 
 def _label_sites(

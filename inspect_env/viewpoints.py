@@ -15,6 +15,22 @@ TILTS: tuple[float, ...] = (0.0, np.radians(25.0), np.radians(50.0))
 """Angles between the view axis and the surface normal tried, radians."""
 
 
+def view_axes(normal: np.ndarray, tilts: Sequence[float] = TILTS, n_azimuth: int = 6) -> np.ndarray:
+    """(A, 3) unit directions from a surface point to its sensor positions: along ``normal``
+    (tilt 0), then tilted around it at ``n_azimuth`` azimuths per tilt, in that order."""
+    normal = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    axes = []
+    for tilt in tilts:
+        azimuths = [0.0] if tilt == 0 else np.linspace(0, 2 * np.pi, n_azimuth, endpoint=False)
+        for phi in azimuths:
+            axes.append(np.cos(tilt) * normal + np.sin(tilt) * (np.cos(phi) * u + np.sin(phi) * v))
+    return np.array(axes)
+
+
 def candidate_positions(
     target: np.ndarray,
     normal: np.ndarray,
@@ -23,17 +39,14 @@ def candidate_positions(
     n_azimuth: int = 6,
 ) -> Iterator[np.ndarray]:
     """Sensor positions looking at ``target``: along ``normal``, then tilted around it."""
-    normal = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(normal, helper)
-    u /= np.linalg.norm(u)
-    v = np.cross(normal, u)
+    axes = view_axes(normal, tilts, n_azimuth)
+    start = 0
     for tilt in tilts:
-        azimuths = [0.0] if tilt == 0 else np.linspace(0, 2 * np.pi, n_azimuth, endpoint=False)
+        count = 1 if tilt == 0 else n_azimuth
         for standoff in standoffs:
-            for phi in azimuths:
-                axis = np.cos(tilt) * normal + np.sin(tilt) * (np.cos(phi) * u + np.sin(phi) * v)
+            for axis in axes[start : start + count]:
                 yield np.asarray(target, dtype=float) + standoff * axis
+        start += count
 
 
 def find_view(

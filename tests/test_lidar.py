@@ -22,7 +22,7 @@ def at_site(station, site_views):
     station.set_arm(station.kinematics.home)
 
 
-def test_one_multiray_call_with_cutoff_and_static_flag(station, at_site, monkeypatch):
+def test_multiray_parts_cover_every_ray_with_cutoff_and_static_flag(station, at_site, monkeypatch):
     calls = []
     real = mujoco.mj_multiRay
 
@@ -32,12 +32,31 @@ def test_one_multiray_call_with_cutoff_and_static_flag(station, at_site, monkeyp
 
     monkeypatch.setattr(mujoco, "mj_multiRay", spy)
     config = LidarConfig(max_range=6.5)
-    Lidar(config).scan(station, np.random.default_rng(0))
-    assert len(calls) == 1
-    args = calls[0]
-    assert args[5] == 1  # flg_static: the fixed station is hit
-    assert args[-1] == 6.5  # cutoff = max range
-    assert args[-2] == config.n_rays
+    Lidar(config, threads=2).scan(station, np.random.default_rng(0))
+    assert len(calls) == 2  # one part per thread
+    assert sum(args[-2] for args in calls) == config.n_rays
+    for args in calls:
+        assert args[5] == 1  # flg_static: the fixed station is hit
+        assert args[-1] == 6.5  # cutoff = max range
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threaded_scan_equals_one_call_bit_for_bit(station, at_site, threads):
+    one = Lidar(LidarConfig(), threads=1)
+    many = Lidar(LidarConfig(), threads=threads)
+    origin, rotation = station.sensor_pose()
+    a, b = one.cast(station, origin, rotation), many.cast(station, origin, rotation)
+    for name in ("index", "geom_id", "dist", "normal"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    scan_a = one.scan(station, np.random.default_rng(3))
+    scan_b = many.scan(station, np.random.default_rng(3))
+    np.testing.assert_array_equal(scan_a.points_world, scan_b.points_world)
+    np.testing.assert_array_equal(scan_a.site_id, scan_b.site_id)
+
+
+def test_lidar_threads_must_be_positive():
+    with pytest.raises(ValueError, match="threads"):
+        Lidar(LidarConfig(), threads=0)
 
 
 def test_ideal_points_lie_on_the_damaged_surface_within_range(station, at_site):

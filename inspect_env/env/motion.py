@@ -31,6 +31,9 @@ An arm capsule (0.11 m radius) is flagged within the 0.05 m clearance, so it is 
 0.32 m of travel across even a thin (0.08 m) solar panel: 0.2 m spacing cannot step over it."""
 
 
+_CHUNK = 32  # path samples checked per batch
+
+
 def travel_time(q_from: np.ndarray, q_to: np.ndarray) -> float:
     """Seconds to move straight in joint space from ``q_from`` to ``q_to`` (7,)."""
     return float(np.max(np.abs(np.asarray(q_to) - np.asarray(q_from)) / JOINT_SPEEDS))
@@ -55,11 +58,12 @@ def segment_is_free(station: Station, q_from: np.ndarray, q_to: np.ndarray) -> b
 
     The end point is checked too; the start is assumed free (the arm is there now).
     """
-    dq = np.asarray(q_to, float) - np.asarray(q_from, float)
+    q_from = np.asarray(q_from, float)
+    dq = np.asarray(q_to, float) - q_from
     n = max(1, math.ceil(float(np.abs(dq) @ LEVER_ARMS) / PATH_RESOLUTION))
-    kinematics = station.kinematics
-    for t in np.arange(1, n + 1) / n:
-        if kinematics.in_collision(q_from + t * dq):
+    samples = q_from + (np.arange(1, n + 1) / n)[:, None] * dq
+    for chunk in range(0, n, _CHUNK):  # a colliding path usually stops in its first chunks
+        if station.kinematics.in_collision_many(samples[chunk : chunk + _CHUNK]).any():
             return False
     return True
 

@@ -35,23 +35,25 @@ import json
 import math
 import os
 import re
+import tempfile
 import zipfile
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import IO
 
 import mujoco
 import numpy as np
+from tqdm import tqdm
 
 from inspect_env.env.coverage import COVERAGE_RADIUS, NEIGHBOURS, Coverage
 from inspect_env.env.motion import segment_is_free
 from inspect_env.kinematics import IKConfig
 from inspect_env.layout import Layout
 from inspect_env.lidar import Lidar, LidarConfig, RayHits
-from inspect_env.progress import progress
 from inspect_env.station import STATION_GROUP, SURFACE_DENSITY, Station, build_station
-from inspect_env.viewpoints import TILTS, candidate_positions
+from inspect_env.viewpoints import TILTS, view_axes
 
 LIBRARY_VERSION = 2
 """Bumped whenever the construction changes, so stale cache files are never read."""
@@ -62,8 +64,13 @@ SENSOR_CLEARANCE = 0.4
 LINE_OF_SIGHT_TOLERANCE = 0.05
 """The boresight ray must hit the target's component this close to the target, metres."""
 
+SLOW_BUILD_SECONDS = 2.0
+"""A build shows its progress bar once it has run this long (at once with ``show_progress``)."""
+
 _TARGETS_PER_VIEW = 12  # targets a component may try per viewpoint it still owes
 _MEMORY_CACHE = 8  # libraries kept in memory per process
+_UNREADABLE = (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, zipfile.BadZipFile)
+"""What reading a damaged cache file raises (zip CRC and format errors, wrong arrays)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,7 +169,7 @@ class ViewpointLibrary:
         try:
             with np.load(self.paths_file) as data:
                 pairs, free = data["pairs"], data["free"]
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        except _UNREADABLE:
             return
         for (a, b), ok in zip(pairs.tolist(), free.tolist(), strict=True):
             self._paths.setdefault((a, b), bool(ok))
@@ -174,9 +181,8 @@ class ViewpointLibrary:
             return
         self.load_paths()
         pairs = np.array(list(self._paths), dtype=np.int32).reshape(-1, 2)
-        tmp = self.paths_file.with_name(self.paths_file.name + f".{os.getpid()}.tmp.npz")
-        np.savez(tmp, pairs=pairs, free=np.array(list(self._paths.values()), dtype=bool))
-        tmp.replace(self.paths_file)
+        free = np.array(list(self._paths.values()), dtype=bool)
+        _write_atomically(self.paths_file, lambda f: np.savez(f, pairs=pairs, free=free))
         self._paths_saved = len(self._paths)
 
     # ------------------------------------------------------------------ persistence
@@ -195,9 +201,7 @@ class ViewpointLibrary:
                 for v in self.viewpoints
             ],
         }
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
-        np.savez_compressed(
-            tmp,
+        arrays = dict(
             meta=np.array(json.dumps(meta)),
             qpos=self.qpos,
             position=self.positions,
@@ -209,7 +213,7 @@ class ViewpointLibrary:
             hit_normal=self._hit_normal,
             hit_samples=self._hit_samples,
         )
-        tmp.replace(path)
+        _write_atomically(path, lambda f: np.savez_compressed(f, **arrays))
         return path
 
     @classmethod
@@ -228,6 +232,18 @@ class ViewpointLibrary:
             )
             n_samples = int(data["n_samples"])
             visibility = np.unpackbits(data["visibility"], axis=1, count=n_samples).astype(bool)
+            k, n_rays = data["hit_geom"].shape
+            shapes = {
+                "qpos": (k, 7),
+                "position": (k, 3),
+                "look_at": (k, 3),
+                "hit_dist": (k, n_rays),
+                "hit_normal": (k, n_rays, 3),
+                "hit_samples": (k, n_rays, NEIGHBOURS),
+            }
+            bad = [name for name, shape in shapes.items() if data[name].shape != shape]
+            if bad or len(viewpoints) != k or visibility.shape != (k, n_samples):
+                raise ValueError(f"viewpoint library {path}: inconsistent arrays {bad}")
             return cls(
                 meta["key"],
                 viewpoints,
@@ -237,6 +253,19 @@ class ViewpointLibrary:
                 data["hit_normal"],
                 data["hit_samples"],
             )
+
+
+def _write_atomically(path: Path, write: Callable[[IO[bytes]], object]) -> None:
+    """Write ``path`` through a unique temporary file in its folder, then rename it into
+    place: concurrent writers (processes or threads) never see or leave a partial file."""
+    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def library_key(
@@ -292,8 +321,8 @@ def get_library(
     if path.exists():
         try:
             library = ViewpointLibrary.load(path)
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
-            library = None  # a damaged cache file: rebuild it
+        except _UNREADABLE:
+            library = None  # a damaged cache file: rebuild it (and replace it)
         if library is not None and library.key != key:
             library = None
     if library is None:
@@ -347,48 +376,148 @@ def build_library(
 def _generate(
     station: Station, n_viewpoints: int, standoffs: tuple[float, ...], show_progress: bool
 ) -> list[Viewpoint]:
+    _check_home(station)
     surface = station.surface
     n_components = len(station.components)
     counts = np.bincount(surface.component_id, minlength=n_components)
     quota = _apportion(n_viewpoints, np.sqrt(counts))
+    tally = _Tally()
     sources = [
-        _component_views(station, c, standoffs, max(1, quota[c]) * _TARGETS_PER_VIEW)
+        _component_views(station, c, standoffs, max(1, quota[c]) * _TARGETS_PER_VIEW, tally)
         for c in range(n_components)
     ]
     per_component: list[list[Viewpoint]] = [[] for _ in range(n_components)]
-    bar = progress(range(n_viewpoints), "viewpoints", show_progress)
-    ticks = iter(bar)
-    for c in range(n_components):
-        for view in sources[c]:
-            per_component[c].append(view)
-            next(ticks, None)
-            if len(per_component[c]) >= quota[c]:
-                break
-    live = [c for c in range(n_components) if counts[c] > 0]
-    total = sum(len(v) for v in per_component)
-    while total < n_viewpoints and live:  # components with views left fill the shortfall
-        for c in list(live):
-            view = next(sources[c], None)
-            if view is None:
-                live.remove(c)
-                continue
-            per_component[c].append(view)
-            next(ticks, None)
-            total += 1
-            if total >= n_viewpoints:
-                break
-    for _ in ticks:  # close the progress bar
-        pass
+    with tqdm(
+        total=n_viewpoints,
+        desc="viewpoints",
+        unit="view",
+        delay=0 if show_progress else SLOW_BUILD_SECONDS,
+        dynamic_ncols=True,
+    ) as bar:
+        for c in range(n_components):
+            for view in sources[c]:
+                per_component[c].append(view)
+                bar.update(1)
+                if len(per_component[c]) >= quota[c]:
+                    break
+        live = [c for c in range(n_components) if counts[c] > 0]
+        total = sum(len(v) for v in per_component)
+        while total < n_viewpoints and live:  # components with views left fill the shortfall
+            for c in list(live):
+                view = next(sources[c], None)
+                if view is None:
+                    live.remove(c)
+                    continue
+                per_component[c].append(view)
+                bar.update(1)
+                total += 1
+                if total >= n_viewpoints:
+                    break
     views = [v for group in per_component for v in group]
     if not views:
         raise ValueError(
-            f"station {station.layout.name!r}: no reachable viewpoint at standoffs {standoffs}"
+            f"station {station.layout.name!r}, arm base {station.base!r}: no reachable viewpoint "
+            f"of any component at standoffs {standoffs} m: {tally.describe()}"
         )
     n = len(views)
     return [
         replace(views[k % n], index=k, duplicate_of=-1 if k < n else k % n)
         for k in range(n_viewpoints)
     ]
+
+
+def _check_home(station: Station) -> None:
+    """Every viewpoint is reached from the home pose, so that pose must be free."""
+    pairs = station.kinematics.collision_pairs(station.kinematics.home)
+    if not pairs:
+        return
+    geoms = {name for pair in pairs for name in pair[:2]}  # a component's geoms: its name_*
+    hit = [
+        c.name for c in station.components if any(g.split("_collider")[0] == c.name for g in geoms)
+    ]
+    what = f"component(s) {', '.join(map(repr, hit))}" if hit else "the arm itself"
+    raise ValueError(
+        f"station {station.layout.name!r}: the arm on base {station.base!r} collides with "
+        f"{what} at its home pose, so no viewpoint can be reached; the base is inside or "
+        "facing into a component: move it (field 'arm_bases')"
+    )
+
+
+@dataclass
+class _Tally:
+    """Candidate sensor poses that passed each check (for the unreachable-station message)."""
+
+    candidates: int = 0
+    clear: int = 0
+    reached: int = 0
+    in_sight: int = 0
+
+    def describe(self) -> str:
+        return (
+            f"of {self.candidates} candidate sensor poses tried, {self.clear} clear the "
+            f"station by {SENSOR_CLEARANCE} m, {self.reached} are reached by inverse kinematics "
+            f"without collision, {self.in_sight} see their target and none has a collision-free "
+            "move from the home pose"
+        )
+
+
+def _component_views(
+    station: Station, c: int, standoffs: tuple[float, ...], max_targets: int, tally: _Tally
+) -> Iterator[Viewpoint]:
+    """Viewpoints of component ``c``, one per target that has one, in target order."""
+    surface = station.surface
+    mine = np.flatnonzero(surface.component_id == c)
+    if len(mine) == 0:
+        return
+    targets = mine[_spread(surface.points_world[mine].astype(float), max_targets)]
+    for j, sample in enumerate(targets):
+        target = surface.points_world[sample].astype(float)
+        normal = surface.normals_world[sample].astype(float)
+        shift = j % len(standoffs)
+        view = _first_view(station, c, target, normal, standoffs[shift:] + standoffs[:shift], tally)
+        if view is not None:
+            yield view
+
+
+def _first_view(
+    station: Station,
+    c: int,
+    target: np.ndarray,
+    normal: np.ndarray,
+    standoffs: Sequence[float],
+    tally: _Tally,
+) -> Viewpoint | None:
+    """The first candidate (stand-off by stand-off, :func:`view_axes` order) that clears the
+    station, is reached by IK without collision, sees the target and moves freely from home."""
+    axes = view_axes(normal, TILTS)
+    positions = target + np.multiply.outer(np.asarray(standoffs, dtype=float), axes)
+    flat = positions.reshape(-1, 3)
+    clear = _clearance(station, flat) >= SENSOR_CLEARANCE
+    tally.candidates += len(flat)
+    tally.clear += int(clear.sum())
+    home = station.kinematics.home
+    for i in np.flatnonzero(clear):
+        position = flat[i]
+        q = station.solve_ik(position, target)
+        if q is None:
+            continue
+        tally.reached += 1
+        if not _in_sight(station, position, target, c):
+            continue
+        tally.in_sight += 1
+        if not segment_is_free(station, home, q):
+            continue
+        axis = axes[i % len(axes)]
+        tilt = float(math.acos(float(np.clip(axis @ normal, -1.0, 1.0))))
+        standoff = float(standoffs[i // len(axes)])
+        name = station.components[c].name
+        return Viewpoint(-1, q, position, target, name, c, standoff, tilt)
+    return None
+
+
+def _clearance(station: Station, positions: np.ndarray) -> np.ndarray:
+    """(N,) distance from each position (N, 3) to the nearest component, metres."""
+    return np.min([comp.signed_distance(positions) for comp in station.components], axis=0)
 
 
 def _apportion(total: int, weights: np.ndarray) -> np.ndarray:
@@ -419,49 +548,6 @@ def _spread(points: np.ndarray, count: int) -> np.ndarray:
         dist = np.minimum(dist, np.linalg.norm(points - points[current], axis=1))
         current = int(np.argmax(dist))
     return chosen
-
-
-def _component_views(
-    station: Station, c: int, standoffs: tuple[float, ...], max_targets: int
-) -> Iterator[Viewpoint]:
-    """Viewpoints of component ``c``, one per target that has one, in target order."""
-    surface = station.surface
-    mine = np.flatnonzero(surface.component_id == c)
-    if len(mine) == 0:
-        return
-    targets = mine[_spread(surface.points_world[mine].astype(float), max_targets)]
-    for j, sample in enumerate(targets):
-        target = surface.points_world[sample].astype(float)
-        normal = surface.normals_world[sample].astype(float)
-        shift = j % len(standoffs)
-        order = standoffs[shift:] + standoffs[:shift]
-        view = _first_view(station, c, target, normal, order)
-        if view is not None:
-            yield view
-
-
-def _first_view(
-    station: Station, c: int, target: np.ndarray, normal: np.ndarray, standoffs: Sequence[float]
-) -> Viewpoint | None:
-    home = station.kinematics.home
-    for standoff in standoffs:
-        for position in candidate_positions(target, normal, (standoff,), TILTS):
-            if _clearance(station, position) < SENSOR_CLEARANCE:
-                continue
-            q = station.solve_ik(position, target)
-            if q is None or not _in_sight(station, position, target, c):
-                continue
-            if not segment_is_free(station, home, q):
-                continue
-            axis = (position - target) / np.linalg.norm(position - target)
-            tilt = float(math.acos(float(np.clip(axis @ normal, -1.0, 1.0))))
-            name = station.components[c].name
-            return Viewpoint(-1, q, position, target, name, c, float(standoff), tilt)
-    return None
-
-
-def _clearance(station: Station, position: np.ndarray) -> float:
-    return min(float(comp.signed_distance(position[None])[0]) for comp in station.components)
 
 
 def _in_sight(station: Station, position: np.ndarray, target: np.ndarray, c: int) -> bool:
