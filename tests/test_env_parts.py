@@ -162,3 +162,36 @@ def test_env_exposes_its_detector_and_threshold():
     assert nominal.detector.threshold == pytest.approx(4.0 * 0.0015 + 0.0005)
     learned = InspectStationEnv(**{**FAST, "detector": detector.load()})
     assert learned.detector.threshold == pytest.approx(detector.load().threshold)
+
+
+def test_damaged_episode_files_are_refused_naming_the_file(tmp_path):
+    from inspect_env.env.replay import Episode
+
+    steps = {"waypoints": [np.zeros((2, 7))], "points_world": [np.zeros((4, 3))]}
+    episode = Episode(
+        {},
+        0,
+        {},
+        0,
+        actions=[1],
+        evidence=[np.zeros(4)],
+        rewards=[0.0],
+        found=[[]],
+        final_qpos=np.zeros(7),
+        **steps,
+    )
+    data = episode.save(tmp_path / "good.npz").read_bytes()
+    assert len(load_episode(tmp_path / "good.npz")) == 1
+    middle = len(data) // 3
+    damaged = {
+        "truncated": data[: len(data) // 2],
+        "empty": b"",
+        "random": np.random.default_rng(0).bytes(4096),
+        "overwritten": data[:middle] + bytes(200) + data[middle + 200 :],
+    }
+    for name, content in damaged.items():
+        (tmp_path / f"{name}.npz").write_bytes(content)
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    for name in [*damaged, "other"]:
+        with pytest.raises(ValueError, match=rf"episode file .*{name}\.npz.* corrupt"):
+            load_episode(tmp_path / f"{name}.npz")

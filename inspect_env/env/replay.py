@@ -11,6 +11,8 @@ seed); :func:`render_episode` draws it to MP4 or GIF with the arm moving smoothl
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,15 +90,47 @@ def _stack(parts: list[np.ndarray], empty: tuple[int, ...], dtype) -> np.ndarray
     return np.concatenate(parts).astype(dtype) if parts else np.zeros(empty, dtype=dtype)
 
 
+_ARRAYS = (
+    "meta",
+    "final_qpos",
+    "waypoint_counts",
+    "waypoints",
+    "point_counts",
+    "points_world",
+    "evidence",
+)
+
+
+def _read_npz(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The metadata and arrays of an episode file, or a ValueError naming the file."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in _ARRAYS if k not in data.files]
+            if missing:
+                raise ValueError(f"it has no {', '.join(missing)} entries")
+            arrays = {k: data[k] for k in _ARRAYS}  # decompresses: damaged bytes fail here
+        meta = json.loads(str(arrays["meta"]))
+        if not isinstance(meta, dict):
+            raise ValueError("its meta entry is not a JSON object")
+    except (OSError, EOFError, ValueError, TypeError, zipfile.BadZipFile, zlib.error) as e:
+        text = str(e).strip().splitlines()[0] if str(e).strip() else "no data"
+        if "pickled" in text or isinstance(e, TypeError | zipfile.BadZipFile):
+            text = "not a .npz archive"
+        raise ValueError(
+            f"episode file {str(path)!r} is truncated, corrupt or not an {FORMAT} file ({text})"
+        ) from None
+    return meta, arrays
+
+
 def load_episode(path: str | Path) -> Episode:
     """Read an episode file written by :meth:`Episode.save` / :class:`RecordEpisode`."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"episode file {str(path)!r} does not exist")
-    with np.load(path) as data:
-        meta = json.loads(str(data["meta"]))
-        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-            raise ValueError(f"{str(path)!r} is not an {FORMAT} v{VERSION} file")
+    meta, data = _read_npz(path)
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise ValueError(f"{str(path)!r} is not an {FORMAT} v{VERSION} file")
+    try:
         n_steps = len(meta["actions"])
         split = np.cumsum(data["waypoint_counts"])[:-1]
         waypoints = np.split(data["waypoints"], split) if n_steps else []
@@ -117,6 +151,8 @@ def load_episode(path: str | Path) -> Episode:
             final_info=meta["final_info"],
             final_qpos=data["final_qpos"],
         )
+    except KeyError as e:
+        raise ValueError(f"episode file {str(path)!r} is corrupt: its meta lacks {e}") from None
 
 
 class RecordEpisode(gym.Wrapper):
