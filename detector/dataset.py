@@ -74,6 +74,7 @@ import operator
 import os
 import re
 import zipfile
+import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -447,12 +448,17 @@ def _read_members(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
     """Read some members of a chunk (each member is read only when asked for); read-only."""
     try:
         with np.load(path, allow_pickle=False) as npz:
-            missing = [name for name in names if name not in npz.files]
-            if missing:
-                raise ValueError(f"chunk {path}: missing member(s) {missing}")
-            arrays = {name: npz[name] for name in names}
-    except (OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"cannot read chunk {path}: {exc}") from exc
+            members = set(npz.files)
+            arrays = {name: npz[name] for name in names if name in members}
+    except (OSError, EOFError, ValueError, TypeError, zipfile.BadZipFile, zlib.error) as exc:
+        # np.load calls random bytes "pickled (object) data" and a .npy file has no members
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else "no data"
+        if "pickled" in text or isinstance(exc, TypeError):
+            text = "not a .npz archive"
+        raise ValueError(f"cannot read chunk {path}: truncated or corrupt ({text})") from exc
+    missing = [name for name in names if name not in arrays]
+    if missing:
+        raise ValueError(f"chunk {path}: missing member(s) {missing}")
     for array in arrays.values():
         array.flags.writeable = False
     return arrays
@@ -1007,9 +1013,14 @@ class Dataset(_Records):
                 )
         self._len = max(self.n_chunks - 1, 0) * self.chunk_size + self._n_last
         if self.complete and self.meta["n_records"] != self._len:
+            hint = (
+                "a chunk file is missing?"
+                if self._len < self.meta["n_records"]
+                else f"an extra chunk file, up to {_chunk_name(self.n_chunks - 1)}?"
+            )
             raise ValueError(
                 f"{self.root}: meta field 'n_records' is {self.meta['n_records']} but the chunks "
-                f"hold {self._len} records (a chunk file is missing?)"
+                f"hold {self._len} records ({hint})"
             )
         self._cache_chunks = cache_chunks
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()

@@ -408,6 +408,32 @@ def test_missing_last_chunk_of_a_complete_dataset_raises(tmp_path):
         Dataset(root)
 
 
+def test_extra_chunk_of_a_complete_dataset_says_extra(tmp_path):
+    root = tmp_path / "ds"
+    write(root, 11)
+    (root / "chunk-000003.npz").write_bytes((root / "chunk-000002.npz").read_bytes())
+    with pytest.raises(ValueError, match=r"n_records.*extra chunk file.*chunk-000003\.npz"):
+        Dataset(root)
+
+
+@pytest.mark.parametrize("damage", ["random", "truncated", "empty", "npy"])
+def test_unreadable_chunk_names_the_file(tmp_path, damage):
+    root = tmp_path / "ds"
+    write(root, 11)
+    chunk = root / "chunk-000001.npz"
+    data, npy = chunk.read_bytes(), io.BytesIO()
+    np.save(npy, np.zeros(3))
+    content = {
+        "random": np.random.default_rng(0).bytes(4096),
+        "truncated": data[: len(data) // 2],
+        "empty": b"",
+        "npy": npy.getvalue(),
+    }[damage]
+    chunk.write_bytes(content)
+    with pytest.raises(ValueError, match=r"cannot read chunk .*chunk-000001\.npz: truncated or"):
+        len(Dataset(root).labels)
+
+
 def test_non_dataset_folders_raise(tmp_path):
     with pytest.raises(FileNotFoundError):
         Dataset(tmp_path / "missing")
