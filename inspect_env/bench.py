@@ -3,9 +3,11 @@
 Figures printed:
 
 * LiDAR rays/s end to end (``Lidar.scan``: transform, raycast, noise, dropout, ground-truth
-  labels) against a bare ``mujoco.mj_multiRay`` call on the same model and rays (target >= 0.8);
-* the same rays cast with trimesh's ray caster on the same (damaged, world-frame) meshes
-  (target: the LiDAR is faster);
+  labels) on :data:`~inspect_env.lidar.RAY_THREADS` threads and on one, against a bare
+  ``mujoco.mj_multiRay`` call on the same model and rays;
+* the same rays cast by Embree (trimesh + embreex, the ``dev`` extra) on the same (damaged,
+  world-frame) meshes, giving what ``Lidar.cast`` gives (hit, distance, normal): the reference
+  (target: the scan end to end is at least as fast); the number of rays whose hit differs;
 * ``build_station`` wall time with 3 damage sites (target median <= 150 ms);
 * how deep the LiDAR's damage returns lie below the nominal surface, per tier.
 """
@@ -22,12 +24,9 @@ import trimesh
 
 from inspect_env.damage import DamageConfig
 from inspect_env.layout import load_layout
-from inspect_env.lidar import Lidar, LidarConfig
+from inspect_env.lidar import RAY_THREADS, Lidar, LidarConfig
 from inspect_env.station import STATION_GROUP, Station, build_station
 from inspect_env.viewpoints import find_view
-
-TRIMESH_RAYS = 128
-"""Rays given to trimesh's (embree-less) ray caster; its time is scaled to the full scan."""
 
 
 @dataclass(frozen=True)
@@ -62,8 +61,9 @@ def _scan_pose(station: Station) -> None:
 
 
 def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[str, float]:
-    """Rays/s of ``Lidar.scan``, a bare ``mj_multiRay`` and trimesh on the same rays."""
-    lidar = Lidar(config)
+    """Seconds per scan of ``Lidar.scan`` (threaded and one thread), a bare ``mj_multiRay``
+    and Embree on the same rays (NaN without embreex)."""
+    lidar, single = Lidar(config), Lidar(config, threads=1)
     rng = np.random.default_rng(0)
     origin, rotation = station.sensor_pose()
     vec = (lidar.directions_sensor @ rotation.T).ravel()
@@ -88,38 +88,62 @@ def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[s
             config.max_range,
         )
 
-    # interleave the two so that machine noise hits both alike
-    bare_t, scan_t = [], []
+    embree = _embree_caster(station, origin, vec.reshape(-1, 3), config.max_range)
+    calls = {
+        "bare_s": bare,
+        "scan_s": lambda: lidar.scan(station, rng),
+        "scan1_s": lambda: single.scan(station, rng),
+        **({"embree_s": embree} if embree else {}),
+    }
+    # interleaved, so that machine noise hits all alike
+    samples: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(5):
-        bare_t.append(time_calls(bare, max(1, repeats // 5)).median)
-        scan_t.append(time_calls(lambda: lidar.scan(station, rng), max(1, repeats // 5)).median)
-    bare_s, scan_s = float(np.median(bare_t)), float(np.median(scan_t))
+        for name, fn in calls.items():
+            samples[name].append(time_calls(fn, max(1, repeats // 5)).median)
+    out: dict[str, float] = {name: float(np.median(t)) for name, t in samples.items()}
+    out.setdefault("embree_s", float("nan"))
+    out["rays"] = n
+    out["returns"] = len(lidar.scan(station, rng))
+    out["differ"] = float("nan")
+    if embree:
+        hit, _ = embree()
+        mine = lidar.cast(station, origin, rotation)
+        near = (mine.geom_id >= 0) & (mine.dist <= config.max_range)
+        out["differ"] = int(np.count_nonzero(near != hit))
+    return out
 
+
+def _embree_caster(
+    station: Station, origin: np.ndarray, directions: np.ndarray, max_range: float
+) -> Callable[[], tuple[np.ndarray, np.ndarray]] | None:
+    """Embree on the station's world-frame meshes: per ray, whether it hits within range and
+    the distance and normal (what ``Lidar.cast`` returns); None without embreex."""
+    try:
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+    except ImportError:
+        return None
     world = trimesh.util.concatenate(
         [
             trimesh.Trimesh(c.to_world(m.vertices), m.faces, process=False)
             for c, m in zip(station.components, station.meshes, strict=True)
         ]
     )
-    caster = trimesh.ray.ray_triangle.RayMeshIntersector(world)
-    caster.intersects_first(origin[None], vec.reshape(-1, 3)[:1])  # builds its tree, untimed
-    # trimesh's caster needs memory per ray-triangle candidate (about 1 GB for 256 rays here),
-    # so it gets an evenly spread subset of the same rays and is compared per ray
-    subset = np.linspace(0, n - 1, TRIMESH_RAYS).astype(int)
-    origins = np.repeat(origin[None], len(subset), 0)
-    directions = vec.reshape(-1, 3)[subset]
-    tri_s = time_calls(
-        lambda: caster.intersects_location(origins, directions, multiple_hits=False),
-        3,
-        warmup=1,
-    ).median * (n / len(subset))
-    return {
-        "rays": n,
-        "scan_s": scan_s,
-        "bare_s": bare_s,
-        "trimesh_s": tri_s,
-        "returns": len(lidar.scan(station, rng)),
-    }
+    caster = RayMeshIntersector(world)
+    origins = np.repeat(origin[None], len(directions), 0)
+    face_normals = world.face_normals
+
+    def cast() -> tuple[np.ndarray, np.ndarray]:
+        tri, ray, where = caster.intersects_id(
+            origins, directions, multiple_hits=False, return_locations=True
+        )
+        dist = np.full(len(directions), np.inf)
+        dist[ray] = np.linalg.norm(where - origin, axis=1)
+        normal = np.zeros((len(directions), 3))
+        normal[ray] = face_normals[tri]
+        return dist <= max_range, normal
+
+    cast()  # builds its BVH, untimed
+    return cast
 
 
 def build_figures(repeats: int, n_sites: int = 3) -> Timing:
@@ -202,16 +226,18 @@ def run(repeats: int = 50) -> list[str]:
     station = build_station(load_layout("gateway-mock"), DamageConfig(n_sites=3), seed=0)
     _scan_pose(station)
     lines.append(
-        f"{'LiDAR rays':>12} {'scan rays/s':>12} {'bare rays/s':>12} {'ratio':>6} "
-        f"{'trimesh rays/s':>15} {'x trimesh':>10}"
+        f"{'LiDAR rays':>10} {'scan rays/s':>12} {'1 thread':>10} {'bare 1 call':>12} "
+        f"{'Embree':>10} {'scan/Embree':>12} {'hits differ':>12}"
     )
     for rows, cols in ((64, 64), (128, 128)):
         f = lidar_figures(station, LidarConfig(rows=rows, cols=cols), repeats)
         lines.append(
-            f"{f['rays']:>12d} {f['rays'] / f['scan_s']:>12,.0f} {f['rays'] / f['bare_s']:>12,.0f} "
-            f"{f['bare_s'] / f['scan_s']:>6.2f} {f['rays'] / f['trimesh_s']:>15,.0f} "
-            f"{f['trimesh_s'] / f['scan_s']:>10.1f}"
+            f"{f['rays']:>10d} {f['rays'] / f['scan_s']:>12,.0f} "
+            f"{f['rays'] / f['scan1_s']:>10,.0f} {f['rays'] / f['bare_s']:>12,.0f} "
+            f"{f['rays'] / f['embree_s']:>10,.0f} {f['embree_s'] / f['scan_s']:>12.2f} "
+            f"{f['differ']:>12.0f}"
         )
+    lines.append(f"  scan: Lidar.scan end to end, {RAY_THREADS} threads; Embree: trimesh + embreex")
     build = build_figures(max(5, repeats // 3))
     lines.append(
         f"build_station, 3 damage sites: median {build.median * 1e3:.0f} ms "

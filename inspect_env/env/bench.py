@@ -17,10 +17,12 @@ import time
 from collections.abc import Iterator
 
 import gymnasium as gym
+import numpy as np
 
 from inspect_env.bench import Timing, time_calls
 from inspect_env.env import viewpoint_library
 from inspect_env.env.environment import InspectStationEnv
+from inspect_env.procedural import random_layout
 from inspect_env.station import build_station
 
 
@@ -108,6 +110,18 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     )
     yield f"  of which build_station (damage + MjSpec compile), alone: {_median_iqr(times)}"
     if random_resets:
+        layouts = iter(random_layout(np.random.default_rng(s)) for s in range(random_resets))
+        times = time_calls(
+            lambda: viewpoint_library.build_library(
+                next(layouts),
+                env.config.n_viewpoints,
+                env.config.viewpoint_standoffs,
+                env.config.lidar,
+            ),
+            random_resets,
+            warmup=0,
+        )
+        yield f"viewpoint library build, new random layout: {_median_iqr(times)} ({random_resets})"
         rnd = InspectStationEnv(detector="oracle", station="random")
         with tempfile.TemporaryDirectory() as cache, _cache_at(cache):
             seeds = iter(range(random_resets))
