@@ -42,6 +42,10 @@ from detector.point_head import PointHead, PointHeadConfig, point_features
 
 MIN_POINTS = 16
 
+MAX_COORDINATE = 1e6
+"""Largest accepted coordinate magnitude, metres: far beyond any scan, and small enough that
+the patch covariances (squares of coordinates) stay finite in float32."""
+
 
 @dataclass(frozen=True)
 class ScoringConfig:
@@ -154,6 +158,11 @@ def _as_cloud(points: np.ndarray | torch.Tensor, index: int) -> np.ndarray:
         raise ValueError(f"cloud {index}: needs at least {MIN_POINTS} points, got {len(cloud)}")
     if not np.isfinite(cloud).all():
         raise ValueError(f"cloud {index}: points contain NaN or infinity")
+    if (largest := float(np.abs(cloud).max())) > MAX_COORDINATE:
+        raise ValueError(
+            f"cloud {index}: a coordinate is {largest:.3g} m; points must be in metres in the "
+            f"sensor frame, within {MAX_COORDINATE:g} m (MAX_COORDINATE)"
+        )
     return cloud
 
 

@@ -110,6 +110,8 @@ def test_scores_are_permutation_invariant_and_shaped():
     np.testing.assert_allclose(a.class_probs, b.class_probs, atol=1e-6)
     with pytest.raises(ValueError, match="cloud 1"):
         det.score_batch([points, points[:5]])
+    with pytest.raises(ValueError, match=r"cloud 1: a coordinate is [0-9.]+e\+30 m; .*metres"):
+        det.score_batch([points, points * 1e30 / 3])  # float32 covariances would overflow
 
 
 def test_tiny_trained_detector_separates_dents_from_clean_skin(trained):
