@@ -67,8 +67,16 @@ def record(detector: str, episodes: int, budget: int) -> Path:
     return path
 
 
-def replay(data, i: int, config: EvidenceConfig, evidence: float, scale: float, offset: float,
-           independent: bool) -> tuple[int, int, int]:
+def replay(
+    data,
+    i: int,
+    config: EvidenceConfig,
+    evidence: float,
+    scale: float,
+    offset: float,
+    independent: bool,
+    signal: str = "log_odds",
+) -> tuple[int, int, int]:
     """(sites, found, false alarms) of episode ``i`` under one setting."""
     centers, radii = data[f"e{i}_site_center"], data[f"e{i}_site_radius"]
     evidence_map = EvidenceMap(config, evidence)
@@ -77,28 +85,42 @@ def replay(data, i: int, config: EvidenceConfig, evidence: float, scale: float, 
     for k in range(int(data[f"e{i}_scans"])):
         lo = data[f"e{i}_s{k}_log_odds"].astype(np.float64)
         scored = lo != 0
-        lo = np.where(scored, scale * (lo - offset), 0.0)
+        if signal == "depth":  # the detector's depth residual, millimetres
+            lo = 1000.0 * np.nan_to_num(data[f"e{i}_s{k}_depth"].astype(np.float64), nan=0.0)
+        lo = np.where(scored, np.clip(scale * (lo - offset), -10, 10), 0.0)
         evidence_map.add_scan(
             data[f"e{i}_s{k}_points"], data[f"e{i}_s{k}_component"], lo, independent
         )
         dets = evidence_map.detections
         at = np.array([d.center_world for d in dets]).reshape(-1, 3)
-        for d, m in zip(dets, match_detections(at, centers, radii, config.match_tolerance)):
+        matched = match_detections(at, centers, radii, config.match_tolerance)
+        for d, m in zip(dets, matched, strict=True):
             judged.setdefault(d.id, int(m))
             if m >= 0:
                 found.add(int(m))
     return len(radii), len(found), sum(1 for m in judged.values() if m < 0)
 
 
-def sweep(detector: str, scales, offsets, cell_thresholds, evidences, independent: bool) -> None:
+def sweep(
+    detector: str,
+    scales,
+    offsets,
+    cell_thresholds,
+    evidences,
+    independent: bool,
+    signal: str = "log_odds",
+) -> None:
     data = np.load(OUT / f"{detector}.npz")
     n = int(data["episodes"])
     print("scale offset cell_thr det_evidence | recall  false_alarms/ep")
     for scale, offset, cell, ev in itertools.product(scales, offsets, cell_thresholds, evidences):
         config = replace(EvidenceConfig(), cell_threshold=cell)
-        rows = np.array([replay(data, i, config, ev, scale, offset, independent) for i in range(n)])
+        rows = np.array(
+            [replay(data, i, config, ev, scale, offset, independent, signal) for i in range(n)]
+        )
         recall = rows[:, 1].sum() / max(rows[:, 0].sum(), 1)
-        print(f"{scale:5.2f} {offset:6.2f} {cell:8.2f} {ev:12.1f} | {recall:6.3f}  {rows[:, 2].mean():6.2f}")
+        alarms = rows[:, 2].mean()
+        print(f"{scale:5.2f} {offset:6.2f} {cell:8.2f} {ev:12.1f} | {recall:6.3f}  {alarms:6.2f}")
 
 
 def _floats(text: str) -> list[float]:
@@ -119,12 +141,20 @@ def main() -> None:
     sw.add_argument("--cell-thresholds", type=_floats, default=[1.0])
     sw.add_argument("--evidences", type=_floats, default=[6.0])
     sw.add_argument("--independent", action="store_true")
+    sw.add_argument("--signal", choices=("log_odds", "depth"), default="log_odds")
     args = parser.parse_args()
     if args.command == "record":
         print(record(args.detector, args.episodes, args.budget))
     else:
-        sweep(args.detector, args.scales, args.offsets, args.cell_thresholds, args.evidences,
-              args.independent)
+        sweep(
+            args.detector,
+            args.scales,
+            args.offsets,
+            args.cell_thresholds,
+            args.evidences,
+            args.independent,
+            args.signal,
+        )
 
 
 if __name__ == "__main__":

@@ -285,3 +285,20 @@ def score_colours(evidence: np.ndarray) -> np.ndarray:
     rgba[:, 3] = 1.0
     rgba[np.isnan(evidence)] = (0.55, 0.55, 0.55, 1.0)
     return rgba
+
+
+DETECTION_RGBA = np.array([1.0, 0.85, 0.1, 0.45], dtype=np.float32)
+"""Colour of the evidence map's detections in frames (translucent yellow)."""
+
+
+def add_caption(frame: np.ndarray, text: str) -> np.ndarray:
+    """``frame`` (H, W, 3) uint8 with ``text`` written on a dark band along its top."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    image = Image.fromarray(frame)
+    size = max(10, frame.shape[0] // 30)
+    font = ImageFont.load_default(size=size)
+    draw = ImageDraw.Draw(image)
+    draw.rectangle((0, 0, frame.shape[1], int(size * 1.6)), fill=(20, 20, 28))
+    draw.text((int(size * 0.5), int(size * 0.25)), text, fill=(240, 240, 240), font=font)
+    return np.asarray(image)

@@ -42,36 +42,58 @@ def test_held_out_plan_never_touches_training_seeds():
         episode_plan("held-out", 0)
 
 
-def _step(scan, found, coverage):
+def _step(scan, found, coverage, detections=(), segment_found=0):
     return StepRecord(
-        scan,
-        0,
-        0,
-        [0.0] * 7,
-        {},
-        0.0,
-        {},
-        coverage,
-        found,
-        0,
-        [],
-        [],
-        [],
-        1.0,
-        2.0,
-        False,
-        "running",
+        scan=scan,
+        action=0,
+        viewpoint=0,
+        qpos=[0.0] * 7,
+        sensor_pose={},
+        reward=0.0,
+        reward_components={},
+        coverage=coverage,
+        found_sites=found,
+        false_alarms=0,
+        segments=[],
+        new_found=[],
+        new_false_alarms=[],
+        detections=list(detections),
+        by_rule={"segment": {"found_sites": segment_found, "false_alarms": 1}},
+        joint_travel=1.0,
+        motion_time=2.0,
+        collided=False,
+        status="running",
     )
 
 
 def test_metrics_of_a_known_episode():
-    steps = [_step(1, 0, 0.1), _step(2, 1, 0.2), _step(3, 2, 0.3)]
+    steps = [_step(1, 0, 0.1), _step(2, 1, 0.2), _step(3, 2, 0.3, segment_found=1)]
     record = EpisodeRecord("x", 0, "s", ("a",), total_sites=2, budget=4, steps=steps)
     m = episode_metrics(record, damaged_components=set())
     assert m.recall == 1.0 and m.scans_to_all == 3.0
+    assert m.recall_segment == 0.5 and m.false_alarms_segment == 1
     assert m.auc_found == pytest.approx(np.mean([0, 0.5, 1, 1]))  # held after the episode ends
     assert m.auc_coverage == pytest.approx(np.mean([0.1, 0.2, 0.3, 0.3]))
     assert m.arm_travel == 3.0 and m.motion_time == 6.0
+
+
+def test_detection_figures_of_a_known_episode():
+    def det(x, evidence):
+        return {"center_world": [x, 0.0, 0.0], "evidence": evidence}
+
+    # sites at x = 0 and x = 10 (radius 0.1, tolerance 0.05); detections: a strong one 3 cm off
+    # site 0, a duplicate of site 0, a false alarm, and a weak one 14 cm off site 1
+    detections = [det(0.03, 9.0), det(-0.02, 2.0), det(5.0, 5.0), det(10.14, 1.0)]
+    record = EpisodeRecord(
+        "x", 0, "s", ("a",), total_sites=2, budget=1,
+        steps=[_step(1, 2, 0.5, detections)],
+        site_centers=((0.0, 0.0, 0.0), (10.0, 0.0, 0.0)), site_radii=(0.1, 0.1),
+    )  # fmt: skip
+    m = episode_metrics(record, damaged_components=set())
+    assert m.precision == pytest.approx(3 / 4)
+    # ranked 9 (TP), 5 (FP), 2 (duplicate: FP), 1 (TP): precision 1 at recall 0.5, 0.5 at 1
+    assert m.average_precision == pytest.approx((1.0 + 0.5) / 2)
+    assert m.localisation_error == pytest.approx(np.median([0.02, 0.14]))
 
 
 def test_cli_passes_env_options_and_records_them(tmp_path, capsys):

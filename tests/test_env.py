@@ -15,7 +15,7 @@ from inspect_env import InspectStationConfig, InspectStationEnv, LidarConfig
 FAST = {"detector": "oracle", "n_viewpoints": 24, "lidar": LidarConfig(rows=32, cols=32)}
 """A small library and raster: same code paths, a fraction of the cost."""
 
-MODES = [(a, o) for a in ("viewpoint", "joint") for o in ("state", "pointcloud")]
+MODES = [(a, o) for a in ("viewpoint", "joint") for o in ("state", "pointcloud", "map")]
 
 
 def _equal(a, b) -> bool:
@@ -215,9 +215,23 @@ def test_observation_has_no_ground_truth_and_fixed_spaces_on_random_stations():
     obs, _ = env.reset(seed=1)
     assert env.observation_space is space and space.contains(obs)
     assert set(obs) == {
-        "qpos", "coverage", "max_score", "flagged", "component_mask", "visited", "scans_left"
+        "qpos", "coverage", "max_score", "flagged", "component_mask", "visited", "scans_left",
+        "map_seen", "max_evidence", "open_detections",
     }  # fmt: skip
     assert n_first >= 2 and int(obs["component_mask"].sum()) >= 2
+
+
+def test_map_observation_space_is_fixed_across_random_resets_and_steps():
+    env = InspectStationEnv(station="random", obs_mode="map", **{**FAST, "n_viewpoints": 8})
+    space = env.observation_space
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        assert env.observation_space is space and space.contains(obs)
+        assert obs["candidates_mask"].sum() == 0  # an empty map has no candidate
+        for k in range(4):
+            obs, *_ = env.step(k)
+            assert space.contains(obs)
+    assert obs["candidates"].shape == (env.config.evidence.candidates, 6)
 
 
 @pytest.mark.parametrize(
@@ -227,6 +241,13 @@ def test_observation_has_no_ground_truth_and_fixed_spaces_on_random_stations():
         ("detector", "magic", "oracle"),
         ("action_mode", "teleport", "joint"),
         ("obs_mode", "pixels", "pointcloud"),
+        ("finding", "vote", "segment"),
+        ("evidence", {"resolution": 0.0}, "> 0"),
+        ("evidence", {"match_tolerance": float("nan")}, "finite"),
+        ("evidence", {"cell_threshold": -1.0}, "> 0"),
+        ("evidence", {"detection_evidence": float("inf")}, "finite"),
+        ("evidence", {"registration": "yes"}, "True or False"),
+        ("evidence", {"shape": "ball"}, "unexpected keyword"),
         ("damage_tier", "extreme", "medium"),
         ("damage_sites", -1, ">= 0"),
         ("scan_budget", 0, ">= 1"),

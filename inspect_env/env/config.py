@@ -96,7 +96,7 @@ class InspectStationConfig:
             if isinstance(value, dict):
                 try:
                     object.__setattr__(self, name, kind(**value))
-                except TypeError as error:
+                except (TypeError, ValueError) as error:
                     raise ValueError(f"{_OWNER}.{name}: {error}") from None
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{_OWNER}.{name} must be a {kind.__name__} or a dict of it")

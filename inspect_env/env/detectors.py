@@ -57,9 +57,18 @@ ORACLE_LOG_ODDS = 4.0
 NOMINAL_EVIDENCE_SIGMAS = 2.0
 """Depth (in noise deviations) of the damage hypothesis behind the nominal log-odds."""
 
-LEARNED_DETECTION_EVIDENCE = 6.0
-"""A learned detector's default detection threshold (cluster log-odds, nats), where its
-checkpoint stores none; chosen on the validation stations."""
+NOMINAL_CELL_THRESHOLD = 4.0
+NOMINAL_DETECTION_EVIDENCE = 10.0
+"""The nominal detector's map thresholds (nats), chosen on the validation stations
+(``experiments/map_calibration.py``)."""
+
+LEARNED_LOG_ODDS_OFFSET = -2.0
+LEARNED_CELL_THRESHOLD = 2.0
+LEARNED_DETECTION_EVIDENCE = 16.0
+"""A learned detector's map settings where its checkpoint's metadata stores none
+(``map_log_odds_offset``, ``map_cell_threshold``, ``detection_evidence``): its point log-odds
+minus the offset are fused (the offset corrects the point head's prior), chosen on the
+validation stations (``experiments/map_calibration.py``)."""
 
 
 @dataclass(frozen=True)
@@ -100,8 +109,10 @@ class SegmentDetector(Protocol):
     """Segment score above which a segment is flagged; None where another rule flags."""
     independent_returns: bool
     """The evidence map sums a cell's point log-odds (True) or averages them (False)."""
+    cell_threshold: float
+    """Default fused log-odds above which a map cell is hot."""
     detection_evidence: float
-    """Default cluster log-odds at which the evidence map reports a detection."""
+    """Default total log-odds at which a blob of hot cells is reported as a detection."""
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
@@ -127,6 +138,7 @@ class OracleDetector:
     point_scale = 1.0
     threshold = None
     independent_returns = False
+    cell_threshold = 1.0
     detection_evidence = ORACLE_LOG_ODDS
     """One cell seen on damage in one look is a detection."""
 
@@ -166,8 +178,8 @@ class NominalDetector:
 
     name = "nominal"
     independent_returns = True
-    detection_evidence = 8.0
-    """Cluster log-odds to report: one cell at 5 noise deviations, or a few adjacent ones."""
+    cell_threshold = NOMINAL_CELL_THRESHOLD
+    detection_evidence = NOMINAL_DETECTION_EVIDENCE
 
     def __init__(self, range_noise: float, sigmas: float, min_points: int = 1) -> None:
         self.threshold = sigmas * range_noise + SAGITTA
@@ -225,6 +237,8 @@ class BatchDetector:
         self.point_scale = threshold if threshold > 0 else 1.0
         self.independent_returns = False
         metadata = getattr(model, "metadata", None) or {}
+        self.log_odds_offset = float(metadata.get("map_log_odds_offset", LEARNED_LOG_ODDS_OFFSET))
+        self.cell_threshold = float(metadata.get("map_cell_threshold", LEARNED_CELL_THRESHOLD))
         self.detection_evidence = float(
             metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)
         )
@@ -267,7 +281,11 @@ class BatchDetector:
             float(result.score),
             bool(result.is_damaged),
             points.astype(np.float32),
-            logit(points, POINT_LOG_ODDS_LIMIT),
+            np.clip(
+                logit(points, POINT_LOG_ODDS_LIMIT) - self.log_odds_offset,
+                -POINT_LOG_ODDS_LIMIT,
+                POINT_LOG_ODDS_LIMIT,
+            ),
             None if depths is None else np.asarray(depths, np.float32).reshape(n),
         )
 

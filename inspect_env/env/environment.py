@@ -279,7 +279,9 @@ class InspectStationEnv(gym.Env):
         self._found: dict[str, set[int]] = {"map": set(), "segment": set()}
         self._false_alarms = {"map": 0, "segment": 0}
         self._judged: dict[int, int] = {}  # detection id -> site matched when first reported
-        self.evidence_map = EvidenceMap(cfg.evidence, self._detector.detection_evidence)
+        self.evidence_map = EvidenceMap(
+            cfg.evidence, self._detector.detection_evidence, self._detector.cell_threshold
+        )
         self._base_position, self._base_rotation = self._arm_base_pose()
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
         self._done = False
@@ -370,7 +372,7 @@ class InspectStationEnv(gym.Env):
         if not n_sites:
             return {"returns": most, "map": np.zeros(0, bool)}
         oracle = OracleDetector(self.config.min_site_returns)
-        fused = EvidenceMap(self.config.evidence, oracle.detection_evidence)
+        fused = EvidenceMap(self.config.evidence, oracle.detection_evidence, oracle.cell_threshold)
         q_now = station.arm_q
         for k, viewpoint in enumerate(lib.viewpoints):
             if viewpoint.duplicate_of >= 0:
@@ -537,6 +539,16 @@ class InspectStationEnv(gym.Env):
         return self._false_alarms[finding or self.config.finding]
 
     @property
+    def scans_taken(self) -> int:
+        """Scans taken so far in the episode."""
+        return self._scans
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of the station's surface samples seen so far."""
+        return float(self.seen.mean()) if self.station is not None else 0.0
+
+    @property
     def detections(self) -> list[dict[str, Any]]:
         """The evidence map's detections now (what a policy would report), strongest first."""
         if self.evidence_map is None:
@@ -629,7 +641,7 @@ class InspectStationEnv(gym.Env):
         return {
             "reward_components": step["reward_components"],
             "status": status,
-            "coverage": float(self.seen.mean()),
+            "coverage": self.coverage,
             "found_sites": len(self._found[self.config.finding]),
             "total_sites": len(self.station.sites),
             "false_alarms": self._false_alarms[self.config.finding],

@@ -18,13 +18,12 @@ observation to a cell, the log-odds its detector gives the cell's returns in tha
   so several looks average the noise down.
 
 Fused evidence is the sum of a cell's observations, kept within ``±clamp`` (as occupancy maps
-do) so a cell can change its mind after many looks. **Detections** are clusters of cells
-(same component) whose evidence exceeds ``cell_threshold``:
-a blob of touching hot cells counts when its total evidence reaches the detection threshold
-(so scattered noise never adds up), and blobs within ``link_distance`` of each other are one
-detection (a crater field's pits, separated by undamaged ground, are one site). Detections keep their id
-while they grow or merge (the oldest id survives), so one site seen ten times is one
-detection.
+do) so a cell can change its mind after many looks. A cell is *hot* when its evidence exceeds
+the cell threshold. **Detections** are made of hot cells of one component: a blob of touching
+hot cells counts when its total evidence reaches the detection threshold (so scattered noise
+never adds up), and blobs within ``link_distance`` of each other are one detection (a crater
+field's pits, separated by undamaged ground, are one site). Detections keep their id while
+they grow or merge (the oldest id survives), so one site seen ten times is one detection.
 """
 
 from __future__ import annotations
@@ -51,8 +50,9 @@ class EvidenceConfig:
 
     resolution: float = 0.02
     """Cell edge, metres."""
-    cell_threshold: float = 1.0
-    """Fused log-odds (nats) above which a cell belongs to a detection."""
+    cell_threshold: float | None = None
+    """Fused log-odds (nats) above which a cell belongs to a detection; None: the detector's
+    own calibrated value (``SegmentDetector.cell_threshold``)."""
     link_distance: float = 0.12
     """Blobs of one component closer than this (metres, cell to cell) are one detection: a
     crater field's pits, separated by undamaged ground, make one detection."""
@@ -70,16 +70,16 @@ class EvidenceConfig:
     candidates: int = 16
     """``obs_mode="map"``: rows of the candidate table (the strongest clusters)."""
 
-
     def __post_init__(self) -> None:
         owner = "EvidenceConfig"
-        for name in ("resolution", "cell_threshold", "link_distance", "clamp", "match_tolerance"):
+        for name in ("resolution", "link_distance", "clamp", "match_tolerance"):
             check_real(owner, name, getattr(self, name), positive=True)
-        if self.detection_evidence is not None:
-            check_real(owner, "detection_evidence", self.detection_evidence, positive=True)
+        for name in ("cell_threshold", "detection_evidence"):
+            if getattr(self, name) is not None:
+                check_real(owner, name, getattr(self, name), positive=True)
         check_bool(owner, "registration", self.registration)
         check_int(owner, "candidates", self.candidates, 1)
-        if self.cell_threshold >= self.clamp:
+        if self.cell_threshold is not None and self.cell_threshold >= self.clamp:
             raise ValueError(
                 f"EvidenceConfig.cell_threshold ({self.cell_threshold}) must be below "
                 f"clamp ({self.clamp}), or no cell could ever pass it"
@@ -133,12 +133,18 @@ class _Track:
 class EvidenceMap:
     """One episode's evidence map (see the module docstring)."""
 
-    def __init__(self, config: EvidenceConfig, detection_evidence: float) -> None:
+    def __init__(
+        self, config: EvidenceConfig, detection_evidence: float, cell_threshold: float = 1.0
+    ) -> None:
         self.config = config
         self.detection_evidence = float(
-            config.detection_evidence if config.detection_evidence is not None
-            else detection_evidence
+            detection_evidence if config.detection_evidence is None else config.detection_evidence
         )
+        """Total log-odds at which a blob of hot cells counts (the config's or the default)."""
+        self.cell_threshold = float(
+            cell_threshold if config.cell_threshold is None else config.cell_threshold
+        )
+        """Log-odds above which a cell is hot (the config's or the default)."""
         self._size = 0
         cap = 1024
         self._keys = np.zeros(cap, np.int64)  # per cell, in creation order
@@ -210,9 +216,10 @@ class EvidenceMap:
     @staticmethod
     def _key_voxel(keys: np.ndarray) -> np.ndarray:
         """(N, 3) integer voxel coordinates of cell keys."""
-        return np.stack(
-            [(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1
-        ) - _OFFSET
+        return (
+            np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1)
+            - _OFFSET
+        )
 
     # ------------------------------------------------------------------ fusion
     def add_scan(
@@ -242,7 +249,9 @@ class EvidenceMap:
         self.n_scans += 1
         n = len(point_log_odds)
         if len(points_world) != n or len(component_id) != n:
-            raise ValueError("EvidenceMap.add_scan: points, components and log-odds differ in length")
+            raise ValueError(
+                "EvidenceMap.add_scan: points, components and log-odds differ in length"
+            )
         if n == 0:
             self._update_detections()
             return
@@ -350,10 +359,16 @@ class EvidenceMap:
         n = int(labels.max()) + 1 if len(labels) else 0
         mass = np.bincount(labels, weights=lo, minlength=n)
         wsum = np.bincount(labels, weights=weight, minlength=n)
-        center = np.stack(
-            [np.bincount(labels, weights=weight * centres[:, a], minlength=n) for a in range(3)],
-            axis=1,
-        ) / wsum[:, None]
+        center = (
+            np.stack(
+                [
+                    np.bincount(labels, weights=weight * centres[:, a], minlength=n)
+                    for a in range(3)
+                ],
+                axis=1,
+            )
+            / wsum[:, None]
+        )
         spread = np.sqrt(((centres - center[labels]) ** 2).sum(axis=1))
         extent = np.zeros(n)
         np.maximum.at(extent, labels, spread)
@@ -381,7 +396,7 @@ class EvidenceMap:
 
     def _update_detections(self) -> None:
         n = self._size
-        hot = np.flatnonzero(self._log_odds[:n] > self.config.cell_threshold)
+        hot = np.flatnonzero(self._log_odds[:n] > self.cell_threshold)
         previous = self._cell_track[:n].copy()
         self._cell_track[:n] = -1
         count, labels = self._clusters(hot, None)
@@ -389,19 +404,22 @@ class EvidenceMap:
         strong = hot[mass[labels] >= self.detection_evidence]
         count, labels = self._clusters(strong, self.config.link_distance)
         reported: list[Detection] = []
+        claimed: set[int] = set()
         for cluster in self._summaries(strong, labels, np.arange(count)):
             cells = cluster.pop("cells")
-            old = np.unique(previous[cells])
-            old = old[old >= 0]
-            if len(old):
-                ident = int(old[0])  # the oldest id survives a merge
+            # ids these cells had, oldest first; one that split keeps its id in one part only
+            old = [int(i) for i in np.unique(previous[cells]) if i >= 0 and int(i) not in claimed]
+            if old:
+                ident = old[0]  # the oldest id survives a merge
                 track = self._tracks[ident]
                 for other in old[1:]:
-                    track.scans |= self._tracks.pop(int(other)).scans
+                    track.scans |= self._tracks.pop(other).scans
+                claimed.update(old)
             else:
                 ident = self._next_id
                 self._next_id += 1
                 track = self._tracks[ident] = _Track(first_scan=self.n_scans)
+                claimed.add(ident)
             if np.any(self._last_scan[cells] == self.n_scans):
                 track.scans.add(self.n_scans)
             self._cell_track[cells] = ident
@@ -454,9 +472,9 @@ class EvidenceMap:
         peak = np.zeros(n_components)
         if len(comp):
             np.maximum.at(peak, comp, np.maximum(self.log_odds, 0.0))
-        open_ = np.bincount(
-            [d.component_id for d in self.detections], minlength=n_components
-        )[:n_components]
+        open_ = np.bincount([d.component_id for d in self.detections], minlength=n_components)[
+            :n_components
+        ]
         return {"cells": cells, "max_log_odds": peak, "detections": open_}
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from inspect_env.damage import DamageConfig
 from inspect_env.env.config import InspectStationConfig
 from inspect_env.env.environment import InspectStationEnv
-from inspect_env.env.frames import EnvFrames
+from inspect_env.env.frames import EnvFrames, caption, detection_marks
 from inspect_env.env.motion import interpolate, path_time
 from inspect_env.layout import layout_from_dict
 from inspect_env.progress import progress
@@ -49,6 +49,9 @@ class Episode:
     rewards: list[float] = field(default_factory=list)
     found: list[list[int]] = field(default_factory=list)
     """Per step, the site ids found so far."""
+    stats: list[dict[str, Any]] = field(default_factory=list)
+    """Per step: ``coverage``, ``total_sites`` and ``detections`` ([x, y, z, extent] each),
+    for captions and markers (empty in files written before they were recorded)."""
     final_info: dict[str, Any] = field(default_factory=dict)
     final_qpos: np.ndarray | None = None
 
@@ -68,6 +71,7 @@ class Episode:
             "actions": [np.asarray(a).tolist() for a in self.actions],
             "rewards": self.rewards,
             "found": self.found,
+            "stats": self.stats,
             "final_info": self.final_info,
         }
         arrays = {
@@ -148,6 +152,7 @@ def load_episode(path: str | Path) -> Episode:
             evidence=list(evidence),
             rewards=meta["rewards"],
             found=meta["found"],
+            stats=meta.get("stats", []),
             final_info=meta["final_info"],
             final_qpos=data["final_qpos"],
         )
@@ -156,7 +161,7 @@ def load_episode(path: str | Path) -> Episode:
 
 
 class RecordEpisode(gym.Wrapper):
-    """Records every episode of an ``InspectStation-v0`` env to ``folder/episode-NNNN.npz``.
+    """Records every episode of an ``InspectStation-v1`` env to ``folder/episode-NNNN.npz``.
 
     The file is written when the episode ends (terminated or truncated) or on ``close()``.
     """
@@ -192,6 +197,13 @@ class RecordEpisode(gym.Wrapper):
         ep.evidence.append(u.last_point_evidence.copy())
         ep.rewards.append(float(reward))
         ep.found.append(u.found_site_ids())
+        ep.stats.append(
+            {
+                "coverage": u.coverage,
+                "total_sites": len(u.station.sites),
+                "detections": detection_marks(u.detections).tolist(),
+            }
+        )
         ep.final_qpos = u.station.arm_q
         ep.final_info = _summary(info)
         if terminated or truncated:
@@ -266,23 +278,48 @@ def render_episode(
     out.parent.mkdir(parents=True, exist_ok=True)
     kwargs = {"fps": fps} if out.suffix.lower() == ".mp4" else {"duration": 1000 / fps, "loop": 0}
     writer = imageio.get_writer(out, **kwargs)
-    points, evidence, found = None, None, []
+    points, evidence, found, marks = None, None, [], None
+    text = _caption(episode, -1, len(station.sites))
     try:
         for t in progress(range(len(episode)), "replay", show_progress):
             waypoints = list(episode.waypoints[t])
             n_move = max(4, int(np.ceil(path_time(waypoints) / speedup * fps)))
             for q in interpolate(waypoints, n_move):
                 station.set_arm(q)
-                writer.append_data(frames.draw(station, lidar, points, evidence, found))
+                writer.append_data(
+                    frames.draw(station, lidar, points, evidence, found, marks, text)
+                )
             points, evidence = episode.points_world[t], episode.evidence[t]
             found = [station.sites[i] for i in episode.found[t]]
-            still = frames.draw(station, lidar, points, evidence, found)
+            if t < len(episode.stats):
+                marks = np.array(episode.stats[t]["detections"]).reshape(-1, 4)
+            text = _caption(episode, t, len(station.sites))
+            still = frames.draw(station, lidar, points, evidence, found, marks, text)
             for _ in range(max(1, int(round(hold * fps)))):
                 writer.append_data(still)
     finally:
         writer.close()
         frames.close()
     return out
+
+
+def _caption(episode: Episode, t: int, sites: int) -> str | None:
+    """The caption after step ``t`` (-1: before the first scan); None without stats."""
+    if episode.stats and t >= len(episode.stats):
+        return None
+    if t < 0:
+        return caption(0, int(episode.config["scan_budget"]), 0, sites, 0, 0.0)
+    if not episode.stats:
+        return None
+    stats = episode.stats[t]
+    return caption(
+        t + 1,
+        int(episode.config["scan_budget"]),
+        len(episode.found[t]),
+        sites,
+        len(stats["detections"]),
+        float(stats["coverage"]),
+    )
 
 
 def record_random_episode(

@@ -1,0 +1,193 @@
+"""The evidence map, the finding rule and scan registration, on hand-built cases."""
+
+import numpy as np
+import pytest
+
+from inspect_env.env.detectors import BatchDetector
+from inspect_env.env.evidence import EvidenceConfig, EvidenceMap
+from inspect_env.env.registration import register_scan
+from inspect_env.env.task import average_precision, match_detections, segment_verdict
+
+RES = 0.02
+
+
+def _patch(center, half=0.05, step=0.005, z=0.0):
+    """A flat square of points (z = const) around ``center`` (x, y)."""
+    xs = np.arange(-half, half + 1e-9, step)
+    x, y = np.meshgrid(xs + center[0], xs + center[1])
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], axis=1)
+
+
+def _map(**overrides) -> EvidenceMap:
+    config = EvidenceConfig(**{"resolution": RES, **overrides})
+    return EvidenceMap(config, detection_evidence=overrides.pop("evidence", 4.0))
+
+
+def _add(evidence_map, points, log_odds, independent=False, component=0):
+    n = len(points)
+    evidence_map.add_scan(points, np.full(n, component), np.full(n, float(log_odds)), independent)
+
+
+def test_two_looks_give_more_evidence_than_one_and_clean_stays_clean():
+    points = _patch((0.0, 0.0))
+    one, two = _map(), _map()
+    _add(one, points, 1.5)
+    _add(two, points, 1.5)
+    _add(two, points, 1.5)
+    assert np.all(two.log_odds > one.log_odds)
+    np.testing.assert_allclose(two.log_odds, 3.0)  # a look adds its mean log-odds per cell
+    clean = _map()
+    for _ in range(10):
+        _add(clean, points, -2.0)
+    assert np.all(clean.log_odds < 0) and not clean.detections
+    assert np.all(clean.log_odds >= -clean.config.clamp)  # kept within the clamp
+    assert np.all(clean.scans == 10)
+
+
+def test_mean_per_look_for_correlated_detectors_sum_for_independent_ones():
+    points = np.repeat(np.array([[0.001, 0.001, 0.0]]), 5, axis=0)  # five returns, one cell
+    mean, total = _map(), _map()
+    _add(mean, points, 1.0)
+    _add(total, points, 1.0, independent=True)
+    assert len(mean) == len(total) == 1
+    assert mean.log_odds[0] == pytest.approx(1.0) and total.log_odds[0] == pytest.approx(5.0)
+    assert mean.returns[0] == 5
+
+
+def test_memory_grows_with_the_surface_seen_not_the_scans_taken():
+    evidence_map = _map()
+    points = _patch((0.0, 0.0))
+    _add(evidence_map, points, -1.0)
+    cells = len(evidence_map)
+    for _ in range(20):
+        _add(evidence_map, points, -1.0)
+    assert len(evidence_map) == cells
+    _add(evidence_map, _patch((1.0, 0.0)), -1.0)
+    assert len(evidence_map) == 2 * cells
+
+
+def test_a_growing_detection_keeps_its_id_and_merges_keep_the_oldest():
+    evidence_map = _map()
+    _add(evidence_map, _patch((0.0, 0.0), half=0.02), 3.0)
+    (first,) = evidence_map.detections
+    assert first.first_scan == 1 and first.scans == 1
+    _add(evidence_map, _patch((0.04, 0.0), half=0.03), 3.0)  # overlaps and extends it
+    (grown,) = evidence_map.detections
+    assert grown.id == first.id and grown.cells > first.cells and grown.scans == 2
+    _add(evidence_map, _patch((0.5, 0.0), half=0.02), 3.0)  # a second, separate one
+    assert {d.id for d in evidence_map.detections} == {first.id, first.id + 1}
+    _add(evidence_map, _patch((0.25, 0.0), half=0.23), 3.0)  # bridges both
+    (merged,) = evidence_map.detections
+    assert merged.id == first.id
+
+
+def test_scattered_noise_never_adds_up_to_a_detection():
+    rng = np.random.default_rng(0)
+    evidence_map = _map(link_distance=0.12)
+    for _ in range(5):  # isolated hot cells 10 cm apart, each below the detection threshold
+        points = np.array([[x, y, 0.0] for x in np.arange(0, 1, 0.1) for y in np.arange(0, 1, 0.1)])
+        points[:, :2] += rng.uniform(0.002, 0.018, (len(points), 2))
+        _add(evidence_map, points, 0.7)
+    assert evidence_map.log_odds.max() > evidence_map.cell_threshold
+    assert not evidence_map.detections
+
+
+def test_components_never_share_a_detection():
+    evidence_map = _map()
+    points = _patch((0.0, 0.0), half=0.02)
+    _add(evidence_map, points, 3.0, component=0)
+    _add(evidence_map, points + [0.0, 0.0, 0.001], 3.0, component=1)
+    assert sorted(d.component_id for d in evidence_map.detections) == [0, 1]
+
+
+def test_match_radius_plus_tolerance_at_the_edge():
+    sites = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    radii = np.array([0.1, 0.2])
+    centers = np.array(
+        [[0.1499, 0, 0], [0.1501, 0, 0], [0.74, 0, 0], [0.76, 0, 0], [0.5, 0, 0], [0.9, 0, 0]]
+    )
+    match = match_detections(centers, sites, radii, tolerance=0.05)
+    assert match.tolist() == [0, -1, -1, 1, -1, 1]
+    assert match_detections(centers, sites[:0], radii[:0], 0.05).tolist() == [-1] * 6
+
+
+def test_segment_rule_and_average_precision():
+    assert segment_verdict(np.array([-1, 0, 0]), True, 1, 2).found == (0,)
+    assert segment_verdict(np.array([-1, 0]), True, 1, 2).found == ()
+    assert segment_verdict(np.array([-1, -1]), True, 1, 2).false_alarm
+    assert not segment_verdict(np.array([-1, -1]), False, 1, 2).false_alarm
+    assert average_precision(np.array([3.0, 2.0]), np.array([0, 1]), 2) == 1.0
+    assert average_precision(np.array([]), np.array([], int), 2) == 0.0
+    assert np.isnan(average_precision(np.array([1.0]), np.array([-1]), 0))
+
+
+def test_bad_evidence_config_names_the_field():
+    for field, value in (("resolution", 0.0), ("clamp", float("nan")), ("candidates", 0)):
+        with pytest.raises(ValueError, match=f"EvidenceConfig.{field}"):
+            EvidenceConfig(**{field: value})
+    with pytest.raises(ValueError, match="cell_threshold"):
+        EvidenceConfig(cell_threshold=20.0, clamp=10.0)
+
+
+def _surface(rng, n=6000):
+    """Points on two perpendicular planes (so a registration is constrained in 3D)."""
+    a = np.c_[rng.uniform(0, 1, n // 2), rng.uniform(0, 1, n // 2), np.zeros(n // 2)]
+    b = np.c_[np.zeros(n // 2), rng.uniform(0, 1, n // 2), rng.uniform(0, 1, n // 2)]
+    c = np.c_[rng.uniform(0, 1, n // 4), np.zeros(n // 4), rng.uniform(0, 1, n // 4)]
+    return np.concatenate([a, b, c])
+
+
+def test_registration_undoes_a_small_pose_error():
+    rng = np.random.default_rng(0)
+    evidence_map = _map()
+    truth = _surface(rng)
+    _add(evidence_map, truth, -1.0)
+    second = _surface(rng)
+    angle = np.radians(0.5)
+    rotation = np.array(
+        [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    )
+    moved = second @ rotation.T + [0.015, -0.01, 0.012]
+    registered = register_scan(moved, evidence_map)
+    before = np.linalg.norm(moved - second, axis=1).mean()
+    after = np.linalg.norm(registered - second, axis=1).mean()
+    assert before > 0.015 and after < 0.3 * before
+    empty = _map()
+    assert register_scan(moved, empty) is moved  # nothing to register to: unchanged
+
+
+class _BadDetector:
+    threshold = 0.5
+
+    def __init__(self, kind):
+        self.kind = kind
+
+    def score_batch(self, clouds):
+        class Out:
+            pass
+
+        out = []
+        for cloud in clouds:
+            o = Out()
+            o.score, o.is_damaged = 0.1, False
+            n = len(cloud) - 1 if self.kind == "short" else len(cloud)
+            o.point_scores = np.full(n, np.nan if self.kind == "nan" else 0.1)
+            out.append(o)
+        return out
+
+
+@pytest.mark.parametrize("kind,message", [("short", "point scores for a cloud"), ("nan", "NaN")])
+def test_a_detector_with_bad_point_scores_is_named(station, site_views, kind, message):
+    from inspect_env.env.detectors import split_segments
+    from inspect_env.lidar import Lidar, LidarConfig
+
+    station.set_arm(next(q for q in site_views if q is not None))
+    try:
+        scan = Lidar(LidarConfig(rows=64, cols=64)).scan(station)
+    finally:
+        station.set_arm(station.kinematics.home)
+    segments = [s for s in split_segments(scan) if len(s) >= 16]
+    assert segments
+    detector = BatchDetector(_BadDetector(kind), name="mine")
+    with pytest.raises(ValueError, match=f"'mine'.*{message}"):
+        detector.score_segments(station, scan, segments)
