@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 
 from agents.episode import EpisodeRecord
-from agents.metrics import episode_metrics, reported_components
+from agents.metrics import episode_metrics
+from inspect_env.env.task import match_detections
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,12 @@ class StationTruth:
     sample_component: np.ndarray
     seen: np.ndarray
     """(S,) samples seen by the survey's scans."""
+    cells_world: np.ndarray
+    """(C, 3) the evidence map's cells at the end of the survey ..."""
+    cells_log_odds: np.ndarray
+    """(C,) ... and their fused damage evidence (log-odds)."""
+    evidence_clamp: float
+    """The map's log-odds bound (the colour scale's ends)."""
 
     @classmethod
     def from_env(cls, env) -> StationTruth:
@@ -38,11 +45,15 @@ class StationTruth:
             }
             for s in station.sites
         ]
+        evidence_map = base.evidence_map
         return cls(
             sites=sites,
             surface_world=np.asarray(station.surface.points_world, dtype=float),
             sample_component=np.asarray(base.sample_component),
             seen=np.asarray(base.seen, dtype=bool).copy(),
+            cells_world=evidence_map.positions.copy(),
+            cells_log_odds=evidence_map.log_odds.astype(float).copy(),
+            evidence_clamp=float(evidence_map.config.clamp),
         )
 
 
@@ -61,8 +72,9 @@ def build_report(episode: EpisodeRecord, truth: StationTruth, meta: dict) -> dic
     found_ids = {f["site_id"] for f in found}
     findable = None if episode.findable_sites is None else set(episode.findable_sites)
     false_alarms = [
-        {"scan": step.scan, "component": c} for step in episode.steps for c in step.new_false_alarms
+        _false_alarm(step.scan, alarm) for step in episode.steps for alarm in step.new_false_alarms
     ]
+    detections = judge_detections(episode)
     return {
         "meta": meta,
         "summary": {
@@ -72,14 +84,19 @@ def build_report(episode: EpisodeRecord, truth: StationTruth, meta: dict) -> dic
             "found_sites": episode.found_sites,
             "total_sites": episode.total_sites,
             "findable_sites": None if findable is None else len(findable),
+            "finding": episode.finding,
             "false_alarms": episode.false_alarms,
-            "reported_damaged_components": reported_components(episode),
+            "detections": len(detections),
+            "precision": metrics.precision,
+            "average_precision": metrics.average_precision,
+            "localisation_error_m": metrics.localisation_error,
             "arm_travel_rad": episode.arm_travel,
             "motion_time_s": episode.motion_time,
             "status": episode.steps[-1].status if episode.steps else "running",
             "return": float(sum(s.reward for s in episode.steps)),
         },
         "metrics": metrics.to_dict(),
+        "detections": detections,
         "found_sites": found,
         "missed_sites": [
             {**s, "findable": None if findable is None else s["site_id"] in findable}
@@ -93,6 +110,34 @@ def build_report(episode: EpisodeRecord, truth: StationTruth, meta: dict) -> dic
             "coverage": episode.coverage_curve().tolist(),
         },
     }
+
+
+def judge_detections(episode: EpisodeRecord) -> list[dict]:
+    """The episode's final detections, each with the site it matches (ground truth: ``site``,
+    None for a false alarm) and its localisation ``error_m``."""
+    detections = episode.detections
+    centers = np.array([d["center_world"] for d in detections], dtype=float).reshape(-1, 3)
+    sites = np.array(episode.site_centers, dtype=float).reshape(-1, 3)
+    match = match_detections(centers, sites, episode.site_radii, episode.match_tolerance)
+    out = []
+    for d, center, m in zip(detections, centers, match, strict=True):
+        error = float(np.linalg.norm(center - sites[m])) if m >= 0 else None
+        out.append({**d, "site": int(m) if m >= 0 else None, "error_m": error})
+    return out
+
+
+def _false_alarm(scan: int, alarm) -> dict:
+    """A false alarm: a detection (map rule) or a flagged component (segment rule)."""
+    if isinstance(alarm, dict):
+        return {"scan": scan, "component": alarm["component"], "detection": alarm["id"],
+                "center_world": alarm["center_world"]}  # fmt: skip
+    return {"scan": scan, "component": str(alarm)}
+
+
+def _figure(value: float | None, digits: int = 2, unit: str = "") -> str:
+    if value is None or not np.isfinite(value):
+        return "-"
+    return f"{value:.{digits}f}{unit}"
 
 
 def _findable(summary: dict) -> str:
@@ -120,16 +165,39 @@ def markdown(report: dict) -> str:
         "| | |",
         "| --- | --- |",
         f"| damage found | **{s['found_sites']} of {s['total_sites']}** sites{_findable(s)} |",
-        f"| false alarms (detector) | {s['false_alarms']} |",
-        f"| reported damaged components | {', '.join(s['reported_damaged_components']) or '-'} |",
+        f"| detections | {s['detections']} (precision {_figure(s['precision'])}, "
+        f"average precision {_figure(s['average_precision'])}) |",
+        f"| false alarms | {s['false_alarms']} ({s['finding']} rule) |",
+        f"| localisation error | {_figure(s['localisation_error_m'], 3, ' m')} (median) |",
         f"| scans used | {s['scans_used']} of {s['scan_budget']} ({s['status']}) |",
         f"| surface coverage | {100 * s['coverage']:.1f} % |",
         f"| arm travel | {s['arm_travel_rad']:.2f} rad, {s['motion_time_s']:.1f} s of motion |",
         f"| seed, detector, damage | {m['seed']}, {m['detector']}, {m['damage_tier']} |",
         "",
-        "## Damage found",
+        "## Detections",
+        "",
+        "What the evidence map reports at the end, strongest first; matched against the ground"
+        " truth (a site is found when a detection's centre lies within its radius plus"
+        f" {100 * m['env_config']['evidence']['match_tolerance']:.0f} cm).",
         "",
     ]
+    if report["detections"]:
+        lines += [
+            "| id | component | location (m) | size (m) | confidence | evidence | scans |"
+            " first scan | matches | error (m) |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for d in report["detections"]:
+            xyz = ", ".join(f"{v:.2f}" for v in d["center_world"])
+            hit = f"site {d['site']}" if d["site"] is not None else "**false alarm**"
+            lines.append(
+                f"| {d['id']} | {d['component']} | ({xyz}) | {d['extent']:.2f} | "
+                f"{d['confidence']:.2f} | {d['evidence']:.1f} | {d['scans']} | "
+                f"{d['first_scan']} | {hit} | {_figure(d['error_m'], 3)} |"
+            )
+    else:
+        lines.append("None.")
+    lines += ["", "## Damage found", ""]
     if report["found_sites"]:
         lines += [
             "| site | component | location (m) | score | scan |",
@@ -156,8 +224,11 @@ def markdown(report: dict) -> str:
         lines.append("None: every site was found.")
     lines += ["", "## False alarms", ""]
     if report["false_alarms"]:
-        lines += ["| scan | component |", "| --- | --- |"]
-        lines += [f"| {a['scan']} | {a['component']} |" for a in report["false_alarms"]]
+        lines += ["| scan | component | detection |", "| --- | --- | --- |"]
+        lines += [
+            f"| {a['scan']} | {a['component']} | {a.get('detection', '-')} |"
+            for a in report["false_alarms"]
+        ]
     else:
         lines.append("None.")
     lines += [
@@ -166,7 +237,7 @@ def markdown(report: dict) -> str:
         "",
         "![coverage and damage found against scans](curves.png)",
         "",
-        "![damage map](damage_map.png)",
+        "![evidence map](damage_map.png)",
         "",
     ]
     if m.get("video"):
@@ -218,52 +289,52 @@ def plot_curves(report: dict, path: Path) -> None:
 
 
 def plot_damage_map(report: dict, truth: StationTruth, path: Path) -> None:
-    """Top and side views: surface seen / unseen, found and missed sites, the sensor's path."""
+    """Top and side views of the evidence map: the surface seen, coloured by fused evidence
+    (blue: clean, red: damage), unseen surface grey, detections ringed (green: on a site,
+    orange: false alarm), missed sites as black crosses, the sensor's path."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
 
-    pts = truth.surface_world
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    pts, cells = truth.surface_world, truth.cells_world
+    clamp = truth.evidence_clamp
+    order = np.argsort(truth.cells_log_odds)  # strongest evidence drawn last, on top
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.4))
     path_xyz = np.array([s["sensor_pose"]["position"] for s in report["scans"]]).reshape(-1, 3)
+    image = None
     for ax, (i, j, name) in zip(axes, [(0, 1, "top (x-y)"), (0, 2, "side (x-z)")], strict=True):
-        ax.scatter(pts[~truth.seen, i], pts[~truth.seen, j], s=1, c="0.8", label="not seen")
-        ax.scatter(pts[truth.seen, i], pts[truth.seen, j], s=1, c="tab:cyan", label="seen")
+        ax.scatter(pts[~truth.seen, i], pts[~truth.seen, j], s=1, c="0.85")
+        image = ax.scatter(
+            cells[order, i], cells[order, j], s=0.6, c=truth.cells_log_odds[order],
+            cmap="coolwarm", vmin=-clamp, vmax=clamp, rasterized=True,
+        )  # fmt: skip
         if len(path_xyz):
-            ax.plot(
-                path_xyz[:, i],
-                path_xyz[:, j],
-                "-o",
-                c="tab:blue",
-                ms=3,
-                lw=0.8,
-                label="sensor path",
-            )
-        for f in report["found_sites"]:
-            ax.scatter(
-                f["center_world"][i],
-                f["center_world"][j],
-                marker="*",
-                s=180,
-                c="tab:red",
-                edgecolors="k",
-                zorder=5,
-            )
+            ax.plot(path_xyz[:, i], path_xyz[:, j], "-o", c="tab:blue", ms=3, lw=0.8, alpha=0.6)
+        for d in report["detections"]:
+            colour = "tab:green" if d["site"] is not None else "tab:orange"
+            radius = max(d["extent"], 0.12)
+            ring = Circle((d["center_world"][i], d["center_world"][j]), radius, fill=False,
+                          ec=colour, lw=2, zorder=6)  # fmt: skip
+            ax.add_patch(ring)
         for f in report["missed_sites"]:
             ax.scatter(
-                f["center_world"][i], f["center_world"][j], marker="X", s=90, c="k", zorder=5
+                f["center_world"][i], f["center_world"][j], marker="X", s=90, c="k", zorder=7
             )
         ax.set(title=name, xlabel="xyz"[i] + " (m)", ylabel="xyz"[j] + " (m)")
         ax.set_aspect("equal", adjustable="datalim")
+    if image is not None:
+        fig.colorbar(image, ax=axes, shrink=0.8, label="fused damage evidence (log-odds)")
     handles = [
-        plt.Line2D([], [], marker="*", ls="", c="tab:red", ms=12, label="damage found"),
+        plt.Line2D([], [], marker="o", ls="", mfc="none", mec="tab:green", ms=12, mew=2,
+                   label="detection on a site"),
+        plt.Line2D([], [], marker="o", ls="", mfc="none", mec="tab:orange", ms=12, mew=2,
+                   label="false alarm"),
         plt.Line2D([], [], marker="X", ls="", c="k", ms=9, label="damage missed"),
-        plt.Line2D([], [], marker="o", ls="", c="tab:cyan", ms=4, label="surface seen"),
-        plt.Line2D([], [], marker="o", ls="", c="0.8", ms=4, label="surface not seen"),
+        plt.Line2D([], [], marker="o", ls="", c="0.85", ms=4, label="surface not seen"),
         plt.Line2D([], [], marker="o", c="tab:blue", ms=3, label="sensor path"),
-    ]
+    ]  # fmt: skip
     fig.legend(handles=handles, loc="lower center", ncol=5, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -35,6 +35,10 @@ def test_report_numbers_agree_with_the_env(report_dir):
     assert s["found_sites"] == info["found_sites"] == len(report["found_sites"])
     assert s["total_sites"] == info["total_sites"]
     assert s["false_alarms"] == info["false_alarms"] == len(report["false_alarms"])
+    assert s["detections"] == len(info["detections"]) == len(report["detections"])
+    matched = {d["site"] for d in report["detections"] if d["site"] is not None}
+    assert matched <= {f["site_id"] for f in report["found_sites"]}
+    assert "## Detections" in (out / "report.md").read_text()
     assert s["coverage"] == pytest.approx(info["coverage"])
     assert s["scans_used"] == len(report["scans"]) == len(episode)
     assert s["arm_travel_rad"] == pytest.approx(sum(x["joint_travel"] for x in report["scans"]))
