@@ -157,9 +157,9 @@ class EvidenceMap:
         self._position_sum = np.zeros((cap, 3), np.float64)
         self._depth_sum = np.zeros(cap, np.float64)
         self._depth_count = np.zeros(cap, np.int32)
-        self._sorted_keys = np.zeros(0, np.int64)
-        self._sorted_cells = np.zeros(0, np.int64)
+        self._index = _KeyIndex()
         self._cell_track = np.zeros(cap, np.int32)  # detection id of each cell, -1 none
+        self._tracked = np.zeros(0, np.int64)  # the cells with a detection id
         self._tracks: dict[int, _Track] = {}
         self._next_id = 0
         self.n_scans = 0
@@ -284,14 +284,8 @@ class EvidenceMap:
 
     def _cells_for(self, unique_keys: np.ndarray, components: np.ndarray) -> np.ndarray:
         """Cell indices of sorted ``unique_keys``, creating the missing cells."""
-        pos = np.searchsorted(self._sorted_keys, unique_keys)
-        pos_c = np.minimum(pos, max(len(self._sorted_keys) - 1, 0))
-        known = (pos < len(self._sorted_keys)) & (
-            self._sorted_keys[pos_c] == unique_keys if len(self._sorted_keys) else False
-        )
-        cells = np.empty(len(unique_keys), np.int64)
-        cells[known] = self._sorted_cells[pos_c[known]]
-        new = np.flatnonzero(~known)
+        cells = self._index.lookup(unique_keys)
+        new = np.flatnonzero(cells < 0)
         if len(new):
             start = self._size
             self._grow(start + len(new))
@@ -302,8 +296,7 @@ class EvidenceMap:
             self._cell_track[ids] = -1
             self._size = start + len(new)
             cells[new] = ids
-            self._sorted_keys = np.insert(self._sorted_keys, pos[new], unique_keys[new])
-            self._sorted_cells = np.insert(self._sorted_cells, pos[new], ids)
+            self._index.insert(unique_keys[new], ids)
         return cells
 
     def _grow(self, needed: int) -> None:
@@ -397,8 +390,8 @@ class EvidenceMap:
     def _update_detections(self) -> None:
         n = self._size
         hot = np.flatnonzero(self._log_odds[:n] > self.cell_threshold)
-        previous = self._cell_track[:n].copy()
-        self._cell_track[:n] = -1
+        previous = self._cell_track
+        assigned: list[tuple[np.ndarray, int]] = []
         count, labels = self._clusters(hot, None)
         mass = np.bincount(labels, weights=self._log_odds[hot], minlength=count)
         strong = hot[mass[labels] >= self.detection_evidence]
@@ -422,7 +415,7 @@ class EvidenceMap:
                 claimed.add(ident)
             if np.any(self._last_scan[cells] == self.n_scans):
                 track.scans.add(self.n_scans)
-            self._cell_track[cells] = ident
+            assigned.append((cells, ident))
             reported.append(
                 Detection(
                     id=ident,
@@ -432,6 +425,10 @@ class EvidenceMap:
                     **cluster,
                 )
             )
+        self._cell_track[self._tracked] = -1
+        for cells, ident in assigned:
+            self._cell_track[cells] = ident
+        self._tracked = np.concatenate([c for c, _ in assigned] or [np.zeros(0, np.int64)])
         self.detections = sorted(reported, key=lambda d: -d.evidence)
 
     def candidates(self, limit: int) -> list[Detection]:
@@ -465,17 +462,55 @@ class EvidenceMap:
 
     # ------------------------------------------------------------------ summaries
     def component_summary(self, n_components: int) -> dict[str, np.ndarray]:
-        """Per component: ``cells`` seen, ``max_log_odds`` (0 where unseen) and
-        ``detections`` open."""
+        """Per component: ``cells`` seen, ``max_log_odds`` (the strongest positive cell
+        evidence, 0 where none) and ``detections`` open."""
         comp = self.component
         cells = np.bincount(comp, minlength=n_components)[:n_components]
         peak = np.zeros(n_components)
-        if len(comp):
-            np.maximum.at(peak, comp, np.maximum(self.log_odds, 0.0))
-        open_ = np.bincount([d.component_id for d in self.detections], minlength=n_components)[
-            :n_components
-        ]
+        warm = np.flatnonzero(self.log_odds > 0.0)
+        if len(warm):
+            np.maximum.at(peak, comp[warm], self.log_odds[warm])
+        open_ = np.bincount(
+            [d.component_id for d in self.detections], minlength=n_components
+        )[:n_components]
         return {"cells": cells, "max_log_odds": peak, "detections": open_}
+
+
+class _KeyIndex:
+    """Cell keys -> cell indices, kept in two sorted runs: a large one and a small one that
+    takes the insertions and is merged into the large one when it outgrows a quarter of it,
+    so a scan's new cells cost the small run, not the whole map."""
+
+    MERGE_MIN = 65536
+
+    def __init__(self) -> None:
+        empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        self._large, self._small = empty, empty
+
+    def lookup(self, keys: np.ndarray) -> np.ndarray:
+        """(N,) the cell of each key, -1 where it has none."""
+        out = np.full(len(keys), -1, np.int64)
+        for run_keys, run_cells in (self._large, self._small):
+            if not len(run_keys):
+                continue
+            pos = np.minimum(np.searchsorted(run_keys, keys), len(run_keys) - 1)
+            hit = run_keys[pos] == keys
+            out[hit] = run_cells[pos[hit]]
+        return out
+
+    def insert(self, keys: np.ndarray, cells: np.ndarray) -> None:
+        """Add sorted, new ``keys`` with their ``cells``."""
+        small_keys, small_cells = self._small
+        pos = np.searchsorted(small_keys, keys)
+        small_keys = np.insert(small_keys, pos, keys)
+        small_cells = np.insert(small_cells, pos, cells)
+        if len(small_keys) > max(self.MERGE_MIN, len(self._large[0]) // 4):
+            all_keys = np.concatenate([self._large[0], small_keys])
+            order = np.argsort(all_keys, kind="stable")
+            all_cells = np.concatenate([self._large[1], small_cells])
+            self._large = (all_keys[order], all_cells[order])
+            small_keys, small_cells = small_keys[:0], small_cells[:0]
+        self._small = (small_keys, small_cells)
 
 
 def _sigmoid(x: float) -> float:
