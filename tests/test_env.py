@@ -298,3 +298,69 @@ def test_findable_sites_are_what_scanning_every_viewpoint_finds(finding):
     assert 0 < len(findable) < 4  # this draw has a site no viewpoint puts 5 returns on
     assert found == sorted(findable.tolist())
     env.close()
+
+
+# (found sites, false alarms, reward) after each scan of viewpoints 0, 8, 16, ... on gateway-mock
+# (3 easy sites, reset seed 5), recorded with InspectStation-v0 before the evidence map existed
+# (commit 0e7382f): the segment rule must keep giving them.
+V0_EPISODES = {
+    "oracle": [
+        [0, 0, -0.144284903],
+        [0, 0, -0.153709654],
+        [0, 0, -0.125688656],
+        [0, 0, -0.181929524],
+        [0, 0, -0.249194417],
+        [0, 0, -0.202107427],
+        [0, 0, -0.031944047],
+        [0, 0, -0.070230461],
+        [0, 0, -0.2040202],
+        [0, 0, -0.211637237],
+        [2, 0, 1.813863708],
+        [2, 0, -0.165702509],
+    ],
+    "nominal": [
+        [0, 0, -0.144284903],
+        [0, 0, -0.153709654],
+        [0, 0, -0.125688656],
+        [0, 0, -0.181929524],
+        [0, 0, -0.249194417],
+        [0, 0, -0.202107427],
+        [0, 0, -0.031944047],
+        [0, 0, -0.070230461],
+        [0, 0, -0.2040202],
+        [0, 0, -0.211637237],
+        [2, 0, 1.813863708],
+        [2, 0, -0.165702509],
+    ],
+    "pointnet": [
+        [0, 0, -0.144284903],
+        [0, 0, -0.153709654],
+        [0, 0, -0.125688656],
+        [0, 1, -0.431929524],
+        [0, 1, -0.249194417],
+        [0, 1, -0.202107427],
+        [0, 1, -0.031944047],
+        [0, 1, -0.070230461],
+        [0, 1, -0.2040202],
+        [0, 1, -0.211637237],
+        [2, 2, 1.563863708],
+        [2, 3, -0.415702509],
+    ],
+}
+
+
+@pytest.mark.parametrize("detector", sorted(V0_EPISODES))
+def test_segment_rule_reproduces_v0(detector):
+    env = gym.make(
+        "InspectStation-v0", detector=detector, scan_budget=12, damage_sites=3, damage_tier="easy"
+    )
+    assert env.unwrapped.config.finding == "segment"
+    env.reset(seed=5)
+    rows = []
+    for k in range(0, 96, 8):
+        _, reward, terminated, truncated, info = env.step(k)
+        rows.append([info["found_sites"], info["false_alarms"], round(float(reward), 9)])
+        if terminated or truncated:
+            break
+    assert rows == V0_EPISODES[detector]
+    env.close()
