@@ -1,4 +1,4 @@
-"""Command line: ``python -m agents {survey,train,evaluate}``."""
+"""Command line: ``python -m agents {survey,train,sweep,evaluate,bench-parallel}``."""
 
 from __future__ import annotations
 
@@ -51,18 +51,24 @@ def main(argv: list[str] | None = None) -> int:
 
     tr = sub.add_parser("train", help="train a stable-baselines3 policy (resumes)")
     tr.add_argument("--algo", default="ppo", help="ppo or dqn")
-    tr.add_argument("--timesteps", type=int, default=20_000, help="total env steps")
-    tr.add_argument("--n-envs", type=int, default=2)
-    tr.add_argument("--station", default="random")
-    tr.add_argument("--detector", default="pointnet")
-    tr.add_argument("--arch", default="viewpoint", help="viewpoint (shared scorer) or mlp")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", default="runs/train", help="run folder (resumes from its checkpoints)")
-    tr.add_argument("--eval-freq", type=int, default=2_000)
-    tr.add_argument("--checkpoint-freq", type=int, default=2_000)
-    tr.add_argument("--pool-size", type=int, default=16, help="procedural training stations")
     tr.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
-    tr.add_argument("--env", type=_env_options, default={}, help="more env options, JSON")
+    _training_arguments(tr, n_envs=2)
+
+    sw = sub.add_parser("sweep", help="PPO seeds x search space on Ray Tune, ASHA (resumes)")
+    sw.add_argument("--out", default="runs/ppo-sweep", help="sweep folder: best.json, tune/")
+    sw.add_argument("--seeds", type=int, default=2, help="seeds 0 .. N-1, each with every draw")
+    sw.add_argument("--trials", type=int, default=4, help="draws from the search space")
+    sw.add_argument("--grace-evals", type=int, default=2, help="evaluations before ASHA may stop")
+    _training_arguments(sw, n_envs=1)
+    add_ray_arguments(sw)
+
+    bp = sub.add_parser("bench-parallel", help="capture and evaluate: serial vs Ray workers")
+    bp.add_argument("--stations", type=int, default=32, help="capture stations")
+    bp.add_argument("--scans", type=int, default=6, help="scans per capture station")
+    bp.add_argument("--episodes", type=int, default=10, help="comparison episodes per policy")
+    bp.add_argument("--workers", type=int, default=2)
 
     ev = sub.add_parser("evaluate", help="compare policies on the same stations and seeds")
     ev.add_argument("--policies", default="random,sweep,greedy,confirm,ppo")
@@ -103,26 +109,28 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(report["summary"], indent=2))
             print(f"report: {args.out}/report.md")
         elif args.command == "train":
-            from agents.rl import TrainConfig, train
+            from agents.rl import train
 
-            final = train(
-                TrainConfig(
-                    algo=args.algo,
-                    timesteps=args.timesteps,
-                    n_envs=args.n_envs,
-                    station=args.station,
-                    detector=args.detector,
-                    arch=args.arch,
-                    seed=args.seed,
-                    out=args.out,
-                    eval_freq=args.eval_freq,
-                    checkpoint_freq=args.checkpoint_freq,
-                    resume=not args.fresh,
-                    pool_size=args.pool_size,
-                    env_kwargs=args.env,
-                )
+            config = _train_config(
+                args, algo=args.algo, seed=args.seed, out=args.out, resume=not args.fresh
             )
-            print(f"model: {final}")
+            print(f"model: {train(config)}")
+        elif args.command == "sweep":
+            from agents.sweep import SweepConfig, sweep
+
+            config = SweepConfig(
+                base=_train_config(args),
+                out=args.out,
+                seeds=args.seeds,
+                trials=args.trials,
+                grace_evals=args.grace_evals,
+            )
+            print(json.dumps(sweep(config, from_args(args)), indent=2))
+        elif args.command == "bench-parallel":
+            from agents.bench_parallel import run
+
+            for line in run(args.stations, args.scans, args.episodes, args.workers):
+                print(line, flush=True)
         else:
             from agents.evaluate import evaluate, table, write_results
 
@@ -152,6 +160,37 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0
+
+
+def _training_arguments(parser: argparse.ArgumentParser, n_envs: int) -> None:
+    """Options shared by ``train`` and ``sweep``: the env and the training schedule."""
+    parser.add_argument("--timesteps", type=int, default=20_000, help="total env steps")
+    parser.add_argument("--n-envs", type=int, default=n_envs)
+    parser.add_argument("--station", default="random")
+    parser.add_argument("--detector", default="pointnet")
+    parser.add_argument("--arch", default="viewpoint", help="viewpoint (shared scorer) or mlp")
+    parser.add_argument("--eval-freq", type=int, default=2_000)
+    parser.add_argument("--checkpoint-freq", type=int, default=2_000)
+    parser.add_argument("--pool-size", type=int, default=16, help="procedural training stations")
+    parser.add_argument("--env", type=_env_options, default={}, help="more env options, JSON")
+
+
+def _train_config(args, **fields):
+    """The :class:`agents.rl.TrainConfig` of :func:`_training_arguments` options (+ fields)."""
+    from agents.rl import TrainConfig
+
+    return TrainConfig(
+        timesteps=args.timesteps,
+        n_envs=args.n_envs,
+        station=args.station,
+        detector=args.detector,
+        arch=args.arch,
+        eval_freq=args.eval_freq,
+        checkpoint_freq=args.checkpoint_freq,
+        pool_size=args.pool_size,
+        env_kwargs=args.env,
+        **fields,
+    )
 
 
 def _describe(args) -> str:

@@ -98,14 +98,17 @@ def make_env(
     return Monitor(env)
 
 
-def train(config: TrainConfig, progress: bool = True) -> Path:
+def train(
+    config: TrainConfig, progress: bool = True, after_eval: BaseCallback | None = None
+) -> Path:
     """Train (or resume) a policy; returns the path of the final model ``final.zip``.
 
     Writes under ``config.out``: ``train.json`` (the config), ``tb/`` (TensorBoard logs),
     ``checkpoints/`` (every ``checkpoint_freq`` steps, with the replay buffer for DQN),
     ``eval/`` (periodic evaluation on validation stations, ``best_model.zip``) and
     ``final.zip``. With ``resume``, training continues from the newest checkpoint and stops
-    at ``timesteps`` in total.
+    at ``timesteps`` in total. ``after_eval`` runs after each periodic evaluation (its
+    ``parent.last_mean_reward`` is the evaluation's mean return; a sweep reports it to Tune).
     """
     import torch
     from stable_baselines3 import DQN, PPO
@@ -153,6 +156,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
             best_model_save_path=str(out / "eval"),
             log_path=str(out / "eval"),
             deterministic=True,
+            callback_after_eval=after_eval,
         ),
     ]
     if progress:

@@ -24,6 +24,7 @@ import sys
 from collections.abc import Callable, Generator, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 S = TypeVar("S")
@@ -294,3 +295,86 @@ def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
     finally:
         for actor in actors:
             ray.kill(actor)
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """The best trial of a sweep: its config, its metrics and its run folder."""
+
+    config: dict[str, Any]
+    metrics: dict[str, Any]
+    folder: Path
+    trials: int
+
+
+def run_sweep(
+    trainable: Callable[..., None],
+    param_space: dict[str, Any],
+    root: str | os.PathLike[str],
+    *,
+    constants: dict[str, Any],
+    metric: str,
+    mode: str,
+    parallel: RayConfig,
+    num_samples: int = 1,
+    scheduler: Any = None,
+) -> SweepResult:
+    """Run (or resume) a Ray Tune sweep under ``root/tune``; returns the best trial.
+
+    ``trainable(params, **constants)`` is one normal training run whose output folder is its
+    Tune trial folder (:func:`trial_folder`); it reports with ``ray.tune.report`` (Tune also
+    writes each trial's reports as TensorBoard logs there). Trials use one CPU each:
+    ``parallel`` sets how many run at once (serial: one at a time on a one-CPU local
+    instance). Rerunning the same call after an interrupt restores the sweep: finished trials
+    are kept, unfinished and errored ones rerun, and a rerun training resumes from its own
+    checkpoints.
+    """
+    if mode not in ("min", "max"):
+        raise ValueError(f"run_sweep mode must be 'min' or 'max', got {mode!r}")
+    preflight(parallel)
+    root = Path(root).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    with ray_session(parallel if parallel.enabled else RayConfig(workers=1)) as workers:
+        from ray import tune
+
+        wrapped = tune.with_resources(tune.with_parameters(trainable, **constants), {"cpu": 1})
+        path = root / "tune"
+        if tune.Tuner.can_restore(path):
+            tuner = tune.Tuner.restore(
+                str(path), trainable=wrapped, resume_errored=True, param_space=param_space
+            )
+        else:
+            tuner = tune.Tuner(
+                wrapped,
+                param_space=param_space,
+                tune_config=tune.TuneConfig(
+                    metric=metric,
+                    mode=mode,
+                    scheduler=scheduler,
+                    num_samples=num_samples,
+                    max_concurrent_trials=workers,
+                ),
+                run_config=tune.RunConfig(name="tune", storage_path=str(root), verbose=0),
+            )
+        grid = tuner.fit()
+        errors = [str(e) for e in grid.errors]
+        if errors and len(errors) == len(grid):
+            raise RuntimeError(f"every trial of the sweep in {path} failed: {errors[0]}")
+        best = grid.get_best_result(metric=metric, mode=mode, scope="all")
+        return SweepResult(
+            config=dict(best.config),
+            metrics={k: v for k, v in best.metrics.items() if _plain(v)},
+            folder=Path(best.path),
+            trials=len(grid),
+        )
+
+
+def trial_folder() -> Path:
+    """The running Tune trial's own folder (its normal training run writes there)."""
+    from ray import tune
+
+    return Path(tune.get_context().get_trial_dir())
+
+
+def _plain(value: Any) -> bool:
+    return isinstance(value, int | float | str | bool)

@@ -27,6 +27,7 @@ import csv
 import math
 import random
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -190,8 +191,13 @@ def train(
     model: ModelConfig | None = None,
     config: TrainConfig | None = None,
     show_progress: bool = True,
+    on_epoch: Callable[[dict], None] | None = None,
 ) -> Path:
-    """Train (or resume training) a detector on ``data``; returns the path of ``best.pt``."""
+    """Train (or resume training) a detector on ``data``; returns the path of ``best.pt``.
+
+    ``on_epoch(row)`` is called with each epoch's ``log.csv`` row once it is on disk (a sweep
+    reports it to Ray Tune).
+    """
     from detector.checkpoint import load_training_state, save_detector
 
     model = model or ModelConfig()
@@ -301,6 +307,8 @@ def train(
         if improved:
             save_detector(out / "best.pt", detector, metadata)
         _append_csv(log_path, row)  # after the save: a resumed run writes no row twice
+        if on_epoch is not None:
+            on_epoch(row)
         timed_out = row["minutes"] > config.max_minutes
         if stale >= config.patience or timed_out:
             break

@@ -195,6 +195,8 @@ def test_ordered_map_keeps_order_and_raises_worker_errors(local_ray):
     import sys
 
     local_ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers lack tests/
-    assert list(ordered_map(_boom, range(3), WORKERS)) == [0, 1, 4]
+    seen = []
     with pytest.raises(ValueError, match="item 3 is bad"):
-        list(ordered_map(_boom, range(6), WORKERS))
+        for value in ordered_map(_boom, range(6), WORKERS):
+            seen.append(value)
+    assert seen == [0, 1, 4]  # in order, up to the failing item
