@@ -296,7 +296,6 @@ def plot_damage_map(report: dict, truth: StationTruth, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle
 
     pts, cells = truth.surface_world, truth.cells_world
     clamp = truth.evidence_clamp
@@ -314,10 +313,8 @@ def plot_damage_map(report: dict, truth: StationTruth, path: Path) -> None:
             ax.plot(path_xyz[:, i], path_xyz[:, j], "-o", c="tab:blue", ms=3, lw=0.8, alpha=0.6)
         for d in report["detections"]:
             colour = "tab:green" if d["site"] is not None else "tab:orange"
-            radius = max(d["extent"], 0.12)
-            ring = Circle((d["center_world"][i], d["center_world"][j]), radius, fill=False,
-                          ec=colour, lw=2, zorder=6)  # fmt: skip
-            ax.add_patch(ring)
+            ax.scatter(d["center_world"][i], d["center_world"][j], s=260, facecolors="none",
+                       edgecolors=colour, linewidths=2.2, zorder=6)  # fmt: skip
         for f in report["missed_sites"]:
             ax.scatter(
                 f["center_world"][i], f["center_world"][j], marker="X", s=90, c="k", zorder=7
@@ -335,6 +332,7 @@ def plot_damage_map(report: dict, truth: StationTruth, path: Path) -> None:
         plt.Line2D([], [], marker="o", ls="", c="0.85", ms=4, label="surface not seen"),
         plt.Line2D([], [], marker="o", c="tab:blue", ms=3, label="sensor path"),
     ]  # fmt: skip
-    fig.legend(handles=handles, loc="lower center", ncol=5, frameon=False)
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.45, 0.02), ncol=5,
+               frameon=False)  # fmt: skip
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -1,4 +1,4 @@
-"""``python -m inspect_env bench-env``: InspectStation-v0 speed, measured side by side in one run.
+"""``python -m inspect_env bench-env``: InspectStation-v1 speed, measured side by side in one run.
 
 On ``gateway-mock`` with the default LiDAR (128 x 128 rays), uniformly random actions:
 steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists), the oracle and
@@ -22,6 +22,7 @@ import numpy as np
 from inspect_env.bench import Timing, time_calls
 from inspect_env.env import viewpoint_library
 from inspect_env.env.environment import InspectStationEnv
+from inspect_env.env.evidence import EvidenceMap
 from inspect_env.procedural import random_layout
 from inspect_env.station import build_station
 
@@ -39,6 +40,30 @@ def _steps_per_second(env: gym.Env, steps: int, seed: int = 0) -> float:
         if terminated or truncated:
             env.reset()
     return steps / elapsed
+
+
+def _map_cost(env: InspectStationEnv, scans: int) -> str:
+    """Milliseconds per scan of the evidence map alone (fusion and detections), replaying
+    ``scans`` random-action scans of ``env`` into a fresh map."""
+    env.reset(seed=1)
+    inputs = []
+    for _ in range(scans):
+        env.step(env.action_space.sample())
+        scan = env.last_scan
+        world = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
+        inputs.append((world + scan.sensor_position, scan.component_id, env.last_point_log_odds))
+    det = env.detector
+    fused = EvidenceMap(env.config.evidence, det.detection_evidence, det.cell_threshold)
+    times = []
+    for points, component, log_odds in inputs:
+        start = time.perf_counter()
+        fused.add_scan(points, component, log_odds, det.independent_returns)
+        times.append(time.perf_counter() - start)
+    late = np.median(times[-max(1, scans // 4) :]) * 1e3
+    return (
+        f"evidence map alone, per scan ({det.name}): {np.median(times) * 1e3:.1f} ms median over "
+        f"{scans} scans, {late:.1f} ms over the last quarter ({len(fused):,} cells)"
+    )
 
 
 def _median_iqr(times: Timing) -> str:
@@ -70,7 +95,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     env = InspectStationEnv(detector="oracle", scan_budget=10**6)
     built = time.perf_counter() - start
     rays = env.config.lidar.n_rays
-    yield f"InspectStation-v0 on gateway-mock, {rays:,} rays per scan, {steps} random steps each"
+    yield f"InspectStation-v1 on gateway-mock, {rays:,} rays per scan, {steps} random steps each"
     yield f"env construction (library from the disk cache or built): {built:.1f} s"
     env.reset(seed=0)
     lib = env.library
@@ -85,6 +110,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
 
     oracle = _steps_per_second(env, steps)
     yield f"steps/s, oracle detector, viewpoint mode: {oracle:.0f}"
+    yield _map_cost(env, min(steps, 200))
     nominal = _steps_per_second(InspectStationEnv(detector="nominal", scan_budget=10**6), steps)
     yield f"steps/s, nominal detector, viewpoint mode: {nominal:.0f}"
     joint = _steps_per_second(
