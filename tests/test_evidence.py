@@ -191,3 +191,22 @@ def test_a_detector_with_bad_point_scores_is_named(station, site_views, kind, me
     detector = BatchDetector(_BadDetector(kind), name="mine")
     with pytest.raises(ValueError, match=f"'mine'.*{message}"):
         detector.score_segments(station, scan, segments)
+
+
+def test_registration_keeps_a_surface_seen_with_pose_error_in_one_place():
+    from inspect_env.env.environment import InspectStationEnv
+
+    def cells(registration: bool) -> int:
+        env = InspectStationEnv(
+            detector="oracle",
+            damage_sites=0,
+            n_viewpoints=24,
+            lidar={"rows": 64, "cols": 64, "pose_error_position": 0.01},
+            evidence={"registration": registration},
+        )
+        env.reset(seed=0)
+        for _ in range(4):  # the same view four times, each with its own pose error
+            env.step(3)
+        return len(env.evidence_map)
+
+    assert cells(True) < 0.8 * cells(False)

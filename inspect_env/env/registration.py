@@ -64,7 +64,9 @@ def scan_correction(points_world: np.ndarray, evidence_map: EvidenceMap) -> np.n
     source = source[np.isfinite(distance)]
     if len(source) < MIN_OVERLAP:
         return None
-    matrix, _, _ = icp(source, reference, threshold=1e-6, max_iterations=30)
+    matrix, _, _ = icp(
+        source, reference, threshold=1e-6, max_iterations=30, scale=False, reflection=False
+    )
     rotation_angle = np.arccos(np.clip((np.trace(matrix[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
     center = source.mean(axis=0)
     shift = np.linalg.norm(matrix[:3, :3] @ center + matrix[:3, 3] - center)
