@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         "--env",
         type=_env_options,
         default={},
-        help='more InspectStation-v0 options, JSON: \'{"lidar": {"rows": 64, "cols": 64}}\'',
+        help='more InspectStation-v1 options, JSON: \'{"lidar": {"rows": 64, "cols": 64}}\'',
     )
 
     args = parser.parse_args(argv)

@@ -20,16 +20,23 @@ from detector.parallel import RayConfig, ordered_map
 
 TABLE_METRICS: tuple[tuple[str, str], ...] = (
     ("recall", "recall @ budget"),
+    ("recall_segment", "recall @ budget, segment rule"),
     ("recall_at_10", "recall @ 10 scans"),
     ("findable_recall", "recall of findable"),
     ("scans_to_all", "scans to find all"),
     ("auc_found", "AUC found"),
     ("auc_coverage", "AUC coverage"),
     ("false_alarms", "false alarms"),
+    ("false_alarms_segment", "false alarms, segment rule"),
+    ("precision", "precision"),
+    ("average_precision", "AP"),
+    ("localisation_error", "localisation error (m)"),
     ("reported_false_alarms", "reported false alarms"),
     ("arm_travel", "arm travel (rad)"),
 )
 """Columns of the comparison table: metric field and heading."""
+
+_DIGITS = {"precision": 2, "average_precision": 2, "localisation_error": 3}
 
 HELD_OUT_STATIONS = 10
 """Procedural layouts (seeds ``HELD_OUT_SEED ..``) the held-out comparison cycles through."""
@@ -74,7 +81,7 @@ def make_eval_env(stations: str, env_kwargs: dict, layouts_dir: str = "runs/layo
     if stations == "held-out":
         paths = pool_layouts(HELD_OUT_STATIONS, Path(layouts_dir), first_seed=HELD_OUT_SEED)
         return StationPool(paths, **env_kwargs)
-    return gym.make("InspectStation-v0", station=stations, **env_kwargs)
+    return gym.make("InspectStation-v1", station=stations, **env_kwargs)
 
 
 def evaluate(
@@ -100,7 +107,7 @@ def evaluate(
     seed
         Picks the block of episode seeds; also seeds the bootstrap.
     env_kwargs
-        Further ``InspectStation-v0`` options (detector, damage, budget, ...).
+        Further ``InspectStation-v1`` options (detector, damage, budget, ...).
     parallel
         Run the episodes as Ray tasks (one env per worker, reused); the results are the
         same as a serial run's (every episode starts from its own seed).
@@ -181,7 +188,8 @@ def table(results: list[PolicyResult]) -> str:
     rows = [head, sep]
     for r in results:
         cells = [
-            r.summaries[f].format(2 if "recall" in f or "auc" in f else 1) for f, _ in TABLE_METRICS
+            r.summaries[f].format(_DIGITS.get(f, 2 if "recall" in f or "auc" in f else 1))
+            for f, _ in TABLE_METRICS
         ]
         rows.append(
             f"| {r.policy} | " + " | ".join(cells) + f" | {100 * r.solved_fraction:.0f} % |"
