@@ -1,4 +1,4 @@
-"""Reinforcement learning with stable-baselines3: PPO and DQN on ``InspectStation-v0``.
+"""Reinforcement learning with stable-baselines3: PPO and DQN on ``InspectStation-v1``.
 
 With ``station="random"`` training draws its stations from a pool of procedural layouts with
 seeds ``0 .. pool_size - 1`` (:class:`agents.pool.StationPool`); the periodic evaluation uses
@@ -86,13 +86,13 @@ def make_env(
     pool: list[Path] | None = None,
     **env_kwargs: Any,
 ) -> gym.Env:
-    """One training env: ``InspectStation-v0`` (or a pool of stations) + features + statistics."""
+    """One training env: ``InspectStation-v1`` (or a pool of stations) + features + statistics."""
     import inspect_env  # noqa: F401  (registers the env)
 
     if pool:
         env: gym.Env = StationPool(pool, detector=detector, **env_kwargs)
     else:
-        env = gym.make("InspectStation-v0", station=station, detector=detector, **env_kwargs)
+        env = gym.make("InspectStation-v1", station=station, detector=detector, **env_kwargs)
     if arch == "viewpoint":
         env = ViewpointFeatures(env)
     return Monitor(env)
