@@ -1,5 +1,5 @@
 """Command line: ``python -m inspect_env {demo,bench,bench-env,record,replay,capture,simple-objects,
-thesis,layouts}``."""
+thesis,layouts,env-card}``."""
 
 from __future__ import annotations
 
@@ -83,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         help="write a procedural layout for this seed to stdout as JSON",
     )
 
+    card = sub.add_parser("env-card", help="regenerate the env card's arguments tables")
+    card.add_argument("--page", default=None, help="the env card (default: docs/environment.md)")
+    card.add_argument("--check", action="store_true", help="only check; exit 1 if out of date")
+
     args = parser.parse_args(argv)
     try:
         if args.command == "demo":
@@ -146,6 +150,15 @@ def main(argv: list[str] | None = None) -> int:
             )
             reproduce(args.out, config, threads=args.threads, chapter4=not args.skip_ch4)
             print((Path(args.out) / "README.md").read_text())
+        elif args.command == "env-card":
+            from inspect_env.env.card import PAGE, update_page
+
+            page = args.page or PAGE
+            current = update_page(page, check=args.check)
+            if args.check and not current:
+                print(f"{page} is out of date: run python -m inspect_env env-card", file=sys.stderr)
+                return 1
+            print(f"{page}: {'up to date' if current else 'tables rewritten'}")
         else:
             from inspect_env import random_layout, shipped_layouts
 
