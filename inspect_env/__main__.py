@@ -27,12 +27,12 @@ def main(argv: list[str] | None = None) -> int:
     bench = sub.add_parser("bench", help="print LiDAR and station-build benchmark figures")
     bench.add_argument("--repeats", type=int, default=50)
 
-    bench_env = sub.add_parser("bench-env", help="print InspectStation-v0 benchmark figures")
+    bench_env = sub.add_parser("bench-env", help="print InspectStation-v1 benchmark figures")
     bench_env.add_argument("--steps", type=int, default=2000, help="steps per timing")
     bench_env.add_argument("--resets", type=int, default=30, help="resets per timing")
     bench_env.add_argument("--random-resets", type=int, default=3, help="station='random' resets")
 
-    record = sub.add_parser("record", help="run an InspectStation-v0 episode and record it")
+    record = sub.add_parser("record", help="run an InspectStation-v1 episode and record it")
     record.add_argument("--out", default="runs/episodes", help="folder for episode-NNNN.npz")
     record.add_argument("--seed", type=int, default=0)
     record.add_argument("--detector", default="oracle", help="pointnet, oracle, nominal or a path")

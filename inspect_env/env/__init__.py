@@ -1,4 +1,4 @@
-"""``InspectStation-v0``: the Gymnasium environment, its config, viewpoint library, detectors,
+"""``InspectStation-v1``: the Gymnasium environment, its config, viewpoint library, detectors,
 rendering, replays and benchmark."""
 
 from inspect_env.env.config import InspectStationConfig

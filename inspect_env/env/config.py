@@ -73,9 +73,8 @@ class InspectStationConfig:
     """The nominal detector's threshold in units of the LiDAR range noise (plus 0.5 mm)."""
     detector_threads: int = 1
     """torch threads while a learned detector scores a step's segments. 1 is the robust choice
-    where other processes share the cores (vector envs, training): two threads measured
-    7 steps/s against 93 under load (64 x 64 raster); on an idle 2-core machine 2 give 64
-    against 52 (128 x 128, ``python -m inspect_env bench-env``)."""
+    where other processes share the cores (vector envs, training); 2 are faster on an idle
+    2-core machine (``python -m inspect_env bench-env`` measures both)."""
     reward_found: float = 1.0
     """Reward per damage site found."""
     reward_false_alarm: float = 0.25
@@ -88,7 +87,9 @@ class InspectStationConfig:
     reward_collision: float = 0.1
     """Penalty per refused (colliding) move."""
     render_width: int = 640
+    """Width of ``render()``'s frames, pixels."""
     render_height: int = 480
+    """Height of ``render()``'s frames, pixels."""
 
     def __post_init__(self) -> None:
         for name, kind in (("lidar", LidarConfig), ("evidence", EvidenceConfig)):
