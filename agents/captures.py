@@ -1,0 +1,314 @@
+"""Survey captures: detector training segments drawn from the views surveys actually take.
+
+``inspect_env.captures`` aims most of its scans at damage sites; a survey instead walks the
+env's viewpoint library with a planner, and most of its segments graze a site with a few
+returns. This module records exactly those segments: each station of a capture is a fresh
+procedural layout (seed ``first_layout_seed + j``, always below the held-out seeds of
+:mod:`agents.pool`), surveyed in ``episodes_per_station`` episodes of ``InspectStation-v1``
+(a new damage draw each) by the scripted planners in ``planners`` (in rotation), with a
+sensor pose error in a ``pose_error_fraction`` share of the episodes. Every scan is split by
+component; a segment with at least the env's ``min_segment_points`` returns becomes one
+record, points in the sensor frame, the *reported* sensor pose, the per-point damage mask.
+
+It lives in ``agents`` because the views come from the planners (``inspect_env`` must not
+import them) and it uses only the env's public API. The env runs with a blind detector (no
+point is ever evidence), so no episode ends early: every episode takes its full budget.
+
+Labelling rule (stored in the dataset's ``generator.labelling``): a point is damage when its
+return lies on a site (``Scan.site_id >= 0``); a segment is damaged when any of its points
+is. No segment is skipped as ambiguous, so grazing views stay in the data.
+
+Resumable and atomic like ``inspect_env.captures``: records go through
+:class:`detector.dataset.DatasetWriter`, flushed after every station, and
+``capture_progress.json`` records how many segments each finished station gave.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from agents.policies import SCRIPTED, make_policy
+from agents.pool import HELD_OUT_SEED, pool_layouts
+from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
+from inspect_env.damage import TIERS as DAMAGE_TIERS
+from inspect_env.env.config import InspectStationConfig
+from inspect_env.lidar import LidarConfig, Scan
+from inspect_env.progress import progress
+
+PROGRESS_FILE = "capture_progress.json"
+LABELLING = {
+    "point": "return on a damage site (Scan.site_id >= 0)",
+    "segment_damaged": "any point on damage",
+    "ambiguous_segments": "kept",
+}
+
+
+@dataclass(frozen=True)
+class SurveyCaptureConfig:
+    """What a survey capture contains (validated; see the module docstring)."""
+
+    stations: int = 60
+    episodes_per_station: int = 4
+    """Episodes per layout (one library build each layout), a new damage draw each."""
+    scans: int = 20
+    """Scan budget of every episode (the env's default)."""
+    planners: tuple[str, ...] = ("greedy", "random")
+    tiers: tuple[str, ...] = ("easy", "medium", "hard")
+    n_sites: tuple[int, int] = (1, 4)
+    clean_fraction: float = 0.2
+    pose_error_fraction: float = 0.3
+    pose_error_position: float = 0.01
+    """Standard deviation (m) of the sensor position error in those episodes."""
+    pose_error_angle: float = 0.005
+    """Standard deviation (rad) of the sensor angle error in those episodes."""
+    min_points: int = InspectStationConfig().min_segment_points
+    seed: int = 0
+    first_layout_seed: int = 100_000
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("stations", "episodes_per_station", "scans"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"SurveyCaptureConfig.{name} must be >= 1")
+        unknown = [p for p in self.planners if p not in SCRIPTED]
+        if not self.planners or unknown:
+            raise ValueError(
+                f"SurveyCaptureConfig.planners: {list(self.planners)!r}; "
+                f"allowed: {sorted(SCRIPTED)}"
+            )
+        unknown = [t for t in self.tiers if t not in DAMAGE_TIERS]
+        if not self.tiers or unknown:
+            raise ValueError(
+                f"SurveyCaptureConfig.tiers: {list(self.tiers)!r}; allowed: {sorted(DAMAGE_TIERS)}"
+            )
+        if not 1 <= self.n_sites[0] <= self.n_sites[1]:
+            raise ValueError(
+                f"SurveyCaptureConfig.n_sites must be 1 <= lo <= hi, got {self.n_sites}"
+            )
+        for name in ("clean_fraction", "pose_error_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"SurveyCaptureConfig.{name} must be in [0, 1]")
+        for name in ("pose_error_position", "pose_error_angle"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"SurveyCaptureConfig.{name} must be >= 0")
+        if self.min_points < 16:
+            raise ValueError(
+                "SurveyCaptureConfig.min_points must be >= 16 (the detector's minimum)"
+            )
+        if not 0 <= self.first_layout_seed <= HELD_OUT_SEED - self.stations:
+            raise ValueError(
+                f"SurveyCaptureConfig.first_layout_seed + stations must stay <= {HELD_OUT_SEED} "
+                "(held-out and validation seeds are never trained on), "
+                f"got {self.first_layout_seed}"
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        data = asdict(self)
+        for name in ("planners", "tiers", "n_sites"):
+            data[name] = list(data[name])
+        return data
+
+
+@dataclass(frozen=True)
+class _BlindResult:
+    score: float
+    is_damaged: bool
+    point_scores: np.ndarray
+
+
+class BlindDetector:
+    """A detector that sees no damage: the map stays cold and episodes run their full budget."""
+
+    threshold = 0.0
+
+    def score_batch(self, clouds: list[np.ndarray], **_: Any) -> list[_BlindResult]:
+        return [_BlindResult(0.0, False, np.zeros(len(c), np.float32)) for c in clouds]
+
+
+def _episode_env(config: SurveyCaptureConfig, layout: Path, tier: str, sites: int, pose: bool):
+    lidar = config.lidar
+    if pose:
+        lidar = replace(
+            lidar,
+            pose_error_position=config.pose_error_position,
+            pose_error_angle=config.pose_error_angle,
+        )
+    return gym.make(
+        "InspectStation-v1",
+        station=str(layout),
+        damage_sites=sites,
+        damage_tier=tier,
+        lidar=lidar,
+        detector=BlindDetector(),
+        scan_budget=config.scans,
+        min_segment_points=config.min_points,
+    )
+
+
+def station_scans(
+    config: SurveyCaptureConfig, j: int, layouts: Path
+) -> Iterator[tuple[Any, Scan, int]]:
+    """Every scan of station ``j``'s survey episodes: (env, scan, tier code); deterministic.
+
+    ``env`` (unwrapped) is at the scan's pose while the tuple is current.
+    """
+    import inspect_env  # noqa: F401  (registers the env)
+
+    rng = np.random.default_rng([config.seed, j])
+    layout = pool_layouts(1, layouts, first_seed=config.first_layout_seed + j)[0]
+    tier = config.tiers[j % len(config.tiers)]
+    for e in range(config.episodes_per_station):
+        clean = rng.random() < config.clean_fraction
+        sites = 0 if clean else int(rng.integers(config.n_sites[0], config.n_sites[1] + 1))
+        pose = bool(rng.random() < config.pose_error_fraction)
+        seed = int(rng.integers(2**31))
+        planner = config.planners[(j * config.episodes_per_station + e) % len(config.planners)]
+        env = _episode_env(config, layout, tier, sites, pose)
+        try:
+            policy = make_policy(planner)
+            obs, _ = env.reset(seed=seed)
+            policy.reset(env, seed=seed)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(policy.act(obs))
+                policy.observe(obs, info)
+                done = terminated or truncated
+                yield env.unwrapped, env.unwrapped.last_scan, 0 if clean else TIERS.index(tier)
+        finally:
+            env.close()
+
+
+def scan_records(env: Any, scan: Scan, tier: int, min_points: int) -> Iterator[CloudRecord]:
+    """One record per component segment of ``scan`` with at least ``min_points`` returns."""
+    pose = np.eye(4, dtype=np.float32)
+    pose[:3, :3], pose[:3, 3] = scan.sensor_rotation, scan.sensor_position  # as reported
+    components = env.station.components
+    for cid in np.unique(scan.component_id):
+        mine = scan.component_id == cid
+        if mine.sum() < min_points:
+            continue
+        mask = scan.site_id[mine] >= 0
+        yield CloudRecord(
+            points=scan.points_sensor[mine],
+            damage_mask=mask,
+            label=LABELS.index(components[int(cid)].shape),
+            damaged=bool(mask.any()),
+            sensor_pose=pose,
+            source=0,
+            tier=tier,
+        )
+
+
+def capture_station(config: SurveyCaptureConfig, j: int, layouts: Path) -> list[CloudRecord]:
+    """The records of station ``j``, in order (deterministic)."""
+    return [
+        record
+        for env, scan, tier in station_scans(config, j, layouts)
+        for record in scan_records(env, scan, tier, config.min_points)
+    ]
+
+
+def survey_capture(
+    root: str | Path,
+    config: SurveyCaptureConfig,
+    layouts: str | Path = "runs/layouts",
+    show_progress: bool = True,
+    chunk_size: int = 256,
+) -> Dataset:
+    """Write (or resume) a survey capture under ``root``; returns it opened.
+
+    Each station's records are flushed when it is done: an interrupt loses at most the
+    station in progress, and a rerun resumes there.
+    """
+    root = Path(root)
+    with DatasetWriter(
+        root,
+        chunk_size=chunk_size,
+        generator={"name": "survey_capture", "labelling": LABELLING, **config.to_json()},
+        seed=config.seed,
+        sources=["lidar_survey"],
+        description="LiDAR segments of planner surveys of random stations (agents.captures)",
+    ) as writer:
+        counts = _read_progress(root)
+        start, skip = _resume_point(counts, writer.n_done)
+        for j in progress(
+            range(start, config.stations), "stations", show_progress, config.stations
+        ):
+            records = capture_station(config, j, Path(layouts))
+            for record in records[skip:]:
+                writer.append(record)
+            writer.flush()
+            skip = 0
+            counts = counts[:j] + [len(records)]
+            _write_progress(root, counts)
+    return Dataset(root)
+
+
+def _resume_point(counts: list[int], n_done: int) -> tuple[int, int]:
+    """(station to restart at, records of it already on disk) for ``n_done`` records."""
+    total = 0
+    for j, count in enumerate(counts):
+        if total + count > n_done:
+            return j, n_done - total
+        total += count
+    return len(counts), n_done - total
+
+
+def _read_progress(root: Path) -> list[int]:
+    path = root / PROGRESS_FILE
+    return json.loads(path.read_text())["segments_per_station"] if path.exists() else []
+
+
+def _write_progress(root: Path, counts: list[int]) -> None:
+    tmp = root / (PROGRESS_FILE + ".tmp")
+    tmp.write_text(json.dumps({"segments_per_station": counts}) + "\n")
+    tmp.replace(root / PROGRESS_FILE)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agents.captures --out DIR``: write (or resume) a survey capture."""
+    d = SurveyCaptureConfig()
+    parser = argparse.ArgumentParser(
+        prog="python -m agents.captures", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
+    parser.add_argument("--stations", type=int, default=d.stations)
+    parser.add_argument("--episodes", type=int, default=d.episodes_per_station, help="per station")
+    parser.add_argument("--scans", type=int, default=d.scans, help="scan budget per episode")
+    parser.add_argument("--planners", default=",".join(d.planners), help="comma-separated")
+    parser.add_argument("--tiers", default=",".join(d.tiers), help="comma-separated damage tiers")
+    parser.add_argument("--pose-error-fraction", type=float, default=d.pose_error_fraction)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--first-layout-seed", type=int, default=d.first_layout_seed)
+    parser.add_argument("--layouts", default="runs/layouts", help="folder for layout JSON files")
+    args = parser.parse_args(argv)
+    try:
+        config = SurveyCaptureConfig(
+            stations=args.stations,
+            episodes_per_station=args.episodes,
+            scans=args.scans,
+            planners=tuple(args.planners.split(",")),
+            tiers=tuple(args.tiers.split(",")),
+            pose_error_fraction=args.pose_error_fraction,
+            seed=args.seed,
+            first_layout_seed=args.first_layout_seed,
+        )
+        dataset = survey_capture(args.out, config, args.layouts)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(f"{len(dataset)} segments ({int(dataset.damaged.sum())} damaged) in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
