@@ -250,8 +250,8 @@ def ordered_map(
     the results are handed back in order; at most ``4 * workers`` results wait for an earlier
     one. ``work`` and ``make_state`` must be picklable (module-level functions,
     :func:`functools.partial` of them). An exception in ``work`` is raised here (as its own
-    type); a dead worker is restarted and its task retried. :func:`preflight` runs at the call,
-    Ray starts at the first result.
+    type) in its item's turn, after the results before it; a dead worker is restarted and its
+    task retried. :func:`preflight` runs at the call, Ray starts at the first result.
     """
     preflight(config)
     return _ordered(work, items, config, make_state)
@@ -268,6 +268,11 @@ def _ordered(work, items, config: RayConfig, make_state) -> Generator[Any, None,
                 getattr(state, "close", lambda: None)()
             return
         yield from _ray_map(work, list(items), workers, make_state)
+
+
+@dataclass(frozen=True)
+class _Failed:
+    error: Exception
 
 
 def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
@@ -287,10 +292,16 @@ def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
                 next_item += 1
             ready, _ = ray.wait(list(pending), num_returns=1)
             actor, index = pending.pop(ready[0])
-            done[index] = ray.get(ready[0])
+            try:
+                done[index] = ray.get(ready[0])
+            except Exception as error:  # raised in its turn, as a serial run would
+                done[index] = _Failed(error)
             idle.append(actor)
             while next_out in done:
-                yield done.pop(next_out)
+                result = done.pop(next_out)
+                if isinstance(result, _Failed):
+                    raise result.error
+                yield result
                 next_out += 1
     finally:
         for actor in actors:
