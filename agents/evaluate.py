@@ -109,8 +109,9 @@ def evaluate(
     env_kwargs
         Further ``InspectStation-v1`` options (detector, damage, budget, ...).
     parallel
-        Run the episodes as Ray tasks (one env per worker, reused); the results are the
-        same as a serial run's (every episode starts from its own seed).
+        Run the episodes as Ray tasks (one env per worker, reused; a held-out layout's
+        episodes together, so each worker builds only its layouts); the results are the same
+        as a serial run's (every episode starts from its own seed).
     """
     from agents.policies import make_policy
 
@@ -118,18 +119,36 @@ def evaluate(
     for name in policies:
         make_policy(name)  # bad names fail before any episode
     jobs = [(k, s, layout) for k in range(len(policies)) for s, layout in plan]
+    outcomes: dict[int, tuple[EpisodeRecord, EpisodeMetrics]] = {}  # by job index
+    batches = _by_layout(jobs)
     state = partial(EpisodeRunner, policies, stations, dict(env_kwargs or {}))
+    tasks = ordered_map(
+        _run_batch, [[jobs[i] for i in b] for b in batches], parallel or RayConfig(), state
+    )
+    with (
+        closing(tasks),
+        tqdm(total=len(jobs), desc="evaluate", unit="ep", disable=not show_progress) as bar,
+    ):
+        for batch, done in zip(batches, tasks, strict=True):
+            for i, outcome in zip(batch, done, strict=True):
+                outcomes[i] = outcome
+            bar.update(len(batch))
     results = []
-    with closing(ordered_map(_run_job, jobs, parallel or RayConfig(), make_state=state)) as done:
-        for name in policies:
-            records: list[EpisodeRecord] = []
-            metrics: list[EpisodeMetrics] = []
-            for _ in tqdm(plan, desc=f"evaluate {name}", unit="ep", disable=not show_progress):
-                record, metric = next(done)
-                records.append(record)
-                metrics.append(metric)
-            results.append(_result(name, [s for s, _ in plan], records, metrics, seed))
+    for k, name in enumerate(policies):
+        mine = [outcomes[i] for i in range(k * len(plan), (k + 1) * len(plan))]
+        records = [record for record, _ in mine]
+        metrics = [metric for _, metric in mine]
+        results.append(_result(name, [s for s, _ in plan], records, metrics, seed))
     return results
+
+
+def _by_layout(jobs: list[tuple[int, int, int | None]]) -> list[list[int]]:
+    """Job indices in batches: every episode on one held-out layout (any policy) in one batch,
+    so that a worker builds only the layouts it runs; an episode on one env station alone."""
+    batches: dict[tuple[str, int], list[int]] = {}
+    for i, (_, _, layout) in enumerate(jobs):
+        batches.setdefault(("job", i) if layout is None else ("layout", layout), []).append(i)
+    return list(batches.values())
 
 
 class EpisodeRunner:
@@ -155,10 +174,10 @@ class EpisodeRunner:
         self.env.close()
 
 
-def _run_job(
-    runner: EpisodeRunner, job: tuple[int, int, int | None]
-) -> tuple[EpisodeRecord, EpisodeMetrics]:
-    return runner.run(*job)
+def _run_batch(
+    runner: EpisodeRunner, jobs: list[tuple[int, int, int | None]]
+) -> list[tuple[EpisodeRecord, EpisodeMetrics]]:
+    return [runner.run(*job) for job in jobs]
 
 
 def _result(name, seeds, records, metrics, seed) -> PolicyResult:

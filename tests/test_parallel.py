@@ -200,3 +200,11 @@ def test_ordered_map_keeps_order_and_raises_worker_errors(local_ray):
         for value in ordered_map(_boom, range(6), WORKERS):
             seen.append(value)
     assert seen == [0, 1, 4]  # in order, up to the failing item
+
+
+def test_held_out_episodes_are_batched_by_layout():
+    from agents.evaluate import _by_layout
+
+    jobs = [(0, 10, 0), (0, 11, 1), (0, 12, 0), (1, 10, 0), (1, 11, 1), (1, 12, 0)]
+    assert _by_layout(jobs) == [[0, 2, 3, 5], [1, 4]]  # a worker builds only its layouts
+    assert _by_layout([(0, 1, None), (1, 1, None)]) == [[0], [1]]
