@@ -291,12 +291,19 @@ DETECTION_RGBA = np.array([1.0, 0.85, 0.1, 0.45], dtype=np.float32)
 """Colour of the evidence map's detections in frames (translucent yellow)."""
 
 
+CAPTION_MIN_HEIGHT = 160
+"""Frames lower than this (pixels) get no caption: the text would cover the scene."""
+
+
 def add_caption(frame: np.ndarray, text: str) -> np.ndarray:
-    """``frame`` (H, W, 3) uint8 with ``text`` written on a dark band along its top."""
+    """``frame`` (H, W, 3) uint8 with ``text`` written on a dark band along its top
+    (unchanged when the frame is lower than :data:`CAPTION_MIN_HEIGHT`)."""
     from PIL import Image, ImageDraw, ImageFont
 
+    if frame.shape[0] < CAPTION_MIN_HEIGHT:
+        return frame
     image = Image.fromarray(frame)
-    size = max(10, frame.shape[0] // 30)
+    size = frame.shape[0] // 30
     font = ImageFont.load_default(size=size)
     draw = ImageDraw.Draw(image)
     draw.rectangle((0, 0, frame.shape[1], int(size * 1.6)), fill=(20, 20, 28))

@@ -13,7 +13,7 @@ BUDGET = 6
 
 @pytest.fixture(scope="module")
 def default_env():
-    env = gym.make("InspectStation-v0", detector="nominal", scan_budget=BUDGET)
+    env = gym.make("InspectStation-v1", detector="nominal", scan_budget=BUDGET)
     yield env
     env.close()
 
@@ -81,13 +81,13 @@ def test_confirm_rescans_a_flagged_component_closer(default_env, flag_again):
 
 def test_policies_run_on_a_random_station_and_in_joint_mode():
     env = gym.make(
-        "InspectStation-v0", station="random", detector="oracle", scan_budget=4, n_viewpoints=12
+        "InspectStation-v1", station="random", detector="oracle", scan_budget=4, n_viewpoints=12
     )
     for name in sorted(SCRIPTED):
         record = run_episode(env, make_policy(name), seed=11)
         assert record.scans >= 1 and record.station.startswith("random")
     env.close()
-    joint = gym.make("InspectStation-v0", detector="oracle", action_mode="joint", scan_budget=4)
+    joint = gym.make("InspectStation-v1", detector="oracle", action_mode="joint", scan_budget=4)
     record = run_episode(joint, make_policy("greedy"), seed=0)
     assert record.scans == 4
     assert all(joint.action_space.contains(np.asarray(s.action, np.float32)) for s in record.steps)
@@ -101,7 +101,7 @@ def test_the_shipped_ppo_policy_runs_full_episodes(default_env):
     record = run_episode(default_env, policy, seed=3)
     views = [s.viewpoint for s in record.steps]
     assert 1 <= record.scans <= BUDGET and len(set(views)) == len(views)
-    env = gym.make("InspectStation-v0", station="random", detector="oracle", scan_budget=3)
+    env = gym.make("InspectStation-v1", station="random", detector="oracle", scan_budget=3)
     record = run_episode(env, policy, seed=11)
     assert record.scans == 3 and record.station.startswith("random")
     env.close()

@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 FORK_AFTER_RENDER = """
@@ -41,3 +42,17 @@ def test_render_in_a_child_forked_after_the_parent_rendered_raises_instead_of_ha
         pytest.fail("the forked child's first render hung")
     assert done.returncode == 0, done.stdout + done.stderr
     assert "'forkserver' or 'spawn'" in done.stdout and "forked from process" in done.stdout
+
+
+def test_captions_write_on_large_frames_only():
+    from inspect_env.env.frames import caption
+    from inspect_env.render import add_caption
+
+    text = caption(3, 20, 1, 2, 4, 0.5)
+    assert text.startswith("scan 3 of 20") and "sites found 1/2" in text
+    assert "open detections 4" in text and "coverage 50 %" in text
+    frame = np.full((480, 640, 3), 255, np.uint8)
+    out = add_caption(frame, text)
+    assert out.shape == frame.shape and (out[:20] != 255).any() and (out[40:] == 255).all()
+    small = np.zeros((48, 64, 3), np.uint8)
+    assert add_caption(small, text) is small
