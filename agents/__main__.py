@@ -78,6 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--tier", default="medium")
     ev.add_argument("--sites", type=_sites, default=(1, 4))
     ev.add_argument("--budget", type=int, default=20)
+    ev.add_argument(
+        "--finding",
+        default="map",
+        help="finding rules to compare, comma-separated: map (v1's default), segment (v0's)",
+    )
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", default="runs/compare")
     add_ray_arguments(ev)
@@ -132,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             for line in run(args.stations, args.scans, args.episodes, args.workers):
                 print(line, flush=True)
         else:
-            from agents.evaluate import evaluate, table, write_results
+            from agents.evaluate import evaluate_rules, table, write_results
 
             policies = [p for p in args.policies.split(",") if p]
             env_kwargs = {
@@ -142,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
                 "scan_budget": args.budget,
                 **args.env,
             }
-            results = evaluate(
+            results = evaluate_rules(
+                [r for r in args.finding.split(",") if r],
                 policies,
                 args.episodes,
                 args.stations,
@@ -200,6 +206,8 @@ def _describe(args) -> str:
         f"--stations {args.stations} --detector {args.detector} --tier {args.tier} "
         f"--sites {sites} --budget {args.budget} --seed {args.seed}"
     )
+    if args.finding != "map":
+        command += f" --finding {args.finding}"
     if args.env:
         command += f" --env '{json.dumps(args.env)}'"
     return (

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from contextlib import closing
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -16,18 +16,16 @@ from agents.episode import EpisodeRecord, run_episode
 from agents.metrics import METRIC_NAMES, EpisodeMetrics, episode_metrics
 from agents.pool import HELD_OUT_SEED, StationPool, pool_layouts
 from agents.stats import Summary, summarize
-from detector.parallel import RayConfig, ordered_map
+from detector.parallel import RayConfig, ordered_map, preflight
 
 TABLE_METRICS: tuple[tuple[str, str], ...] = (
     ("recall", "recall @ budget"),
-    ("recall_segment", "recall @ budget, segment rule"),
     ("recall_at_10", "recall @ 10 scans"),
     ("findable_recall", "recall of findable"),
     ("scans_to_all", "scans to find all"),
     ("auc_found", "AUC found"),
     ("auc_coverage", "AUC coverage"),
     ("false_alarms", "false alarms"),
-    ("false_alarms_segment", "false alarms, segment rule"),
     ("precision", "precision"),
     ("average_precision", "AP"),
     ("localisation_error", "localisation error (m)"),
@@ -115,6 +113,8 @@ def evaluate(
     """
     from agents.policies import make_policy
 
+    parallel = parallel or RayConfig()
+    preflight(parallel)  # a bad --address fails before anything loads
     plan = episode_plan(stations, episodes, seed)
     for name in policies:
         make_policy(name)  # bad names fail before any episode
@@ -122,9 +122,7 @@ def evaluate(
     outcomes: dict[int, tuple[EpisodeRecord, EpisodeMetrics]] = {}  # by job index
     batches = _by_layout(jobs)
     state = partial(EpisodeRunner, policies, stations, dict(env_kwargs or {}))
-    tasks = ordered_map(
-        _run_batch, [[jobs[i] for i in b] for b in batches], parallel or RayConfig(), state
-    )
+    tasks = ordered_map(_run_batch, [[jobs[i] for i in b] for b in batches], parallel, state)
     with (
         closing(tasks),
         tqdm(total=len(jobs), desc="evaluate", unit="ep", disable=not show_progress) as bar,
@@ -139,6 +137,32 @@ def evaluate(
         records = [record for record, _ in mine]
         metrics = [metric for _, metric in mine]
         results.append(_result(name, [s for s, _ in plan], records, metrics, seed))
+    return results
+
+
+def evaluate_rules(
+    findings: list[str],
+    policies: list[str],
+    episodes: int = 20,
+    stations: str = "held-out",
+    seed: int = 0,
+    env_kwargs: dict | None = None,
+    show_progress: bool = True,
+    parallel: RayConfig | None = None,
+) -> list[PolicyResult]:
+    """:func:`evaluate` once per finding rule (``InspectStationConfig.finding``) on the same
+    episodes; with more than one rule each row is named ``policy (rule)``."""
+    from inspect_env.env.task import FINDING_RULES
+
+    if not findings or any(rule not in FINDING_RULES for rule in findings):
+        raise ValueError(f"finding is {findings!r}; allowed: {', '.join(FINDING_RULES)}")
+    results = []
+    for rule in findings:
+        kwargs = {**(env_kwargs or {}), "finding": rule}
+        rows = evaluate(policies, episodes, stations, seed, kwargs, show_progress, parallel)
+        if len(findings) > 1:
+            rows = [replace(r, policy=f"{r.policy} ({rule})") for r in rows]
+        results += rows
     return results
 
 

@@ -22,7 +22,9 @@ class EpisodeMetrics:
     recall: float
     """Fraction of the damage sites found within the scan budget (the env's finding rule)."""
     recall_segment: float
-    """The same under the per-scan segment rule (``finding="segment"``, ``v0``'s)."""
+    """The same under the per-scan segment rule (``v0``'s), counted in the same episodes; an
+    episode ends when the env's own rule has found every site, so under the map rule this
+    undercounts: compare rules with ``evaluate --finding map,segment`` instead."""
     recall_at_10: float
     """Fraction found within the first 10 scans."""
     findable_recall: float
@@ -38,7 +40,7 @@ class EpisodeMetrics:
     """False alarms the env counted under its rule (map: detections matching no site when
     first reported; segment: flagged segments with no damage)."""
     false_alarms_segment: int
-    """Flagged segments with no damage (the segment rule), whatever the env's rule."""
+    """Flagged segments with no damage (the segment rule) in the same episodes."""
     precision: float
     """Fraction of the final detections that match a site; NaN without detections."""
     average_precision: float

@@ -114,3 +114,21 @@ def test_cli_passes_env_options_and_records_them(tmp_path, capsys):
     bad += ["--env", '{"lidar": 3}']
     assert main(bad) == 2
     assert "lidar" in capsys.readouterr().err
+
+
+def test_cli_compares_finding_rules_on_the_same_episodes(tmp_path, capsys):
+    from agents.__main__ import main
+
+    out = tmp_path / "rules"
+    argv = ["evaluate", "--policies", "greedy", "--episodes", "1", "--stations", "gateway-mock"]
+    argv += ["--detector", "oracle", "--budget", "3", "--out", str(out), "--finding"]
+    env = ["--env", '{"lidar": {"rows": 32, "cols": 32}, "n_viewpoints": 12}']
+    assert main([*argv, "map,segment", *env]) == 0
+    data = json.loads((out / "comparison.json").read_text())
+    assert set(data["policies"]) == {"greedy (map)", "greedy (segment)"}
+    assert (
+        data["policies"]["greedy (map)"]["seeds"] == data["policies"]["greedy (segment)"]["seeds"]
+    )
+    assert "--finding map,segment" in data["meta"]["description"]
+    assert main([*argv, "vote", *env]) == 2
+    assert "allowed: map, segment" in capsys.readouterr().err
