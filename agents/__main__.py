@@ -64,11 +64,13 @@ def main(argv: list[str] | None = None) -> int:
     _training_arguments(sw, n_envs=1)
     add_ray_arguments(sw)
 
+    from agents.bench_parallel import BenchConfig
+
     bp = sub.add_parser("bench-parallel", help="capture and evaluate: serial vs Ray workers")
-    bp.add_argument("--stations", type=int, default=32, help="capture stations")
-    bp.add_argument("--scans", type=int, default=6, help="scans per capture station")
-    bp.add_argument("--episodes", type=int, default=10, help="comparison episodes per policy")
-    bp.add_argument("--workers", type=int, default=2)
+    bp.add_argument("--stations", type=int, default=BenchConfig.stations, help="capture stations")
+    bp.add_argument("--scans", type=int, default=BenchConfig.scans, help="scans per station")
+    bp.add_argument("--episodes", type=int, default=BenchConfig.episodes, help="per policy")
+    bp.add_argument("--workers", type=int, default=BenchConfig.workers)
 
     ev = sub.add_parser("evaluate", help="compare policies on the same stations and seeds")
     ev.add_argument("--policies", default="random,sweep,greedy,confirm,ppo")
@@ -134,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "bench-parallel":
             from agents.bench_parallel import run
 
-            for line in run(args.stations, args.scans, args.episodes, args.workers):
+            config = BenchConfig(args.stations, args.scans, args.episodes, args.workers)
+            for line in run(config):
                 print(line, flush=True)
         else:
             from agents.evaluate import evaluate_rules, table, write_results

@@ -13,11 +13,10 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
-from agents.evaluate import HELD_OUT_STATIONS, evaluate, write_results
 from detector.parallel import RayConfig, local_ray
-from inspect_env.captures import CaptureConfig, capture
 
 BENCH_ENV = {"detector": "nominal", "scan_budget": 10}
 """Env options of the comparison benchmark (the nominal detector: no torch in the loop)."""
@@ -58,20 +57,31 @@ def _line(name: str, units: float, unit: str, serial: float, parallel: float, sa
     )
 
 
-def run(stations: int = 32, scans: int = 6, episodes: int = 10, workers: int = 2) -> Iterator[str]:
+@dataclass(frozen=True)
+class BenchConfig:
+    """Sizes of ``bench-parallel`` (the defaults are the command's)."""
+
+    stations: int = 40
+    """Capture stations (seed 0)."""
+    scans: int = 6
+    """Scans per capture station."""
+    episodes: int = 30
+    """Comparison episodes per policy on the held-out stations (3 per layout per policy)."""
+    workers: int = 2
+
+
+def run(config: BenchConfig) -> Iterator[str]:
     """Print lines: load, Ray start-up, capture and comparison figures, load again."""
-    config = CaptureConfig(stations=stations, scans_per_station=scans, seed=0)
-    ray = RayConfig(workers=workers)
+    from agents.evaluate import HELD_OUT_STATIONS, evaluate, write_results
+    from inspect_env.captures import CaptureConfig, capture
+
+    cap = CaptureConfig(stations=config.stations, scans_per_station=config.scans, seed=0)
+    ray = RayConfig(workers=config.workers)
+    policies = list(BENCH_POLICIES)
 
     def compare(folder: Path, parallel: RayConfig) -> None:
         results = evaluate(
-            list(BENCH_POLICIES),
-            episodes,
-            "held-out",
-            0,
-            dict(BENCH_ENV),
-            show_progress=False,
-            parallel=parallel,
+            policies, config.episodes, "held-out", 0, dict(BENCH_ENV), False, parallel
         )
         write_results(results, folder, {"description": "bench-parallel"})
 
@@ -80,26 +90,27 @@ def run(stations: int = 32, scans: int = 6, episodes: int = 10, workers: int = 2
         root = Path(tmp)
         # warm-up: imports, the held-out layouts and viewpoint-library caches, for both sides
         capture(root / "warm", CaptureConfig(stations=1, scans_per_station=1), False)
-        n_layouts = min(episodes, HELD_OUT_STATIONS)  # every library the comparison uses
+        n_layouts = min(config.episodes, HELD_OUT_STATIONS)  # every library the comparison uses
         evaluate(["random"], n_layouts, "held-out", 0, dict(BENCH_ENV), show_progress=False)
-        serial_capture = _timed(lambda: capture(root / "cs", config, False))
+        serial_capture = _timed(lambda: capture(root / "cs", cap, False))
         serial_compare = _timed(lambda: compare(root / "es", RayConfig()))
         start = time.perf_counter()
-        with local_ray(workers):
-            yield f"Ray start-up (local, {workers} CPUs): {time.perf_counter() - start:.1f} s"
-            par_capture = _timed(lambda: capture(root / "cp", config, False, parallel=ray))
+        with local_ray(config.workers):
+            up = time.perf_counter() - start
+            yield f"Ray start-up (local, {config.workers} CPUs): {up:.1f} s"
+            par_capture = _timed(lambda: capture(root / "cp", cap, False, parallel=ray))
             par_compare = _timed(lambda: compare(root / "ep", ray))
         yield _line(
-            f"capture ({stations} stations x {scans} scans)",
-            stations,
+            f"capture ({config.stations} stations x {config.scans} scans)",
+            config.stations,
             "stations",
             serial_capture,
             par_capture,
             _same_tree(root / "cs", root / "cp"),
         )
         yield _line(
-            f"evaluate ({len(BENCH_POLICIES)} policies x {episodes} episodes, held-out)",
-            len(BENCH_POLICIES) * episodes,
+            f"evaluate ({len(policies)} policies x {config.episodes} episodes, held-out)",
+            len(policies) * config.episodes,
             "episodes",
             serial_compare,
             par_compare,

@@ -208,3 +208,15 @@ def test_held_out_episodes_are_batched_by_layout():
     jobs = [(0, 10, 0), (0, 11, 1), (0, 12, 0), (1, 10, 0), (1, 11, 1), (1, 12, 0)]
     assert _by_layout(jobs) == [[0, 2, 3, 5], [1, 4]]  # a worker builds only its layouts
     assert _by_layout([(0, 1, None), (1, 1, None)]) == [[0], [1]]
+
+
+def test_cli_refuses_bad_flags_before_any_work(tmp_path, capsys):
+    from agents.__main__ import main as agents_main
+    from inspect_env.__main__ import main as inspect_main
+
+    assert inspect_main(["capture", "--workers", "0", "--out", str(tmp_path / "cap")]) == 2
+    assert "--workers" in capsys.readouterr().err and not (tmp_path / "cap").exists()
+    address = f"127.0.0.1:{_free_port()}"
+    argv = ["evaluate", "--policies", "random", "--address", address]
+    assert agents_main([*argv, "--out", str(tmp_path / "cmp")]) == 2
+    assert "ray start --head" in capsys.readouterr().err and not (tmp_path / "cmp").exists()
