@@ -13,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agents.episode import EpisodeRecord, run_episode
-from agents.metrics import METRIC_NAMES, EpisodeMetrics, episode_metrics
+from agents.metrics import METRIC_NAMES, EpisodeMetrics, detection_curves, episode_metrics
 from agents.pool import HELD_OUT_SEED, StationPool, pool_layouts
 from agents.stats import Summary, summarize
 from detector.parallel import RayConfig, ordered_map, preflight
@@ -49,6 +49,8 @@ class PolicyResult:
     metrics: list[EpisodeMetrics]
     found_curves: np.ndarray  # (episodes, budget + 1) fraction of sites found
     coverage_curves: np.ndarray  # (episodes, budget + 1)
+    ap_curves: np.ndarray  # (episodes, budget + 1) average precision of the detections
+    false_alarm_curves: np.ndarray  # (episodes, budget + 1) false alarms so far
     summaries: dict[str, Summary]
     solved_fraction: float
     """Fraction of episodes (with damage) in which every site was found."""
@@ -208,6 +210,8 @@ def _result(name, seeds, records, metrics, seed) -> PolicyResult:
     found = np.array([r.found_curve() / max(r.total_sites, 1) for r in records])
     has_damage = np.array([r.total_sites > 0 for r in records])
     cover = np.array([r.coverage_curve() for r in records])
+    detection = [detection_curves(r) for r in records]
+    ap = np.array([c["average_precision"] for c in detection])
     summaries = {
         field: summarize(np.array([getattr(m, field) for m in metrics], float), seed=seed)
         for field in METRIC_NAMES
@@ -219,6 +223,8 @@ def _result(name, seeds, records, metrics, seed) -> PolicyResult:
         metrics=metrics,
         found_curves=found[has_damage] if has_damage.any() else found,
         coverage_curves=cover,
+        ap_curves=ap[has_damage] if has_damage.any() else ap,
+        false_alarm_curves=np.array([c["false_alarms"] for c in detection]),
         summaries=summaries,
         solved_fraction=float(np.mean(solved)) if solved else float("nan"),
     )
@@ -274,6 +280,8 @@ def write_results(results: list[PolicyResult], out: Path, meta: dict[str, Any]) 
                 "episodes": [m.to_dict() for m in r.metrics],
                 "mean_found_curve": r.found_curves.mean(axis=0).tolist(),
                 "mean_coverage_curve": r.coverage_curves.mean(axis=0).tolist(),
+                "mean_ap_curve": r.ap_curves.mean(axis=0).tolist(),
+                "mean_false_alarm_curve": r.false_alarm_curves.mean(axis=0).tolist(),
             }
             for r in results
         },
@@ -284,16 +292,23 @@ def write_results(results: list[PolicyResult], out: Path, meta: dict[str, Any]) 
 
 
 def plot_curves(results: list[PolicyResult], path: Path) -> None:
-    """Fraction of damage found and coverage against scans: the mean over episodes and its
-    95 % bootstrap interval."""
+    """By scan: fraction of damage found, coverage, average precision of the detections and
+    false alarms so far: the mean over episodes and its 95 % bootstrap interval."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.2))
+    (a, b), (c, d) = axes
     for r in results:
-        for ax, curves in ((a, r.found_curves), (b, r.coverage_curves)):
+        panels = (
+            (a, r.found_curves),
+            (b, r.coverage_curves),
+            (c, r.ap_curves),
+            (d, r.false_alarm_curves),
+        )
+        for ax, curves in panels:
             x = np.arange(curves.shape[1])
             (line,) = ax.plot(x, curves.mean(axis=0), label=r.policy)
             rng = np.random.default_rng(0)
@@ -302,7 +317,9 @@ def plot_curves(results: list[PolicyResult], path: Path) -> None:
             ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.15)
     a.set(xlabel="scans", ylabel="fraction of damage sites found", ylim=(0, 1.02))
     b.set(xlabel="scans", ylabel="surface coverage", ylim=(0, 1.0))
-    for ax in (a, b):
+    c.set(xlabel="scans", ylabel="average precision of the detections", ylim=(0, 1.02))
+    d.set(xlabel="scans", ylabel="false alarms so far", ylim=(0, None))
+    for ax in axes.ravel():
         ax.grid(alpha=0.3)
     a.legend(loc="upper left")
     fig.suptitle("mean over episodes, 95 % bootstrap interval")

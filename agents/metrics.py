@@ -126,9 +126,33 @@ def reported_components(episode: EpisodeRecord) -> list[str]:
     return sorted(flagged)
 
 
-def _detection_figures(episode: EpisodeRecord) -> dict[str, float]:
-    """Precision, average precision and localisation error of the final detections."""
-    detections = episode.detections
+def detection_curves(episode: EpisodeRecord) -> dict[str, np.ndarray]:
+    """(budget + 1,) per scan: ``average_precision`` and ``precision`` of the detections
+    after each scan (AP 0 and precision NaN before any detection, AP NaN without damage; held
+    after the episode ends) and the env's ``false_alarms`` so far."""
+    ap = [0.0 if episode.total_sites else np.nan]
+    precision = [np.nan]
+    for step in episode.steps:
+        figures = _detection_figures(episode, step.detections)
+        ap.append(figures["average_precision"])
+        precision.append(figures["precision"])
+    alarms = [0, *(s.false_alarms for s in episode.steps)]
+    return {
+        "average_precision": _held_curve(ap, episode.budget),
+        "precision": _held_curve(precision, episode.budget),
+        "false_alarms": _held_curve(alarms, episode.budget),
+    }
+
+
+def _held_curve(values: list, budget: int) -> np.ndarray:
+    out = np.asarray(values, dtype=float)[: budget + 1]
+    return np.concatenate([out, np.full(budget + 1 - len(out), out[-1])])
+
+
+def _detection_figures(episode: EpisodeRecord, detections: list[dict] | None = None) -> dict:
+    """Precision, average precision and localisation error of ``detections`` (default: the
+    final ones)."""
+    detections = episode.detections if detections is None else detections
     centers = np.array([d["center_world"] for d in detections], dtype=float).reshape(-1, 3)
     sites = np.array(episode.site_centers, dtype=float).reshape(-1, 3)
     match = match_detections(centers, sites, episode.site_radii, episode.match_tolerance)

@@ -7,7 +7,7 @@ import pytest
 
 from agents.episode import EpisodeRecord, StepRecord
 from agents.evaluate import HELD_OUT_STATIONS, episode_plan, evaluate, table, write_results
-from agents.metrics import episode_metrics
+from agents.metrics import detection_curves, episode_metrics
 from agents.pool import HELD_OUT_SEED
 
 ENV = {"detector": "nominal", "scan_budget": 3}
@@ -94,6 +94,9 @@ def test_detection_figures_of_a_known_episode():
     # ranked 9 (TP), 5 (FP), 2 (duplicate: FP), 1 (TP): precision 1 at recall 0.5, 0.5 at 1
     assert m.average_precision == pytest.approx((1.0 + 0.5) / 2)
     assert m.localisation_error == pytest.approx(np.median([0.02, 0.14]))
+    curves = detection_curves(record)  # by scan: before any scan, then after scan 1
+    np.testing.assert_allclose(curves["average_precision"], [0.0, 0.75])
+    assert np.isnan(curves["precision"][0]) and curves["precision"][1] == pytest.approx(0.75)
 
 
 def test_cli_passes_env_options_and_records_them(tmp_path, capsys):
