@@ -33,7 +33,7 @@ FIRST_SEED = VALIDATION_SEED + 100
 OUT = Path("runs/map_calibration")
 
 
-def record(detector: str, episodes: int, budget: int) -> Path:
+def record(detector: str, episodes: int, budget: int, name: str | None = None) -> Path:
     paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
     env = StationPool(paths, detector=detector, scan_budget=budget)
     policy = GreedyPolicy()
@@ -57,12 +57,18 @@ def record(detector: str, episodes: int, budget: int) -> Path:
             arrays[f"e{i}_s{k}_log_odds"] = u.last_point_log_odds.astype(np.float32)
             arrays[f"e{i}_s{k}_site"] = scan.site_id
             arrays[f"e{i}_s{k}_depth"] = u.last_point_depths.astype(np.float32)
+            names = u.component_names
+            by_name = {seg["component"]: seg["score"] for seg in info["segments"]}
+            segment_score = np.array([by_name.get(names[c], np.nan) for c in range(len(names))])
+            arrays[f"e{i}_s{k}_segment_score"] = segment_score[scan.component_id].astype(
+                np.float32
+            )
             k += 1
         arrays[f"e{i}_scans"] = np.array(k)
         print(f"episode {i}: {len(sites)} sites, found {info['by_rule']}")
     env.close()
     OUT.mkdir(parents=True, exist_ok=True)
-    path = OUT / f"{detector}.npz"
+    path = OUT / f"{name or Path(detector).stem}.npz"
     np.savez_compressed(path, episodes=np.array(episodes), **arrays)
     return path
 
@@ -76,6 +82,8 @@ def replay(
     offset: float,
     independent: bool,
     signal: str = "log_odds",
+    weight: float = 1.0,
+    threshold: float = 0.5,
 ) -> tuple[int, int, int]:
     """(sites, found, false alarms) of episode ``i`` under one setting."""
     centers, radii = data[f"e{i}_site_center"], data[f"e{i}_site_radius"]
@@ -87,6 +95,15 @@ def replay(
         scored = lo != 0
         if signal == "depth":  # the detector's depth residual, millimetres
             lo = 1000.0 * np.nan_to_num(data[f"e{i}_s{k}_depth"].astype(np.float64), nan=0.0)
+        elif signal == "combined":  # plus the segment score's log-odds above the threshold
+            seg = data[f"e{i}_s{k}_segment_score"].astype(np.float64)
+            seg = np.clip(np.nan_to_num(seg, nan=0.5), 1e-6, 1 - 1e-6)
+            lo = lo + weight * (np.log(seg / (1 - seg)) - np.log(threshold / (1 - threshold)))
+        elif signal == "relative":  # log-odds above the median of their segment
+            comp = data[f"e{i}_s{k}_component"]
+            for c in np.unique(comp[scored]):
+                mine = scored & (comp == c)
+                lo[mine] -= np.median(lo[mine])
         lo = np.where(scored, np.clip(scale * (lo - offset), -10, 10), 0.0)
         evidence_map.add_scan(
             data[f"e{i}_s{k}_points"], data[f"e{i}_s{k}_component"], lo, independent
@@ -109,18 +126,27 @@ def sweep(
     evidences,
     independent: bool,
     signal: str = "log_odds",
+    weights=(1.0,),
+    threshold: float = 0.5,
 ) -> None:
     data = np.load(OUT / f"{detector}.npz")
     n = int(data["episodes"])
-    print("scale offset cell_thr det_evidence | recall  false_alarms/ep")
-    for scale, offset, cell, ev in itertools.product(scales, offsets, cell_thresholds, evidences):
+    print("weight scale offset cell_thr det_evidence | recall  false_alarms/ep")
+    grid = itertools.product(weights, scales, offsets, cell_thresholds, evidences)
+    for weight, scale, offset, cell, ev in grid:
         config = replace(EvidenceConfig(), cell_threshold=cell)
         rows = np.array(
-            [replay(data, i, config, ev, scale, offset, independent, signal) for i in range(n)]
+            [
+                replay(data, i, config, ev, scale, offset, independent, signal, weight, threshold)
+                for i in range(n)
+            ]
         )
         recall = rows[:, 1].sum() / max(rows[:, 0].sum(), 1)
         alarms = rows[:, 2].mean()
-        print(f"{scale:5.2f} {offset:6.2f} {cell:8.2f} {ev:12.1f} | {recall:6.3f}  {alarms:6.2f}")
+        print(
+            f"{weight:6.2f} {scale:5.2f} {offset:6.2f} {cell:8.2f} {ev:12.1f} | "
+            f"{recall:6.3f}  {alarms:6.2f}"
+        )
 
 
 def _floats(text: str) -> list[float]:
@@ -134,6 +160,7 @@ def main() -> None:
     rec.add_argument("--detector", default="pointnet")
     rec.add_argument("--episodes", type=int, default=24)
     rec.add_argument("--budget", type=int, default=20)
+    rec.add_argument("--name", default=None, help="file name (default: the detector's)")
     sw = sub.add_parser("sweep")
     sw.add_argument("--detector", default="pointnet")
     sw.add_argument("--scales", type=_floats, default=[1.0])
@@ -141,10 +168,14 @@ def main() -> None:
     sw.add_argument("--cell-thresholds", type=_floats, default=[1.0])
     sw.add_argument("--evidences", type=_floats, default=[6.0])
     sw.add_argument("--independent", action="store_true")
-    sw.add_argument("--signal", choices=("log_odds", "depth"), default="log_odds")
+    sw.add_argument(
+        "--signal", choices=("log_odds", "depth", "relative", "combined"), default="log_odds"
+    )
+    sw.add_argument("--weights", type=_floats, default=[1.0], help="combined: segment weight")
+    sw.add_argument("--threshold", type=float, default=0.5, help="combined: segment threshold")
     args = parser.parse_args()
     if args.command == "record":
-        print(record(args.detector, args.episodes, args.budget))
+        print(record(args.detector, args.episodes, args.budget, args.name))
     else:
         sweep(
             args.detector,
@@ -154,6 +185,8 @@ def main() -> None:
             args.evidences,
             args.independent,
             args.signal,
+            args.weights,
+            args.threshold,
         )
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from inspect_env.env.detectors import BatchDetector
 from inspect_env.env.evidence import EvidenceConfig, EvidenceMap
-from inspect_env.env.registration import register_scan
+from inspect_env.env.registration import scan_correction
 from inspect_env.env.task import average_precision, match_detections, segment_verdict
 
 RES = 0.02
@@ -148,12 +148,12 @@ def test_registration_undoes_a_small_pose_error():
         [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
     )
     moved = second @ rotation.T + [0.015, -0.01, 0.012]
-    registered = register_scan(moved, evidence_map)
+    correction = scan_correction(moved, evidence_map)
+    registered = moved @ correction[:3, :3].T + correction[:3, 3]
     before = np.linalg.norm(moved - second, axis=1).mean()
     after = np.linalg.norm(registered - second, axis=1).mean()
     assert before > 0.015 and after < 0.3 * before
-    empty = _map()
-    assert register_scan(moved, empty) is moved  # nothing to register to: unchanged
+    assert scan_correction(moved, _map()) is None  # nothing to register to
 
 
 class _BadDetector:

@@ -313,6 +313,8 @@ class InspectStationEnv(gym.Env):
             scan, seen = self._scanner.scan(
                 station, self._rng, lib.nominal_hits(k), lib.nominal_samples(k)
             )
+        if cfg.evidence.registration:
+            scan = register_scan(scan, self.evidence_map)
         segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
         scores = self._detector.score_segments(station, scan, segments)
         self.seen[seen] = True
@@ -435,7 +437,8 @@ class InspectStationEnv(gym.Env):
         return self._detector
 
     def _fuse(self, scan: Scan, segments: list[Segment], scores: list[SegmentScore]) -> None:
-        """Put the scan's returns and their evidence into the map (reported pose)."""
+        """Put the scan's returns and their evidence into the map (the reported pose, or the
+        registered one)."""
         n = len(scan)
         log_odds = np.zeros(n, dtype=np.float64)
         depths = np.full(n, np.nan, dtype=np.float32)
@@ -451,8 +454,6 @@ class InspectStationEnv(gym.Env):
         self.last_point_depths = depths
         points = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
         points += scan.sensor_position
-        if self.config.evidence.registration:
-            points = register_scan(points, self.evidence_map)
         self.evidence_map.add_scan(points, scan.component_id, log_odds, self._independent, depths)
 
     def _match(self, detections: list[Detection]) -> np.ndarray:

@@ -1,19 +1,24 @@
 """Scan-to-map registration: correct a scan's reported pose against what the map already holds.
 
 With a sensor pose error (``LidarConfig.pose_error_*``) every scan lands in the map displaced
-by its own error, so one surface seen twice is smeared over two places. Before fusing, the
-scan's returns are aligned to the map's cells they overlap with point-to-point ICP
-(``trimesh.registration.icp``). Only returns within :data:`MAX_CORRESPONDENCE` of a map cell
-take part (the rest of the scan is new surface), and a correction larger than a pose error
-could plausibly be is refused. The first scan has nothing to register to: it anchors the map.
+by its own error, so one surface seen twice is smeared over two places. Before it is scored
+and fused, the scan's returns are aligned to the map's cells they overlap with point-to-point
+ICP (``trimesh.registration.icp``), and the scan's reported pose is replaced by the corrected
+one, so a detector that uses the pose (the nominal model) sees it too. Only returns within
+:data:`MAX_CORRESPONDENCE` of a map cell take part (the rest of the scan is new surface), and
+a correction larger than a pose error could plausibly be is refused. The first scan has
+nothing to register to: it anchors the map.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from inspect_env.lidar import Scan
 
 if TYPE_CHECKING:
     from inspect_env.env.evidence import EvidenceMap
@@ -34,15 +39,21 @@ MAX_ROTATION = np.radians(5.0)
 """... and radians."""
 
 
-def register_scan(points_world: np.ndarray, evidence_map: EvidenceMap) -> np.ndarray:
-    """``points_world`` (N, 3), moved by the rigid correction that aligns them to the map
-    (unchanged where the map overlaps too little or the correction is implausible)."""
-    import trimesh
-
-    transform = scan_correction(points_world, evidence_map)
+def register_scan(scan: Scan, evidence_map: EvidenceMap) -> Scan:
+    """``scan`` with its reported sensor pose corrected by the rigid transform that aligns its
+    returns to the map (the same scan where the map overlaps too little or the correction is
+    implausible). The true pose and the returns themselves are untouched."""
+    rotation, position = scan.sensor_rotation, scan.sensor_position
+    points = scan.points_sensor.astype(np.float64) @ rotation.T + position
+    transform = scan_correction(points, evidence_map)
     if transform is None:
-        return points_world
-    return trimesh.transform_points(points_world, transform)
+        return scan
+    correction = transform[:3, :3]
+    return replace(
+        scan,
+        sensor_rotation=correction @ rotation,
+        sensor_position=correction @ position + transform[:3, 3],
+    )
 
 
 def scan_correction(points_world: np.ndarray, evidence_map: EvidenceMap) -> np.ndarray | None:
