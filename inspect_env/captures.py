@@ -31,6 +31,7 @@ import numpy as np
 
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
 from detector.parallel import RayConfig, ordered_map, preflight
+from detector.validation import check_finite_fields
 from inspect_env.damage import TIERS as DAMAGE_TIERS
 from inspect_env.damage import DamageConfig
 from inspect_env.lidar import Lidar, LidarConfig, Scan
@@ -58,6 +59,7 @@ class CaptureConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
         if self.stations < 1 or self.scans_per_station < 1:
             raise ValueError("CaptureConfig.stations and scans_per_station must be >= 1")
         unknown = [t for t in self.tiers if t not in DAMAGE_TIERS]

@@ -14,6 +14,8 @@ from detector.scoring import ModelConfig, ScoringConfig
 from detector.train import TrainConfig
 from inspect_env.captures import CaptureConfig
 from inspect_env.damage import DamageConfig, TierSpec
+from inspect_env.env.config import InspectStationConfig
+from inspect_env.env.evidence import EvidenceConfig
 from inspect_env.kinematics import IKConfig
 from inspect_env.lidar import LidarConfig
 from inspect_env.render import CameraView
@@ -37,6 +39,8 @@ CONFIGS = {  # class: keyword arguments of a valid instance
     ModelConfig: {},
     TrainConfig: {},
     RLTrainConfig: {},
+    InspectStationConfig: {"detector": "oracle"},
+    EvidenceConfig: {"cell_threshold": 1.0, "detection_evidence": 4.0},
 }
 
 
@@ -51,8 +55,6 @@ def _float_fields():
 @pytest.mark.parametrize(("cls", "valid", "name"), list(_float_fields()))
 @pytest.mark.parametrize("bad", [math.inf, -math.inf, math.nan, "big"])
 def test_non_finite_float_fields_are_refused_naming_the_field(cls, valid, name, bad):
-    if cls is CaptureConfig and isinstance(bad, str):
-        pytest.xfail("TypeError: inspect_env/captures.py is being changed by another developer")
     value = getattr(cls(**valid), name)
     if isinstance(value, tuple):
         bad = (*value[:-1], bad)
