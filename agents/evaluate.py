@@ -16,7 +16,7 @@ from agents.episode import EpisodeRecord, run_episode
 from agents.metrics import METRIC_NAMES, EpisodeMetrics, detection_curves, episode_metrics
 from agents.pool import HELD_OUT_SEED, StationPool, pool_layouts
 from agents.stats import Summary, summarize
-from detector.parallel import RayConfig, ordered_map, preflight
+from detector.parallel import RayConfig, ordered_map, preflight, ray_session
 
 TABLE_METRICS: tuple[tuple[str, str], ...] = (
     ("recall", "recall @ budget"),
@@ -159,12 +159,13 @@ def evaluate_rules(
     if not findings or any(rule not in FINDING_RULES for rule in findings):
         raise ValueError(f"finding is {findings!r}; allowed: {', '.join(FINDING_RULES)}")
     results = []
-    for rule in findings:
-        kwargs = {**(env_kwargs or {}), "finding": rule}
-        rows = evaluate(policies, episodes, stations, seed, kwargs, show_progress, parallel)
-        if len(findings) > 1:
-            rows = [replace(r, policy=f"{r.policy} ({rule})") for r in rows]
-        results += rows
+    with ray_session(parallel or RayConfig()):  # one Ray instance for every rule
+        for rule in findings:
+            kwargs = {**(env_kwargs or {}), "finding": rule}
+            rows = evaluate(policies, episodes, stations, seed, kwargs, show_progress, parallel)
+            if len(findings) > 1:
+                rows = [replace(r, policy=f"{r.policy} ({rule})") for r in rows]
+            results += rows
     return results
 
 
