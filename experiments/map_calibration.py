@@ -60,9 +60,7 @@ def record(detector: str, episodes: int, budget: int, name: str | None = None) -
             names = u.component_names
             by_name = {seg["component"]: seg["score"] for seg in info["segments"]}
             segment_score = np.array([by_name.get(names[c], np.nan) for c in range(len(names))])
-            arrays[f"e{i}_s{k}_segment_score"] = segment_score[scan.component_id].astype(
-                np.float32
-            )
+            arrays[f"e{i}_s{k}_segment_score"] = segment_score[scan.component_id].astype(np.float32)
             k += 1
         arrays[f"e{i}_scans"] = np.array(k)
         print(f"episode {i}: {len(sites)} sites, found {info['by_rule']}")

@@ -470,9 +470,9 @@ class EvidenceMap:
         warm = np.flatnonzero(self.log_odds > 0.0)
         if len(warm):
             np.maximum.at(peak, comp[warm], self.log_odds[warm])
-        open_ = np.bincount(
-            [d.component_id for d in self.detections], minlength=n_components
-        )[:n_components]
+        open_ = np.bincount([d.component_id for d in self.detections], minlength=n_components)[
+            :n_components
+        ]
         return {"cells": cells, "max_log_odds": peak, "detections": open_}
 
 
