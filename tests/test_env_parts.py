@@ -146,13 +146,6 @@ def test_rgb_frames_show_the_scan_and_work_with_record_video(tmp_path):
     assert list((tmp_path / "video").glob("*.mp4"))
 
 
-def test_human_mode_without_display_says_so(monkeypatch):
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    with pytest.raises(RuntimeError, match="needs a display"):
-        InspectStationEnv(render_mode="human", **FAST)
-
-
 def test_env_exposes_its_detector_and_threshold():
     import detector
 

@@ -140,12 +140,9 @@ class InspectStationEnv(gym.Env):
                 f"render_mode is {render_mode!r}; allowed: None, "
                 f"{', '.join(self.metadata['render_modes'])}"
             )
-        if render_mode == "human" and not _has_display():
-            raise RuntimeError(
-                "render_mode='human' opens the MuJoCo viewer and needs a display, but none is "
-                "available (DISPLAY is not set); use render_mode='rgb_array' for off-screen frames"
-            )
         self.render_mode = render_mode
+        if not _has_display():  # what this machine can show: no viewer without a display
+            self.metadata = {**self.metadata, "render_modes": ["rgb_array"]}
         self.joint_speeds = JOINT_SPEEDS.copy()
         self._lidar = Lidar(cfg.lidar)
         self._detector = resolve_detector(
@@ -262,6 +259,13 @@ class InspectStationEnv(gym.Env):
         episode_seed = (options or {}).get("episode_seed")
         if episode_seed is None:
             episode_seed = int(self.np_random.integers(2**62))
+        if not isinstance(episode_seed, int | np.integer) or isinstance(episode_seed, bool):
+            raise ValueError(
+                f"options['episode_seed'] must be an integer (an info['episode_seed']), "
+                f"got {episode_seed!r}"
+            )
+        if episode_seed < 0:
+            raise ValueError(f"options['episode_seed'] must be >= 0, got {episode_seed}")
         self.episode_seed = int(episode_seed)
         rng = np.random.default_rng(self.episode_seed)
         if cfg.station == RANDOM_STATION:
@@ -302,21 +306,20 @@ class InspectStationEnv(gym.Env):
         if self._done:
             raise RuntimeError("the episode is over (terminated or truncated); call reset()")
         cfg, station = self.config, self.station
-        move = self._move(action)
-        station.set_arm(move["waypoints"][-1])
+        move = self._move(action)  # validates the action; changes nothing
+        q_before, rng_state = station.arm_q, self._rng.bit_generator.state
+        try:
+            scan, seen, segments, scores = self._scan_and_score(move)
+        except BaseException:
+            # nothing of the episode has changed but the arm and the noise generator: put
+            # them back so a failed step (a detector that raises) can be retried as it was
+            station.set_arm(q_before)
+            self._rng.bit_generator.state = rng_state
+            raise
         self.last_waypoints = move["waypoints"]
         k = move["viewpoint"]
-        if k is None:
-            scan, seen = self._scanner.scan(station, self._rng)
-        else:
-            lib = self.library
-            scan, seen = self._scanner.scan(
-                station, self._rng, lib.nominal_hits(k), lib.nominal_samples(k)
-            )
-        if cfg.evidence.registration:
-            scan = register_scan(scan, self.evidence_map)
-        segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
-        scores = self._detector.score_segments(station, scan, segments)
+        if k is not None:
+            self._at = k
         self.seen[seen] = True
         self.last_scan = scan
         self._scans += 1
@@ -346,6 +349,23 @@ class InspectStationEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return self._observation(), reward, terminated, truncated, info
+
+    def _scan_and_score(self, move: dict[str, Any]):
+        """Apply ``move``, scan, register and score: (scan, samples seen, segments, scores)."""
+        station, cfg = self.station, self.config
+        station.set_arm(move["waypoints"][-1])
+        k = move["viewpoint"]
+        if k is None:
+            scan, seen = self._scanner.scan(station, self._rng)
+        else:
+            lib = self.library
+            scan, seen = self._scanner.scan(
+                station, self._rng, lib.nominal_hits(k), lib.nominal_samples(k)
+            )
+        if cfg.evidence.registration:
+            scan = register_scan(scan, self.evidence_map)
+        segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
+        return scan, seen, segments, self._detector.score_segments(station, scan, segments)
 
     def site_best_returns(self) -> np.ndarray:
         """(n_sites,) the most returns any library viewpoint's noise-free scan puts on each
@@ -415,7 +435,6 @@ class InspectStationEnv(gym.Env):
             k = _viewpoint_action(action, cfg.n_viewpoints)
             waypoints = self.library.path(station, self._at, k)
             waypoints = [q_now, *waypoints[1:]]
-            self._at = k
             collided = False
         else:
             delta = _joint_action(action)
@@ -680,6 +699,11 @@ class InspectStationEnv(gym.Env):
         return self._renderer.frame(self)
 
     def _render_human(self) -> None:
+        if not _has_display():
+            raise RuntimeError(
+                "render_mode='human' opens the MuJoCo viewer and needs a display, but none is "
+                "available (DISPLAY is not set); use render_mode='rgb_array' for off-screen frames"
+            )
         import mujoco.viewer
 
         if self._viewer is None:
@@ -728,7 +752,12 @@ def _viewpoint_action(action: Any, k: int) -> int:
 
 
 def _joint_action(action: Any) -> np.ndarray:
-    value = np.asarray(action, dtype=np.float64)
+    raw = np.asarray(action)
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(
+            f"action must be 7 real joint deltas in [-1, 1], got dtype {raw.dtype} ({action!r})"
+        )
+    value = raw.astype(np.float64)
     if value.shape != (len(ARM_JOINTS),):
         raise ValueError(f"action must be 7 joint deltas in [-1, 1], got shape {value.shape}")
     if not np.all(np.isfinite(value)):

@@ -1,0 +1,114 @@
+"""Faults and bad input in the env's reset and step (issue 15): every case fails cleanly."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from inspect_env.env.environment import InspectStationEnv
+
+FAST = {"detector": "oracle", "lidar": {"rows": 32, "cols": 32}, "n_viewpoints": 12}
+
+
+class _FlakyDetector:
+    """The protocol's ``score_batch``; raises on the call numbered ``fail_on`` (1-based)."""
+
+    threshold = 0.5
+
+    def __init__(self, fail_on: int) -> None:
+        self.calls, self.fail_on = 0, fail_on
+
+    def score_batch(self, clouds):
+        self.calls += 1
+        if self.calls == self.fail_on:
+            raise RuntimeError("detector fault")
+
+        class Out:
+            pass
+
+        out = []
+        for cloud in clouds:
+            o = Out()
+            o.score, o.is_damaged = 0.1, False
+            o.point_scores = np.full(len(cloud), 0.05)
+            out.append(o)
+        return out
+
+
+def _episode(detector, actions, retry_failed: bool):
+    env = InspectStationEnv(**{**FAST, "detector": detector}, scan_budget=len(actions))
+    obs, _ = env.reset(seed=3)
+    for a in actions:
+        try:
+            obs, reward, *_ = env.step(a)
+        except RuntimeError as error:
+            assert "detector fault" in str(error)
+            before = (
+                env.station.arm_q.copy(),
+                env.scans_taken,
+                env.coverage,
+                len(env.evidence_map),
+            )
+            assert retry_failed
+            obs, reward, *_ = env.step(a)  # the same step again, from the same state
+            assert before[1] == env.scans_taken - 1
+    return obs, env
+
+
+def test_a_step_whose_detector_raises_changes_nothing_and_can_be_retried():
+    actions = [1, 4, 7, 2]
+    clean_obs, clean = _episode(_FlakyDetector(fail_on=0), actions, retry_failed=False)
+    obs, env = _episode(_FlakyDetector(fail_on=3), actions, retry_failed=True)
+    assert all(np.array_equal(obs[k], clean_obs[k]) for k in obs)
+    assert env.scans_taken == clean.scans_taken == len(actions)
+    assert len(env.evidence_map) == len(clean.evidence_map)
+    np.testing.assert_array_equal(env.last_scan.points_world, clean.last_scan.points_world)
+
+
+def test_failed_step_leaves_arm_counters_and_map_as_they_were():
+    env = InspectStationEnv(**{**FAST, "detector": _FlakyDetector(fail_on=2)}, scan_budget=5)
+    env.reset(seed=0)
+    env.step(1)
+    q, scans, coverage, cells = (
+        env.station.arm_q.copy(),
+        env.scans_taken,
+        env.coverage,
+        len(env.evidence_map),
+    )
+    visited = env._observation()["visited"].copy()
+    with pytest.raises(RuntimeError, match="detector fault"):
+        env.step(5)
+    np.testing.assert_array_equal(env.station.arm_q, q)
+    assert (env.scans_taken, env.coverage, len(env.evidence_map)) == (scans, coverage, cells)
+    np.testing.assert_array_equal(env._observation()["visited"], visited)
+
+
+def test_bad_episode_seeds_and_actions_are_refused_by_name():
+    env = InspectStationEnv(**FAST, scan_budget=3)
+    for seed in (1.5, "7", True, -1):
+        with pytest.raises(ValueError, match="episode_seed"):
+            env.reset(options={"episode_seed": seed})
+    env.reset(seed=0)
+    for action in (True, 1.0, 2 + 0j, np.array([1, 2])):
+        with pytest.raises(ValueError, match="action"):
+            env.step(action)
+    joint = InspectStationEnv(**FAST, action_mode="joint", scan_budget=3)
+    joint.reset(seed=0)
+    for action in (np.zeros(7, complex), np.zeros(7, bool)):
+        with pytest.raises(ValueError, match="real joint deltas"):
+            joint.step(action)
+
+
+def test_human_mode_fails_at_first_render_on_a_headless_machine(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = InspectStationEnv(**FAST, render_mode="human")  # constructing it is fine
+    with pytest.raises(RuntimeError, match="needs a display.*rgb_array"):
+        env.reset(seed=0)  # human mode renders on reset, as Gymnasium's MuJoCo envs do
+
+
+def test_gymnasium_check_env_with_its_default_arguments(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    env = gym.make("InspectStation-v1", scan_budget=4, **FAST)
+    check_env(env.unwrapped)
+    env.close()
