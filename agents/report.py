@@ -290,8 +290,9 @@ def plot_curves(report: dict, path: Path) -> None:
 
 def plot_damage_map(report: dict, truth: StationTruth, path: Path) -> None:
     """Top and side views of the evidence map: the surface seen, coloured by fused evidence
-    (blue: clean, red: damage), unseen surface grey, detections ringed (green: on a site,
-    orange: false alarm), missed sites as black crosses, the sensor's path."""
+    (blue: clean, red: damage), unseen surface grey, the final detections ringed (green: on a
+    site, orange: false alarm), found sites as green stars, missed ones as black crosses, the
+    sensor's path."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -315,6 +316,9 @@ def plot_damage_map(report: dict, truth: StationTruth, path: Path) -> None:
             colour = "tab:green" if d["site"] is not None else "tab:orange"
             ax.scatter(d["center_world"][i], d["center_world"][j], s=260, facecolors="none",
                        edgecolors=colour, linewidths=2.2, zorder=6)  # fmt: skip
+        for f in report["found_sites"]:
+            ax.scatter(f["center_world"][i], f["center_world"][j], marker="*", s=120,
+                       c="tab:green", edgecolors="k", linewidths=0.5, zorder=7)  # fmt: skip
         for f in report["missed_sites"]:
             ax.scatter(
                 f["center_world"][i], f["center_world"][j], marker="X", s=90, c="k", zorder=7
@@ -328,11 +332,12 @@ def plot_damage_map(report: dict, truth: StationTruth, path: Path) -> None:
                    label="detection on a site"),
         plt.Line2D([], [], marker="o", ls="", mfc="none", mec="tab:orange", ms=12, mew=2,
                    label="false alarm"),
+        plt.Line2D([], [], marker="*", ls="", c="tab:green", mec="k", ms=11, label="damage found"),
         plt.Line2D([], [], marker="X", ls="", c="k", ms=9, label="damage missed"),
         plt.Line2D([], [], marker="o", ls="", c="0.85", ms=4, label="surface not seen"),
         plt.Line2D([], [], marker="o", c="tab:blue", ms=3, label="sensor path"),
     ]  # fmt: skip
-    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.45, 0.02), ncol=5,
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.45, 0.02), ncol=6,
                frameon=False)  # fmt: skip
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
