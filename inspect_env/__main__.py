@@ -1,5 +1,5 @@
-"""Command line: ``python -m inspect_env {demo,bench,bench-env,record,replay,capture,simple-objects,
-thesis,layouts,env-card}``."""
+"""Command line: ``python -m inspect_env {demo,bench,bench-env,soak,record,replay,capture,
+simple-objects,thesis,layouts,env-card}``."""
 
 from __future__ import annotations
 
@@ -26,6 +26,11 @@ def main(argv: list[str] | None = None) -> int:
 
     bench = sub.add_parser("bench", help="print LiDAR and station-build benchmark figures")
     bench.add_argument("--repeats", type=int, default=50)
+
+    soak = sub.add_parser("soak", help="resident memory over a long run of the env")
+    soak.add_argument("--steps", type=int, default=10_000)
+    soak.add_argument("--warmup", type=int, default=500, help="steps before the first figure")
+    soak.add_argument("--detector", default="oracle", help="pointnet, oracle, nominal or a path")
 
     bench_env = sub.add_parser("bench-env", help="print InspectStation-v1 benchmark figures")
     bench_env.add_argument("--steps", type=int, default=2000, help="steps per timing")
@@ -100,6 +105,11 @@ def main(argv: list[str] | None = None) -> int:
 
             for line in run(args.repeats):
                 print(line)
+        elif args.command == "soak":
+            from inspect_env.env.soak import run
+
+            for line in run(args.steps, args.warmup, args.detector):
+                print(line, flush=True)
         elif args.command == "bench-env":
             from inspect_env.env.bench import run as run_env_bench
 

@@ -112,3 +112,15 @@ def test_gymnasium_check_env_with_its_default_arguments(monkeypatch):
     env = gym.make("InspectStation-v1", scan_budget=4, **FAST)
     check_env(env.unwrapped)
     env.close()
+
+
+def test_soak_reports_resident_memory_and_its_growth():
+    from inspect_env.env.soak import resident_bytes, run, trim_heap
+
+    trim_heap()
+    assert resident_bytes() > 10 * 2**20
+    lines = list(run(steps=40, warmup=10))
+    assert lines[-1].startswith("growth from step 10 to step 40:") and lines[-1].endswith("%")
+    assert sum("resident" in line for line in lines) >= 4
+    with pytest.raises(ValueError, match="warmup"):
+        next(run(steps=10, warmup=10))

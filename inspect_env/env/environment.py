@@ -24,6 +24,7 @@ from inspect_env.env.evidence import Detection, EvidenceMap
 from inspect_env.env.motion import JOINT_SPEEDS, path_time, path_travel, segment_is_free
 from inspect_env.env.registration import register_scan
 from inspect_env.env.scanning import Scanner
+from inspect_env.env.soak import trim_heap
 from inspect_env.env.task import match_detections, segment_verdict, site_arrays
 from inspect_env.env.viewpoint_library import ViewpointLibrary, get_library
 from inspect_env.kinematics import ARM_JOINTS, ARM_XML
@@ -255,6 +256,7 @@ class InspectStationEnv(gym.Env):
         """Start an episode. ``options={"episode_seed": s}`` replays the episode drawn with
         ``s`` (``info["episode_seed"]`` of any reset), whatever the generator's state."""
         super().reset(seed=seed)
+        trim_heap()  # hand the last episode's freed pages back (see inspect_env.env.soak)
         cfg = self.config
         episode_seed = (options or {}).get("episode_seed")
         if episode_seed is None:
