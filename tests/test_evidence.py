@@ -62,8 +62,11 @@ def test_memory_grows_with_the_surface_seen_not_the_scans_taken():
     for _ in range(20):
         _add(evidence_map, points, -1.0)
     assert len(evidence_map) == cells
-    _add(evidence_map, _patch((1.0, 0.0)), -1.0)
+    _add(evidence_map, _patch((1.0, 0.0)), -1.0, component=2)
     assert len(evidence_map) == 2 * cells
+    summary = evidence_map.component_summary(3)
+    assert summary["cells"].tolist() == np.bincount(evidence_map.component, minlength=3).tolist()
+    assert summary["max_log_odds"].tolist() == [0.0, 0.0, 0.0]  # nothing positive
 
 
 def test_a_growing_detection_keeps_its_id_and_merges_keep_the_oldest():

@@ -1,6 +1,8 @@
 """``python -m inspect_env bench-env``: InspectStation-v1 speed, measured side by side in one run.
 
-On ``gateway-mock`` with the default LiDAR (128 x 128 rays), uniformly random actions:
+On ``gateway-mock`` with the default LiDAR (128 x 128 rays), uniformly random actions in
+episodes of the default budget (20 scans; resets are timed apart, the evidence map starts
+empty at each):
 steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists), the oracle and
 the nominal-model detector, in viewpoint mode (moves between viewpoints already checked, see
 below) and joint mode; reset time on the fixed layout with new damage, and with
@@ -48,7 +50,9 @@ def _map_cost(env: InspectStationEnv, scans: int) -> str:
     env.reset(seed=1)
     inputs = []
     for _ in range(scans):
-        env.step(env.action_space.sample())
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
         scan = env.last_scan
         world = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
         inputs.append((world + scan.sensor_position, scan.component_id, env.last_point_log_odds))
@@ -92,7 +96,7 @@ def _cache_at(folder: str) -> Iterator[None]:
 def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator[str]:
     """Yield the benchmark's report lines."""
     start = time.perf_counter()
-    env = InspectStationEnv(detector="oracle", scan_budget=10**6)
+    env = InspectStationEnv(detector="oracle")
     built = time.perf_counter() - start
     rays = env.config.lidar.n_rays
     yield f"InspectStation-v1 on gateway-mock, {rays:,} rays per scan, {steps} random steps each"
@@ -111,16 +115,16 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     oracle = _steps_per_second(env, steps)
     yield f"steps/s, oracle detector, viewpoint mode: {oracle:.0f}"
     yield _map_cost(env, min(steps, 200))
-    nominal = _steps_per_second(InspectStationEnv(detector="nominal", scan_budget=10**6), steps)
+    nominal = _steps_per_second(InspectStationEnv(detector="nominal"), steps)
     yield f"steps/s, nominal detector, viewpoint mode: {nominal:.0f}"
     joint = _steps_per_second(
-        InspectStationEnv(detector="oracle", action_mode="joint", scan_budget=10**6), steps // 4
+        InspectStationEnv(detector="oracle", action_mode="joint"), steps // 4
     )
     yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
     for threads in (1, 2):
         try:
             shipped = InspectStationEnv(
-                detector="pointnet", scan_budget=10**6, detector_threads=threads
+                detector="pointnet", detector_threads=threads
             )
         except FileNotFoundError:
             yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"

@@ -158,6 +158,7 @@ class EvidenceMap:
         self._depth_sum = np.zeros(cap, np.float64)
         self._depth_count = np.zeros(cap, np.int32)
         self._index = _KeyIndex()
+        self._component_cells = np.zeros(0, np.int64)  # cells per component
         self._cell_track = np.zeros(cap, np.int32)  # detection id of each cell, -1 none
         self._tracked = np.zeros(0, np.int64)  # the cells with a detection id
         self._tracks: dict[int, _Track] = {}
@@ -293,6 +294,12 @@ class EvidenceMap:
             self._keys[ids] = unique_keys[new]
             self._voxel[ids] = self._key_voxel(unique_keys[new])
             self._component[ids] = components[new]
+            added = np.bincount(components[new])
+            if len(added) > len(self._component_cells):
+                grown = np.zeros(len(added), np.int64)
+                grown[: len(self._component_cells)] = self._component_cells
+                self._component_cells = grown
+            self._component_cells[: len(added)] += added
             self._cell_track[ids] = -1
             self._size = start + len(new)
             cells[new] = ids
@@ -464,15 +471,16 @@ class EvidenceMap:
     def component_summary(self, n_components: int) -> dict[str, np.ndarray]:
         """Per component: ``cells`` seen, ``max_log_odds`` (the strongest positive cell
         evidence, 0 where none) and ``detections`` open."""
-        comp = self.component
-        cells = np.bincount(comp, minlength=n_components)[:n_components]
+        cells = np.zeros(n_components, np.int64)
+        known = self._component_cells[:n_components]
+        cells[: len(known)] = known
         peak = np.zeros(n_components)
-        warm = np.flatnonzero(self.log_odds > 0.0)
+        warm = np.flatnonzero(self._log_odds[: self._size] > 0.0)
         if len(warm):
-            np.maximum.at(peak, comp[warm], self.log_odds[warm])
-        open_ = np.bincount([d.component_id for d in self.detections], minlength=n_components)[
-            :n_components
-        ]
+            np.maximum.at(peak, self._component[warm], self._log_odds[warm])
+        open_ = np.bincount(
+            [d.component_id for d in self.detections], minlength=n_components
+        )[:n_components]
         return {"cells": cells, "max_log_odds": peak, "detections": open_}
 
 
