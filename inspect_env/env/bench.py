@@ -51,11 +51,11 @@ def _map_cost(env: InspectStationEnv, scans: int) -> str:
     inputs = []
     for _ in range(scans):
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            env.reset()
         scan = env.last_scan
         world = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
         inputs.append((world + scan.sensor_position, scan.component_id, env.last_point_log_odds))
+        if terminated or truncated:
+            env.reset()
     det = env.detector
     fused = EvidenceMap(env.config.evidence, det.detection_evidence, det.cell_threshold)
     times = []
