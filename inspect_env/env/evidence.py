@@ -39,6 +39,9 @@ from scipy.spatial import cKDTree
 
 from inspect_env.validation import check_bool, check_int, check_real
 
+INITIAL_CELLS = 65536
+"""Cells the map has room for before it first grows (it doubles as needed)."""
+
 _BITS = 18
 _OFFSET = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
@@ -146,7 +149,7 @@ class EvidenceMap:
         )
         """Log-odds above which a cell is hot (the config's or the default)."""
         self._size = 0
-        cap = 1024
+        cap = INITIAL_CELLS
         self._keys = np.zeros(cap, np.int64)  # per cell, in creation order
         self._voxel = np.zeros((cap, 3), np.int32)
         self._component = np.zeros(cap, np.int32)
