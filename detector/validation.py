@@ -1,8 +1,14 @@
-"""One check shared by the config dataclasses of every layer: float fields must be finite."""
+"""Validation of config fields, shared by the config dataclasses of every layer.
+
+Every check raises ``ValueError("<Owner>.<field> must be ..., got <value>")`` so a user sees
+which field is wrong and what it allows. It lives in the lowest layer so that ``detector``,
+``inspect_env`` and ``agents`` all use the same one.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import fields
 from numbers import Real
 from typing import Any
@@ -28,3 +34,37 @@ def check_finite_fields(config: Any) -> None:
         ):
             noun = "finite numbers" if items is value else "a finite number"
             raise ValueError(f"{type(config).__name__}.{f.name} must be {noun}, got {value!r}")
+
+
+def is_real(value: object) -> bool:
+    """A finite int or float (bools are not numbers here)."""
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(float(value))
+    )
+
+
+def check_real(owner: str, name: str, value: object, positive: bool = False) -> None:
+    """``value`` is a finite number, > 0 when ``positive`` else >= 0."""
+    if not (is_real(value) and (value > 0 if positive else value >= 0)):
+        bound = "> 0" if positive else ">= 0"
+        raise ValueError(f"{owner}.{name} must be a finite number {bound}, got {value!r}")
+
+
+def check_int(owner: str, name: str, value: object, minimum: int) -> None:
+    """``value`` is an integer (not a bool) >= ``minimum``."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{owner}.{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def check_bool(owner: str, name: str, value: object) -> None:
+    """``value`` is True or False."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{owner}.{name} must be True or False, got {value!r}")
+
+
+def check_choice(owner: str, name: str, value: object, allowed: Sequence[str]) -> None:
+    """``value`` is one of ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"{owner}.{name} is {value!r}; allowed: {', '.join(allowed)}")

@@ -10,13 +10,13 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from detector.validation import check_choice, check_int, check_real, is_real
 from inspect_env.damage import TIERS, DamageConfig
 from inspect_env.env.detectors import DETECTOR_NAMES
 from inspect_env.env.evidence import EvidenceConfig
 from inspect_env.env.task import FINDING_RULES
 from inspect_env.layout import shipped_layouts
 from inspect_env.lidar import LidarConfig
-from inspect_env.validation import check_choice, check_int, check_real, is_real
 
 ACTION_MODES = ("viewpoint", "joint")
 OBS_MODES = ("state", "pointcloud", "map")

@@ -37,7 +37,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from inspect_env.validation import check_bool, check_int, check_real
+from detector.validation import check_bool, check_int, check_real
 
 INITIAL_CELLS = 65536
 """Cells the map has room for before it first grows (it doubles as needed)."""
@@ -481,9 +481,9 @@ class EvidenceMap:
         warm = np.flatnonzero(self._log_odds[: self._size] > 0.0)
         if len(warm):
             np.maximum.at(peak, self._component[warm], self._log_odds[warm])
-        open_ = np.bincount(
-            [d.component_id for d in self.detections], minlength=n_components
-        )[:n_components]
+        open_ = np.bincount([d.component_id for d in self.detections], minlength=n_components)[
+            :n_components
+        ]
         return {"cells": cells, "max_log_odds": peak, "detections": open_}
 
 
