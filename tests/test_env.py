@@ -336,6 +336,7 @@ V0_EPISODES = {
 V0_EPISODES["nominal"] = V0_EPISODES["oracle"]  # the same: neither raised a false alarm
 
 
+@pytest.mark.filterwarnings("ignore:.*InspectStation-v0 is out of date")
 @pytest.mark.parametrize("detector", sorted(V0_EPISODES))
 def test_segment_rule_reproduces_v0(detector):
     env = gym.make(
