@@ -51,8 +51,7 @@ def record(detector: str, episodes: int, budget: int, name: str | None = None) -
             policy.observe(obs, info)
             done = terminated or truncated
             scan = u.last_scan
-            world = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
-            arrays[f"e{i}_s{k}_points"] = (world + scan.sensor_position).astype(np.float32)
+            arrays[f"e{i}_s{k}_points"] = scan.points_reported().astype(np.float32)
             arrays[f"e{i}_s{k}_component"] = scan.component_id
             arrays[f"e{i}_s{k}_log_odds"] = u.last_point_log_odds.astype(np.float32)
             arrays[f"e{i}_s{k}_site"] = scan.site_id

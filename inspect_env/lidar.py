@@ -139,6 +139,12 @@ class Scan:
     def __len__(self) -> int:
         return len(self.ranges)
 
+    def points_reported(self) -> np.ndarray:
+        """(N, 3) float64: the returns placed in the world with the *reported* sensor pose
+        (where the arm believes they are; ``points_world`` where they really are)."""
+        points = self.points_sensor.astype(np.float64) @ self.sensor_rotation.T
+        return points + self.sensor_position
+
 
 @dataclass(frozen=True)
 class RayHits:

@@ -52,8 +52,7 @@ def _map_cost(env: InspectStationEnv, scans: int) -> str:
     for _ in range(scans):
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
         scan = env.last_scan
-        world = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
-        inputs.append((world + scan.sensor_position, scan.component_id, env.last_point_log_odds))
+        inputs.append((scan.points_reported(), scan.component_id, env.last_point_log_odds))
         if terminated or truncated:
             env.reset()
     det = env.detector
@@ -117,15 +116,11 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     yield _map_cost(env, min(steps, 200))
     nominal = _steps_per_second(InspectStationEnv(detector="nominal"), steps)
     yield f"steps/s, nominal detector, viewpoint mode: {nominal:.0f}"
-    joint = _steps_per_second(
-        InspectStationEnv(detector="oracle", action_mode="joint"), steps // 4
-    )
+    joint = _steps_per_second(InspectStationEnv(detector="oracle", action_mode="joint"), steps // 4)
     yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
     for threads in (1, 2):
         try:
-            shipped = InspectStationEnv(
-                detector="pointnet", detector_threads=threads
-            )
+            shipped = InspectStationEnv(detector="pointnet", detector_threads=threads)
         except FileNotFoundError:
             yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"
             break

@@ -473,9 +473,9 @@ class InspectStationEnv(gym.Env):
         self.last_point_evidence = evidence
         self.last_point_log_odds = log_odds
         self.last_point_depths = depths
-        points = scan.points_sensor.astype(np.float64) @ scan.sensor_rotation.T
-        points += scan.sensor_position
-        self.evidence_map.add_scan(points, scan.component_id, log_odds, self._independent, depths)
+        self.evidence_map.add_scan(
+            scan.points_reported(), scan.component_id, log_odds, self._independent, depths
+        )
 
     def _match(self, detections: list[Detection]) -> np.ndarray:
         centers = np.array([d.center_world for d in detections]).reshape(-1, 3)

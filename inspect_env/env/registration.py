@@ -44,8 +44,7 @@ def register_scan(scan: Scan, evidence_map: EvidenceMap) -> Scan:
     returns to the map (the same scan where the map overlaps too little or the correction is
     implausible). The true pose and the returns themselves are untouched."""
     rotation, position = scan.sensor_rotation, scan.sensor_position
-    points = scan.points_sensor.astype(np.float64) @ rotation.T + position
-    transform = scan_correction(points, evidence_map)
+    transform = scan_correction(scan.points_reported(), evidence_map)
     if transform is None:
         return scan
     correction = transform[:3, :3]
