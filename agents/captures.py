@@ -26,7 +26,6 @@ Resumable and atomic like ``inspect_env.captures``: records go through
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
@@ -39,12 +38,12 @@ import numpy as np
 from agents.policies import SCRIPTED, make_policy
 from agents.pool import HELD_OUT_SEED, pool_layouts
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
+from inspect_env.captures import read_progress, resume_point, write_progress
 from inspect_env.damage import TIERS as DAMAGE_TIERS
 from inspect_env.env.config import InspectStationConfig
 from inspect_env.lidar import LidarConfig, Scan
 from inspect_env.progress import progress
 
-PROGRESS_FILE = "capture_progress.json"
 LABELLING = {
     "point": "return on a damage site (Scan.site_id >= 0)",
     "segment_damaged": "any point on damage",
@@ -238,8 +237,8 @@ def survey_capture(
         sources=["lidar_survey"],
         description="LiDAR segments of planner surveys of random stations (agents.captures)",
     ) as writer:
-        counts = _read_progress(root)
-        start, skip = _resume_point(counts, writer.n_done)
+        counts = read_progress(root)
+        start, skip = resume_point(counts, writer.n_done)
         for j in progress(
             range(start, config.stations), "stations", show_progress, config.stations
         ):
@@ -249,29 +248,8 @@ def survey_capture(
             writer.flush()
             skip = 0
             counts = counts[:j] + [len(records)]
-            _write_progress(root, counts)
+            write_progress(root, counts)
     return Dataset(root)
-
-
-def _resume_point(counts: list[int], n_done: int) -> tuple[int, int]:
-    """(station to restart at, records of it already on disk) for ``n_done`` records."""
-    total = 0
-    for j, count in enumerate(counts):
-        if total + count > n_done:
-            return j, n_done - total
-        total += count
-    return len(counts), n_done - total
-
-
-def _read_progress(root: Path) -> list[int]:
-    path = root / PROGRESS_FILE
-    return json.loads(path.read_text())["segments_per_station"] if path.exists() else []
-
-
-def _write_progress(root: Path, counts: list[int]) -> None:
-    tmp = root / (PROGRESS_FILE + ".tmp")
-    tmp.write_text(json.dumps({"segments_per_station": counts}) + "\n")
-    tmp.replace(root / PROGRESS_FILE)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -184,8 +184,8 @@ def capture(
         sources=["lidar"],
         description="LiDAR segments of random stations (inspect_env.captures)",
     ) as writer:
-        counts = _read_progress(root)
-        start, skip = _resume_point(counts, writer.n_done)
+        counts = read_progress(root)
+        start, skip = resume_point(counts, writer.n_done)
         stations = range(start, config.stations)
         tasks = ordered_map(partial(_station_task, config), stations, parallel)
         with closing(tasks):  # an interrupt here stops the workers too
@@ -196,11 +196,11 @@ def capture(
                 writer.flush()
                 skip = 0
                 counts = counts[:j] + [len(records)]
-                _write_progress(root, counts)
+                write_progress(root, counts)
     return Dataset(root)
 
 
-def _resume_point(counts: list[int], n_done: int) -> tuple[int, int]:
+def resume_point(counts: list[int], n_done: int) -> tuple[int, int]:
     """(station to restart at, records of it already on disk) for ``n_done`` records."""
     total = 0
     for j, count in enumerate(counts):
@@ -210,12 +210,14 @@ def _resume_point(counts: list[int], n_done: int) -> tuple[int, int]:
     return len(counts), n_done - total
 
 
-def _read_progress(root: Path) -> list[int]:
+def read_progress(root: Path) -> list[int]:
+    """Segments each finished station of the capture at ``root`` gave (empty: none yet)."""
     path = root / PROGRESS_FILE
     return json.loads(path.read_text())["segments_per_station"] if path.exists() else []
 
 
-def _write_progress(root: Path, counts: list[int]) -> None:
+def write_progress(root: Path, counts: list[int]) -> None:
+    """Record the segments per finished station, atomically (temporary file + rename)."""
     tmp = root / (PROGRESS_FILE + ".tmp")
     tmp.write_text(json.dumps({"segments_per_station": counts}) + "\n")
     tmp.replace(root / PROGRESS_FILE)

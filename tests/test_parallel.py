@@ -145,7 +145,7 @@ def test_parallel_capture_survives_a_killed_worker_and_a_killed_driver(
                 killed.append(busy[0])
             time.sleep(0.05)
 
-    real, calls = captures._write_progress, []
+    real, calls = captures.write_progress, []
 
     def driver_dies(root, counts):
         calls.append(1)
@@ -153,14 +153,14 @@ def test_parallel_capture_survives_a_killed_worker_and_a_killed_driver(
             raise KeyboardInterrupt
         real(root, counts)
 
-    monkeypatch.setattr(captures, "_write_progress", driver_dies)
+    monkeypatch.setattr(captures, "write_progress", driver_dies)
     killer = threading.Thread(target=kill_one_busy_worker, daemon=True)
     killer.start()
     with pytest.raises(KeyboardInterrupt):
         capture(tmp_path / "par", TINY, False, chunk_size=7, parallel=WORKERS)
     killer.join()
     assert killed, "no busy worker was seen"
-    monkeypatch.setattr(captures, "_write_progress", real)
+    monkeypatch.setattr(captures, "write_progress", real)
     capture(tmp_path / "par", TINY, False, chunk_size=7, parallel=WORKERS)
     _same_files(serial_capture, tmp_path / "par")
 
