@@ -6,33 +6,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from inspect_env.env.environment import InspectStationEnv
+from tests.fakes import FakeDetector
 
 FAST = {"detector": "oracle", "lidar": {"rows": 32, "cols": 32}, "n_viewpoints": 12}
-
-
-class _FlakyDetector:
-    """The protocol's ``score_batch``; raises on the call numbered ``fail_on`` (1-based)."""
-
-    threshold = 0.5
-
-    def __init__(self, fail_on: int) -> None:
-        self.calls, self.fail_on = 0, fail_on
-
-    def score_batch(self, clouds):
-        self.calls += 1
-        if self.calls == self.fail_on:
-            raise RuntimeError("detector fault")
-
-        class Out:
-            pass
-
-        out = []
-        for cloud in clouds:
-            o = Out()
-            o.score, o.is_damaged = 0.1, False
-            o.point_scores = np.full(len(cloud), 0.05)
-            out.append(o)
-        return out
 
 
 def _episode(detector, actions, retry_failed: bool):
@@ -57,8 +33,8 @@ def _episode(detector, actions, retry_failed: bool):
 
 def test_a_step_whose_detector_raises_changes_nothing_and_can_be_retried():
     actions = [1, 4, 7, 2]
-    clean_obs, clean = _episode(_FlakyDetector(fail_on=0), actions, retry_failed=False)
-    obs, env = _episode(_FlakyDetector(fail_on=3), actions, retry_failed=True)
+    clean_obs, clean = _episode(FakeDetector(), actions, retry_failed=False)
+    obs, env = _episode(FakeDetector(fail_on=3), actions, retry_failed=True)
     assert all(np.array_equal(obs[k], clean_obs[k]) for k in obs)
     assert env.scans_taken == clean.scans_taken == len(actions)
     assert len(env.evidence_map) == len(clean.evidence_map)
@@ -66,7 +42,7 @@ def test_a_step_whose_detector_raises_changes_nothing_and_can_be_retried():
 
 
 def test_failed_step_leaves_arm_counters_and_map_as_they_were():
-    env = InspectStationEnv(**{**FAST, "detector": _FlakyDetector(fail_on=2)}, scan_budget=5)
+    env = InspectStationEnv(**{**FAST, "detector": FakeDetector(fail_on=2)}, scan_budget=5)
     env.reset(seed=0)
     env.step(1)
     q, scans, coverage, cells = (

@@ -7,6 +7,7 @@ from inspect_env.env.detectors import BatchDetector
 from inspect_env.env.evidence import EvidenceConfig, EvidenceMap
 from inspect_env.env.registration import scan_correction
 from inspect_env.env.task import average_precision, match_detections, segment_verdict
+from tests.fakes import FakeDetector
 
 RES = 0.02
 
@@ -159,26 +160,6 @@ def test_registration_undoes_a_small_pose_error():
     assert scan_correction(moved, _map()) is None  # nothing to register to
 
 
-class _BadDetector:
-    threshold = 0.5
-
-    def __init__(self, kind):
-        self.kind = kind
-
-    def score_batch(self, clouds):
-        class Out:
-            pass
-
-        out = []
-        for cloud in clouds:
-            o = Out()
-            o.score, o.is_damaged = 0.1, False
-            n = len(cloud) - 1 if self.kind == "short" else len(cloud)
-            o.point_scores = np.full(n, np.nan if self.kind == "nan" else 0.1)
-            out.append(o)
-        return out
-
-
 @pytest.mark.parametrize("kind,message", [("short", "point scores for a cloud"), ("nan", "NaN")])
 def test_a_detector_with_bad_point_scores_is_named(station, site_views, kind, message):
     from inspect_env.env.detectors import split_segments
@@ -191,7 +172,8 @@ def test_a_detector_with_bad_point_scores_is_named(station, site_views, kind, me
         station.set_arm(station.kinematics.home)
     segments = [s for s in split_segments(scan) if len(s) >= 16]
     assert segments
-    detector = BatchDetector(_BadDetector(kind), name="mine")
+    fake = FakeDetector(short_by=1) if kind == "short" else FakeDetector(point_score=np.nan)
+    detector = BatchDetector(fake, name="mine")
     with pytest.raises(ValueError, match=f"'mine'.*{message}"):
         detector.score_segments(station, scan, segments)
 
