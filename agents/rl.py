@@ -10,10 +10,8 @@ training never sees either.
 from __future__ import annotations
 
 import json
-import os
 import warnings
 import zipfile
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,7 @@ from tqdm import tqdm
 
 from agents.features import ViewpointFeatures
 from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from detector.dataset import atomic_write
 from detector.validation import check_finite_fields
 
 ALGOS = ("ppo", "dqn")
@@ -207,23 +206,9 @@ class AtomicCheckpoint(CheckpointCallback):
         buffer = getattr(self.model, "replay_buffer", None)
         if self.save_replay_buffer and buffer is not None:
             path = self._checkpoint_path("replay_buffer_", extension="pkl")
-            _atomic_save(Path(path), self.model.save_replay_buffer)
-        _atomic_save(Path(self._checkpoint_path(extension="zip")), self.model.save)
+            atomic_write(Path(path), self.model.save_replay_buffer)
+        atomic_write(Path(self._checkpoint_path(extension="zip")), self.model.save)
         return True
-
-
-def _atomic_save(path: Path, save: Callable[[Any], None]) -> None:
-    """Call ``save(file)`` on a temporary file beside ``path``, fsync it, rename it to ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as file:
-            save(file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _env_fn(config: TrainConfig, pool: list[Path] | None):

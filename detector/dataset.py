@@ -340,7 +340,7 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
+def atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
     """Write ``path`` through a temporary file in the same folder, then :func:`os.replace`."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
@@ -357,7 +357,7 @@ def _atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
 
 def _write_meta(root: Path, meta: dict[str, Any]) -> None:
     text = json.dumps(meta, indent=2, allow_nan=False) + "\n"
-    _atomic_write(root / META_NAME, lambda file: file.write(text.encode("utf-8")))
+    atomic_write(root / META_NAME, lambda file: file.write(text.encode("utf-8")))
 
 
 def _read_meta(root: Path) -> dict[str, Any]:
@@ -764,7 +764,7 @@ class DatasetWriter:
             "index": np.arange(start, start + n, dtype=np.int64),
         }
         path = self.root / _chunk_name(self._next_chunk)
-        _atomic_write(path, lambda file: np.savez(file, **arrays))
+        atomic_write(path, lambda file: np.savez(file, **arrays))
 
     def close(self) -> None:
         """Write the last (possibly short) chunk and mark the dataset complete; idempotent."""
@@ -1267,5 +1267,5 @@ def export_ply(
             file.write("".join(lines).encode("ascii"))
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, write)
+    atomic_write(path, write)
     return path
