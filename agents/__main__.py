@@ -75,7 +75,11 @@ def main(argv: list[str] | None = None) -> int:
     ev = sub.add_parser("evaluate", help="compare policies on the same stations and seeds")
     ev.add_argument("--policies", default="random,sweep,greedy,confirm,ppo")
     ev.add_argument("--episodes", type=int, default=20)
-    ev.add_argument("--stations", default="held-out", help="held-out, or an env station value")
+    ev.add_argument(
+        "--stations",
+        default="held-out",
+        help="held-out (the reported comparison), validation (for tuning), or an env station",
+    )
     ev.add_argument("--detector", default="pointnet")
     ev.add_argument("--tier", default="medium")
     ev.add_argument("--sites", type=_sites, default=(1, 4))

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from agents.episode import EpisodeRecord, run_episode
 from agents.metrics import METRIC_NAMES, EpisodeMetrics, detection_curves, episode_metrics
-from agents.pool import HELD_OUT_SEED, StationPool, pool_layouts
+from agents.pool import HELD_OUT_SEED, VALIDATION_SEED, StationPool, pool_layouts
 from agents.stats import Summary, summarize
 from detector.parallel import RayConfig, ordered_map, preflight, ray_session
 
@@ -39,6 +39,16 @@ _DIGITS = {"precision": 2, "average_precision": 2, "localisation_error": 3}
 HELD_OUT_STATIONS = 10
 """Procedural layouts (seeds ``HELD_OUT_SEED ..``) the held-out comparison cycles through."""
 
+VALIDATION_STATIONS = 4
+"""Procedural layouts (seeds ``VALIDATION_SEED ..``) for tuning: planners and thresholds are
+chosen on these, never on the held-out ones."""
+
+STATION_POOLS: dict[str, tuple[int, int]] = {
+    "held-out": (HELD_OUT_SEED, HELD_OUT_STATIONS),
+    "validation": (VALIDATION_SEED, VALIDATION_STATIONS),
+}
+"""Named station pools of ``--stations``: (first layout seed, layouts)."""
+
 
 @dataclass(frozen=True)
 class PolicyResult:
@@ -59,27 +69,30 @@ class PolicyResult:
 def episode_plan(stations: str, episodes: int, seed: int = 0) -> list[tuple[int, int | None]]:
     """(reset seed, layout index or None) of every episode for a ``--stations`` choice.
 
-    ``held-out``: episode ``i`` runs on held-out layout ``i % HELD_OUT_STATIONS`` with reset
-    seed ``HELD_OUT_SEED + seed * episodes + i`` (a new damage draw each time); any other
-    value is one env ``station`` with reset seeds ``seed * episodes + i``.
+    A named pool (``held-out``, ``validation``, see :data:`STATION_POOLS`): episode ``i``
+    runs on the pool's layout ``i % layouts`` with reset seed ``first + seed * episodes + i``
+    (a new damage draw each time; ``first`` is the pool's first layout seed); any other value
+    is one env ``station`` with reset seeds ``seed * episodes + i``.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if stations == "held-out":
-        start = HELD_OUT_SEED + seed * episodes
-        return [(start + i, i % HELD_OUT_STATIONS) for i in range(episodes)]
+    if stations in STATION_POOLS:
+        first, layouts = STATION_POOLS[stations]
+        start = first + seed * episodes
+        return [(start + i, i % layouts) for i in range(episodes)]
     start = seed * episodes
     return [(start + i, None) for i in range(episodes)]
 
 
 def make_eval_env(stations: str, env_kwargs: dict, layouts_dir: str = "runs/layouts"):
-    """The env of a comparison: the held-out station pool, or one env ``station``."""
+    """The env of a comparison: a named station pool, or one env ``station``."""
     import gymnasium as gym
 
     import inspect_env  # noqa: F401  (registers the env)
 
-    if stations == "held-out":
-        paths = pool_layouts(HELD_OUT_STATIONS, Path(layouts_dir), first_seed=HELD_OUT_SEED)
+    if stations in STATION_POOLS:
+        first, layouts = STATION_POOLS[stations]
+        paths = pool_layouts(layouts, Path(layouts_dir), first_seed=first)
         return StationPool(paths, **env_kwargs)
     return gym.make("InspectStation-v1", station=stations, **env_kwargs)
 
