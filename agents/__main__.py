@@ -1,4 +1,4 @@
-"""Command line: ``python -m agents {survey,train,sweep,evaluate,bench-parallel}``."""
+"""Command line: ``python -m agents {survey,train,sweep,evaluate,bench-parallel,site-returns}``."""
 
 from __future__ import annotations
 
@@ -99,6 +99,13 @@ def main(argv: list[str] | None = None) -> int:
         help='more InspectStation-v1 options, JSON: \'{"lidar": {"rows": 64, "cols": 64}}\'',
     )
 
+    sr = sub.add_parser("site-returns", help="most returns one library scan puts on each site")
+    sr.add_argument("--stations", default="gateway-mock", help="held-out, validation or a station")
+    sr.add_argument("--episodes", type=int, default=6, help="damage draws")
+    sr.add_argument("--viewpoints", type=int, default=96, help="library viewpoints")
+    sr.add_argument("--standoffs", default="2.0,3.5,5.0", help="library stand-offs, m")
+    sr.add_argument("--raster", type=int, default=128, help="LiDAR rows = cols")
+
     args = parser.parse_args(argv)
     try:
         if args.command == "survey":
@@ -143,6 +150,14 @@ def main(argv: list[str] | None = None) -> int:
             config = BenchConfig(args.stations, args.scans, args.episodes, args.workers)
             for line in run(config):
                 print(line, flush=True)
+        elif args.command == "site-returns":
+            from agents.site_returns import report, site_returns
+
+            standoffs = tuple(float(x) for x in args.standoffs.split(","))
+            best = site_returns(
+                args.stations, args.episodes, args.viewpoints, standoffs, args.raster
+            )
+            print("\n".join(report(best)))
         else:
             from agents.evaluate import evaluate_rules, table, write_results
 

@@ -144,17 +144,6 @@ class PointNetConfig:
                 f"PointNetConfig.activation must be one of {_ACTIVATIONS}, got {self.activation!r}"
             )
 
-    @classmethod
-    def thesis_original(cls, **overrides: Any) -> PointNetConfig:
-        """The thesis's original multi-output model (Fig. 9-16): b = 64, T-nets, Keras momentum 0
-        (PyTorch 1.0)."""
-        return cls(**{"base_width": 64, "use_tnet": True, "batchnorm_momentum": 1.0, **overrides})
-
-    @classmethod
-    def thesis_tuned(cls, **overrides: Any) -> PointNetConfig:
-        """The thesis's tuned model (Ch. 6, Appendix C): b = 32, T-nets, 4,096 output points."""
-        return cls(**{"base_width": 32, "use_tnet": True, "n_points": 4096, **overrides})
-
     @property
     def conv_widths(self) -> tuple[int, ...]:
         """Shared-layer output channels."""

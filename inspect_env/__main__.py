@@ -1,12 +1,11 @@
-"""Command line: ``python -m inspect_env {demo,bench,bench-env,soak,record,replay,capture,
-simple-objects,thesis,layouts,env-card}``."""
+"""Command line: ``python -m inspect_env {bench,bench-env,soak,record,replay,capture,layouts,
+env-card}``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -16,13 +15,6 @@ from detector.parallel import add_ray_arguments, from_args
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m inspect_env", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-
-    demo = sub.add_parser("demo", help="scan a damage site of a station; write PLY, PNG, JSON")
-    demo.add_argument("--station", default="gateway-mock", help="shipped layout name or JSON path")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--sites", type=int, default=3, help="number of damage sites")
-    demo.add_argument("--tier", default="medium", help="damage tier: easy, medium or hard")
-    demo.add_argument("--out", default="runs/demo", help="output folder")
 
     bench = sub.add_parser("bench", help="print LiDAR and station-build benchmark figures")
     bench.add_argument("--repeats", type=int, default=50)
@@ -61,25 +53,6 @@ def main(argv: list[str] | None = None) -> int:
     cap.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
     add_ray_arguments(cap)
 
-    simple = sub.add_parser("simple-objects", help="thesis Simple Objects clouds (dataset)")
-    simple.add_argument("--style", default="random", help="full, targeted, random or damaged")
-    simple.add_argument("--per-object", type=int, default=250)
-    simple.add_argument("--points", type=int, default=2048)
-    simple.add_argument("--seed", type=int, default=0)
-    simple.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
-
-    thesis = sub.add_parser("thesis", help="rerun the thesis's Ch. 4-6 experiments (CPU sizes)")
-    thesis.add_argument("--out", default="docs/thesis-reproduction", help="results folder")
-    thesis.add_argument("--per-object", type=int, default=250, help="training clouds per object")
-    thesis.add_argument("--epochs", type=int, default=12)
-    thesis.add_argument("--seed", type=int, default=0)
-    thesis.add_argument(
-        "--threads", type=int, default=2, help="torch CPU threads (1 when other jobs share cores)"
-    )
-    thesis.add_argument(
-        "--skip-ch4", action="store_true", help="rerun Ch. 5-6 only, keep Ch. 4 from results.json"
-    )
-
     layouts = sub.add_parser("layouts", help="list shipped layouts, or write a random one")
     layouts.add_argument(
         "--random-seed",
@@ -94,13 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parser.parse_args(argv)
     try:
-        if args.command == "demo":
-            from inspect_env.demo import run_demo
-
-            summary = run_demo(args.out, args.station, args.seed, args.sites, args.tier)
-            print(json.dumps(summary["scan"], indent=2))
-            print(f"wrote {', '.join(summary['files'])} to {args.out}")
-        elif args.command == "bench":
+        if args.command == "bench":
             from inspect_env.bench import run
 
             for line in run(args.repeats):
@@ -141,25 +108,6 @@ def main(argv: list[str] | None = None) -> int:
             )
             dataset = capture(args.out, config, parallel=from_args(args))
             print(f"{len(dataset)} segments ({int(dataset.damaged.sum())} damaged) in {args.out}")
-        elif args.command == "simple-objects":
-            from inspect_env.simple_objects import SimpleObjectsConfig, generate_simple_objects
-
-            config = SimpleObjectsConfig(
-                style=args.style, per_object=args.per_object, n_points=args.points, seed=args.seed
-            )
-            dataset = generate_simple_objects(args.out, config)
-            print(f"{len(dataset)} clouds in {args.out}")
-        elif args.command == "thesis":
-            from inspect_env.thesis import ThesisConfig, reproduce
-
-            config = ThesisConfig(
-                train_per_object=args.per_object,
-                classifier_epochs=args.epochs,
-                autoencoder_epochs=args.epochs,
-                seed=args.seed,
-            )
-            reproduce(args.out, config, threads=args.threads, chapter4=not args.skip_ch4)
-            print((Path(args.out) / "README.md").read_text())
         elif args.command == "env-card":
             from inspect_env.env.card import PAGE, update_page
 

@@ -1,74 +1,10 @@
-"""Dataset generators: thesis Simple Objects styles and LiDAR captures, with resume."""
+"""The LiDAR capture dataset generator, with resume."""
 
 import numpy as np
 import pytest
 
 import inspect_env.captures as captures
-from detector.dataset import LABELS, Dataset
 from inspect_env.captures import CaptureConfig, capture
-from inspect_env.simple_objects import (
-    SimpleObjectsConfig,
-    generate_simple_objects,
-    hidden_point_removal,
-    random_slice_mask,
-    simple_object_cloud,
-)
-
-
-def test_hidden_point_removal_keeps_the_near_side_of_a_sphere():
-    rng = np.random.default_rng(0)
-    points = rng.normal(size=(4000, 3))
-    points /= np.linalg.norm(points, axis=1, keepdims=True)
-    visible = hidden_point_removal(points, np.array([0.0, 0.0, 10.0]), radius=1000.0)
-    assert 0.3 < len(visible) / len(points) < 0.6
-    assert points[visible, 2].min() > -0.2  # nothing from the far side
-
-
-def test_random_slice_is_a_proper_part_of_the_cloud():
-    rng = np.random.default_rng(1)
-    points = rng.uniform(-1, 1, size=(20000, 3))
-    fractions = [random_slice_mask(points, rng).mean() for _ in range(50)]
-    assert 0 < np.median(fractions) < 0.9
-
-
-@pytest.mark.parametrize("style", ["full", "targeted", "random", "damaged"])
-def test_simple_object_styles(style):
-    for shape in LABELS:
-        a = simple_object_cloud(shape, style, np.random.default_rng(3), n_points=512, view=1)
-        b = simple_object_cloud(shape, style, np.random.default_rng(3), n_points=512, view=1)
-        np.testing.assert_array_equal(a.points, b.points)
-        assert a.points.shape == (512, 3) and a.label == LABELS.index(shape)
-        assert a.damaged == (style == "damaged")
-        extent = np.ptp(a.points, axis=0).max()
-        assert (extent > 1.9) if style == "full" else (extent > 0.2)
-        if style == "damaged":
-            assert a.damage_mask.sum() >= 20
-
-
-def test_simple_objects_dataset_resumes_to_the_same_records(tmp_path, monkeypatch):
-    config = SimpleObjectsConfig(style="random", per_object=5, n_points=128, seed=4)
-    whole = generate_simple_objects(tmp_path / "whole", config, False, chunk_size=4)
-    import inspect_env.simple_objects as so
-
-    real, calls = so.simple_object_cloud, []
-
-    def flaky(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 11:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(so, "simple_object_cloud", flaky)
-    with pytest.raises(KeyboardInterrupt):
-        generate_simple_objects(tmp_path / "resumed", config, False, chunk_size=4)
-    assert len(Dataset(tmp_path / "resumed")) == 8  # two complete chunks survived
-    monkeypatch.setattr(so, "simple_object_cloud", real)
-    resumed = generate_simple_objects(tmp_path / "resumed", config, False, chunk_size=4)
-    assert len(resumed) == len(whole) == 20
-    for i in range(20):
-        np.testing.assert_array_equal(resumed[i].points, whole[i].points)
-    np.testing.assert_array_equal(resumed.labels, np.arange(20) % 4)
-
 
 SMALL = CaptureConfig(stations=2, scans_per_station=4, seed=3, min_points=64)
 

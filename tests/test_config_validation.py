@@ -12,6 +12,8 @@ from detector.patches import PatchConfig
 from detector.point_head import PointHeadConfig
 from detector.scoring import ModelConfig, ScoringConfig
 from detector.train import TrainConfig
+from experiments.thesis.reproduce import ThesisConfig
+from experiments.thesis.simple_objects import SimpleObjectsConfig
 from inspect_env.captures import CaptureConfig
 from inspect_env.damage import DamageConfig, TierSpec
 from inspect_env.env.config import InspectStationConfig
@@ -19,8 +21,6 @@ from inspect_env.env.evidence import EvidenceConfig
 from inspect_env.kinematics import IKConfig
 from inspect_env.lidar import LidarConfig
 from inspect_env.render import CameraView
-from inspect_env.simple_objects import SimpleObjectsConfig
-from inspect_env.thesis import ThesisConfig
 
 CONFIGS = {  # class: keyword arguments of a valid instance
     LidarConfig: {},

@@ -76,21 +76,11 @@ def test_output_shapes(decoder, use_tnet, training):
     out.logits.sum().backward()  # differentiable in both modes
 
 
-def test_widths_follow_the_thesis():
+def test_default_widths_follow_the_thesis():
     cfg = PointNetConfig()
     assert cfg.conv_widths == (32, 32, 32, 64, 512)
     assert cfg.classifier_widths == (256, 128)
     assert cfg.decoder_widths == (512, 512)
-    orig = PointNetConfig.thesis_original()
-    assert orig.conv_widths == (64, 64, 64, 128, 1024)
-    assert orig.classifier_widths == (512, 256)
-    assert orig.decoder_widths == (1024, 1024)
-    # Thesis Appendix C: 7,372,491 trainable, 7,378,821 with batch-norm statistics.
-    tuned = PointNet(PointNetConfig.thesis_tuned())
-    assert tuned.count_parameters() == 7_372_491
-    assert tuned.count_parameters(include_bn_statistics=True) == 7_378_821
-    assert tuned.reconstruction is not None
-    assert tuned.reconstruction.weight.numel() + tuned.reconstruction.bias.numel() == 6_303_744
 
 
 @pytest.mark.parametrize(

@@ -1,12 +1,113 @@
-"""The thesis reproduction runs end to end at toy sizes and reports every experiment."""
+"""The thesis reproduction (experiments.thesis): Simple Objects, the thesis's models, the tables."""
 
 import json
 
+import numpy as np
 import pytest
 
-from inspect_env.thesis import ThesisConfig, reproduce
+import experiments.thesis.simple_objects as so
+from detector.dataset import LABELS, Dataset
+from detector.model import PointNet
+from experiments.thesis.__main__ import main
+from experiments.thesis.reproduce import ThesisConfig, reproduce
+from experiments.thesis.simple_objects import (
+    SimpleObjectsConfig,
+    generate_simple_objects,
+    hidden_point_removal,
+    random_slice_mask,
+    simple_object_cloud,
+)
+from experiments.thesis.training import original_config, tuned_config
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def test_hidden_point_removal_keeps_the_near_side_of_a_sphere():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(4000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    visible = hidden_point_removal(points, np.array([0.0, 0.0, 10.0]), radius=1000.0)
+    assert 0.3 < len(visible) / len(points) < 0.6
+    assert points[visible, 2].min() > -0.2  # nothing from the far side
+
+
+def test_random_slice_is_a_proper_part_of_the_cloud():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-1, 1, size=(20000, 3))
+    fractions = [random_slice_mask(points, rng).mean() for _ in range(50)]
+    assert 0 < np.median(fractions) < 0.9
+
+
+@pytest.mark.parametrize("style", ["full", "targeted", "random", "damaged"])
+def test_simple_object_styles(style):
+    for shape in LABELS:
+        a = simple_object_cloud(shape, style, np.random.default_rng(3), n_points=512, view=1)
+        b = simple_object_cloud(shape, style, np.random.default_rng(3), n_points=512, view=1)
+        np.testing.assert_array_equal(a.points, b.points)
+        assert a.points.shape == (512, 3) and a.label == LABELS.index(shape)
+        assert a.damaged == (style == "damaged")
+        extent = np.ptp(a.points, axis=0).max()
+        assert (extent > 1.9) if style == "full" else (extent > 0.2)
+        if style == "damaged":
+            assert a.damage_mask.sum() >= 20
+
+
+def test_simple_objects_dataset_resumes_to_the_same_records(tmp_path, monkeypatch):
+    config = SimpleObjectsConfig(style="random", per_object=5, n_points=128, seed=4)
+    whole = generate_simple_objects(tmp_path / "whole", config, False, chunk_size=4)
+    real, calls = so.simple_object_cloud, []
+
+    def flaky(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 11:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(so, "simple_object_cloud", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        generate_simple_objects(tmp_path / "resumed", config, False, chunk_size=4)
+    assert len(Dataset(tmp_path / "resumed")) == 8  # two complete chunks survived
+    monkeypatch.setattr(so, "simple_object_cloud", real)
+    resumed = generate_simple_objects(tmp_path / "resumed", config, False, chunk_size=4)
+    assert len(resumed) == len(whole) == 20
+    for i in range(20):
+        np.testing.assert_array_equal(resumed[i].points, whole[i].points)
+    np.testing.assert_array_equal(resumed.labels, np.arange(20) % 4)
+
+
+def test_simple_objects_command_writes_a_dataset(tmp_path, capsys):
+    out = tmp_path / "full"
+    assert (
+        main(
+            [
+                "simple-objects",
+                "--style",
+                "full",
+                "--per-object",
+                "1",
+                "--points",
+                "32",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    assert len(Dataset(out)) == 4 and "4 clouds" in capsys.readouterr().out
+    assert main(["simple-objects", "--style", "nope", "--out", str(out)]) == 2
+
+
+def test_thesis_models_have_the_thesis_widths():
+    orig = original_config()
+    assert orig.conv_widths == (64, 64, 64, 128, 1024)
+    assert orig.classifier_widths == (512, 256)
+    assert orig.decoder_widths == (1024, 1024)
+    # Thesis Appendix C: 7,372,491 trainable, 7,378,821 with batch-norm statistics.
+    tuned = PointNet(tuned_config())
+    assert tuned.count_parameters() == 7_372_491
+    assert tuned.count_parameters(include_bn_statistics=True) == 7_378_821
+    assert tuned.reconstruction is not None
+    assert tuned.reconstruction.weight.numel() + tuned.reconstruction.bias.numel() == 6_303_744
 
 
 def test_reproduction_writes_every_table(tmp_path):

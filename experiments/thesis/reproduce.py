@@ -1,4 +1,4 @@
-"""Reproduction of the thesis's experiments on Simple Objects (``python -m inspect_env thesis``).
+"""The thesis's experiments on Simple Objects (``python -m experiments.thesis reproduce``).
 
 * Ch. 4: a PointNet classifier trained on full, targeted, random and mixed (full + random)
   scans, each tested on random partial scans (classification accuracy);
@@ -27,8 +27,13 @@ from detector.dataset import Dataset
 from detector.evaluate import zscore_confidence
 from detector.metrics import binary_report, threshold_mean_std, threshold_percentile
 from detector.model import LABELS, PointNetConfig
-from detector.train import fit_pointnet, predict_pointnet
-from inspect_env.simple_objects import SimpleObjectsConfig, generate_simple_objects
+from experiments.thesis.simple_objects import SimpleObjectsConfig, generate_simple_objects
+from experiments.thesis.training import (
+    fit_pointnet,
+    original_config,
+    predict_pointnet,
+    tuned_config,
+)
 
 THESIS = {
     "ch4": {"full": 0.293, "targeted": 0.374, "random": 0.987, "mixed": 0.978},
@@ -134,8 +139,8 @@ def reproduce(
     ae_points = config.autoencoder_points
     random_train = classifiers["random"]
     for chapter, model_config, rule in (
-        ("ch5.2", PointNetConfig.thesis_original(n_points=ae_points), "mean_0.5std"),
-        ("ch6", PointNetConfig.thesis_tuned(n_points=ae_points), "p75"),
+        ("ch5.2", original_config(n_points=ae_points), "mean_0.5std"),
+        ("ch6", tuned_config(n_points=ae_points), "p75"),
     ):
         model = fit_pointnet(
             random_train[1],
@@ -168,7 +173,8 @@ def _write(out: Path, results: dict) -> None:
     lines = [
         "# Thesis reproduction: Simple Objects",
         "",
-        "Written by `python -m inspect_env thesis --out docs/thesis-reproduction`. Sizes (thesis "
+        "Written by `python -m experiments.thesis reproduce --out docs/thesis-reproduction`. "
+        "Sizes (thesis "
         "in brackets): "
         f"{c['train_per_object']} training clouds per object and style (2,000 random), "
         f"{c['test_per_object']} random test clouds per object (1,000), "

@@ -2,7 +2,7 @@
 
 The figures in docs/detector-notes.md ("aggregation does not help") come from::
 
-    python scripts/aggregation_probe.py assets/detector/detector.pt data/test
+    python -m experiments.probes.aggregation assets/detector/detector.pt data/test
 
 It scores every segment of the dataset once and prints, for the mean of the top 1, 3, 5, 10,
 20 and 40 point logits and for the count of positive logits, AUROC / recall at 5 % false
@@ -38,20 +38,16 @@ def point_logits(det: detector.Detector, dataset: Dataset, batch: int = 64) -> l
 
 
 def top_mean(x: np.ndarray, k: int) -> float:
+    """Mean of the ``k`` largest values of ``x``."""
     return float(np.sort(x)[-k:].mean())
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("model")
-    parser.add_argument("data")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    dataset = Dataset(args.data)
-    logits = point_logits(detector.load(args.model), dataset)
+def report(det: detector.Detector, dataset: Dataset) -> list[str]:
+    """Printable lines: per-point AUROC, then AUROC / recall at 5 % FPR per rule and tier."""
+    logits = point_logits(det, dataset)
     damaged, tiers = np.asarray(dataset.damaged), np.asarray(dataset.tiers)
     masks = np.concatenate([dataset[i].damage_mask for i in range(len(dataset))])
-    print(f"per-point AUROC {auroc(np.concatenate(logits), masks):.3f}")
+    lines = [f"per-point AUROC {auroc(np.concatenate(logits), masks):.3f}"]
     rules = {f"top{k}": partial(top_mean, k=k) for k in (1, 3, 5, 10, 20, 40)}
     rules["count>0"] = lambda x: float((x > 0).sum())
     for name, rule in rules.items():
@@ -61,7 +57,18 @@ def main() -> None:
             keep = ~damaged | (tiers == code)
             a, r = auroc(scores[keep], damaged[keep]), tpr_at_fpr(scores[keep], damaged[keep])
             cells.append(f"{tier} {a:.3f}/{r:.2f}")
-        print(name, *cells)
+        lines.append(" ".join([name, *cells]))
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("model")
+    parser.add_argument("data")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    for line in report(detector.load(args.model), Dataset(args.data)):
+        print(line)
 
 
 if __name__ == "__main__":

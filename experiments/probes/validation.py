@@ -4,12 +4,12 @@
 on a damage site, bin it by the most returns it holds on one site and print how often the
 detector flagged it (why the learned detector finds fewer sites than the oracle)::
 
-    python scripts/validation_probe.py segments --episodes 16
+    python -m experiments.probes.validation segments --episodes 16
 
 ``confirm``: recall and false alarms of ``greedy`` and of ``confirm`` at several suspicion
 levels (``ConfirmPolicy.suspect_fraction``)::
 
-    python scripts/validation_probe.py confirm --episodes 32 --fractions 0.3,0.45,0.6,0.8
+    python -m experiments.probes.validation confirm --episodes 32 --fractions 0.3,0.45,0.6,0.8
 
 Episode ``i`` runs on validation layout ``i % 4`` with reset seed ``2,000,100 + i``, away from
 the seeds training evaluates on. Never the held-out stations: these probes choose settings.
@@ -35,9 +35,9 @@ LAYOUTS = 4
 FIRST_SEED = VALIDATION_SEED + 100
 
 
-def _pool(detector: str) -> StationPool:
-    paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
-    return StationPool(paths, detector=detector, scan_budget=20)
+def _pool(detector: str, layouts: Path, budget: int) -> StationPool:
+    paths = pool_layouts(LAYOUTS, layouts, first_seed=VALIDATION_SEED)
+    return StationPool(paths, detector=detector, scan_budget=budget)
 
 
 def segments(env: StationPool, episodes: int) -> None:
@@ -84,15 +84,17 @@ def confirm(env: StationPool, episodes: int, fractions: list[float]) -> None:
         print(f"{name}: recall {recall:.3f}, false alarms {alarms:.2f}, reported {reported:.2f}")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("probe", choices=("segments", "confirm"))
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--detector", default="pointnet")
     parser.add_argument("--fractions", default="0.3,0.45,0.6,0.8", help="confirm: levels")
-    args = parser.parse_args()
+    parser.add_argument("--budget", type=int, default=20, help="scans per episode")
+    parser.add_argument("--layouts", default="runs/layouts", help="cache of the layouts")
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    env = _pool(args.detector)
+    env = _pool(args.detector, Path(args.layouts), args.budget)
     if args.probe == "segments":
         segments(env, args.episodes)
     else:

@@ -4,7 +4,7 @@ The figures in docs/detector-notes.md come from this script, e.g.::
 
     python -m inspect_env capture --stations 160 --scans 12 --seed 1 --out data/train
     python -m inspect_env capture --stations 40 --scans 12 --seed 2 --out data/test
-    python scripts/patch_ae_probe.py data/train data/test --patches 48 --points 64 --hole 24
+    python -m experiments.probes.patch_ae data/train data/test --patches 48 --points 64 --hole 24
 
 It prints one JSON line: steps, final height error, segment AUROC (and recall at 5 % false
 positives) per tier, and per-point AUROC.
@@ -25,10 +25,10 @@ from detector.model import PointNetConfig
 from detector.patch_model import PatchAEConfig
 from detector.patches import PatchConfig, extract_patches
 from detector.scoring import Detector, DetectorNet, ModelConfig, ScoringConfig
-from detector.train import _batch, patch_loss
+from detector.train import patch_loss, resample_batch
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("train")
     parser.add_argument("test")
@@ -38,8 +38,9 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=64, help="points per patch")
     parser.add_argument("--hole", type=int, default=0)
     parser.add_argument("--cloud-points", type=int, default=1024)
-    parser.add_argument("--minutes", type=float, default=4.0)
-    args = parser.parse_args()
+    parser.add_argument("--minutes", type=float, default=4.0, help="training wall time")
+    parser.add_argument("--steps", type=int, default=None, help="stop after this many steps")
+    args = parser.parse_args(argv)
     torch.set_num_threads(2)
     torch.manual_seed(0)
     train, test = Dataset(args.train), Dataset(args.test)
@@ -55,8 +56,10 @@ def main() -> None:
     optimizer = torch.optim.Adam(net.patch_ae.parameters(), lr=1e-3)
     rng = np.random.default_rng(0)
     start, steps, loss = time.monotonic(), 0, torch.zeros(())
-    while time.monotonic() - start < 60 * args.minutes:
-        batch = _batch([normal[i] for i in rng.choice(len(normal), 32)], args.cloud_points, rng, 0)
+    while time.monotonic() - start < 60 * args.minutes and steps != args.steps:
+        batch = resample_batch(
+            [normal[i] for i in rng.choice(len(normal), 32)], args.cloud_points, rng
+        )
         loss = patch_loss(net, extract_patches(batch, model.scoring.patches), model)
         optimizer.zero_grad()
         loss.backward()
