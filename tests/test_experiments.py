@@ -1,0 +1,109 @@
+"""Smoke tests of the research probes (experiments.probes): each runs end to end at toy sizes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from detector.dataset import CloudRecord, write_dataset
+from detector.model import PointNetConfig
+from detector.patch_model import PatchAEConfig
+from detector.patches import PatchConfig
+from detector.scoring import Detector, DetectorNet, ModelConfig, ScoringConfig
+from experiments.probes import aggregation, detector_speed, patch_ae, validation
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+TINY = ModelConfig(
+    classifier=PointNetConfig(n_points=64, base_width=8),
+    patch_ae=PatchAEConfig(widths=(32, 32), latent=8, decoder_widths=(64,), grid=6),
+    scoring=ScoringConfig(n_points=64, patches=PatchConfig(n_patches=8, patch_points=16)),
+)
+
+
+def _records(n: int, seed: int):
+    """Curved patches of skin; every other one damaged (a dent), tiers cycling 1-3."""
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        xy = rng.uniform(-1, 1, (200, 2))
+        z = 0.1 * (xy**2).sum(1)
+        mask = np.zeros(200, bool)
+        if i % 2:
+            mask = np.linalg.norm(xy, axis=1) < 0.3
+            z[mask] -= 0.05
+        points = np.column_stack([xy, z])
+        yield CloudRecord(points, mask, i % 4, bool(i % 2), np.eye(4), tier=1 + (i // 2) % 3)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("probes")
+    for name, seed in (("train", 0), ("test", 1)):
+        write_dataset(
+            root / name,
+            _records(12, seed),
+            generator={"name": "toy"},
+            seed=seed,
+            sources=["toy"],
+            chunk_size=5,
+        )
+    return root
+
+
+def test_aggregation_reports_every_rule(data):
+    from detector.dataset import Dataset
+
+    lines = aggregation.report(Detector(DetectorNet(TINY), threshold=0.5), Dataset(data / "test"))
+    assert lines[0].startswith("per-point AUROC")
+    rules = [line.split()[0] for line in lines[1:]]
+    assert rules == ["top1", "top3", "top5", "top10", "top20", "top40", "count>0"]
+    assert all("easy" in line and "hard" in line for line in lines[1:])
+
+
+def test_patch_ae_probe_trains_and_scores(data, capsys):
+    patch_ae.main(
+        [
+            str(data / "train"),
+            str(data / "test"),
+            "--patches",
+            "8",
+            "--points",
+            "16",
+            "--cloud-points",
+            "64",
+            "--grid",
+            "6",
+            "--latent",
+            "8",
+            "--steps",
+            "2",
+        ]
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert result["steps"] == 2 and result["height_mae_mm"] > 0
+    assert 0 <= result["per_point_auroc"] <= 1 and len(result["medium"]) == 2
+
+
+def test_detector_speed_prints_both_outputs(capsys):
+    detector_speed.main(["--points", "64", "--batch", "2", "--repeats", "1"])
+    out = capsys.readouterr().out
+    assert "Chamfer score on" in out and "Chamfer score off" in out
+    assert out.count("| 2 | damage only |") == 2
+
+
+def test_validation_probes_run_an_episode(tmp_path, capsys):
+    common = [
+        "--episodes",
+        "1",
+        "--detector",
+        "oracle",
+        "--budget",
+        "2",
+        "--layouts",
+        str(tmp_path),
+    ]
+    validation.main(["segments", *common])
+    validation.main(["confirm", *common, "--fractions", "0.5"])
+    out = capsys.readouterr().out
+    assert "1 episodes of greedy" in out
+    assert "greedy: recall" in out and "confirm 0.5: recall" in out
