@@ -9,6 +9,7 @@ clouds.
 
 from pathlib import Path
 
+import assets
 from detector.chamfer import chamfer_distance, nearest_sq_dist
 from detector.checkpoint import (
     Checkpoint,
@@ -29,19 +30,23 @@ from detector.model import (
 )
 from detector.scoring import DamageScore, Detector
 
-SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "assets" / "detector" / "detector.pt"
+SHIPPED_MODEL = assets.path("detector", "detector.pt")
 """Where the shipped detector lives (see its model card, ``assets/detector/README.md``)."""
 
 
-def load(path: str | Path | None = None) -> Detector:
-    """The shipped detector, or the detector checkpoint at ``path``."""
+def load(path: str | Path | None = None, device: str = "auto") -> Detector:
+    """The shipped detector, or the detector checkpoint at ``path``, on ``device``.
+
+    ``device``: ``"auto"`` (CUDA where torch sees a GPU, else CPU), ``"cpu"`` or ``"cuda"``
+    (:func:`detector.device.resolve_device`).
+    """
     path = Path(path) if path is not None else SHIPPED_MODEL
     if path == SHIPPED_MODEL and not path.exists():
         raise FileNotFoundError(
             f"no shipped detector at {path} yet; train one with `python -m detector train` "
             "and pass its best.pt to detector.load(path)"
         )
-    return load_detector(path)
+    return load_detector(path).to(device)
 
 
 __all__ = [

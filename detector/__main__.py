@@ -1,4 +1,4 @@
-"""Command line: ``python -m detector {train,sweep,eval,bench}``."""
+"""Command line: ``python -m detector {train,sweep,eval,bench,score}``."""
 
 from __future__ import annotations
 
@@ -6,7 +6,9 @@ import argparse
 import json
 import sys
 
+from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.parallel import add_ray_arguments
+from detector.scan_scoring import CHUNK_POINTS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,10 +38,32 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     ev.add_argument("--data", required=True, help="dataset folder")
     ev.add_argument("--out", required=True, help="report folder")
+    _device_argument(ev)
 
     bench = sub.add_parser("bench", help="inference throughput and latency")
     bench.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     bench.add_argument("--points", type=int, default=2048)
+    _device_argument(bench)
+
+    sc = sub.add_parser("score", help="score a point cloud file (PLY, NPY): coloured PLY + JSON")
+    sc.add_argument("scan", help="the cloud: .ply, .npy ((N, 3) array), .npz (member points)")
+    sc.add_argument("--out", required=True, help="output folder: <name>-scored.ply, <name>.json")
+    sc.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
+    sc.add_argument(
+        "--sensor",
+        type=float,
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("X", "Y", "Z"),
+        help="scanner position in the cloud's frame, metres (default: the origin, a sensor frame)",
+    )
+    sc.add_argument(
+        "--chunk-points",
+        type=int,
+        default=CHUNK_POINTS,
+        help="clouds with more points are scored in spatial chunks of at most this many",
+    )
+    _device_argument(sc)
 
     args = parser.parse_args(argv)
     try:
@@ -75,14 +99,26 @@ def main(argv: list[str] | None = None) -> int:
             from detector.dataset import Dataset
             from detector.evaluate import evaluate, write_report
 
-            result = evaluate(detector.load(args.model), Dataset(args.data))
+            result = evaluate(detector.load(args.model, args.device), Dataset(args.data))
             report = write_report(result, args.out)
             print(report.read_text())
+        elif args.command == "score":
+            import detector
+            from detector.scan_io import read_cloud
+            from detector.scan_scoring import ScanScoringConfig, score_scan, write_scored
+
+            cloud = read_cloud(args.scan)
+            config = ScanScoringConfig(sensor=tuple(args.sensor), chunk_points=args.chunk_points)
+            model = detector.load(args.checkpoint, args.device)
+            result = score_scan(model, cloud, config)
+            ply, summary = write_scored(result, args.scan, args.out)
+            print(json.dumps(summary, indent=2))
+            print(f"wrote {ply}")
         else:
             import detector
             from detector.bench import run
 
-            for line in run(detector.load(args.model), args.points):
+            for line in run(detector.load(args.model, args.device), args.points):
                 print(line)
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
@@ -105,6 +141,16 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
         "--top-k", type=int, default=20, help="highest point scores averaged into a cloud's score"
     )
     parser.add_argument("--seed", type=int, default=0)
+    _device_argument(parser)
+
+
+def _device_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--device",
+        choices=DEVICES,
+        default=DEFAULT_DEVICE,
+        help="auto: CUDA where torch sees a GPU, else CPU",
+    )
 
 
 def _training(args: argparse.Namespace, base_width: int = 32, learning_rate: float = 1e-3):
@@ -124,6 +170,7 @@ def _training(args: argparse.Namespace, base_width: int = 32, learning_rate: flo
         patience=args.patience,
         max_minutes=args.max_minutes,
         seed=args.seed,
+        device=args.device,
     )
     return model, config
 

@@ -146,7 +146,7 @@ def classifier_input(sampled: torch.Tensor, n_points: int) -> torch.Tensor:
     """
     n = sampled.shape[1]
     if n_points < n:
-        sampled = sampled[:, torch.linspace(0, n - 1, n_points).long()]
+        sampled = sampled[:, torch.linspace(0, n - 1, n_points, device=sampled.device).long()]
     return normalize_clouds(sampled)[0]
 
 
@@ -239,10 +239,21 @@ class Detector:
         metadata: dict | None = None,
     ) -> None:
         self.net = net.eval()
+        self.device = next(net.parameters()).device
+        """Where the networks run (:meth:`to`); scores come back as numpy arrays either way."""
         self.config = net.config.scoring
         self.threshold = float(threshold)
         self.thresholds = dict(thresholds or {"default": self.threshold})
         self.metadata = dict(metadata or {})
+
+    def to(self, device: str | torch.device = "auto") -> Detector:
+        """Move the networks to ``device`` (``auto``, ``cpu``, ``cuda``; see
+        :func:`detector.device.resolve_device`); returns ``self``."""
+        from detector.device import resolve_device
+
+        self.device = resolve_device(device)
+        self.net.to(self.device)
+        return self
 
     def score(self, points: np.ndarray) -> DamageScore:
         """Score one cloud (N, 3), metres, in a sensor frame."""
@@ -262,14 +273,15 @@ class Detector:
         arrays = [_as_cloud(c, i) for i, c in enumerate(clouds)]
         n = self.config.n_points
         sampled = torch.from_numpy(np.stack([canonical_resample(a, n) for a in arrays]))
+        sampled = sampled.to(self.device)
         probs = np.full((len(arrays), len(LABELS)), np.nan, dtype=np.float32)
         recon = np.full(len(arrays), np.nan)
         if classify:
             normalized = classifier_input(sampled, self.net.config.classifier.n_points)
             out = self.net.classifier(normalized)
-            probs = torch.softmax(out.logits, dim=-1).numpy()
+            probs = torch.softmax(out.logits, dim=-1).cpu().numpy()
             if out.reconstruction is not None and self.config.reconstruction_score:
-                recon = chamfer_distance(normalized, out.reconstruction).numpy()
+                recon = chamfer_distance(normalized, out.reconstruction).cpu().numpy()
         patches, heights = patch_surfaces(self.net, sampled, self.config.patches)
         results = []
         for i, a in enumerate(arrays):
@@ -278,10 +290,10 @@ class Detector:
                 self.net,
                 patches.rows(slice(i, i + 1)),
                 heights[i : i + 1],
-                torch.from_numpy(a)[None],
+                torch.from_numpy(a)[None].to(self.device),
             )
-            point_logits = logits[0].numpy()
-            point_depths = residual[0].clamp_min(0.0).numpy()
+            point_logits = logits[0].cpu().numpy()
+            point_depths = residual[0].clamp_min(0.0).cpu().numpy()
             k = min(self.config.top_k, len(a))
             score = float(_sigmoid(np.sort(point_logits)[-k:].mean()))
             results.append(

@@ -38,6 +38,7 @@ from tqdm import tqdm
 
 from detector.chamfer import chamfer_distance
 from detector.dataset import LABELS, Dataset
+from detector.device import DEFAULT_DEVICE, resolve_device
 from detector.metrics import threshold_at_fpr, threshold_mean_std, threshold_percentile
 from detector.model import PointNet
 from detector.patch_model import surface_height
@@ -72,9 +73,12 @@ class TrainConfig:
     seed: int = 0
     max_minutes: float = 30.0
     """Stop after this much wall time (the epoch in progress finishes)."""
+    device: str = DEFAULT_DEVICE
+    """``auto`` (CUDA where torch sees a GPU, else CPU), ``cpu`` or ``cuda``."""
 
     def __post_init__(self) -> None:
         check_finite_fields(self)
+        resolve_device(self.device, "TrainConfig.device")
         checks = {
             "epochs": self.epochs >= 1,
             "batch_size": self.batch_size >= 2,
@@ -137,7 +141,7 @@ def point_loss(
         heights = patch_heights(net, patches, config.scoring.patches)
     _, logits = point_outputs(net, patches, heights, sampled)
     return F.binary_cross_entropy_with_logits(
-        logits, mask.float(), pos_weight=torch.tensor(pos_weight)
+        logits, mask.float(), pos_weight=torch.tensor(pos_weight, device=logits.device)
     )
 
 
@@ -150,9 +154,11 @@ def patch_loss(
     """Mean absolute height error of the patch autoencoder on ``patches``, metres."""
     b, p, k, _ = patches.local.shape
     local = patches.local.reshape(b * p, k, 3)
-    angle = torch.rand(b * p, generator=generator) * (2 * math.pi)
+    # drawn on the CPU (the generator's device), so every device sees the same augmentation
+    angle = torch.rand(b * p, generator=generator).to(local.device) * (2 * math.pi)
     cos, sin = torch.cos(angle), torch.sin(angle)
-    flip = torch.where(torch.rand(b * p, generator=generator) < 0.5, -1.0, 1.0)
+    coin = torch.rand(b * p, generator=generator).to(local.device)
+    flip = torch.where(coin < 0.5, -1.0, 1.0)
     x, y = local[..., 0], local[..., 1] * flip[:, None]
     xy = torch.stack([cos[:, None] * x - sin[:, None] * y, sin[:, None] * x + cos[:, None] * y], -1)
     augmented = torch.cat([xy, local[..., 2:]], dim=-1)
@@ -213,7 +219,8 @@ def train(
     n_val = max(2, int(round(len(clouds) * config.val_fraction)))
     train_idx = np.arange(len(clouds) - n_val)
     val_idx = np.arange(len(clouds) - n_val, len(clouds))
-    net = DetectorNet(model)
+    device = resolve_device(config.device, "TrainConfig.device")
+    net = DetectorNet(model).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     start_epoch, best, stale, minutes_before = 0, math.inf, 0, 0.0
     rng = np.random.default_rng([config.seed, 0])
@@ -243,16 +250,17 @@ def train(
             sampled, mask = _masked_batch(
                 [clouds[i] for i in batch], [masks[i] for i in batch], n, rng, config.jitter
             )
-            normal = torch.from_numpy(~damaged[batch])
+            sampled, mask = sampled.to(device), mask.to(device)
+            normal = torch.from_numpy(~damaged[batch]).to(device)
             c_loss, accuracy = classifier_loss(
                 net.classifier,
                 sampled,
-                torch.from_numpy(labels[batch]),
+                torch.from_numpy(labels[batch]).to(device),
                 normal,
                 config.chamfer_weight,
             )
             patches = extract_patches(sampled, model.scoring.patches)
-            p_loss = torch.zeros(())
+            p_loss = torch.zeros((), device=device)
             if normal.any():
                 p_loss = patch_loss(net, patches.rows(normal), model)
             h_loss = point_loss(net, patches, sampled, mask, model, config.damage_pos_weight)
@@ -330,12 +338,18 @@ def _validate(
         sampled, mask = _masked_batch(
             [clouds[j] for j in batch], [masks[j] for j in batch], model.scoring.n_points, rng, 0.0
         )
-        normal = torch.from_numpy(~damaged[batch])
+        device = next(net.parameters()).device
+        sampled, mask = sampled.to(device), mask.to(device)
+        normal = torch.from_numpy(~damaged[batch]).to(device)
         patches = extract_patches(sampled, model.scoring.patches)
         h_loss = point_loss(net, patches, sampled, mask, model, config.damage_pos_weight)
         h_losses.append(float(h_loss) * len(batch))
         c_loss, accuracy = classifier_loss(
-            net.classifier, sampled, torch.from_numpy(labels[batch]), normal, config.chamfer_weight
+            net.classifier,
+            sampled,
+            torch.from_numpy(labels[batch]).to(device),
+            normal,
+            config.chamfer_weight,
         )
         c_losses.append(float(c_loss) * len(batch))
         correct += accuracy * len(batch)

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from detector.device import DEFAULT_DEVICE, resolve_device
 from detector.validation import check_choice, check_int, check_real, is_real
 from inspect_env.damage import TIERS, DamageConfig
 from inspect_env.env.detectors import DETECTOR_NAMES
@@ -75,6 +76,9 @@ class InspectStationConfig:
     """torch threads while a learned detector scores a step's segments. 1 is the robust choice
     where other processes share the cores (vector envs, training); 2 are faster on an idle
     2-core machine (``python -m inspect_env bench-env`` measures both)."""
+    detector_device: str = DEFAULT_DEVICE
+    """Where a learned detector named by ``detector`` runs: ``auto`` (CUDA where torch sees a
+    GPU, else CPU), ``cpu`` or ``cuda``."""
     reward_found: float = 1.0
     """Reward per damage site found."""
     reward_false_alarm: float = 0.25
@@ -109,6 +113,7 @@ class InspectStationConfig:
         object.__setattr__(self, "damage_sites", n_sites)
         check_choice(_OWNER, "damage_tier", self.damage_tier, tuple(sorted(TIERS)))
         _check_detector(self.detector)
+        resolve_device(self.detector_device, f"{_OWNER}.detector_device")
         check_choice(_OWNER, "action_mode", self.action_mode, ACTION_MODES)
         check_choice(_OWNER, "obs_mode", self.obs_mode, OBS_MODES)
         check_choice(_OWNER, "finding", self.finding, FINDING_RULES)

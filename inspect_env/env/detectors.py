@@ -296,8 +296,13 @@ def resolve_detector(
     range_noise: float,
     nominal_sigmas: float,
     threads: int = 1,
+    device: str = "auto",
 ) -> SegmentDetector:
-    """The detector a config's ``detector`` field names (see the module docstring)."""
+    """The detector a config's ``detector`` field names (see the module docstring).
+
+    ``device`` (``auto``, ``cpu``, ``cuda``) is where a learned detector loaded here runs; a
+    detector object is used where it already is.
+    """
     if hasattr(value, "score_batch"):
         return BatchDetector(value, name=type(value).__name__, threads=threads)
     if value == "oracle":
@@ -308,10 +313,10 @@ def resolve_detector(
 
     if value == "pointnet":
         try:
-            return BatchDetector(detector.load(), name="pointnet", threads=threads)
+            return BatchDetector(detector.load(device=device), name="pointnet", threads=threads)
         except FileNotFoundError as error:
             raise FileNotFoundError(
                 f"{error}. Until the shipped detector exists, pass detector='oracle' or "
                 "detector='nominal' (or a checkpoint path) to InspectStation-v1"
             ) from None
-    return BatchDetector(detector.load(Path(value)), name=str(value), threads=threads)
+    return BatchDetector(detector.load(Path(value), device), name=str(value), threads=threads)

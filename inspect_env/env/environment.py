@@ -152,6 +152,7 @@ class InspectStationEnv(gym.Env):
             cfg.lidar.range_noise,
             cfg.nominal_sigmas,
             cfg.detector_threads,
+            cfg.detector_device,
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._independent = bool(self._detector.independent_returns)

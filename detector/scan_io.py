@@ -1,0 +1,137 @@
+"""Point-cloud files in and out: a user's scan read and checked, a scored cloud written as PLY.
+
+Read (:func:`read_cloud`): ``.ply`` (any PLY trimesh reads: a point cloud, or a mesh whose
+vertices are taken), ``.npy`` (an ``(N, 3)`` float array) and ``.npz`` (member ``points``).
+PCD is not read: no well-kept reader is a dependency; convert it to PLY first (e.g. with
+Open3D or PCL's ``pcl_pcd2ply``). Every cloud is checked before it is scored; a bad one raises
+a ``ValueError`` that names the file and what is wrong (shape, dtype, NaN or infinite points,
+too few points).
+
+Write (:func:`write_scored_ply`): a binary PLY with the points, an RGB colour per point from
+its damage probability (grey-blue at 0 through yellow to red at 1) and the probability itself
+as the float vertex property ``damage_probability``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from detector.dataset import atomic_write
+from detector.scoring import MIN_POINTS
+
+SUFFIXES = (".ply", ".npy", ".npz")
+"""File types :func:`read_cloud` reads."""
+
+PROBABILITY_PROPERTY = "damage_probability"
+"""Name of the PLY vertex property holding each point's damage probability."""
+
+_COLOUR_STOPS = np.array(
+    [[0.0, 150, 160, 175], [0.5, 240, 200, 40], [1.0, 215, 25, 28]], dtype=np.float64
+)
+"""(probability, red, green, blue) stops of the colour ramp, linearly interpolated."""
+
+
+def read_cloud(path: str | Path) -> np.ndarray:
+    """The ``(N, 3)`` float64 points of the cloud file at ``path``, checked.
+
+    Raises
+    ------
+    FileNotFoundError
+        No file at ``path``.
+    ValueError
+        An unsupported suffix, a file the reader cannot parse, or a cloud that fails
+        :func:`check_cloud`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no point cloud file at {path}")
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise ValueError(
+            f"{path}: unsupported file type {suffix!r}; supported: {', '.join(SUFFIXES)} "
+            "(convert PCD or LAS files to PLY first)"
+        )
+    try:
+        points = _read(path, suffix)
+    except (OSError, ValueError, KeyError, EOFError) as error:
+        raise ValueError(f"{path}: cannot read it as {suffix[1:].upper()}: {error}") from None
+    return check_cloud(points, str(path))
+
+
+def _read(path: Path, suffix: str) -> np.ndarray:
+    if suffix == ".npy":
+        return np.load(path, allow_pickle=False)
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as data:
+            if "points" not in data:
+                raise KeyError(f"no member 'points' (members: {', '.join(data.files) or 'none'})")
+            return data["points"]
+    import trimesh
+
+    loaded = trimesh.load(path, file_type="ply", process=False)
+    vertices = getattr(loaded, "vertices", None)
+    if vertices is None:
+        raise ValueError(f"trimesh read a {type(loaded).__name__}, not a point cloud or mesh")
+    return np.asarray(vertices)
+
+
+def check_cloud(points: np.ndarray, where: str = "cloud") -> np.ndarray:
+    """``points`` as float64 ``(N, 3)``, or a ``ValueError`` naming ``where`` and the problem.
+
+    Checks, in order: a floating-point dtype, shape ``(N, 3)``, at least
+    :data:`~detector.scoring.MIN_POINTS` points, every coordinate finite.
+    """
+    points = np.asarray(points)
+    if not np.issubdtype(points.dtype, np.floating):
+        raise ValueError(
+            f"{where}: points must be floating point (float16/32/64), got dtype {points.dtype}"
+        )
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(
+            f"{where}: points must be an (N, 3) array of x, y, z, got shape {points.shape}"
+        )
+    if len(points) < MIN_POINTS:
+        raise ValueError(f"{where}: needs at least {MIN_POINTS} points, got {len(points)}")
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{where}: {int(bad.sum())} of {len(points)} points have NaN or infinite "
+            f"coordinates (first: point {first}, {points[first].tolist()}); remove them first"
+        )
+    return points.astype(np.float64)
+
+
+def probability_colours(probability: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` uint8 RGB of damage probabilities in [0, 1] on the module's colour ramp."""
+    p = np.clip(np.asarray(probability, np.float64), 0.0, 1.0)
+    channels = [np.interp(p, _COLOUR_STOPS[:, 0], _COLOUR_STOPS[:, c]) for c in (1, 2, 3)]
+    return np.round(np.stack(channels, axis=1)).astype(np.uint8)
+
+
+def write_scored_ply(path: str | Path, points: np.ndarray, probability: np.ndarray) -> Path:
+    """Write ``points`` (N, 3) coloured by ``probability`` (N,) as a binary PLY at ``path``.
+
+    Written atomically (:func:`detector.dataset.atomic_write`): a PLY that exists is complete.
+    """
+    import trimesh
+
+    points = np.asarray(points, np.float64)
+    probability = np.asarray(probability, np.float32)
+    if probability.shape != (len(points),):
+        raise ValueError(
+            f"probability must have shape ({len(points)},) to match points, got {probability.shape}"
+        )
+    rgba = np.concatenate(
+        [probability_colours(probability), np.full((len(points), 1), 255, np.uint8)], axis=1
+    )
+    cloud = trimesh.Trimesh(
+        vertices=points, faces=np.zeros((0, 3), int), vertex_colors=rgba, process=False
+    )
+    cloud.vertex_attributes[PROBABILITY_PROPERTY] = probability
+    path = Path(path)
+    data = cloud.export(file_type="ply", encoding="binary")
+    atomic_write(path, lambda f: f.write(data))
+    return path

@@ -1,0 +1,214 @@
+"""Scoring a scan from anywhere (``python -m detector score``): chunks, per-point probabilities.
+
+The detector was trained on LiDAR segments of at most 16,384 returns (one 128 x 128 raster)
+spanning 0.6-3.7 m, points in the sensor frame. A user's cloud may be far larger, so:
+
+1. The cloud is moved so that the scanner sits at the origin (``sensor``; the patches' normals
+   are turned towards it).
+2. It is split into spatial chunks by recursive median cuts across its longest axis until a
+   chunk holds at most ``chunk_points`` points and spans at most ``chunk_extent`` metres.
+3. Each chunk is scored together with its surroundings: the points within ``margin`` x the
+   chunk's span of its bounding box join it as context (so no crater is cut in half at a
+   chunk border), and only the chunk's own points take their probabilities from that run.
+   Every point of the cloud thus gets exactly one probability.
+4. The cloud's score is the highest chunk score (a cloud is flagged when any chunk is).
+
+A cloud within both limits is one chunk and is scored exactly as ``Detector.score`` scores it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from detector.dataset import atomic_write
+from detector.scoring import MIN_POINTS
+from detector.validation import check_finite_fields
+
+if TYPE_CHECKING:
+    from detector.scoring import Detector
+
+CHUNK_POINTS = 16384
+"""Default largest chunk: the most returns of a training segment (one 128 x 128 raster)."""
+
+CHUNK_EXTENT = 4.0
+"""Default largest chunk span, metres (training segments span up to about 3.7 m)."""
+
+
+@dataclass(frozen=True)
+class ScanScoringConfig:
+    """How a user's cloud is cut and scored (validated; see the module docstring)."""
+
+    sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Scanner position in the cloud's frame, metres."""
+    chunk_points: int = CHUNK_POINTS
+    chunk_extent: float = CHUNK_EXTENT
+    margin: float = 0.1
+    """Context around a chunk, as a fraction of its longest span."""
+    batch: int = 16
+    """Chunks scored together."""
+
+    def __post_init__(self) -> None:
+        check_finite_fields(self)
+        if len(self.sensor) != 3:
+            raise ValueError(f"ScanScoringConfig.sensor must be 3 numbers, got {self.sensor!r}")
+        checks = {
+            "chunk_points": self.chunk_points >= 2 * MIN_POINTS,
+            "chunk_extent": self.chunk_extent > 0,
+            "margin": 0 <= self.margin <= 1,
+            "batch": self.batch >= 1,
+        }
+        allowed = {
+            "chunk_points": f">= {2 * MIN_POINTS}",
+            "chunk_extent": "> 0",
+            "margin": "in [0, 1]",
+            "batch": ">= 1",
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(
+                    f"ScanScoringConfig.{name} must be {allowed[name]}, got {getattr(self, name)!r}"
+                )
+
+
+@dataclass(frozen=True)
+class ScanScore:
+    """A scored user cloud."""
+
+    points: np.ndarray
+    """(N, 3) the cloud as given (its own frame)."""
+    point_scores: np.ndarray
+    """(N,) damage probability of every point."""
+    chunk: np.ndarray
+    """(N,) index of the chunk each point was scored in."""
+    chunk_scores: np.ndarray
+    """(C,) each chunk's cloud score."""
+    score: float
+    """The cloud's score: the highest chunk score."""
+    threshold: float
+    config: ScanScoringConfig
+    checkpoint: str
+    """The detector's checkpoint file ("" where it was not loaded from one)."""
+
+    @property
+    def is_damaged(self) -> bool:
+        return self.score > self.threshold
+
+
+def split_chunks(
+    points: np.ndarray, max_points: int = CHUNK_POINTS, max_extent: float = CHUNK_EXTENT
+) -> list[np.ndarray]:
+    """Indices of spatial chunks of ``points`` (N, 3) that partition it (see module docstring).
+
+    Deterministic: a chunk is cut at the median of its longest axis (stable sort), and chunks
+    of fewer than ``2 * MIN_POINTS`` points are never cut.
+    """
+    out: list[np.ndarray] = []
+    stack = [np.arange(len(points))]
+    while stack:
+        index = stack.pop()
+        part = points[index]
+        span = np.ptp(part, axis=0)
+        too_big = len(index) > max_points or span.max() > max_extent
+        if not too_big or len(index) < 2 * MIN_POINTS:
+            out.append(index)
+            continue
+        order = np.argsort(part[:, int(span.argmax())], kind="stable")
+        half = len(index) // 2
+        stack += [index[order[half:]], index[order[:half]]]  # low half popped first
+    return out
+
+
+def score_scan(
+    detector: Detector, points: np.ndarray, config: ScanScoringConfig | None = None
+) -> ScanScore:
+    """Score every point of a cloud (N, 3) of any size with ``detector`` (module docstring)."""
+    from detector.scan_io import check_cloud
+
+    config = config or ScanScoringConfig()
+    cloud = check_cloud(points)
+    local = (cloud - np.asarray(config.sensor, np.float64)).astype(np.float32)
+    chunks = split_chunks(local, config.chunk_points, config.chunk_extent)
+    point_scores = np.zeros(len(local), np.float32)
+    chunk_of = np.zeros(len(local), np.int64)
+    chunk_scores = np.zeros(len(chunks))
+    for start in range(0, len(chunks), config.batch):
+        batch = chunks[start : start + config.batch]
+        inputs = [local[_with_context(local, index, config.margin)] for index in batch]
+        results = detector.score_batch(inputs, classify=False)
+        for c, (index, result) in enumerate(zip(batch, results, strict=True)):
+            point_scores[index] = result.point_scores[: len(index)]  # the chunk's own points
+            chunk_of[index] = start + c
+            chunk_scores[start + c] = result.score
+    return ScanScore(
+        points=cloud,
+        point_scores=point_scores,
+        chunk=chunk_of,
+        chunk_scores=chunk_scores,
+        score=float(chunk_scores.max()),
+        threshold=float(detector.threshold),
+        config=config,
+        checkpoint=str(detector.metadata.get("path", "")),
+    )
+
+
+def _with_context(points: np.ndarray, index: np.ndarray, margin: float) -> np.ndarray:
+    """Indices of the chunk ``index`` (first, in order) and then of the points within
+    ``margin`` x its longest span of its bounding box."""
+    part = points[index]
+    lo, hi = part.min(axis=0), part.max(axis=0)
+    pad = margin * float((hi - lo).max())
+    if pad <= 0 or len(index) == len(points):
+        return index
+    near = np.all((points >= lo - pad) & (points <= hi + pad), axis=1)
+    near[index] = False
+    return np.concatenate([index, np.flatnonzero(near)])
+
+
+def checkpoint_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a checkpoint file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def summary(result: ScanScore, scan: str | Path) -> dict:
+    """The JSON summary of a scored scan: score, threshold, flag, counts, checkpoint hash."""
+    checkpoint = result.checkpoint
+    return {
+        "scan": str(scan),
+        "n_points": int(len(result.points)),
+        "score": result.score,
+        "threshold": result.threshold,
+        "flagged": result.is_damaged,
+        "fraction_above_0.5": float((result.point_scores > 0.5).mean()),
+        "n_chunks": int(len(result.chunk_scores)),
+        "chunk_scores": [float(s) for s in result.chunk_scores],
+        "checkpoint": checkpoint,
+        "checkpoint_sha256": checkpoint_sha256(checkpoint) if checkpoint else None,
+        "config": {**asdict(result.config), "sensor": list(result.config.sensor)},
+    }
+
+
+def write_scored(result: ScanScore, scan: str | Path, out: str | Path) -> tuple[Path, dict]:
+    """Write ``<name>-scored.ply`` and ``<name>.json`` of a scored scan under ``out``.
+
+    Returns the PLY's path and the summary written to the JSON file.
+    """
+    from detector.scan_io import write_scored_ply
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = Path(scan).stem
+    ply = write_scored_ply(out / f"{name}-scored.ply", result.points, result.point_scores)
+    data = summary(result, scan)
+    text = json.dumps(data, indent=2) + "\n"
+    atomic_write(out / f"{name}.json", lambda f: f.write(text.encode("utf-8")))
+    return ply, data

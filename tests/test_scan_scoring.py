@@ -1,0 +1,138 @@
+"""Scoring a user's scan: file reading and checks, chunked scoring, the PLY and JSON outputs."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from detector.__main__ import main
+from detector.checkpoint import save_detector
+from detector.scan_io import PROBABILITY_PROPERTY, probability_colours, read_cloud
+from detector.scan_scoring import ScanScoringConfig, score_scan, split_chunks
+from detector.scoring import Detector, DetectorNet
+from tests.test_detector import TINY, skin
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+@pytest.fixture(scope="module")
+def tiny_detector():
+    torch.manual_seed(0)
+    return Detector(DetectorNet(TINY), threshold=0.5)
+
+
+@pytest.fixture
+def cloud():
+    points, _ = skin(np.random.default_rng(3), n=500, dent=0.03)
+    return points.astype(np.float64)
+
+
+def test_score_command_writes_a_coloured_ply_and_a_summary(tmp_path, tiny_detector, cloud):
+    checkpoint = save_detector(tmp_path / "det.pt", tiny_detector, {})
+    np.save(tmp_path / "scan.npy", cloud)
+    out = tmp_path / "out"
+    assert (
+        main(
+            [
+                "score",
+                str(tmp_path / "scan.npy"),
+                "--out",
+                str(out),
+                "--checkpoint",
+                str(checkpoint),
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
+    expected = tiny_detector.score(cloud.astype(np.float32))  # one chunk: the plain score
+    ply = trimesh.load(out / "scan-scored.ply", process=False)
+    assert len(ply.vertices) == len(cloud)
+    np.testing.assert_allclose(ply.vertices, cloud, atol=1e-6)
+    probability = ply.metadata["_ply_raw"]["vertex"]["data"][PROBABILITY_PROPERTY]
+    np.testing.assert_allclose(probability, expected.point_scores, rtol=1e-6)
+    np.testing.assert_array_equal(ply.colors[:, :3], probability_colours(probability))
+    summary = json.loads((out / "scan.json").read_text())
+    assert summary["n_points"] == len(cloud) and summary["n_chunks"] == 1
+    assert summary["score"] == pytest.approx(expected.score)
+    assert summary["threshold"] == 0.5 and summary["flagged"] == (expected.score > 0.5)
+    assert summary["fraction_above_0.5"] == pytest.approx((expected.point_scores > 0.5).mean())
+    assert len(summary["checkpoint_sha256"]) == 64
+
+
+def test_a_ply_scan_reads_back_its_points(tmp_path, cloud):
+    trimesh.PointCloud(cloud).export(tmp_path / "scan.ply")
+    np.testing.assert_allclose(read_cloud(tmp_path / "scan.ply"), cloud, atol=1e-6)
+
+
+def test_chunks_partition_the_cloud_within_their_limits(cloud):
+    chunks = split_chunks(cloud, max_points=100, max_extent=0.5)
+    index = np.concatenate(chunks)
+    assert sorted(index.tolist()) == list(range(len(cloud)))
+    for chunk in chunks:
+        assert len(chunk) <= 100 and np.ptp(cloud[chunk], axis=0).max() <= 0.5
+
+
+def test_a_large_cloud_is_scored_in_chunks_and_every_point_gets_a_probability(tiny_detector, cloud):
+    result = score_scan(tiny_detector, cloud, ScanScoringConfig(chunk_points=128))
+    assert len(result.chunk_scores) >= 4
+    assert result.point_scores.shape == (len(cloud),)
+    assert np.all((result.point_scores > 0) & (result.point_scores < 1))
+    assert result.score == result.chunk_scores.max()
+    # a point's probability is the one its chunk (with its context) gave it
+    first = result.chunk == 0
+    assert 0 < first.sum() < len(cloud)
+
+
+def test_the_sensor_position_moves_the_cloud_into_the_sensor_frame(tiny_detector, cloud):
+    sensor = (5.0, -2.0, 1.0)
+    moved = score_scan(tiny_detector, cloud + sensor, ScanScoringConfig(sensor=sensor))
+    plain = score_scan(tiny_detector, cloud)
+    np.testing.assert_allclose(moved.point_scores, plain.point_scores, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("array", "message"),
+    [
+        (np.zeros((10, 3)), "at least 16 points"),
+        (np.zeros((100, 4)), r"\(N, 3\) array of x, y, z, got shape \(100, 4\)"),
+        (np.zeros((100, 3), np.int64), "floating point .* got dtype int64"),
+        (np.where(np.arange(300).reshape(100, 3) == 7, np.nan, 1.0), "1 of 100 points .* point 2"),
+        (np.full((100, 3), np.inf), "100 of 100 points have NaN or infinite"),
+    ],
+)
+def test_bad_clouds_are_refused_naming_the_problem(tmp_path, array, message):
+    np.save(tmp_path / "bad.npy", array)
+    with pytest.raises(ValueError, match=message):
+        read_cloud(tmp_path / "bad.npy")
+
+
+def test_bad_files_are_refused_naming_the_problem(tmp_path):
+    (tmp_path / "scan.pcd").write_text("# .PCD v0.7\n")
+    with pytest.raises(ValueError, match="unsupported file type '.pcd'"):
+        read_cloud(tmp_path / "scan.pcd")
+    np.savez(tmp_path / "scan.npz", xyz=np.zeros((20, 3)))
+    with pytest.raises(ValueError, match="no member 'points' .*xyz"):
+        read_cloud(tmp_path / "scan.npz")
+    (tmp_path / "broken.npy").write_bytes(b"not numpy")
+    with pytest.raises(ValueError, match="broken.npy: cannot read it as NPY"):
+        read_cloud(tmp_path / "broken.npy")
+    with pytest.raises(FileNotFoundError):
+        read_cloud(tmp_path / "missing.ply")
+
+
+def test_the_command_reports_a_bad_scan_without_a_traceback(tmp_path, capsys):
+    np.save(tmp_path / "bad.npy", np.zeros((5, 3)))
+    assert main(["score", str(tmp_path / "bad.npy"), "--out", str(tmp_path / "o")]) == 2
+    assert "at least 16 points" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("chunk_points", 10), ("margin", 2.0), ("chunk_extent", 0.0)]
+)
+def test_scan_scoring_config_names_a_bad_field(field, value):
+    with pytest.raises(ValueError, match=f"ScanScoringConfig.{field}"):
+        ScanScoringConfig(**{field: value})
