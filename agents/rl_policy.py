@@ -7,10 +7,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+import assets
 from agents.features import ViewpointFeatures
 from agents.policies.base import Action, Observation
 
-SHIPPED = Path(__file__).resolve().parent.parent / "assets" / "agents" / "ppo.zip"
+SHIPPED = assets.path("agents", "ppo.zip")
 """The shipped PPO policy (see ``assets/agents/README.md``)."""
 
 

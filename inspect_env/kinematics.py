@@ -20,6 +20,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+import assets
+
 ARM_JOINTS: tuple[str, ...] = (
     "shoulder_roll",
     "shoulder_yaw",
@@ -37,7 +39,7 @@ LIDAR_SITE = "lidar"
 ARM_BASE_BODY = "arm_base"
 """Root body of the arm (welded to the world at the mount pose)."""
 
-ARM_XML: Path = Path(__file__).resolve().parents[1] / "assets" / "arm" / "canadarm.xml"
+ARM_XML: Path = assets.path("arm", "canadarm.xml")
 """Path of the arm MJCF."""
 
 HOME_QPOS: tuple[float, ...] = (0.0, 0.0, math.pi / 6, math.pi / 2, -math.pi / 6, 0.0, math.pi / 2)

@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+import assets
 from inspect_env.shapes import SHAPES, cached_mesh, check_shape, sample_surface, signed_distance
 
-STATIONS_DIR = Path(__file__).resolve().parents[1] / "assets" / "stations"
+STATIONS_DIR = assets.path("stations")
 """Where the shipped layouts live (``load_layout(name)`` looks here)."""
 
 ARM_REACH = 8.5

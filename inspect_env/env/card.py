@@ -20,8 +20,14 @@ from pathlib import Path
 from inspect_env.env.config import InspectStationConfig
 from inspect_env.env.evidence import EvidenceConfig
 
-PAGE = Path(__file__).resolve().parents[2] / "docs" / "environment.md"
-"""The env card in a source checkout."""
+CHECKOUT = Path(__file__).resolve().parents[2]
+"""The repository root, where this module runs from a source checkout (or an editable install)."""
+
+PAGE: Path | None = (
+    CHECKOUT / "docs" / "environment.md" if (CHECKOUT / "pyproject.toml").is_file() else None
+)
+"""The env card of the source checkout; None where inspect_env is installed from a wheel (the
+card, like all of ``docs/``, is only in the repository: only the ``env-card`` command needs it)."""
 
 TABLES = {"arguments": InspectStationConfig, "evidence": EvidenceConfig}
 """Generated tables of the env card: marker name -> config dataclass."""
@@ -102,12 +108,18 @@ def render_page(text: str) -> str:
     return text
 
 
-def update_page(path: str | Path = PAGE, check: bool = False) -> bool:
+def update_page(path: str | Path | None = PAGE, check: bool = False) -> bool:
     """Rewrite the generated tables of the page at ``path``; True when it was up to date.
 
-    With ``check=True`` nothing is written. Raises ``ValueError`` when there is no page at
-    ``path`` or it lacks a table's markers.
+    With ``check=True`` nothing is written. Raises ``ValueError`` when ``path`` is None outside
+    a source checkout, when there is no page at ``path`` or when it lacks a table's markers.
     """
+    if path is None:
+        raise ValueError(
+            f"the env card docs/environment.md is part of a source checkout, and inspect_env "
+            f"runs from {CHECKOUT / 'inspect_env'}, an install without one: run env-card in a "
+            "checkout of the repository, or pass the page's path (--page)"
+        )
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"no env card at {path} (a source checkout has docs/environment.md)")
