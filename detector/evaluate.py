@@ -4,13 +4,16 @@ Figures: classification accuracy and confusion matrix; damaged-vs-normal detecti
 specificity, precision at the calibrated threshold and at the thesis's rules; AUROC, AUPR and
 recall at 5 % false positives, threshold-free) overall, per damage tier (that tier's damaged
 clouds against every normal cloud) and per class; per-point AUROC of the point scores against
-the per-point damage masks (localisation); and the thesis's Ch. 5.1 baseline, the Z-score of
-the classifier's confidence, as a second scorer.
+the per-point damage masks (localisation) and their reliability (calibration) table: bins of
+predicted point probability against the observed share of points on damage, with the
+expected calibration error; and the thesis's Ch. 5.1 baseline, the Z-score of the
+classifier's confidence, as a second scorer.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,7 @@ from detector.metrics import (
     auroc,
     binary_report,
     confusion_matrix,
+    reliability,
     roc_curve,
     threshold_at_fpr,
 )
@@ -138,6 +142,9 @@ def evaluate(detector: Detector, dataset) -> dict:
             result["zscore_baseline"] = binary_report(z, damaged, 1.0).to_dict()
     if s["point_mask"].any() and not s["point_mask"].all():
         result["per_point_auroc"] = auroc(s["point_scores"], s["point_mask"])
+    if len(s["point_mask"]):
+        bins, ece = reliability(s["point_scores"], s["point_mask"])
+        result["point_reliability"] = {"ece": ece, "bins": [asdict(b) for b in bins]}
     result["_scores"] = s
     return result
 
@@ -210,7 +217,25 @@ def _markdown(result: dict, title: str) -> str:
             lines.append(f"| {tier} | " + " | ".join(cells) + " |")
     if "per_point_auroc" in result:
         lines += ["", f"Per-point AUROC (localisation): **{result['per_point_auroc']:.4f}**"]
-    lines += ["", "![confusion](confusion.png) ![roc](roc.png)", "", "![scores](scores.png)", ""]
+    if "point_reliability" in result:
+        rel = result["point_reliability"]
+        lines += [
+            "",
+            "Reliability of the per-point damage probabilities (expected calibration error "
+            f"over these bins: **{rel['ece']:.4f}**):",
+            "",
+            "| predicted probability | points | mean predicted | observed on damage |",
+            "| --- | --- | --- | --- |",
+        ]
+        lines += [
+            f"| {b['low']:.2f}-{b['high']:.2f} | {b['n']} | {b['mean_probability']:.4f} | "
+            f"{b['observed_frequency']:.4f} |"
+            for b in rel["bins"]
+        ]
+    lines += ["", "![confusion](confusion.png) ![roc](roc.png)", "", "![scores](scores.png)"]
+    if "point_reliability" in result:
+        lines += ["", "![reliability](reliability.png)"]
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -266,3 +291,25 @@ def _plots(s: dict, result: dict, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "scores.png", dpi=120)
     plt.close(fig)
+
+    if "point_reliability" in result:
+        bins = result["point_reliability"]["bins"]
+        fig, ax = plt.subplots(figsize=(4.5, 4))
+        ax.plot([0, 1], [0, 1], "k:", lw=0.8, label="calibrated")
+        ax.plot(
+            [b["mean_probability"] for b in bins],
+            [b["observed_frequency"] for b in bins],
+            "o-",
+            label=f"per point (ECE {result['point_reliability']['ece']:.3f})",
+        )
+        ax.set(
+            xlabel="mean predicted probability",
+            ylabel="observed share on damage",
+            title="Reliability of point probabilities",
+            xlim=(0, 1),
+            ylim=(0, 1),
+        )
+        ax.legend(loc="upper left", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "reliability.png", dpi=120)
+        plt.close(fig)

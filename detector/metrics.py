@@ -124,3 +124,48 @@ def confusion_matrix(true: np.ndarray, predicted: np.ndarray, n_classes: int) ->
     matrix = np.zeros((n_classes, n_classes), dtype=np.int64)
     np.add.at(matrix, (np.asarray(true, int), np.asarray(predicted, int)), 1)
     return matrix
+
+
+RELIABILITY_BINS = (0.0, 0.01, 0.03, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
+"""Probability bin edges of :func:`reliability` (fine at the low end, where most points lie)."""
+
+
+@dataclass(frozen=True)
+class ReliabilityBin:
+    """One probability bin of a reliability table."""
+
+    low: float
+    high: float
+    n: int
+    mean_probability: float
+    observed_frequency: float
+    """Share of the bin's items that are positive."""
+
+
+def reliability(
+    probabilities: np.ndarray, labels: np.ndarray, edges: tuple[float, ...] = RELIABILITY_BINS
+) -> tuple[list[ReliabilityBin], float]:
+    """Reliability table of predicted probabilities against outcomes, and the expected
+    calibration error (ECE): the items-weighted mean of ``|mean probability - observed
+    frequency|`` over the bins of ``edges`` (the last bin includes its upper edge).
+
+    Empty bins are left out of the table. A calibrated scorer has ECE near 0 and, in every
+    bin, an observed frequency near its mean probability.
+    """
+    p = np.asarray(probabilities, dtype=float).ravel()
+    y = np.asarray(labels).astype(bool).ravel()
+    if p.shape != y.shape:
+        raise ValueError(f"probabilities and labels differ in length: {p.shape} vs {y.shape}")
+    if not len(p):
+        raise ValueError("reliability needs at least one probability")
+    if np.any((p < 0) | (p > 1)) or not np.all(np.isfinite(p)):
+        raise ValueError("probabilities must be finite and within [0, 1]")
+    which = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, len(edges) - 2)
+    rows, error = [], 0.0
+    for b in range(len(edges) - 1):
+        keep = which == b
+        if keep.any():
+            mean, observed = float(p[keep].mean()), float(y[keep].mean())
+            rows.append(ReliabilityBin(edges[b], edges[b + 1], int(keep.sum()), mean, observed))
+            error += keep.sum() * abs(mean - observed)
+    return rows, float(error / len(p))

@@ -15,9 +15,7 @@ import argparse
 
 import numpy as np
 
-from detector.metrics import auroc
-
-BINS = (0.0, 0.01, 0.03, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
+from detector.metrics import auroc, reliability
 
 
 def load_returns(path: str, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -50,13 +48,13 @@ def report(path: str, offset: float) -> list[str]:
         ),
         "  reliability: p range | returns | mean p | share on damage",
     ]
-    for lo_edge, hi_edge in zip(BINS[:-1], BINS[1:], strict=True):
-        keep = (p >= lo_edge) & (p < hi_edge if hi_edge < 1 else p <= hi_edge)
-        if keep.any():
-            lines.append(
-                f"    {lo_edge:.2f}-{hi_edge:.2f} | {int(keep.sum()):9d} | {p[keep].mean():.3f} "
-                f"| {damage[keep].mean():.3f}"
-            )
+    bins, ece = reliability(p, damage)
+    lines += [
+        f"    {b.low:.2f}-{b.high:.2f} | {b.n:9d} | {b.mean_probability:.3f} "
+        f"| {b.observed_frequency:.3f}"
+        for b in bins
+    ]
+    lines.append(f"  expected calibration error {ece:.4f}")
     return lines
 
 
