@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import fields
-from numbers import Real
+from numbers import Integral, Real
 from typing import Any
 
 
@@ -37,12 +37,8 @@ def check_finite_fields(config: Any) -> None:
 
 
 def is_real(value: object) -> bool:
-    """A finite int or float (bools are not numbers here)."""
-    return (
-        isinstance(value, int | float)
-        and not isinstance(value, bool)
-        and math.isfinite(float(value))
-    )
+    """A finite int or float, numpy scalars included (bools are not numbers here)."""
+    return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(float(value))
 
 
 def check_real(owner: str, name: str, value: object, positive: bool = False) -> None:
@@ -53,8 +49,8 @@ def check_real(owner: str, name: str, value: object, positive: bool = False) -> 
 
 
 def check_int(owner: str, name: str, value: object, minimum: int) -> None:
-    """``value`` is an integer (not a bool) >= ``minimum``."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+    """``value`` is an integer (not a bool; numpy integers too) >= ``minimum``."""
+    if not isinstance(value, Integral) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{owner}.{name} must be an integer >= {minimum}, got {value!r}")
 
 

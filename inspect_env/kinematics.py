@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 import assets
+from detector.validation import check_int, check_real
 
 ARM_JOINTS: tuple[str, ...] = (
     "shoulder_roll",
@@ -97,36 +99,32 @@ class IKConfig:
     max_step: float = 0.3
 
     def __post_init__(self) -> None:
-        _check_int("restarts", self.restarts, 0)
-        _check_int("max_iterations", self.max_iterations, 1)
-        _check_int("seed", self.seed, 0)
-        _check_positive("damping", self.damping)
-        _check_positive("position_tolerance", self.position_tolerance)
-        _check_positive("angle_tolerance", self.angle_tolerance)
+        owner = "IKConfig"
+        check_int(owner, "restarts", self.restarts, 0)
+        check_int(owner, "max_iterations", self.max_iterations, 1)
+        check_int(owner, "seed", self.seed, 0)
+        for name in ("damping", "position_tolerance", "angle_tolerance", "orientation_weight"):
+            check_real(owner, name, getattr(self, name), positive=True)
         if self.angle_tolerance >= math.pi:
             raise ValueError(
                 f"IKConfig.angle_tolerance must be in (0, pi) radians, got {self.angle_tolerance!r}"
             )
-        _check_positive("orientation_weight", self.orientation_weight)
-        _check_positive("max_step", self.max_step)
-        if not _is_real(self.clearance) or not math.isfinite(self.clearance) or self.clearance < 0:
-            raise ValueError(
-                f"IKConfig.clearance must be a finite number >= 0 metres, got {self.clearance!r}"
-            )
+        check_real(owner, "max_step", self.max_step, positive=True)
+        check_real(owner, "clearance", self.clearance)
 
 
-def _is_real(value: object) -> bool:
-    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+@lru_cache(maxsize=1)
+def _arm_limits() -> tuple[np.ndarray, np.ndarray]:
+    model = mujoco.MjModel.from_xml_path(str(ARM_XML))
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in ARM_JOINTS]
+    return model.jnt_range[ids, 0].copy(), model.jnt_range[ids, 1].copy()
 
 
-def _check_int(name: str, value: object, minimum: int) -> None:
-    if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"IKConfig.{name} must be an integer >= {minimum}, got {value!r}")
-
-
-def _check_positive(name: str, value: object) -> None:
-    if not _is_real(value) or not math.isfinite(value) or value <= 0:  # type: ignore[arg-type]
-        raise ValueError(f"IKConfig.{name} must be a finite number > 0, got {value!r}")
+def arm_joint_limits() -> tuple[np.ndarray, np.ndarray]:
+    """(7,) lower and (7,) upper joint limits of the arm (:data:`ARM_XML`), radians, in
+    :data:`ARM_JOINTS` order (read once)."""
+    lower, upper = _arm_limits()
+    return lower.copy(), upper.copy()
 
 
 class ArmKinematics:

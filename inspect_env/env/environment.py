@@ -21,13 +21,20 @@ from inspect_env.env.detectors import (
     split_segments,
 )
 from inspect_env.env.evidence import Detection, EvidenceMap
-from inspect_env.env.motion import JOINT_SPEEDS, path_time, path_travel, segment_is_free
+from inspect_env.env.ground_truth import FindabilityCache, SiteFindability, scan_every_viewpoint
+from inspect_env.env.heap import trim_heap
+from inspect_env.env.motion import (
+    JOINT_SPEEDS,
+    path_time,
+    path_travel,
+    segment_is_free,
+    travel_times,
+)
 from inspect_env.env.registration import register_scan
 from inspect_env.env.scanning import Scanner
-from inspect_env.env.soak import trim_heap
-from inspect_env.env.task import match_detections, segment_verdict, site_arrays
+from inspect_env.env.task import FindingTally
 from inspect_env.env.viewpoint_library import ViewpointLibrary, get_library
-from inspect_env.kinematics import ARM_JOINTS, ARM_XML
+from inspect_env.kinematics import ARM_JOINTS, arm_joint_limits
 from inspect_env.layout import Layout, load_layout
 from inspect_env.lidar import Lidar, Scan
 from inspect_env.procedural import random_layout
@@ -43,9 +50,6 @@ REWARD_TERMS = ("found", "false_alarm", "motion", "scan", "collision")
 MAX_SCORE_BOUND = 1000.0
 """Upper bound of the ``max_score`` observation (scores are clipped to it; real detector
 scores are metres or fractions, far below)."""
-
-BEST_RETURNS_KEPT = 256
-"""Episodes whose :meth:`InspectStationEnv.site_best_returns` an env keeps (oldest dropped)."""
 
 CANDIDATE_FIELDS = ("x", "y", "z", "confidence", "scans", "reported")
 """Columns of the ``obs_mode="map"`` candidate table (position in the arm-base frame, m)."""
@@ -145,6 +149,7 @@ class InspectStationEnv(gym.Env):
         if not _has_display():  # what this machine can show: no viewer without a display
             self.metadata = {**self.metadata, "render_modes": ["rgb_array"]}
         self.joint_speeds = JOINT_SPEEDS.copy()
+        """(7,) joint speeds, rad/s, in :data:`~inspect_env.kinematics.ARM_JOINTS` order."""
         self._lidar = Lidar(cfg.lidar)
         self._detector = resolve_detector(
             cfg.detector,
@@ -156,8 +161,8 @@ class InspectStationEnv(gym.Env):
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._independent = bool(self._detector.independent_returns)
-        self._best_returns: dict[int, dict[str, np.ndarray]] = {}  # episode seed -> findability
-        self._lower, self._upper = _joint_limits()
+        self._findability = FindabilityCache()
+        self._lower, self._upper = arm_joint_limits()
         self.action_space = (
             spaces.Discrete(cfg.n_viewpoints)
             if cfg.action_mode == "viewpoint"
@@ -180,6 +185,9 @@ class InspectStationEnv(gym.Env):
         self.evidence_map: EvidenceMap | None = None
         """The episode's fused evidence map (:class:`~inspect_env.env.evidence.EvidenceMap`)."""
         self.last_waypoints: list[np.ndarray] = []
+        self.seen: np.ndarray | None = None
+        """(S,) bool: the surface samples (:attr:`sample_component` order) some scan of the
+        episode has seen (ground truth, as ``info["coverage"]``)."""
         self.episode_seed: int | None = None
         self._renderer = None
         self._viewer = None
@@ -248,7 +256,21 @@ class InspectStationEnv(gym.Env):
 
     @property
     def component_names(self) -> tuple[str, ...]:
+        """Names of the station's components, in index order."""
         return () if self.layout is None else tuple(self.layout.component_names)
+
+    @property
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(7,) lower and (7,) upper joint limits, radians (the ``qpos`` observation's bounds)."""
+        return self._lower.copy(), self._upper.copy()
+
+    def travel_times(self, q_from: np.ndarray | None = None) -> np.ndarray:
+        """(K,) seconds to move straight in joint space from ``q_from`` (default: the arm now)
+        to every library viewpoint (:func:`~inspect_env.env.motion.travel_times`)."""
+        if self.library is None or (q_from is None and self.station is None):
+            raise RuntimeError("call reset() before travel_times()")
+        q = self.station.arm_q if q_from is None else np.asarray(q_from, dtype=np.float64)
+        return travel_times(q, self.library.qpos, self.joint_speeds)
 
     # ------------------------------------------------------------------ reset / step
     def reset(
@@ -257,7 +279,7 @@ class InspectStationEnv(gym.Env):
         """Start an episode. ``options={"episode_seed": s}`` replays the episode drawn with
         ``s`` (``info["episode_seed"]`` of any reset), whatever the generator's state."""
         super().reset(seed=seed)
-        trim_heap()  # hand the last episode's freed pages back (see inspect_env.env.soak)
+        trim_heap()  # hand the last episode's freed pages back (see inspect_env.env.heap)
         cfg = self.config
         episode_seed = (options or {}).get("episode_seed")
         if episode_seed is None:
@@ -283,9 +305,9 @@ class InspectStationEnv(gym.Env):
         self._mask[:n] = 1
         self._visited = np.zeros(cfg.n_viewpoints, dtype=np.int8)
         self._scans = 0
-        self._found: dict[str, set[int]] = {"map": set(), "segment": set()}
-        self._false_alarms = {"map": 0, "segment": 0}
-        self._judged: dict[int, int] = {}  # detection id -> site matched when first reported
+        self._tally = FindingTally(
+            self.station.sites, cfg.evidence.match_tolerance, cfg.min_site_returns
+        )
         self.evidence_map = EvidenceMap(
             cfg.evidence, self._detector.detection_evidence, self._detector.cell_threshold
         )
@@ -343,8 +365,7 @@ class InspectStationEnv(gym.Env):
         }
         step["reward_components"] = terms
         reward = float(sum(terms.values()))
-        n_sites = len(station.sites)
-        terminated = n_sites > 0 and len(self._found[cfg.finding]) == n_sites
+        terminated = self._tally.all_found(cfg.finding)
         truncated = not terminated and self._scans >= cfg.scan_budget
         status = "all_found" if terminated else "budget" if truncated else "running"
         self._done = terminated or truncated
@@ -375,45 +396,22 @@ class InspectStationEnv(gym.Env):
         damage site of the episode.
 
         Ground truth, for evaluation, never for policies. A scan from every library viewpoint
-        (about 0.3 s), kept per episode seed: a comparison replays the same episodes once per
-        policy. The arm and the episode's state are left as they were.
+        (about 0.3 s, :mod:`inspect_env.env.ground_truth`), kept per episode seed: a comparison
+        replays the same episodes once per policy. The arm and the episode's state are left as
+        they were.
         """
+        return self._site_findability().best_returns.copy()
+
+    def _site_findability(self) -> SiteFindability:
         if self.station is None:
-            raise RuntimeError("call reset() before site_best_returns()")
-        if self.episode_seed not in self._best_returns:
-            self._best_returns[self.episode_seed] = self._scan_every_viewpoint()
-            while len(self._best_returns) > BEST_RETURNS_KEPT:
-                self._best_returns.pop(next(iter(self._best_returns)))
-        return self._best_returns[self.episode_seed]["returns"].copy()
-
-    def _scan_every_viewpoint(self) -> dict[str, np.ndarray]:
-        """Per site, the most returns one library scan puts on it, and whether the map rule
-        finds it from oracle labels fused over every library scan."""
-        from inspect_env.env.detectors import OracleDetector
-
-        station, lib = self.station, self.library
-        n_sites = len(station.sites)
-        most = np.zeros(n_sites, dtype=np.int64)
-        if not n_sites:
-            return {"returns": most, "map": np.zeros(0, bool)}
-        oracle = OracleDetector(self.config.min_site_returns)
-        fused = EvidenceMap(self.config.evidence, oracle.detection_evidence, oracle.cell_threshold)
-        q_now = station.arm_q
-        for k, viewpoint in enumerate(lib.viewpoints):
-            if viewpoint.duplicate_of >= 0:
-                continue
-            station.set_arm(viewpoint.qpos)
-            scan, _ = self._scanner.scan(station, None, lib.nominal_hits(k), lib.nominal_samples(k))
-            on_site = scan.site_id[scan.site_id >= 0]
-            most = np.maximum(most, np.bincount(on_site, minlength=n_sites))
-            fused.add_scan(
-                scan.points_world,
-                scan.component_id,
-                np.where(scan.site_id >= 0, 1.0, -1.0) * oracle.detection_evidence,
-            )
-        station.set_arm(q_now)
-        match = self._match(fused.detections)
-        return {"returns": most, "map": np.isin(np.arange(n_sites), match[match >= 0])}
+            raise RuntimeError("call reset() before site_best_returns() or findable_sites()")
+        cfg = self.config
+        return self._findability.get(
+            self.episode_seed,
+            lambda: scan_every_viewpoint(
+                self.station, self.library, self._scanner, cfg.evidence, cfg.min_site_returns
+            ),
+        )
 
     def findable_sites(self, finding: str | None = None) -> np.ndarray:
         """Ids of the damage sites a perfect detector could find from the library, whatever
@@ -425,10 +423,7 @@ class InspectStationEnv(gym.Env):
         :meth:`site_best_returns`). Ground truth, for evaluation only.
         """
         rule = finding or self.config.finding
-        if rule == "segment":
-            return np.flatnonzero(self.site_best_returns() >= self.config.min_site_returns)
-        self.site_best_returns()
-        return np.flatnonzero(self._best_returns[self.episode_seed]["map"])
+        return self._site_findability().findable(rule, self.config.min_site_returns)
 
     def _move(self, action: Any) -> dict[str, Any]:
         """Validate ``action`` and plan the arm's move (not yet applied)."""
@@ -478,24 +473,16 @@ class InspectStationEnv(gym.Env):
             scan.points_reported(), scan.component_id, log_odds, self._independent, depths
         )
 
-    def _match(self, detections: list[Detection]) -> np.ndarray:
-        centers = np.array([d.center_world for d in detections]).reshape(-1, 3)
-        site_centers, radii = site_arrays(self.station.sites)
-        return match_detections(centers, site_centers, radii, self.config.evidence.match_tolerance)
-
     def _judge_map(self) -> dict[str, Any]:
         """The map rule: sites found by the detections, detections that match none."""
         detections = self.evidence_map.detections
-        new_found, new_false = [], []
-        for det, site_id in zip(detections, self._match(detections), strict=True):
-            if det.id not in self._judged:
-                self._judged[det.id] = int(site_id)
-                if site_id < 0:
-                    new_false.append(self._detection_info(det))
-            if site_id >= 0 and int(site_id) not in self._found["map"]:
-                self._found["map"].add(int(site_id))
-                new_found.append(self._found_info(int(site_id), det.confidence, det.id))
-        self._false_alarms["map"] += len(new_false)
+        centers = np.array([d.center_world for d in detections]).reshape(-1, 3)
+        verdict = self._tally.judge_map([d.id for d in detections], centers)
+        new_false = [self._detection_info(detections[i]) for i in verdict.false_alarms]
+        new_found = [
+            self._found_info(site_id, detections[i].confidence, detections[i].id)
+            for site_id, i in verdict.found
+        ]
         return {"new_found": new_found, "new_false_alarms": new_false}
 
     def _found_info(self, site_id: int, score: float, detection: int | None) -> dict[str, Any]:
@@ -516,7 +503,7 @@ class InspectStationEnv(gym.Env):
         self, scan: Scan, segments: list[Segment], scores: list[SegmentScore]
     ) -> dict[str, Any]:
         """The segment rule: found sites, false alarms and per-component scores of one scan."""
-        names, n_sites = self.layout.component_names, len(self.station.sites)
+        names = self.layout.component_names
         new_found, new_false, seg_info, comp_scores = [], [], [], {}
         for segment, score in zip(segments, scores, strict=True):
             c = segment.component_id
@@ -532,19 +519,10 @@ class InspectStationEnv(gym.Env):
             comp_scores[names[c]] = float(score.score)
             if score.is_damaged:
                 self._flagged[c] = 1
-            verdict = segment_verdict(
-                scan.site_id[segment.index],
-                score.is_damaged,
-                n_sites,
-                self.config.min_site_returns,
-            )
+            verdict = self._tally.judge_segment(scan.site_id[segment.index], score.is_damaged)
             if verdict.false_alarm:
                 new_false.append(names[c])
-            for sid in verdict.found:
-                if sid not in self._found["segment"]:
-                    self._found["segment"].add(sid)
-                    new_found.append(self._found_info(sid, score.score, None))
-        self._false_alarms["segment"] += len(new_false)
+            new_found += [self._found_info(sid, score.score, None) for sid in verdict.found]
         return {
             "new_found": new_found,
             "new_false_alarms": new_false,
@@ -555,11 +533,11 @@ class InspectStationEnv(gym.Env):
     def found_site_ids(self, finding: str | None = None) -> list[int]:
         """Ids of the sites found so far under a finding rule (default: the env's); ground
         truth, for evaluation and rendering."""
-        return sorted(self._found[finding or self.config.finding])
+        return sorted(self._tally.found[finding or self.config.finding])
 
     def false_alarm_count(self, finding: str | None = None) -> int:
         """False alarms so far under a finding rule (default: the env's)."""
-        return self._false_alarms[finding or self.config.finding]
+        return self._tally.false_alarms[finding or self.config.finding]
 
     @property
     def scans_taken(self) -> int:
@@ -665,12 +643,12 @@ class InspectStationEnv(gym.Env):
             "reward_components": step["reward_components"],
             "status": status,
             "coverage": self.coverage,
-            "found_sites": len(self._found[self.config.finding]),
+            "found_sites": len(self._tally.found[self.config.finding]),
             "total_sites": len(self.station.sites),
-            "false_alarms": self._false_alarms[self.config.finding],
+            "false_alarms": self._tally.false_alarms[self.config.finding],
             "by_rule": {
-                rule: {"found_sites": len(found), "false_alarms": self._false_alarms[rule]}
-                for rule, found in self._found.items()
+                rule: {"found_sites": len(found), "false_alarms": self._tally.false_alarms[rule]}
+                for rule, found in self._tally.found.items()
             },
             "detections": self.detections,
             "component_scores": step["component_scores"],
@@ -695,11 +673,27 @@ class InspectStationEnv(gym.Env):
         if self.render_mode == "human":
             self._render_human()
             return None
-        from inspect_env.env.frames import EnvFrames
+        from inspect_env.env.frames import EnvFrames, caption, detection_marks
 
         if self._renderer is None:
             self._renderer = EnvFrames(self.config.render_width, self.config.render_height)
-        return self._renderer.frame(self)
+        station, scan, found = self.station, self.last_scan, self.found_site_ids()
+        return self._renderer.draw(
+            station,
+            self.config.lidar,
+            None if scan is None else scan.points_world,
+            self.last_point_evidence,
+            [station.sites[i] for i in found],
+            detection_marks(self.detections),
+            caption(
+                self.scans_taken,
+                self.config.scan_budget,
+                len(found),
+                len(station.sites),
+                len(self.detections),
+                self.coverage,
+            ),
+        )
 
     def _render_human(self) -> None:
         if not _has_display():
@@ -768,12 +762,6 @@ def _joint_action(action: Any) -> np.ndarray:
     if np.any(np.abs(value) > 1.0 + 1e-6):
         raise ValueError(f"action must be joint deltas in [-1, 1], got {value.tolist()}")
     return np.clip(value, -1.0, 1.0)
-
-
-def _joint_limits() -> tuple[np.ndarray, np.ndarray]:
-    model = mujoco.MjModel.from_xml_path(str(ARM_XML))
-    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in ARM_JOINTS]
-    return model.jnt_range[ids, 0].copy(), model.jnt_range[ids, 1].copy()
 
 
 def _has_display() -> bool:

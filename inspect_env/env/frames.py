@@ -6,7 +6,6 @@ Used by ``render()`` and by replays."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,9 +20,6 @@ from inspect_env.render import (
     score_colours,
 )
 from inspect_env.station import DamageSite, Station
-
-if TYPE_CHECKING:
-    from inspect_env.env.environment import InspectStationEnv
 
 FRUSTUM_LENGTH = 1.5
 """Length of the drawn field of view, metres."""
@@ -70,26 +66,6 @@ class EnvFrames:
             station, None, self.view, rgba, overlay=overlay, points_world=points_world
         )
         return frame if caption is None else add_caption(frame, caption)
-
-    def frame(self, env: InspectStationEnv) -> np.ndarray:
-        """The environment's current frame."""
-        station, scan = env.station, env.last_scan
-        return self.draw(
-            station,
-            env.config.lidar,
-            None if scan is None else scan.points_world,
-            env.last_point_evidence,
-            [station.sites[i] for i in env.found_site_ids()],
-            detection_marks(env.detections),
-            caption(
-                env.scans_taken,
-                env.config.scan_budget,
-                len(env.found_site_ids()),
-                len(station.sites),
-                len(env.detections),
-                env.coverage,
-            ),
-        )
 
     def close(self) -> None:
         self.renderer.close()

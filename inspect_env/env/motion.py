@@ -39,6 +39,15 @@ def travel_time(q_from: np.ndarray, q_to: np.ndarray) -> float:
     return float(np.max(np.abs(np.asarray(q_to) - np.asarray(q_from)) / JOINT_SPEEDS))
 
 
+def travel_times(
+    q_from: np.ndarray, q_to: np.ndarray, speeds: np.ndarray = JOINT_SPEEDS
+) -> np.ndarray:
+    """(K,) seconds to move straight in joint space from ``q_from`` (7,) to each row of
+    ``q_to`` (K, 7) at joint ``speeds`` (7,) rad/s: as long as the slowest joint."""
+    dq = np.abs(np.asarray(q_to, dtype=np.float64) - np.asarray(q_from, dtype=np.float64))
+    return np.max(dq.reshape(-1, len(speeds)) / np.asarray(speeds, dtype=np.float64), axis=1)
+
+
 def _legs(waypoints: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
     return list(zip(waypoints[:-1], waypoints[1:], strict=True))
 

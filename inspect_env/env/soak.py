@@ -3,43 +3,17 @@
 glibc's allocator keeps pages a process has freed, so the resident set of a long run grows
 with the peak of its temporary arrays (scans, segments, map updates) long after they are
 gone, though no Python object leaks. The env hands such pages back at every reset
-(:func:`trim_heap`); this command measures what is left: the resident set after a warm-up
-and at the end of a run of random actions, episodes reset as they end.
+(:func:`inspect_env.env.heap.trim_heap`); this command measures what is left: the resident
+set after a warm-up and at the end of a run of random actions, episodes reset as they end.
 """
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
-import os
-import sys
 from collections.abc import Iterator
 
-PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+from inspect_env.env.heap import resident_bytes, trim_heap
 
-_libc = None
-
-
-def trim_heap() -> None:
-    """Return the heap's free pages to the system (glibc's ``malloc_trim``; a no-op
-    elsewhere)."""
-    global _libc
-    if not sys.platform.startswith("linux"):
-        return
-    if _libc is None:
-        name = ctypes.util.find_library("c")
-        _libc = ctypes.CDLL(name) if name else False
-    if _libc and hasattr(_libc, "malloc_trim"):
-        _libc.malloc_trim(0)
-
-
-def resident_bytes() -> int:
-    """This process's resident set, bytes (Linux ``/proc/self/statm``; 0 where unknown)."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * PAGE
-    except OSError:
-        return 0
+__all__ = ["resident_bytes", "run", "trim_heap"]
 
 
 def run(steps: int = 10_000, warmup: int = 500, detector: str = "oracle") -> Iterator[str]:

@@ -92,6 +92,88 @@ def site_arrays(sites: Sequence[DamageSite]) -> tuple[np.ndarray, np.ndarray]:
     return centers, np.array([s.radius for s in sites], dtype=np.float64)
 
 
+def match_sites(
+    centers_world: np.ndarray, sites: Sequence[DamageSite], tolerance: float
+) -> np.ndarray:
+    """(D,) the site each detection centre finds among ``sites`` (:func:`match_detections`)."""
+    site_centers, radii = site_arrays(sites)
+    return match_detections(centers_world, site_centers, radii, tolerance)
+
+
+@dataclass(frozen=True)
+class MapVerdict:
+    """What the map rule makes of the map's detections after one scan."""
+
+    found: tuple[tuple[int, int], ...]
+    """``(site id, detection index)`` for each site found for the first time, in detection
+    order."""
+    false_alarms: tuple[int, ...]
+    """Indices of the detections first reported now that match no site (one false alarm each)."""
+
+
+class FindingTally:
+    """One episode's sites found and false alarms under both finding rules.
+
+    Every scan is judged under both rules (``info["by_rule"]``); the env's ``finding`` picks
+    which one pays the reward and ends the episode.
+
+    Parameters
+    ----------
+    sites
+        The episode's damage sites (ground truth).
+    match_tolerance
+        Metres beyond a site's radius that a detection centre may lie (the map rule).
+    min_site_returns
+        Returns on a site that one flagged segment needs (the segment rule).
+    """
+
+    def __init__(
+        self, sites: Sequence[DamageSite], match_tolerance: float, min_site_returns: int
+    ) -> None:
+        self.sites = tuple(sites)
+        self.match_tolerance = float(match_tolerance)
+        self.min_site_returns = int(min_site_returns)
+        self.found: dict[str, set[int]] = {rule: set() for rule in FINDING_RULES}
+        """Per rule, the ids of the sites found so far."""
+        self.false_alarms: dict[str, int] = dict.fromkeys(FINDING_RULES, 0)
+        """Per rule, the false alarms so far."""
+        self._judged: dict[int, int] = {}  # detection id -> site matched when first reported
+
+    def judge_map(self, detection_ids: Sequence[int], centers_world: np.ndarray) -> MapVerdict:
+        """Judge the map's detections now (ids and centres, in the map's order).
+
+        A detection is judged once, when first reported: matching no site, it is one false
+        alarm. A site is found the first time any detection matches it.
+        """
+        matched = match_sites(centers_world, self.sites, self.match_tolerance)
+        found, false = [], []
+        for i, (det_id, site_id) in enumerate(zip(detection_ids, matched, strict=True)):
+            if det_id not in self._judged:
+                self._judged[det_id] = int(site_id)
+                if site_id < 0:
+                    false.append(i)
+            if site_id >= 0 and int(site_id) not in self.found["map"]:
+                self.found["map"].add(int(site_id))
+                found.append((int(site_id), i))
+        self.false_alarms["map"] += len(false)
+        return MapVerdict(tuple(found), tuple(false))
+
+    def judge_segment(self, site_id: np.ndarray, flagged: bool) -> SegmentVerdict:
+        """Judge one scored segment (``site_id`` per return) under the segment rule.
+
+        Returns the sites it finds for the first time and whether it is a false alarm.
+        """
+        verdict = segment_verdict(site_id, flagged, len(self.sites), self.min_site_returns)
+        new = tuple(sid for sid in verdict.found if sid not in self.found["segment"])
+        self.found["segment"].update(new)
+        self.false_alarms["segment"] += int(verdict.false_alarm)
+        return SegmentVerdict(new, verdict.false_alarm)
+
+    def all_found(self, rule: str) -> bool:
+        """Every site found under ``rule`` (never with no sites): the episode terminates."""
+        return len(self.sites) > 0 and len(self.found[rule]) == len(self.sites)
+
+
 def average_precision(evidence: np.ndarray, matched_site: np.ndarray, n_sites: int) -> float:
     """Average precision of detections ranked by ``evidence`` against ``n_sites`` sites.
 

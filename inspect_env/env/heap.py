@@ -1,0 +1,40 @@
+"""The process heap: hand freed pages back to the system, and measure the resident set.
+
+glibc's allocator keeps pages a process has freed, so the resident set of a long run grows
+with the peak of its temporary arrays (scans, segments, map updates) long after they are
+gone, though no Python object leaks. The env calls :func:`trim_heap` at every reset;
+``python -m inspect_env soak`` (:mod:`inspect_env.env.soak`) measures what is left.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import sys
+
+PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+_libc = None
+
+
+def trim_heap() -> None:
+    """Return the heap's free pages to the system (glibc's ``malloc_trim``; a no-op
+    elsewhere)."""
+    global _libc
+    if not sys.platform.startswith("linux"):
+        return
+    if _libc is None:
+        name = ctypes.util.find_library("c")
+        _libc = ctypes.CDLL(name) if name else False
+    if _libc and hasattr(_libc, "malloc_trim"):
+        _libc.malloc_trim(0)
+
+
+def resident_bytes() -> int:
+    """This process's resident set, bytes (Linux ``/proc/self/statm``; 0 where unknown)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * PAGE
+    except OSError:
+        return 0
