@@ -1,5 +1,5 @@
-"""Command line: ``python -m inspect_env {bench,bench-env,soak,record,replay,capture,layouts,
-env-card}``."""
+"""Command line: ``python -m inspect_env {bench,bench-env,soak,record,replay,capture,baselines,
+layouts,env-card}``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ import sys
 
 import numpy as np
 
+from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.parallel import add_ray_arguments, from_args
+from inspect_env.baselines import BaselineConfig
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,6 +54,24 @@ def main(argv: list[str] | None = None) -> int:
     cap.add_argument("--seed", type=int, default=0)
     cap.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
     add_ray_arguments(cap)
+
+    defaults = BaselineConfig()
+    base = sub.add_parser(
+        "baselines", help="learned detector beside the CAD and Z-score baselines, pose error"
+    )
+    base.add_argument("--out", required=True, help="folder for baselines.md and baselines.json")
+    base.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    base.add_argument("--stations", type=int, default=defaults.stations)
+    base.add_argument("--scans", type=int, default=defaults.scans_per_station)
+    base.add_argument("--seed", type=int, default=defaults.seed, help="capture seed")
+    base.add_argument(
+        "--pose-error-position", type=float, default=defaults.pose_error_position, help="m"
+    )
+    base.add_argument(
+        "--pose-error-angle", type=float, default=defaults.pose_error_angle, help="rad"
+    )
+    base.add_argument("--device", choices=DEVICES, default=DEFAULT_DEVICE)
+    base.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
     layouts = sub.add_parser("layouts", help="list shipped layouts, or write a random one")
     layouts.add_argument(
@@ -108,6 +128,22 @@ def main(argv: list[str] | None = None) -> int:
             )
             dataset = capture(args.out, config, parallel=from_args(args))
             print(f"{len(dataset)} segments ({int(dataset.damaged.sum())} damaged) in {args.out}")
+        elif args.command == "baselines":
+            import detector
+            from inspect_env.baselines import run
+
+            if args.threads:
+                import torch
+
+                torch.set_num_threads(args.threads)
+            config = BaselineConfig(
+                stations=args.stations,
+                scans_per_station=args.scans,
+                seed=args.seed,
+                pose_error_position=args.pose_error_position,
+                pose_error_angle=args.pose_error_angle,
+            )
+            print(run(detector.load(args.model, args.device), config, args.out))
         elif args.command == "env-card":
             from inspect_env.env.card import PAGE, update_page
 
