@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from agents.features import ViewpointFeatures
 from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
-from detector.dataset import atomic_write
+from detector.atomic import atomic_write
 from detector.validation import check_finite_fields
 
 ALGOS = ("ppo", "dqn")

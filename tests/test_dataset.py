@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
 from detector.dataset import (
     CHUNK_MEMBERS,
@@ -604,27 +605,11 @@ def partly_damaged_record() -> CloudRecord:
     raise AssertionError("no partly damaged record")
 
 
-def read_ply(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """A small PLY reader for the vertex layout export_ply writes."""
-    data = path.read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    header = data[:end].decode("ascii").splitlines()
-    n = int(next(line for line in header if line.startswith("element vertex")).split()[2])
-    body = data[end:]
-    if header[1] == "format binary_little_endian 1.0":
-        dtype = np.dtype(
-            [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
-        )
-        assert len(body) == n * dtype.itemsize
-        vertices = np.frombuffer(body, dtype=dtype)
-        points = np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1)
-        colors = np.stack([vertices["r"], vertices["g"], vertices["b"]], axis=1)
-    else:
-        assert header[1] == "format ascii 1.0"
-        rows = np.loadtxt(io.BytesIO(body), ndmin=2)
-        assert rows.shape == (n, 6)
-        points, colors = rows[:, :3].astype(np.float32), rows[:, 3:].astype(np.uint8)
-    return header, points, colors
+def read_ply(path: Path) -> tuple[str, np.ndarray, np.ndarray]:
+    """(format line, points, RGBA colours) of a PLY point cloud, read by trimesh."""
+    header = path.read_bytes().split(b"\n", 2)[1].decode("ascii")
+    cloud = trimesh.load(path, file_type="ply", process=False)
+    return header, np.asarray(cloud.vertices), np.asarray(cloud.colors)
 
 
 @pytest.mark.parametrize("binary", [True, False])
@@ -633,23 +618,11 @@ def test_export_ply(tmp_path, binary):
     path = export_ply(record, tmp_path / "out" / "cloud.ply", binary=binary)
     assert path == tmp_path / "out" / "cloud.ply" and not list(path.parent.glob(".*"))
     header, points, colors = read_ply(path)
-    assert header[0] == "ply" and f"element vertex {record.n_points}" in header
-    assert header[-7:] == [
-        "property float x",
-        "property float y",
-        "property float z",
-        "property uchar red",
-        "property uchar green",
-        "property uchar blue",
-        "end_header",
-    ]
-    np.testing.assert_array_equal(points, record.points)
-    np.testing.assert_array_equal(
-        colors[record.damage_mask], [DAMAGE_RGB] * record.damage_mask.sum()
-    )
-    np.testing.assert_array_equal(
-        colors[~record.damage_mask], [SURFACE_RGB] * (~record.damage_mask).sum()
-    )
+    assert header == ("format binary_little_endian 1.0" if binary else "format ascii 1.0")
+    np.testing.assert_allclose(points, record.points, rtol=0, atol=0 if binary else 1e-8)
+    mask = record.damage_mask
+    np.testing.assert_array_equal(colors[mask], [(*DAMAGE_RGB, 255)] * mask.sum())
+    np.testing.assert_array_equal(colors[~mask], [(*SURFACE_RGB, 255)] * (~mask).sum())
 
 
 def test_export_ply_world_frame_and_empty(tmp_path):
@@ -660,5 +633,6 @@ def test_export_ply_world_frame_and_empty(tmp_path):
     np.testing.assert_allclose(points, record.points @ pose[:3, :3].T + pose[:3, 3], atol=1e-5)
     empty = make_record(SEED, 0)
     assert empty.n_points == 0
-    header, points, _ = read_ply(export_ply(empty, tmp_path / "empty.ply"))
-    assert "element vertex 0" in header and points.shape == (0, 3)
+    with pytest.raises(ValueError, match="CloudRecord.points is empty"):
+        export_ply(empty, tmp_path / "empty.ply")
+    assert not (tmp_path / "empty.ply").exists()
