@@ -177,3 +177,34 @@ def test_find_cycle_finds_one():
 def test_no_import_cycle():
     cycle = find_cycle(import_graph())
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+def _foreign_private_attributes(path: Path) -> list[str]:
+    """Reads ``obj._name`` of another object's private attribute (not of ``self``, ``cls``,
+    ``super()``)."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.Attribute) or not node.attr.startswith("_"):
+            continue
+        if node.attr.startswith("__"):
+            continue
+        owner = node.value
+        if isinstance(owner, ast.Name) and owner.id in ("self", "cls"):
+            continue
+        if isinstance(owner, ast.Call) and getattr(owner.func, "id", None) == "super":
+            continue
+        out.append(f"{path.name}:{node.lineno} reads {ast.unparse(node)}")
+    return out
+
+
+def test_agents_read_no_private_attribute():
+    # agents use the env's public API only (docs/environment.md, "Public API for planners")
+    bad = [hit for path in package_files("agents") for hit in _foreign_private_attributes(path)]
+    assert not bad, "\n".join(bad)
+
+
+def test_private_attribute_check_sees_one(tmp_path):
+    probe = tmp_path / "probe.py"
+    probe.write_text("def f(env):\n    return env.unwrapped._found, self._ok\n")
+    hits = _foreign_private_attributes(probe.resolve())
+    assert len(hits) == 1 and "env.unwrapped._found" in hits[0]
