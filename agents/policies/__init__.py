@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from agents.policies.base import Geometry, Policy
+from agents.policies.infogain import InfoGainPolicy
 from agents.policies.planner import ViewpointPlanner
 from agents.policies.scripted import ConfirmPolicy, GreedyPolicy, RandomPolicy, SweepPolicy
 
@@ -11,6 +12,7 @@ SCRIPTED: dict[str, type[ViewpointPlanner]] = {
     "sweep": SweepPolicy,
     "greedy": GreedyPolicy,
     "confirm": ConfirmPolicy,
+    "infogain": InfoGainPolicy,
 }
 """The scripted planners by name."""
 
@@ -32,6 +34,7 @@ __all__ = [
     "ConfirmPolicy",
     "Geometry",
     "GreedyPolicy",
+    "InfoGainPolicy",
     "Policy",
     "RandomPolicy",
     "SweepPolicy",

@@ -13,6 +13,8 @@ from typing import Any, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
+from inspect_env.station import surface_samples
+
 Observation = dict[str, np.ndarray]
 Action = int | np.ndarray
 
@@ -59,6 +61,11 @@ class Geometry:
         (K,) bool: False for entries that repeat another (a station with fewer views than K).
     n_actions
         Size of the discrete action space.
+    positions
+        (K, 3) sensor position of each viewpoint in the world, metres.
+    sample_positions, sample_normals
+        (S, 3) world position and outward unit normal of each surface sample (undamaged
+        layout).
     """
 
     qpos: np.ndarray
@@ -70,6 +77,9 @@ class Geometry:
     component_names: tuple[str, ...]
     valid: np.ndarray
     n_actions: int
+    positions: np.ndarray
+    sample_positions: np.ndarray
+    sample_normals: np.ndarray
 
     @property
     def n_viewpoints(self) -> int:
@@ -84,6 +94,7 @@ class Geometry:
         vps = list(base.viewpoints)
         qpos = np.array([vp.qpos for vp in vps], dtype=float).reshape(len(vps), 7)
         n_actions = int(base.config.n_viewpoints)
+        surface = surface_samples(base.layout)
         return cls(
             qpos=qpos,
             standoff=np.array([vp.standoff for vp in vps], dtype=float),
@@ -94,6 +105,9 @@ class Geometry:
             component_names=names,
             valid=np.array([getattr(vp, "duplicate_of", -1) < 0 for vp in vps], dtype=bool),
             n_actions=n_actions,
+            positions=np.array([vp.position for vp in vps], dtype=float).reshape(len(vps), 3),
+            sample_positions=np.asarray(surface.points_world, dtype=float),
+            sample_normals=np.asarray(surface.normals_world, dtype=float),
         )
 
     def travel_time(self, q: np.ndarray) -> np.ndarray:

@@ -1,0 +1,171 @@
+"""Information gain: the viewpoint expected to add most to detection, read from the evidence map.
+
+A site is found when the evidence map's fused evidence on it passes the detector's reporting
+threshold (:mod:`inspect_env.env.evidence`). Two kinds of view add to that:
+
+* **Exploration.** Surface not yet seen at the resolution a site needs: the greedy planner's
+  resolution gain (:class:`~agents.policies.scripted.GreedyPolicy`), counted in surface
+  samples and scaled by the prior chance that a sample lies on a site, ``site_density``.
+* **Looking again.** A *candidate* is a cluster of map cells with positive evidence that is
+  not yet reported. Evidence adds up over scans, so a second look at it from close and head
+  on can push it over the threshold (a site found) or wash it out. Its value is its progress
+  towards the threshold, ``min(1, evidence / detection_evidence)`` (a candidate near the
+  threshold is both likelier damage and nearer to being reported), times how well a
+  viewpoint sees the surface around it: the share of the candidate's nearby surface samples
+  it sees, times the resolution quality of the view and the cosine of its incidence angle.
+
+The utility of viewpoint ``k`` is
+
+    ``(site_density * explore_k + relook_weight * relook_k) * exp(-t_k / travel_scale)``
+
+with ``t_k`` the joint-space travel time. With ``lookahead=2`` the planner adds the best
+second step's utility (computed after the first, discounted by ``discount``) for the
+``beam`` best first steps. It reads the observation, the layout's geometry and the evidence
+map the env exposes (``env.unwrapped.evidence_map``), never ground truth.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from scipy.spatial import cKDTree
+
+from agents.policies.base import Observation
+from agents.policies.scripted import GreedyPolicy
+from detector.validation import check_int, check_real
+
+
+class InfoGainPolicy(GreedyPolicy):
+    """Expected gain in detection per viewpoint: exploration plus looking again at candidates.
+
+    Parameters
+    ----------
+    travel_scale, resolve_standoff, power
+        As for :class:`~agents.policies.scripted.GreedyPolicy`.
+    site_density
+        Prior chance that a surface sample lies on a site, weighting exploration against
+        looking again (a station of ~4,000 samples with 1-4 sites of ~30 samples each: ~0.02).
+    relook_weight
+        Weight of looking again at candidates (1: a candidate's value is its chance of being
+        found, in the same units as exploration's expected sites).
+    candidate_radius
+        Surface samples within this distance (m) of a candidate's centre, or its extent if
+        larger, are the surface a second look must see.
+    candidates
+        How many of the evidence map's strongest clusters are considered.
+    lookahead
+        1: one-step; 2: add the best second step for the ``beam`` best first steps.
+    beam, discount
+        Two-step lookahead: first steps expanded, and the weight of the second step.
+    """
+
+    name = "infogain"
+
+    def __init__(
+        self,
+        travel_scale: float = 15.0,
+        resolve_standoff: float = 3.5,
+        power: float = 2.0,
+        site_density: float = 0.02,
+        relook_weight: float = 1.0,
+        candidate_radius: float = 0.15,
+        candidates: int = 16,
+        lookahead: int = 1,
+        beam: int = 8,
+        discount: float = 0.9,
+    ) -> None:
+        super().__init__(travel_scale, resolve_standoff, power)
+        owner = "InfoGainPolicy"
+        check_real(owner, "site_density", site_density, positive=True)
+        check_real(owner, "relook_weight", relook_weight)
+        check_real(owner, "candidate_radius", candidate_radius, positive=True)
+        check_int(owner, "candidates", candidates, 1)
+        if lookahead not in (1, 2) or isinstance(lookahead, bool):
+            raise ValueError(f"{owner}.lookahead is {lookahead!r}; allowed: 1, 2")
+        check_int(owner, "beam", beam, 1)
+        check_real(owner, "discount", discount)
+        self.site_density = site_density
+        self.relook_weight = relook_weight
+        self.candidate_radius = candidate_radius
+        self.n_candidates = candidates
+        self.lookahead = lookahead
+        self.beam = beam
+        self.discount = discount
+        self._env: Any = None
+        self._trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
+
+    def reset(self, env: gym.Env, seed: int | None = None) -> None:
+        super().reset(env, seed)
+        self._env = env.unwrapped
+        g = self._geom
+        self._trees = {}
+        for c in range(len(g.component_names)):
+            idx = np.flatnonzero(g.sample_component == c)
+            if len(idx):
+                self._trees[c] = (cKDTree(g.sample_positions[idx]), idx)
+
+    # --- the two terms ------------------------------------------------------------------
+    def explore_gain(self, visited: np.ndarray) -> np.ndarray:
+        """(K,) surface samples each viewpoint would newly resolve (greedy's gain)."""
+        g = self._geom
+        gain = g.visibility * np.maximum(0.0, self.quality()[:, None] - self.resolved(visited))
+        return gain.sum(axis=1)
+
+    def relook_gain(self) -> np.ndarray:
+        """(K,) expected candidates pushed towards a detection by a scan from each viewpoint."""
+        g = self._geom
+        gain = np.zeros(g.n_viewpoints)
+        evidence_map = self._env.evidence_map
+        if evidence_map is None:
+            return gain
+        threshold = evidence_map.detection_evidence
+        quality = self.quality()
+        for cand in evidence_map.candidates(self.n_candidates):
+            if cand.id >= 0 or cand.component_id not in self._trees:
+                continue  # reported already: a second look finds nothing new
+            value = min(1.0, max(0.0, cand.evidence) / threshold)
+            tree, idx = self._trees[cand.component_id]
+            radius = max(self.candidate_radius, cand.extent)
+            near = idx[tree.query_ball_point(cand.center_world, radius)]
+            if not len(near):
+                continue
+            ray = g.sample_positions[near][None, :, :] - g.positions[:, None, :]  # (K, n, 3)
+            ray /= np.linalg.norm(ray, axis=2, keepdims=True)
+            cosine = np.clip(-(ray * g.sample_normals[near][None]).sum(axis=2), 0.0, 1.0)
+            seen = (g.visibility[:, near] * cosine).mean(axis=1)
+            gain += value * quality * seen
+        return gain
+
+    def utility(self, obs: Observation, visited: np.ndarray) -> np.ndarray:
+        """(K,) utility of every viewpoint; visited ones get -inf."""
+        g = self._geom
+        q = np.asarray(obs["qpos"], dtype=float)
+        relook = self.relook_weight * self.relook_gain()
+        first = self._step_utility(visited, g.travel_time(q), relook)
+        if self.lookahead == 1:
+            return first
+        total = first.copy()
+        order = np.argsort(-first, kind="stable")[: self.beam]
+        for k in order:
+            if not np.isfinite(first[k]):
+                continue
+            after = visited.copy()
+            after[k] = True
+            # what a second scan would reveal of a candidate is unknown: explore only
+            second = self._step_utility(after, g.travel_time(g.qpos[k]), 0.0)
+            best = second[np.isfinite(second)]
+            total[k] = first[k] + self.discount * (best.max() if len(best) else 0.0)
+        outside = np.ones(len(total), bool)
+        outside[order] = False
+        total[outside] = -np.inf  # only the expanded first steps compete
+        return total
+
+    def _step_utility(
+        self, visited: np.ndarray, travel: np.ndarray, relook: np.ndarray | float
+    ) -> np.ndarray:
+        gain = self.site_density * self.explore_gain(visited) + relook
+        utility = gain * np.exp(-travel / self.travel_scale)
+        utility[visited] = -np.inf
+        return utility

@@ -1,0 +1,64 @@
+"""Tune a planner's settings on the validation stations (never the held-out ones).
+
+Runs each setting of a scripted planner on the same validation episodes (procedural seeds
+2,000,000-2,000,003, see ``agents evaluate --stations validation``) and prints the mean of
+the comparison's metrics, one row per setting::
+
+    python experiments/planner_tuning.py --policy infogain --episodes 24 \\
+        --grid '{"relook_weight": [0.5, 1, 2], "lookahead": [1, 2]}'
+
+The settings are the planner's constructor arguments; every combination of the grid runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+
+import numpy as np
+
+from agents.episode import run_episode
+from agents.evaluate import episode_plan, make_eval_env
+from agents.metrics import episode_metrics
+from agents.policies import SCRIPTED
+
+COLUMNS = ("recall", "findable_recall", "recall_at_10", "false_alarms", "precision", "coverage")
+
+
+def run(policy: str, grid: dict, episodes: int, seed: int, env_kwargs: dict) -> list[dict]:
+    """Mean metrics of every setting in ``grid`` over the same validation episodes."""
+    env = make_eval_env("validation", env_kwargs)
+    plan = episode_plan("validation", episodes, seed)
+    names = sorted(grid)
+    rows = []
+    for values in itertools.product(*(grid[n] for n in names)):
+        setting = dict(zip(names, values, strict=True))
+        planner = SCRIPTED[policy](**setting)
+        metrics = []
+        for reset_seed, layout in plan:
+            record = run_episode(env, planner, reset_seed, options={"layout_index": layout})
+            damaged = {site.component for site in env.unwrapped.station.sites}
+            metrics.append(episode_metrics(record, damaged))
+        row = {"setting": setting}
+        for column in COLUMNS:
+            row[column] = float(np.nanmean([getattr(m, column) for m in metrics]))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    env.close()
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default="infogain", choices=sorted(SCRIPTED))
+    parser.add_argument("--grid", default="{}", help="JSON: argument -> list of values")
+    parser.add_argument("--episodes", type=int, default=24)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env", default="{}", help="more InspectStation-v1 options, JSON")
+    args = parser.parse_args()
+    run(args.policy, json.loads(args.grid), args.episodes, args.seed, json.loads(args.env))
+
+
+if __name__ == "__main__":
+    main()
