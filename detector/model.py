@@ -14,15 +14,13 @@ Appendix C figure.
 In eval mode ``forward`` takes a fused path: batch norm folded into the linear layers, clouds
 processed a few at a time so the widest ``(rows, 16b)`` block stays in cache, and the last
 shared layer max-pooled before its bias and activation (valid because both activations are
-monotonic). It matches the training-mode layer stack to float rounding and is several times
-faster (``python -c "from detector.model import print_benchmark; print_benchmark()"`` prints
-the figures).
+monotonic). It matches the training-mode layer stack to float rounding (tests/test_model.py);
+``python -m detector bench`` measures the whole detector's speed.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from types import MappingProxyType
@@ -520,61 +518,3 @@ def normalize_clouds(points: Tensor, mask: Tensor | None = None) -> tuple[Tensor
     if not bool((scale > 0).all()):
         raise ValueError("cannot normalise a cloud whose (valid) points all coincide (scale 0)")
     return q / scale[:, None, None], center, scale
-
-
-def measure_throughput(
-    model: PointNet,
-    *,
-    batch_size: int = 64,
-    n_input_points: int = 2048,
-    repeats: int = 5,
-    seed: int = 0,
-) -> dict[str, float]:
-    """Eval-mode forward speed on random clouds (best of ``repeats`` runs, after a warm-up).
-
-    Returns
-    -------
-    dict
-        ``clouds_per_s`` for a batch of ``batch_size`` and ``single_ms``, the latency of one
-        cloud, in milliseconds. Uses the current ``torch.get_num_threads()``.
-    """
-    gen = torch.Generator().manual_seed(seed)
-    w = model.logits.weight
-    batch = torch.randn(batch_size, n_input_points, 3, generator=gen).to(w.device, w.dtype)
-    single = batch[:1].clone()
-    model.eval()
-
-    def best(x: Tensor, reps: int) -> float:
-        model.predict(x)
-        times = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            model.predict(x)
-            times.append(time.perf_counter() - t0)
-        return min(times)
-
-    return {
-        "clouds_per_s": batch_size / best(batch, repeats),
-        "single_ms": 1e3 * best(single, 4 * repeats),
-    }
-
-
-def print_benchmark(threads: int = 2) -> None:
-    """Print fused vs layer-stack eval throughput at base width 32, 2,048 points, both measured
-    in this run (sets ``torch.set_num_threads(threads)``)."""
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    for cfg in (PointNetConfig(), PointNetConfig(use_tnet=True)):
-        model = PointNet(cfg).eval()
-        fused = measure_throughput(model)
-        fwd = model.forward
-        model.forward = model._forward_reference  # type: ignore[method-assign]
-        ref = measure_throughput(model)
-        model.forward = fwd  # type: ignore[method-assign]
-        print(
-            f"base {cfg.base_width}, tnet {cfg.use_tnet}, 2048 pts, {threads} threads: "
-            f"fused {fused['clouds_per_s']:.0f} clouds/s (batch 64), {fused['single_ms']:.1f} ms "
-            f"single | layer stack {ref['clouds_per_s']:.0f} clouds/s, {ref['single_ms']:.1f} ms "
-            f"| speed-up {fused['clouds_per_s'] / ref['clouds_per_s']:.1f}x batched, "
-            f"{ref['single_ms'] / fused['single_ms']:.1f}x single"
-        )

@@ -110,14 +110,6 @@ class PatchAE(nn.Module):
         code = self.to_latent(shared_max(self.encoder, local))
         return self.decoder(code).reshape(len(local), self.config.grid, self.config.grid)
 
-    def reconstruction_points(self, heights: torch.Tensor) -> torch.Tensor:
-        """The decoded grids as points (M, grid**2, 3) in unit-square patch coordinates."""
-        g = self.config.grid
-        axis = torch.linspace(-1, 1, g, device=heights.device, dtype=heights.dtype)
-        y, x = torch.meshgrid(axis, axis, indexing="ij")
-        xy = torch.stack([x, y], -1).reshape(1, g * g, 2).expand(len(heights), -1, -1)
-        return torch.cat([xy, heights.reshape(len(heights), g * g, 1)], dim=-1)
-
 
 def surface_height(heights: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     """Bilinear height (M, K) of grids (M, G, G) at unit-square coordinates xy (M, K, 2).

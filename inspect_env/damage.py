@@ -44,7 +44,6 @@ a damaged mesh are the input's, in order.
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -58,7 +57,6 @@ __all__ = [
     "CELL_EDGE_FRACTION",
     "DEFAULT_MAX_FACES",
     "FALLOFF_PLATEAU",
-    "EXPORT_SUFFIXES",
     "MAX_SUBDIVISION_ITERATIONS",
     "SIDE_RULE_MIN_COS",
     "TIERS",
@@ -71,7 +69,6 @@ __all__ = [
     "TierSpec",
     "damage_mesh",
     "damage_whole_object",
-    "export_mesh",
     "sample_crater",
     "site_falloff",
 ]
@@ -105,9 +102,6 @@ WHOLE_OBJECT_CELL_FRACTION: tuple[float, float] = (0.05, 0.15)
 
 WHOLE_OBJECT_MAX_DEPTH_FRACTION = 0.02
 """Whole-object mode: max depth as a fraction of the bounding-box diagonal (x ``value``)."""
-
-EXPORT_SUFFIXES: tuple[str, ...] = (".ply", ".stl")
-"""File suffixes :func:`export_mesh` writes."""
 
 _SLACK = 1e-9  # relative margin for conservative geometric tests
 _OFFSETS = (
@@ -749,24 +743,6 @@ def damage_whole_object(
         whole_object=True,
     )
     return damage_mesh(mesh, [crater], max_faces=max_faces), crater
-
-
-def export_mesh(mesh: trimesh.Trimesh, path: str | Path) -> Path:
-    """Write ``mesh`` as binary STL or PLY, chosen by the suffix of ``path``.
-
-    Raises
-    ------
-    ValueError
-        if the suffix is not one of :data:`EXPORT_SUFFIXES`.
-    """
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in EXPORT_SUFFIXES:
-        raise ValueError(
-            f"path: suffix must be one of {list(EXPORT_SUFFIXES)}, got {path.suffix!r} ({path})"
-        )
-    path.write_bytes(mesh.export(file_type=suffix[1:]))
-    return path
 
 
 def _vector3(name: str, value: object) -> np.ndarray:

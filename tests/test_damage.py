@@ -1,7 +1,5 @@
 """Tests of the crater-field damage model (inspect_env.damage)."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import trimesh
@@ -15,7 +13,6 @@ from inspect_env.damage import (
     SubdivisionLimitError,
     damage_mesh,
     damage_whole_object,
-    export_mesh,
     sample_crater,
     site_falloff,
 )
@@ -417,21 +414,3 @@ def test_whole_object_mode_damages_all_over_and_is_deterministic():
     longest = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(axis=1)
     assert longest.max() <= crater.cell_size * CELL_EDGE_FRACTION * (1 + 1e-9)
     assert np.array_equal(result.face_site >= 0, displaced_faces(result))
-
-
-# --------------------------------------------------------------------------- export
-
-
-def test_export_stl_and_ply_round_trip(tmp_path: Path, box):
-    mesh = damage_mesh(box, [medium_crater()]).mesh
-    ply = export_mesh(mesh, tmp_path / "damaged.ply")
-    stl = export_mesh(mesh, str(tmp_path / "damaged.STL"))
-    assert isinstance(ply, Path) and ply.exists() and stl.exists()
-    loaded = trimesh.load(ply, process=False)
-    assert len(loaded.vertices) == len(mesh.vertices) and len(loaded.faces) == len(mesh.faces)
-    assert np.allclose(loaded.vertices, mesh.vertices)
-    loaded_stl = trimesh.load(stl, file_type="stl")
-    assert len(loaded_stl.faces) == len(mesh.faces)
-    with pytest.raises(ValueError, match=r"\.ply.*\.stl"):
-        export_mesh(mesh, tmp_path / "damaged.obj")
-    assert not (tmp_path / "damaged.obj").exists()
