@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detector.dataset import atomic_write
+from detector.atomic import atomic_write
 from detector.scoring import MIN_POINTS
 
 SUFFIXES = (".ply", ".npy", ".npz")
@@ -114,7 +114,7 @@ def probability_colours(probability: np.ndarray) -> np.ndarray:
 def write_scored_ply(path: str | Path, points: np.ndarray, probability: np.ndarray) -> Path:
     """Write ``points`` (N, 3) coloured by ``probability`` (N,) as a binary PLY at ``path``.
 
-    Written atomically (:func:`detector.dataset.atomic_write`): a PLY that exists is complete.
+    Written atomically (:func:`detector.atomic.atomic_write`): a PLY that exists is complete.
     """
     import trimesh
 

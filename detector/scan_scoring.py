@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from detector.dataset import atomic_write
+from detector.atomic import atomic_write
 from detector.scoring import MIN_POINTS
 from detector.validation import check_finite_fields
 

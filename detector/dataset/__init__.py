@@ -11,7 +11,6 @@ One home per concept; this package re-exports the public names:
 * :mod:`detector.dataset.ply`: :func:`export_ply`, a record as a coloured PLY.
 """
 
-from detector.atomic import atomic_write
 from detector.dataset.format import (
     CHUNK_MEMBERS,
     CONFIG_FIELDS,
@@ -42,7 +41,6 @@ __all__ = [
     "Dataset",
     "DatasetView",
     "DatasetWriter",
-    "atomic_write",
     "export_ply",
     "record_rng",
     "resume_range",
