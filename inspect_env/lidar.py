@@ -1,9 +1,8 @@
 """A range-limited raster LiDAR on the arm's end effector, cast with ``mj_multiRay``.
 
-A scan's rays are split into :data:`RAY_THREADS` contiguous parts cast at once on threads
-(MuJoCo's Python binding releases the GIL in ``mj_multiRay``; each thread casts on its own
-``MjData`` holding the station's geom poses), so a scan costs about a ``1 / RAY_THREADS`` of one
-call; every ray's hit is the same whatever the split.
+Rays are cast by :func:`inspect_env.raycast.cast_rays`: against the components' exact shapes,
+and against the damaged meshes only near damage (``LidarConfig.surfaces``), on up to
+:data:`RAY_THREADS` threads; every ray's hit is the same whatever the thread count.
 
 Sensor frame (the arm's ``lidar`` site): +z is the boresight, +x the horizontal scan axis,
 +y the vertical one. Ray (row ``i``, col ``j``) has azimuth ``az_j`` about -y and elevation
@@ -14,22 +13,16 @@ Sensor frame (the arm's ``lidar`` site): +z is the boresight, +x the horizontal 
 from __future__ import annotations
 
 import math
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from detector.validation import check_finite_fields
-from inspect_env.station import STATION_GROUP, Station
+from inspect_env.raycast import RAY_THREADS, SURFACES, cast_rays
+from inspect_env.station import Station
 
-RAY_THREADS = min(2, os.cpu_count() or 1)
-"""Threads a full scan is cast on (the parts are joined in ray order)."""
-
-_MIN_RAYS_PER_THREAD = 2048  # smaller casts (recasts near damage) stay on the calling thread
+__all__ = ["DAMAGE_MIN_DEPTH", "RAY_THREADS", "Lidar", "LidarConfig", "RayHits", "Scan"]
 
 DAMAGE_MIN_DEPTH = 0.001
 """A return counts as damage where the surface lies at least this far below nominal, metres.
@@ -59,8 +52,17 @@ class LidarConfig:
     pose_error_angle: float = 0.0
     """Standard deviation of the sensor's true orientation about the reported one, per axis
     of a small rotation vector, radians."""
+    surfaces: str = "exact"
+    """What the rays hit: ``"exact"``, the components' exact shapes (MuJoCo's box and
+    cylinder) with the damaged meshes near damage sites, or ``"mesh"``, every component's
+    triangle mesh (the reference; up to 0.5 mm off a cylinder). See
+    :mod:`inspect_env.raycast`."""
 
     def __post_init__(self) -> None:
+        if self.surfaces not in SURFACES:
+            raise ValueError(
+                f"LidarConfig.surfaces must be one of {SURFACES}, got {self.surfaces!r}"
+            )
         check_finite_fields(self)
         for name in ("rows", "cols"):
             value = getattr(self, name)
@@ -165,13 +167,7 @@ class Lidar:
         self.config = config or LidarConfig()
         self.threads = threads
         self.directions_sensor = self.config.ray_directions()
-        n = self.config.n_rays
-        self._all = np.arange(n, dtype=np.int32)
-        self._geomid = np.empty(n, dtype=np.int32)
-        self._dist = np.empty(n, dtype=np.float64)
-        self._normal = np.empty(3 * n, dtype=np.float64)
-        self._geomgroup = np.zeros(6, dtype=np.uint8)
-        self._geomgroup[STATION_GROUP] = 1  # only the station: the arm's geoms are excluded
+        self._all = np.arange(self.config.n_rays, dtype=np.int32)
         self._cos_incidence = math.cos(self.config.max_incidence)
 
     def scan(self, station: Station, rng: np.random.Generator | None = None) -> Scan:
@@ -207,47 +203,19 @@ class Lidar:
         rotation: np.ndarray,
         index: np.ndarray | None = None,
     ) -> RayHits:
-        """Cast all rays, or the rays ``index``, from a pose (``mj_multiRay``, on up to
-        :attr:`threads` threads for large casts).
+        """Cast all rays, or the rays ``index``, from a pose (on up to :attr:`threads` threads
+        for large casts; see :func:`inspect_env.raycast.cast_rays`).
 
-        ``rotation`` is sensor -> world. Returns copies (the buffers are reused).
+        ``rotation`` is sensor -> world. ``geom_id`` is the hit component's mesh geom.
         """
-        index = self._all if index is None else np.asarray(index, dtype=np.int32)
-        n = len(index)
-        vec = (self.directions_sensor[index] @ rotation.T).ravel()
-        geomid, dist, normal = self._geomid[:n], self._dist[:n], self._normal[: 3 * n]
-        parts = max(1, min(self.threads, n // _MIN_RAYS_PER_THREAD))
-        bounds = np.linspace(0, n, parts + 1).astype(int)
-        datas = [station.data]
-
-        def cast_part(k: int) -> None:
-            lo, hi = bounds[k], bounds[k + 1]
-            if hi > lo:
-                mujoco.mj_multiRay(
-                    station.model,
-                    datas[k],
-                    origin,
-                    vec[3 * lo : 3 * hi],
-                    self._geomgroup,
-                    1,
-                    -1,
-                    geomid[lo:hi],
-                    dist[lo:hi],
-                    normal[3 * lo : 3 * hi],
-                    hi - lo,
-                    self.config.max_range,
-                )
-
-        if parts == 1:
-            cast_part(0)
+        if index is None:
+            index, directions = self._all, self.directions_sensor @ rotation.T
         else:
-            with _lock:
-                datas = [station.data, *_worker_data(station, parts - 1)]
-                futures = [_pool(parts - 1).submit(cast_part, k) for k in range(1, parts)]
-                cast_part(0)
-                for future in futures:
-                    future.result()
-        return RayHits(index, geomid.copy(), dist.copy(), normal.reshape(-1, 3).copy())
+            index = np.asarray(index, dtype=np.int32)
+            directions = np.take(self.directions_sensor, index, 0) @ rotation.T
+        cfg = self.config
+        hits = cast_rays(station, origin, directions, cfg.max_range, cfg.surfaces, self.threads)
+        return RayHits(index, hits.geom_id, hits.dist, hits.normal)
 
     def finish(
         self,
@@ -267,29 +235,27 @@ class Lidar:
         cfg = self.config
         if len(hits.index) != cfg.n_rays:
             raise ValueError(f"hits must hold all {cfg.n_rays} rays, got {len(hits.index)}")
-        vec = self.directions_sensor @ rotation.T
         geomid, dist, normal = hits.geom_id, hits.dist, hits.normal
+        vec = self.directions_sensor @ rotation.T
         cos_incidence = -np.einsum("ij,ij->i", normal, vec)
         keep = (geomid >= 0) & (dist >= cfg.min_range) & (dist <= cfg.max_range)
         keep &= cos_incidence >= self._cos_incidence
         if rng is not None and cfg.dropout > 0:
             keep &= rng.random(cfg.n_rays) >= cfg.dropout
         index = np.flatnonzero(keep).astype(np.int32)
-        true_range = dist[index]
+        # np.take: a few times faster than fancy indexing of (n, 3) rows
+        directions = np.take(self.directions_sensor, index, axis=0)
+        vec = np.take(vec, index, axis=0)
+        normals_world = np.take(normal, index, axis=0)
+        true_range = np.take(dist, index)
         ranges = true_range
         if rng is not None and cfg.range_noise > 0:
             ranges = true_range + rng.normal(0.0, cfg.range_noise, len(index))
-        directions = self.directions_sensor[index]
-        points_sensor = directions * ranges[:, None]
-        points_world = origin + vec[index] * ranges[:, None]
-        component_id = station.geom_component[geomid[index]]
-        normals_world = normal[index]
-        site_id = _label_sites(
-            station, origin + vec[index] * true_range[:, None], normals_world, component_id
-        )
+        component_id = np.take(station.geom_component, np.take(geomid, index))
+        site_id = _label_sites(station, origin, vec, true_range, normals_world, component_id)
         return Scan(
-            points_world=points_world.astype(np.float32),
-            points_sensor=points_sensor.astype(np.float32),
+            points_world=(origin + vec * ranges[:, None]).astype(np.float32),
+            points_sensor=(directions * ranges[:, None]).astype(np.float32),
             ranges=ranges.astype(np.float32),
             normals_world=normals_world.astype(np.float32),
             component_id=component_id,
@@ -303,60 +269,37 @@ class Lidar:
         )
 
 
-_pools: dict[tuple[int, int], ThreadPoolExecutor] = {}
-_workers: dict[int, tuple[mujoco.MjModel, list[mujoco.MjData]]] = {}
-_lock = threading.Lock()  # one threaded cast at a time: they share the worker MjData
-
-
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """This process's ray-casting threads (made on first use, again after a fork)."""
-    key = (os.getpid(), workers)
-    if key not in _pools:
-        _pools[key] = ThreadPoolExecutor(workers, thread_name_prefix="lidar")
-    return _pools[key]
-
-
-def _worker_data(station: Station, count: int) -> list[mujoco.MjData]:
-    """``count`` private ``MjData`` of the station's model holding its current geom and body
-    poses (all ``mj_multiRay`` reads), for casting on other threads."""
-    if count == 0:
-        return []
-    model, datas = _workers.get(count, (None, []))
-    if model is not station.model:
-        datas = [mujoco.MjData(station.model) for _ in range(count)]
-        _workers.clear()  # one station at a time: the last one scanned
-        _workers[count] = (station.model, datas)
-    source = station.data
-    for data in datas:
-        for name in ("geom_xpos", "geom_xmat", "xpos", "xmat", "xipos", "ximat"):
-            getattr(data, name)[:] = getattr(source, name)
-    return datas
-
-
 def _label_sites(
-    station: Station, hits_world: np.ndarray, normals_world: np.ndarray, component_id: np.ndarray
+    station: Station,
+    origin: np.ndarray,
+    vec: np.ndarray,
+    true_range: np.ndarray,
+    normals_world: np.ndarray,
+    component_id: np.ndarray,
 ) -> np.ndarray:
-    """Damage-site id of each true hit point, -1 off damage.
+    """Damage-site id of each return's true hit point ``origin + vec * true_range``, -1 off
+    damage.
 
     A return is on site ``s`` when its true hit point lies in the site's region (the crater's
     own rule: within the radius, on the site's side) *and* at least :data:`DAMAGE_MIN_DEPTH`
     below the nominal surface: the flat ground between a site's pits is not damage.
     """
-    site_id = np.full(len(hits_world), -1, dtype=np.int32)
+    site_id = np.full(len(component_id), -1, dtype=np.int32)
+    on_sites = np.flatnonzero(np.isin(component_id, station.site_component))
+    hits_world = origin + np.take(vec, on_sites, 0) * np.take(true_range, on_sites)[:, None]
+    on_component = np.take(component_id, on_sites)
     for site in station.sites:
-        on_component = np.flatnonzero(component_id == site.component_id)
-        if len(on_component) == 0:
-            continue
-        near = on_component[
-            np.linalg.norm(hits_world[on_component] - site.center_world, axis=1) < site.radius
-        ]
+        offset = hits_world - site.center_world
+        close = np.einsum("ij,ij->i", offset, offset) < site.radius * site.radius
+        near = np.flatnonzero(close & (on_component == site.component_id))
         if len(near) == 0:
             continue
         component = station.components[site.component_id]
         inside = site.crater.region_mask(
-            component.to_local(hits_world[near]), normals_world[near] @ component.rotation
+            component.to_local(hits_world[near]),
+            normals_world[on_sites[near]] @ component.rotation,
         )
         near = near[inside]
         depth = -component.signed_distance(hits_world[near])
-        site_id[near[depth >= DAMAGE_MIN_DEPTH]] = site.site_id
+        site_id[on_sites[near[depth >= DAMAGE_MIN_DEPTH]]] = site.site_id
     return site_id

@@ -27,6 +27,12 @@ STATION_GROUP = 0
 COLLIDER_GROUP = 3
 """Geom group of the invisible nominal-shape colliders (hidden in renders by default)."""
 
+NOMINAL_GROUP = 4
+"""Geom group of the components' exact nominal shapes for ray casting (hidden in renders by
+default): MuJoCo's box and cylinder for cubes and cylinders, the nominal mesh for cones and
+pyramids. The LiDAR casts against these first and against the meshes only near damage
+(:mod:`inspect_env.raycast`)."""
+
 SURFACE_DENSITY = 100.0
 """Ground-truth surface samples per square metre (about one per 10 cm x 10 cm)."""
 
@@ -97,9 +103,17 @@ class Station:
         self.lidar_site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, LIDAR_SITE)
         self.geom_component = np.full(model.ngeom, -1, dtype=np.int32)
         """Component index of every geom (-1 for the arm's geoms)."""
+        self.component_geom = np.empty(len(layout.components), dtype=np.int32)
+        """Each component's (damaged) mesh geom, in :data:`STATION_GROUP`."""
+        self.nominal_geom = np.empty(len(layout.components), dtype=np.int32)
+        """Each component's exact nominal shape, in :data:`NOMINAL_GROUP`."""
         for i, component in enumerate(layout.components):
             gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, component.name)
             self.geom_component[gid] = i
+            self.component_geom[i] = gid
+            self.nominal_geom[i] = mujoco.mj_name2id(
+                model, mujoco.mjtObj.mjOBJ_GEOM, f"{component.name}_nominal"
+            )
         self.site_component = np.array([s.component_id for s in sites], dtype=np.int32)
         self.set_arm(self.kinematics.home)
 
@@ -186,7 +200,7 @@ def build_station(
     for i, component in enumerate(layout.components):
         mine = [(sid, crater) for sid, (cid, crater) in enumerate(craters) if cid == i]
         if not mine:
-            meshes.append(nominal[i])
+            meshes.append(nominal[i])  # the same object: its mesh asset is the nominal shape
             continue
         damaged = damage_mesh(nominal[i], [crater for _, crater in mine])
         meshes.append(damaged.mesh)
@@ -206,7 +220,7 @@ def build_station(
                 )
             )
     sites.sort(key=lambda s: s.site_id)
-    model = _compile(layout, meshes, base_entry)
+    model = _compile(layout, meshes, nominal, base_entry)
     return Station(
         layout,
         model,
@@ -326,30 +340,59 @@ def _arm_xml() -> str:
     return ARM_XML.read_text()
 
 
-def _compile(layout: Layout, meshes: list[trimesh.Trimesh], base) -> mujoco.MjModel:
+def _compile(
+    layout: Layout, meshes: list[trimesh.Trimesh], nominal: list[trimesh.Trimesh], base
+) -> mujoco.MjModel:
     spec = mujoco.MjSpec.from_string(_arm_xml())
     spec.meshdir = str(ARM_XML.parent)
     arm_base = spec.body("arm_base")
     arm_base.pos = base.pos
     arm_base.quat = base.quat
-    for component, mesh in zip(layout.components, meshes, strict=True):
-        spec_mesh = spec.add_mesh()
-        spec_mesh.name = f"{component.name}_mesh"
-        # plain lists convert to MjSpec's vectors about 3x faster than numpy arrays
-        spec_mesh.uservert = mesh.vertices.ravel().tolist()
-        spec_mesh.userface = mesh.faces.ravel().tolist()
+    for component, mesh, shape in zip(layout.components, meshes, nominal, strict=True):
+        _add_mesh(spec, f"{component.name}_mesh", mesh)
         geom = spec.worldbody.add_geom()
         geom.name = component.name
         geom.type = mujoco.mjtGeom.mjGEOM_MESH
-        geom.meshname = spec_mesh.name
+        geom.meshname = f"{component.name}_mesh"
         geom.pos = component.pos
         geom.quat = component.quat
         geom.group = STATION_GROUP
         geom.rgba = COMPONENT_RGBA
         geom.contype = geom.conaffinity = 0  # rays and rendering only; see _add_collider
+        _add_nominal(spec, component, None if mesh is shape else shape)
         _add_collider(spec, component)
     _add_scene(spec, layout)
     return spec.compile()
+
+
+def _add_mesh(spec: mujoco.MjSpec, name: str, mesh: trimesh.Trimesh) -> None:
+    spec_mesh = spec.add_mesh()
+    spec_mesh.name = name
+    # plain lists convert to MjSpec's vectors about 3x faster than numpy arrays
+    spec_mesh.uservert = mesh.vertices.ravel().tolist()
+    spec_mesh.userface = mesh.faces.ravel().tolist()
+
+
+def _add_nominal(
+    spec: mujoco.MjSpec, component: Component, nominal: trimesh.Trimesh | None
+) -> None:
+    """The component's exact nominal shape for ray casting (group :data:`NOMINAL_GROUP`).
+
+    Cubes and cylinders are MuJoCo's box and cylinder (exact: the mesh's cylinder is a polygon
+    within ``shapes.SAGITTA`` inside it); cones and pyramids, which MuJoCo lacks, are their
+    nominal mesh: the station's own mesh asset when undamaged (``nominal`` None), else a copy
+    of the undamaged one. Visible to rays (MuJoCo skips fully transparent geoms) and to no
+    contact; hidden in renders by its group.
+    """
+    geom = _placed_geom(spec, component, "nominal", NOMINAL_GROUP)
+    geom.rgba = COMPONENT_RGBA
+    geom.contype = geom.conaffinity = 0
+    if not _set_primitive(geom, component):
+        geom.type = mujoco.mjtGeom.mjGEOM_MESH
+        geom.meshname = f"{component.name}_mesh"
+        if nominal is not None:
+            geom.meshname = f"{component.name}_nominal_mesh"
+            _add_mesh(spec, geom.meshname, nominal)
 
 
 def _add_collider(spec: mujoco.MjSpec, component: Component) -> None:
@@ -359,12 +402,29 @@ def _add_collider(spec: mujoco.MjSpec, component: Component) -> None:
     use MuJoCo's native box and cylinder and small convex meshes for cones and pyramids; the
     damaged triangle meshes then need no convex hull, which halves compile time.
     """
+    geom = _placed_geom(spec, component, "collider", COLLIDER_GROUP)
+    geom.rgba = [0.5, 0.5, 0.5, 0.0]
+    if not _set_primitive(geom, component):
+        mesh = spec.add_mesh()
+        mesh.name = f"{component.name}_hull"
+        mesh.uservert = _hull_vertices(component.shape, tuple(component.size)).ravel().tolist()
+        geom.type = mujoco.mjtGeom.mjGEOM_MESH
+        geom.meshname = mesh.name
+
+
+def _placed_geom(spec: mujoco.MjSpec, component: Component, role: str, group: int):
+    """A new world geom named ``<component>_<role>`` at the component's pose."""
     geom = spec.worldbody.add_geom()
-    geom.name = f"{component.name}_collider"
+    geom.name = f"{component.name}_{role}"
     geom.pos = component.pos
     geom.quat = component.quat
-    geom.group = COLLIDER_GROUP
-    geom.rgba = [0.5, 0.5, 0.5, 0.0]
+    geom.group = group
+    return geom
+
+
+def _set_primitive(geom, component: Component) -> bool:
+    """Make ``geom`` MuJoCo's exact box or cylinder for a cube or cylinder component; False
+    (geom untouched) for the shapes MuJoCo lacks (cone, pyramid)."""
     size = np.asarray(component.size, dtype=float)
     if component.shape == "cube":
         geom.type = mujoco.mjtGeom.mjGEOM_BOX
@@ -373,11 +433,8 @@ def _add_collider(spec: mujoco.MjSpec, component: Component) -> None:
         geom.type = mujoco.mjtGeom.mjGEOM_CYLINDER
         geom.size = [size[0], size[1] / 2, 0.0]
     else:
-        mesh = spec.add_mesh()
-        mesh.name = f"{component.name}_hull"
-        mesh.uservert = _hull_vertices(component.shape, tuple(size)).ravel().tolist()
-        geom.type = mujoco.mjtGeom.mjGEOM_MESH
-        geom.meshname = mesh.name
+        return False
+    return True
 
 
 @lru_cache(maxsize=256)

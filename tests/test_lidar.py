@@ -9,6 +9,7 @@ import trimesh
 
 from inspect_env import Lidar, LidarConfig
 from inspect_env.lidar import DAMAGE_MIN_DEPTH
+from inspect_env.station import NOMINAL_GROUP, STATION_GROUP
 
 IDEAL = LidarConfig(range_noise=0.0, dropout=0.0)
 
@@ -22,7 +23,10 @@ def at_site(station, site_views):
     station.set_arm(station.kinematics.home)
 
 
-def test_multiray_parts_cover_every_ray_with_cutoff_and_static_flag(station, at_site, monkeypatch):
+@pytest.mark.parametrize("surfaces", ["exact", "mesh"])
+def test_multiray_parts_cover_every_ray_with_cutoff_and_static_flag(
+    station, at_site, monkeypatch, surfaces
+):
     calls = []
     real = mujoco.mj_multiRay
 
@@ -31,19 +35,24 @@ def test_multiray_parts_cover_every_ray_with_cutoff_and_static_flag(station, at_
         return real(*args)
 
     monkeypatch.setattr(mujoco, "mj_multiRay", spy)
-    config = LidarConfig(max_range=6.5)
+    config = LidarConfig(max_range=6.5, surfaces=surfaces)
     Lidar(config, threads=2).scan(station, np.random.default_rng(0))
-    assert len(calls) == 2  # one part per thread
-    assert sum(args[-2] for args in calls) == config.n_rays
+    group = NOMINAL_GROUP if surfaces == "exact" else STATION_GROUP
+    first = [args for args in calls if args[4][group]]
+    assert len(first) == 2  # one part per thread
+    assert sum(args[-2] for args in first) == config.n_rays
+    assert all(args[4].sum() == 1 for args in calls)  # one group: never the arm's geoms
+    recast = [args for args in calls if args[4][STATION_GROUP]]
+    assert len(recast) == (1 if surfaces == "exact" else 2)  # the rays near the site
     for args in calls:
         assert args[5] == 1  # flg_static: the fixed station is hit
         assert args[-1] == 6.5  # cutoff = max range
 
 
-@pytest.mark.parametrize("threads", [2, 3])
-def test_threaded_scan_equals_one_call_bit_for_bit(station, at_site, threads):
-    one = Lidar(LidarConfig(), threads=1)
-    many = Lidar(LidarConfig(), threads=threads)
+@pytest.mark.parametrize(("threads", "surfaces"), [(2, "exact"), (3, "exact"), (2, "mesh")])
+def test_threaded_scan_equals_one_call_bit_for_bit(station, at_site, threads, surfaces):
+    one = Lidar(LidarConfig(surfaces=surfaces), threads=1)
+    many = Lidar(LidarConfig(surfaces=surfaces), threads=threads)
     origin, rotation = station.sensor_pose()
     a, b = one.cast(station, origin, rotation), many.cast(station, origin, rotation)
     for name in ("index", "geom_id", "dist", "normal"):
@@ -196,6 +205,7 @@ def test_the_arm_never_blocks_or_returns_points(station):
         ("range_noise", -0.1),
         ("dropout", 1.0),
         ("max_incidence", 2.0),
+        ("surfaces", "triangles"),
     ],
 )
 def test_config_errors_name_the_field(field, value):
