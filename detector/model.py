@@ -23,21 +23,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from types import MappingProxyType
 from typing import Any, Literal
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from detector.constants import LABEL_MAP as LABEL_MAP  # re-exported
+from detector.constants import SHAPES
 from detector.validation import check_finite_fields
 
-LABELS: tuple[str, ...] = ("cone", "cube", "cylinder", "pyramid")
+LABELS: tuple[str, ...] = SHAPES
 """Class names in label order (the thesis's alphabetical map: cone 0, cube 1, cylinder 2,
-pyramid 3)."""
-
-LABEL_MAP: MappingProxyType[str, int] = MappingProxyType({name: i for i, name in enumerate(LABELS)})
-"""Read-only ``{class name: label index}``."""
+pyramid 3); the vocabulary's home is :mod:`detector.constants`."""
 
 TNET_MULTIPLES: tuple[int, ...] = (1, 2, 16, 8, 4)
 """T-net widths as multiples of its input width k: shared k, 2k, 16k, then dense 8k, 4k

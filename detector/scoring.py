@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from detector.chamfer import chamfer_distance
+from detector.constants import MIN_POINTS
 from detector.model import LABELS, PointNet, PointNetConfig, normalize_clouds
 from detector.patch_model import PatchAE, PatchAEConfig, surface_height
 from detector.patches import (
@@ -39,8 +40,6 @@ from detector.patches import (
     to_patch_frame,
 )
 from detector.point_head import PointHead, PointHeadConfig, point_features
-
-MIN_POINTS = 16
 
 MAX_COORDINATE = 1e6
 """Largest accepted coordinate magnitude, metres: far beyond any scan, and small enough that

@@ -29,11 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.constants import DAMAGE_TIERS, MIN_POINTS
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
 from detector.parallel import RayConfig, ordered_map, preflight
 from detector.validation import check_finite_fields
-from inspect_env.damage import TIERS as DAMAGE_TIERS
 from inspect_env.damage import DamageConfig
+from inspect_env.env.task import MIN_SITE_RETURNS
 from inspect_env.lidar import Lidar, LidarConfig, Scan
 from inspect_env.procedural import random_layout
 from inspect_env.progress import progress
@@ -49,12 +50,12 @@ class CaptureConfig:
 
     stations: int = 20
     scans_per_station: int = 12
-    tiers: tuple[str, ...] = ("easy", "medium", "hard")
+    tiers: tuple[str, ...] = DAMAGE_TIERS
     n_sites: tuple[int, int] = (1, 4)
     clean_fraction: float = 0.25
     damage_view_fraction: float = 0.6
     min_points: int = 128
-    min_damage_points: int = 10
+    min_damage_points: int = MIN_SITE_RETURNS
     seed: int = 0
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
@@ -72,8 +73,10 @@ class CaptureConfig:
         for name in ("clean_fraction", "damage_view_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"CaptureConfig.{name} must be in [0, 1]")
-        if self.min_points < 16 or self.min_damage_points < 1:
-            raise ValueError("CaptureConfig.min_points must be >= 16, min_damage_points >= 1")
+        if self.min_points < MIN_POINTS or self.min_damage_points < 1:
+            raise ValueError(
+                f"CaptureConfig.min_points must be >= {MIN_POINTS}, min_damage_points >= 1"
+            )
 
     def to_json(self) -> dict:
         data = asdict(self)

@@ -51,6 +51,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from trimesh.remesh import subdivide
 
+from detector.constants import DAMAGE_TIERS
 from detector.validation import check_finite_fields
 
 __all__ = [
@@ -185,11 +186,17 @@ class TierSpec:
         object.__setattr__(self, "max_depth", depth)
 
 
-TIERS: dict[str, TierSpec] = {
-    "easy": TierSpec((0.20, 0.35), 0.100),
-    "medium": TierSpec((0.10, 0.20), 0.050),
-    "hard": TierSpec((0.05, 0.10), 0.020),  # a few mm: what a LiDAR at a few metres just sees
-}
+TIERS: dict[str, TierSpec] = dict(
+    zip(
+        DAMAGE_TIERS,  # easy, medium, hard: the names' home is detector.constants
+        (
+            TierSpec((0.20, 0.35), 0.100),
+            TierSpec((0.10, 0.20), 0.050),
+            TierSpec((0.05, 0.10), 0.020),  # a few mm: what a LiDAR at a few metres just sees
+        ),
+        strict=True,
+    )
+)
 """Damage size tiers by name (see the module table)."""
 
 

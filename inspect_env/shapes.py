@@ -23,8 +23,7 @@ from functools import lru_cache
 import numpy as np
 import trimesh
 
-SHAPES: tuple[str, ...] = ("cone", "cube", "cylinder", "pyramid")
-"""Component shapes, in the thesis's alphabetical label order (cone 0, cube 1, ...)."""
+from detector.constants import SHAPES
 
 SIZE_FIELDS: dict[str, tuple[str, ...]] = {
     "cone": ("radius", "height"),

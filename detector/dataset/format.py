@@ -78,11 +78,14 @@ from typing import Any
 
 import numpy as np
 
+from detector.constants import LABEL_MAP as SHAPE_LABELS
+from detector.constants import SHAPES, TIER_CODES
+
 FORMAT = "inspect-clouds"
 VERSION = 1
-LABELS = ("cone", "cube", "cylinder", "pyramid")
-TIERS = ("none", "easy", "medium", "hard")
-LABEL_MAP = {name: code for code, name in enumerate(LABELS)}
+LABELS = SHAPES
+TIERS = TIER_CODES
+LABEL_MAP = dict(SHAPE_LABELS)
 META_NAME = "meta.json"
 CHUNK_MEMBERS = (
     "points",

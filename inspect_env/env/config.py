@@ -15,7 +15,7 @@ from detector.validation import check_choice, check_int, check_real, is_real
 from inspect_env.damage import TIERS, DamageConfig
 from inspect_env.env.detectors import DETECTOR_NAMES
 from inspect_env.env.evidence import EvidenceConfig
-from inspect_env.env.task import FINDING_RULES
+from inspect_env.env.task import FINDING_RULES, MIN_SITE_RETURNS
 from inspect_env.layout import shipped_layouts
 from inspect_env.lidar import LidarConfig
 
@@ -65,7 +65,7 @@ class InspectStationConfig:
     """Joint mode: radians per unit of action (the largest move of a joint per step)."""
     obs_points: int = 1024
     """Pointcloud mode: N, the number of points of the observed cloud."""
-    min_site_returns: int = 10
+    min_site_returns: int = MIN_SITE_RETURNS
     """``finding="segment"``: returns a damage site needs in one scan to be found (with a
     flagged segment)."""
     min_segment_points: int = 16

@@ -27,12 +27,14 @@ which the evidence map (:mod:`inspect_env.env.evidence`) fuses over scans:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
+from detector.constants import MIN_POINTS
 from inspect_env.env.evidence import logit
 from inspect_env.env.task import segment_has_findable_site
 from inspect_env.lidar import Scan
@@ -42,8 +44,8 @@ from inspect_env.station import Station
 DETECTOR_NAMES = ("pointnet", "oracle", "nominal")
 """Detector names the config accepts (besides a checkpoint path or a detector object)."""
 
-MIN_DETECTOR_POINTS = 16
-"""The learned detector cannot score clouds with fewer points."""
+MIN_DETECTOR_POINTS = MIN_POINTS
+"""The learned detector cannot score clouds with fewer points (``detector.constants``)."""
 
 NOMINAL_TOP_K = 10
 """The nominal detector's segment score is the mean of its this many deepest returns."""
@@ -304,7 +306,7 @@ def resolve_detector(
     detector object is used where it already is.
     """
     if hasattr(value, "score_batch"):
-        return BatchDetector(value, name=type(value).__name__, threads=threads)
+        return _learned(value, type(value).__name__, threads, min_site_returns)
     if value == "oracle":
         return OracleDetector(min_site_returns)
     if value == "nominal":
@@ -313,10 +315,41 @@ def resolve_detector(
 
     if value == "pointnet":
         try:
-            return BatchDetector(detector.load(device=device), name="pointnet", threads=threads)
+            model = detector.load(device=device)
         except FileNotFoundError as error:
             raise FileNotFoundError(
                 f"{error}. Until the shipped detector exists, pass detector='oracle' or "
                 "detector='nominal' (or a checkpoint path) to InspectStation-v1"
             ) from None
-    return BatchDetector(detector.load(Path(value), device), name=str(value), threads=threads)
+        return _learned(model, "pointnet", threads, min_site_returns)
+    return _learned(detector.load(Path(value), device), str(value), threads, min_site_returns)
+
+
+def labelling_min_damage_points(metadata: dict[str, Any] | None) -> int | None:
+    """The returns on damage that made a training segment "damaged", as the checkpoint's
+    training data recorded its labelling rule (``data_meta.generator.min_damage_points``, see
+    :class:`inspect_env.captures.CaptureConfig`); None where it recorded none."""
+    data_meta = (metadata or {}).get("data_meta") or {}
+    generator = data_meta.get("generator") if isinstance(data_meta, dict) else None
+    value = generator.get("min_damage_points") if isinstance(generator, dict) else None
+    return int(value) if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def check_labelling(metadata: dict[str, Any] | None, min_site_returns: int, name: str) -> None:
+    """Warn when a learned detector was trained on segments labelled by another rule than the
+    env's ``min_site_returns`` (both values named): its flags then answer another question."""
+    trained = labelling_min_damage_points(metadata)
+    if trained is not None and trained != min_site_returns:
+        warnings.warn(
+            f"detector {name!r} was trained on captures that call a segment damaged from "
+            f"min_damage_points={trained} returns on damage, but the env finds a site from "
+            f"min_site_returns={min_site_returns}; pass min_site_returns={trained} to match, "
+            "or retrain on captures with the env's value",
+            UserWarning,
+            stacklevel=3,
+        )
+
+
+def _learned(model: Any, name: str, threads: int, min_site_returns: int) -> BatchDetector:
+    check_labelling(getattr(model, "metadata", None), min_site_returns, name)
+    return BatchDetector(model, name=name, threads=threads)

@@ -25,6 +25,13 @@ from inspect_env.station import DamageSite
 FINDING_RULES = ("map", "segment")
 """The ``InspectStationConfig.finding`` values."""
 
+MIN_SITE_RETURNS = 10
+"""Default returns on a site that one flagged segment needs under the segment rule
+(``InspectStationConfig.min_site_returns``), and the captures' labelling rule
+(``CaptureConfig.min_damage_points``): a segment is damaged from this many returns on damage.
+A learned detector trained on another value is warned about
+(:func:`inspect_env.env.detectors.check_labelling`)."""
+
 
 def match_detections(
     centers_world: np.ndarray,
