@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from inspect_env.bench import Timing, time_calls
-from inspect_env.env import viewpoint_library
+from inspect_env.env import viewpoint_cache, viewpoint_library
 from inspect_env.env.environment import InspectStationEnv
 from inspect_env.env.evidence import EvidenceMap
 from inspect_env.procedural import random_layout
@@ -79,13 +79,13 @@ def _cache_at(folder: str) -> Iterator[None]:
     """Point the viewpoint-library cache at ``folder`` (memory cache too) for a while."""
     old = os.environ.get("INSPECT_ENV_CACHE")
     os.environ["INSPECT_ENV_CACHE"] = folder
-    saved = dict(viewpoint_library._memory)
-    viewpoint_library._memory.clear()
+    saved = dict(viewpoint_cache._memory)
+    viewpoint_cache.clear_memory()
     try:
         yield
     finally:
-        viewpoint_library._memory.clear()
-        viewpoint_library._memory.update(saved)
+        viewpoint_cache.clear_memory()
+        viewpoint_cache._memory.update(saved)
         if old is None:
             os.environ.pop("INSPECT_ENV_CACHE")
         else:
@@ -103,7 +103,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     env.reset(seed=0)
     lib = env.library
     start = time.perf_counter()
-    before = len(lib._paths)
+    before = len(lib.paths)
     pairs = lib.warm_paths(env.station)
     lib.save_paths()
     if pairs > before:
@@ -156,7 +156,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
                 f"{env.config.n_viewpoints} views, home-move checks, ideal scans): "
                 f"{_median_iqr(times)} over {random_resets}"
             )
-            viewpoint_library._memory.clear()
+            viewpoint_cache.clear_memory()
             seeds = iter(range(random_resets))
             times = time_calls(lambda: rnd.reset(seed=next(seeds)), random_resets, warmup=0)
             yield f"reset, station='random', layout seen before (library from disk): " \

@@ -32,6 +32,7 @@ An arm capsule (0.11 m radius) is flagged within the 0.05 m clearance, so it is 
 
 
 _CHUNK = 32  # path samples checked per batch
+_STRIDE = 8  # samples are checked coarse to fine, this many apart first
 
 
 def travel_time(q_from: np.ndarray, q_to: np.ndarray) -> float:
@@ -70,8 +71,10 @@ def segment_is_free(station: Station, q_from: np.ndarray, q_to: np.ndarray) -> b
     q_from = np.asarray(q_from, float)
     dq = np.asarray(q_to, float) - q_from
     n = max(1, math.ceil(float(np.abs(dq) @ LEVER_ARMS) / PATH_RESOLUTION))
-    samples = q_from + (np.arange(1, n + 1) / n)[:, None] * dq
-    for chunk in range(0, n, _CHUNK):  # a colliding path usually stops in its first chunks
+    # every _STRIDE-th sample first: a colliding move is usually caught in its first chunk
+    order = np.concatenate([np.arange(s, n + 1, _STRIDE) for s in range(1, _STRIDE + 1)])
+    samples = q_from + (order / n)[:, None] * dq
+    for chunk in range(0, n, _CHUNK):
         if station.kinematics.in_collision_many(samples[chunk : chunk + _CHUNK]).any():
             return False
     return True

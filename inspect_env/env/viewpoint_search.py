@@ -1,0 +1,383 @@
+"""The search for a layout's viewpoints: which sensor poses the library keeps, in what order.
+
+The ``K`` viewpoints are shared out among the components in proportion to the square root of
+their visible surface (every component gets at least one when ``K`` allows). A component's
+targets are its ground-truth surface samples in farthest-point order, so they spread over it.
+For the ``j``-th target the stand-offs are tried starting at ``standoffs[j % len(standoffs)]``;
+at each stand-off the sensor is placed along the surface normal, then tilted 25 and 50 degrees
+around it (:func:`inspect_env.viewpoints.view_axes`). A candidate is kept when the sensor
+position is at least :data:`SENSOR_CLEARANCE` from every component, inverse kinematics reaches
+it without collision (:meth:`~inspect_env.kinematics.ArmKinematics.solve_ik`'s starts and
+rules), the target is in the line of sight (the boresight ray hits the target's component
+within 5 cm of it), and the straight joint-space move from the home pose to it is
+collision-free. A target's view is its first candidate that passes. Components whose targets
+run out leave their share to the others; if the whole station yields fewer than ``K`` views,
+the list is repeated cyclically (``Viewpoint.duplicate_of`` says which).
+
+**How it is fast.** The result is that of trying the candidates one by one, but the IK runs
+as one pool of descents (:class:`inspect_env.ik_batch.Descents`) over many targets of all
+components at once: every target walks its own (candidate, start) pairs in order while the
+pool computes the next ones ahead, and a target stops at its first candidate that passes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import mujoco
+import numpy as np
+
+from inspect_env.env.motion import segment_is_free
+from inspect_env.ik_batch import Descents
+from inspect_env.station import STATION_GROUP, Station
+from inspect_env.viewpoints import TILTS, view_axes
+
+SENSOR_CLEARANCE = 0.4
+"""Smallest distance from a viewpoint's sensor position to any component, metres."""
+
+LINE_OF_SIGHT_TOLERANCE = 0.05
+"""The boresight ray must hit the target's component this close to the target, metres."""
+
+_TARGETS_PER_VIEW = 12  # targets a component may try per viewpoint it still owes
+_POOL = 768  # IK descents run at once
+_AHEAD = 36  # (candidate, start) pairs a target may have in the pool at once
+_PAIRS = 1 << 20  # a descent's tag: target index * _PAIRS + pair index
+
+
+@dataclass(frozen=True, eq=False)
+class Viewpoint:
+    """One library entry: a sensor pose the arm can reach (world frame, metres, radians)."""
+
+    index: int
+    qpos: np.ndarray = field(repr=False)
+    """(7,) joint vector putting the LiDAR at ``position`` looking at ``look_at``."""
+    position: np.ndarray = field(repr=False)
+    look_at: np.ndarray = field(repr=False)
+    component: str
+    component_id: int
+    standoff: float
+    """Distance from ``position`` to ``look_at``, metres."""
+    tilt: float
+    """Angle between the view axis and the target's surface normal, radians."""
+    duplicate_of: int = -1
+    """Index of the entry this one repeats (only when the station has fewer views than K)."""
+
+
+def find_viewpoints(
+    station: Station, n_viewpoints: int, standoffs: Sequence[float]
+) -> list[Viewpoint]:
+    """The ``n_viewpoints`` library entries of ``station`` (see the module docstring).
+
+    Raises
+    ------
+    ValueError
+        When the arm collides at its home pose, or no candidate of any component passes.
+    """
+    _check_home(station)
+    standoffs = tuple(float(s) for s in standoffs)
+    counts = np.bincount(station.surface.component_id, minlength=len(station.components))
+    quota = _apportion(n_viewpoints, np.sqrt(counts))
+    search = _Search(station, standoffs, [max(1, q) * _TARGETS_PER_VIEW for q in quota])
+    live = [c for c in range(len(counts)) if counts[c] > 0]
+    search.run({c: max(1, quota[c]) for c in live})  # at least one: the serial rule's
+    taken = {c: min(max(1, quota[c]), len(search.views(c))) for c in live}
+    total = sum(taken.values())
+    while total < n_viewpoints and live:  # components with views left fill the shortfall
+        ahead = -(-(n_viewpoints - total) // len(live))
+        search.run({c: taken[c] + ahead for c in live})
+        for c in list(live):
+            if taken[c] >= len(search.views(c)):
+                live.remove(c)
+                continue
+            taken[c] += 1
+            total += 1
+            if total >= n_viewpoints:
+                break
+    views = [v for c in sorted(taken) for v in search.views(c)[: taken[c]]]
+    if not views:
+        raise ValueError(
+            f"station {station.layout.name!r}, arm base {station.base!r}: no reachable viewpoint "
+            f"of any component at standoffs {standoffs} m: {search.tally.describe()}"
+        )
+    n = len(views)
+    return [
+        replace(views[k % n], index=k, duplicate_of=-1 if k < n else k % n)
+        for k in range(n_viewpoints)
+    ]
+
+
+@dataclass
+class _Tally:
+    """Candidate sensor poses that passed each check (for the unreachable-station message)."""
+
+    candidates: int = 0
+    clear: int = 0
+    reached: int = 0
+    in_sight: int = 0
+
+    def describe(self) -> str:
+        return (
+            f"of {self.candidates} candidate sensor poses tried, {self.clear} clear the "
+            f"station by {SENSOR_CLEARANCE} m, {self.reached} are reached by inverse kinematics "
+            f"without collision, {self.in_sight} see their target and none has a collision-free "
+            "move from the home pose"
+        )
+
+
+@dataclass
+class _Target:
+    """One target of one component: its clear candidates, walked (candidate, start) in order."""
+
+    component: int
+    look_at: np.ndarray
+    normal: np.ndarray
+    axes: np.ndarray
+    """(A, 3) view axes of :func:`view_axes`."""
+    standoffs: tuple[float, ...]
+    flat: np.ndarray
+    """(C,) flat index (stand-off major) of the clear, reachable candidates, in order."""
+    positions: np.ndarray
+    """(C, 3) their sensor positions."""
+    walk: int = 0
+    """Next pair to judge: candidate ``walk // starts``, start ``walk % starts``."""
+    issued: int = 0
+    """Pairs handed to the pool so far (or skipped)."""
+    results: dict[int, np.ndarray | None] = field(default_factory=dict)
+    done: bool = False
+    view: Viewpoint | None = None
+
+
+class _Search:
+    """The targets of every component and the pool of IK descents that resolves them."""
+
+    def __init__(
+        self, station: Station, standoffs: tuple[float, ...], max_targets: Sequence[int]
+    ) -> None:
+        self.station = station
+        self.kinematics = station.kinematics
+        self.standoffs = standoffs
+        self.tally = _Tally()
+        self.starts = np.vstack([self.kinematics.home, self.kinematics._restarts])
+        self.pool = Descents(self.kinematics)
+        surface = station.surface
+        self._samples: list[np.ndarray] = []
+        for c, count in enumerate(max_targets):
+            mine = np.flatnonzero(surface.component_id == c)
+            if len(mine):
+                mine = mine[_spread(surface.points_world[mine].astype(float), count)]
+            self._samples.append(mine)
+        self.targets: list[list[_Target]] = [[] for _ in max_targets]
+        self._all: list[_Target] = []  # every target made, in order (its index is its tag)
+
+    def views(self, c: int) -> list[Viewpoint]:
+        """Views of component ``c``'s targets judged so far, up to its first open one."""
+        out = []
+        for t in self.targets[c]:
+            if not t.done:
+                break
+            if t.view is not None:
+                out.append(t.view)
+        return out
+
+    def _satisfied(self, c: int, want: int) -> bool:
+        exhausted = len(self.targets[c]) == len(self._samples[c])
+        if exhausted and all(t.done for t in self.targets[c]):
+            return True
+        return len(self.views(c)) >= want
+
+    def run(self, want: dict[int, int]) -> None:
+        """Judge targets until each component ``c`` has ``want[c]`` views or has none left."""
+        while True:
+            open_components = [c for c, n in want.items() if not self._satisfied(c, n)]
+            if not open_components:
+                return
+            for c in open_components:
+                self._add_targets(c, want[c])
+            self._fill()
+            if not len(self.pool):
+                # nothing in flight: every open target waits on nothing, so judge it now
+                if not any(self._judge(t) for t in self._all if not t.done):
+                    raise RuntimeError("viewpoint search made no progress")  # a bug, not input
+                continue
+            tags, converged, qs = self.pool.step()
+            n_starts = len(self.starts)
+            touched = set()
+            for tag, ok, q in zip(tags.tolist(), converged.tolist(), qs, strict=True):
+                t, pair = self._all[tag // _PAIRS], tag % _PAIRS
+                t.results[pair] = q if ok else None
+                touched.add(tag // _PAIRS)
+            for i in sorted(touched):
+                self._judge(self._all[i])
+            if len(self.pool):  # drop descents their target no longer needs
+                owner = self.pool.tag // _PAIRS
+                first = np.array(
+                    [_PAIRS if t.done else t.walk // n_starts * n_starts for t in self._all]
+                )
+                self.pool.keep(self.pool.tag % _PAIRS >= first[owner])
+
+    def _add_targets(self, c: int, want: int) -> None:
+        """Open more of ``c``'s targets while the open ones (half of them) and the views found
+        fall short of ``want``."""
+        mine = self.targets[c]
+        found = sum(t.view is not None for t in mine if t.done)
+        pending = sum(not t.done for t in mine)
+        while found + pending // 2 < want and len(mine) < len(self._samples[c]):
+            mine.append(self._new_target(c, len(mine)))
+            pending += 1
+
+    def _new_target(self, c: int, j: int) -> _Target:
+        surface = self.station.surface
+        sample = self._samples[c][j]
+        look_at = surface.points_world[sample].astype(float)
+        normal = surface.normals_world[sample].astype(float)
+        shift = j % len(self.standoffs)
+        standoffs = self.standoffs[shift:] + self.standoffs[:shift]
+        axes = view_axes(normal, TILTS)
+        flat_positions = (look_at + np.multiply.outer(np.asarray(standoffs), axes)).reshape(-1, 3)
+        clear = _clearance(self.station, flat_positions) >= SENSOR_CLEARANCE
+        self.tally.candidates += len(flat_positions)
+        self.tally.clear += int(clear.sum())
+        kin = self.kinematics
+        reach = np.linalg.norm(flat_positions - kin.shoulder_position, axis=1)
+        ok = clear & (reach <= kin.max_reach + kin.config.position_tolerance)  # else IK fails
+        flat = np.flatnonzero(ok)
+        target = _Target(c, look_at, normal, axes, standoffs, flat, flat_positions[flat])
+        target.done = len(flat) == 0
+        self._all.append(target)
+        return target
+
+    def _fill(self) -> None:
+        """Hand pairs to the pool, earliest targets first, up to its size."""
+        room = _POOL - len(self.pool)
+        n_starts = len(self.starts)
+        q0, goal, look, tags = [], [], [], []
+        for i, t in enumerate(self._all):
+            if room <= 0:
+                break
+            if t.done:
+                continue
+            total = len(t.flat) * n_starts
+            t.issued = max(t.issued, t.walk)
+            count = min(total - t.issued, _AHEAD - (t.issued - t.walk), room)
+            if count <= 0:
+                continue
+            pairs = np.arange(t.issued, t.issued + count)
+            cand = pairs // n_starts
+            q0.append(self.starts[pairs % n_starts])
+            goal.append(t.positions[cand])
+            look.append(t.look_at - t.positions[cand])
+            tags.append(i * _PAIRS + pairs)
+            t.issued += count
+            room -= count
+        if tags:
+            direction = np.concatenate(look)
+            direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+            self.pool.add(np.concatenate(q0), np.concatenate(goal), direction, np.concatenate(tags))
+
+    def _judge(self, t: _Target) -> bool:
+        """Walk ``t``'s finished pairs in order; whether it moved."""
+        n_starts = len(self.starts)
+        total = len(t.flat) * n_starts
+        moved = False
+        while not t.done:
+            if t.walk >= total:
+                t.done = True
+                return True
+            if t.walk not in t.results:
+                return moved
+            moved = True
+            q = t.results.pop(t.walk)
+            cand = t.walk // n_starts
+            if q is None or self.kinematics.in_collision(q):
+                t.walk += 1
+                continue
+            self.tally.reached += 1
+            t.walk = (cand + 1) * n_starts  # this candidate's IK is settled either way
+            view = self._accept(t, cand, q)
+            if view is not None:
+                t.view, t.done = view, True
+        return moved
+
+    def _accept(self, t: _Target, cand: int, q: np.ndarray) -> Viewpoint | None:
+        """The view of candidate ``cand`` (IK solution ``q``) if it sees its target and moves
+        freely from home, else None."""
+        position = t.positions[cand]
+        if not _in_sight(self.station, position, t.look_at, t.component):
+            return None
+        self.tally.in_sight += 1
+        if not segment_is_free(self.station, self.kinematics.home, q):
+            return None
+        flat = int(t.flat[cand])
+        axis = t.axes[flat % len(t.axes)]
+        tilt = float(math.acos(float(np.clip(axis @ t.normal, -1.0, 1.0))))
+        name = self.station.components[t.component].name
+        standoff = float(t.standoffs[flat // len(t.axes)])
+        return Viewpoint(-1, np.array(q), position, t.look_at, name, t.component, standoff, tilt)
+
+
+def _check_home(station: Station) -> None:
+    """Every viewpoint is reached from the home pose, so that pose must be free."""
+    pairs = station.kinematics.collision_pairs(station.kinematics.home)
+    if not pairs:
+        return
+    geoms = {name for pair in pairs for name in pair[:2]}  # a component's geoms: its name_*
+    hit = [
+        c.name for c in station.components if any(g.split("_collider")[0] == c.name for g in geoms)
+    ]
+    what = f"component(s) {', '.join(map(repr, hit))}" if hit else "the arm itself"
+    raise ValueError(
+        f"station {station.layout.name!r}: the arm on base {station.base!r} collides with "
+        f"{what} at its home pose, so no viewpoint can be reached; the base is inside or "
+        "facing into a component: move it (field 'arm_bases')"
+    )
+
+
+def _clearance(station: Station, positions: np.ndarray) -> np.ndarray:
+    """(N,) distance from each position (N, 3) to the nearest component, metres."""
+    return np.min([comp.signed_distance(positions) for comp in station.components], axis=0)
+
+
+def _apportion(total: int, weights: np.ndarray) -> np.ndarray:
+    """Integers summing to ``total`` in proportion to ``weights`` (largest remainder), each
+    positive weight getting at least one while ``total`` allows."""
+    weights = np.asarray(weights, dtype=float)
+    positive = np.flatnonzero(weights > 0)
+    out = np.zeros(len(weights), dtype=int)
+    if total <= len(positive):
+        out[positive[np.argsort(-weights[positive], kind="stable")[:total]]] = 1
+        return out
+    out[positive] = 1
+    share = (total - len(positive)) * weights / weights.sum()
+    out += np.floor(share).astype(int)
+    rest = total - out.sum()
+    out[np.argsort(-(share - np.floor(share)), kind="stable")[:rest]] += 1
+    return out
+
+
+def _spread(points: np.ndarray, count: int) -> np.ndarray:
+    """Indices of up to ``count`` points in farthest-point order (starting at the first)."""
+    count = min(count, len(points))
+    chosen = np.empty(count, dtype=int)
+    dist = np.full(len(points), np.inf)
+    current = 0
+    for i in range(count):
+        chosen[i] = current
+        dist = np.minimum(dist, np.linalg.norm(points - points[current], axis=1))
+        current = int(np.argmax(dist))
+    return chosen
+
+
+def _in_sight(station: Station, position: np.ndarray, target: np.ndarray, c: int) -> bool:
+    direction = target - position
+    distance = float(np.linalg.norm(direction))
+    group = np.zeros(6, dtype=np.uint8)
+    group[STATION_GROUP] = 1
+    geom = np.array([-1], dtype=np.int32)
+    hit = mujoco.mj_ray(
+        station.model, station.data, position, direction / distance, group, 1, -1, geom
+    )
+    if geom[0] < 0 or station.geom_component[geom[0]] != c:
+        return False
+    return abs(hit - distance) < LINE_OF_SIGHT_TOLERANCE
