@@ -36,19 +36,26 @@ class SB3Policy:
 
         path = SHIPPED if name_or_path == "ppo" else Path(name_or_path)
         if not path.exists():
-            raise ValueError(
-                f"policy must be one of random, sweep, greedy, confirm, ppo or a model .zip path; "
-                f"{str(path)!r} does not exist"
-            )
+            raise ValueError(f"policy model file {str(path)!r} does not exist")
         _, params, _ = load_from_zip_file(path, device=device, load_data=False)
         is_dqn = any(k.startswith("q_net") for k in (params or {}).get("policy", {}))
         model = (DQN if is_dqn else PPO).load(path, device=device)
         return cls(model, "ppo" if name_or_path == "ppo" else path.stem)
 
     def reset(self, env: gym.Env, seed: int | None = None) -> None:
+        """Start an episode of ``env``; ValueError naming the space that differs when the model
+        was trained for other observation or action spaces."""
         if self.uses_features:
             self._features = ViewpointFeatures(env)
             self._features.refresh()
+        observation = self._features.observation_space if self.uses_features else None
+        check_spaces(
+            self.name,
+            self.model.observation_space,
+            self.model.action_space,
+            observation or env.observation_space,
+            env.action_space,
+        )
 
     def act(self, obs: Observation) -> Action:
         x = self._features.observation(obs) if self.uses_features else obs
@@ -57,3 +64,41 @@ class SB3Policy:
 
     def observe(self, obs: Observation, info: dict) -> None:
         """Learned policies keep no state between steps."""
+
+
+def check_spaces(
+    name: str,
+    model_observation: gym.Space,
+    model_action: gym.Space,
+    observation: gym.Space,
+    action: gym.Space,
+) -> None:
+    """Raise ValueError saying which space of the environment differs from the model's."""
+    if model_action != action:
+        raise ValueError(
+            f"policy {name!r} was trained for action space {model_action}, the environment has "
+            f"{action} (see the env's action_mode and n_viewpoints)"
+        )
+    if not isinstance(model_observation, gym.spaces.Dict) or not isinstance(
+        observation, gym.spaces.Dict
+    ):
+        if model_observation != observation:
+            raise ValueError(
+                f"policy {name!r} was trained for observation space {model_observation}, the "
+                f"environment has {observation}"
+            )
+        return
+    ours, theirs = set(observation.spaces), set(model_observation.spaces)
+    if ours != theirs:
+        raise ValueError(
+            f"policy {name!r} was trained on observation keys {sorted(theirs)}, the environment "
+            f"gives {sorted(ours)} (missing {sorted(theirs - ours)}, extra "
+            f"{sorted(ours - theirs)}; see the env's obs_mode)"
+        )
+    for key in sorted(ours):
+        if model_observation[key] != observation[key]:
+            raise ValueError(
+                f"policy {name!r} was trained for observation {key!r} {model_observation[key]}, "
+                f"the environment gives {observation[key]} (see the env's settings: "
+                "n_viewpoints, max_components, obs_points, evidence.candidates)"
+            )

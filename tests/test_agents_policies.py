@@ -105,3 +105,28 @@ def test_the_shipped_ppo_policy_runs_full_episodes(default_env):
     record = run_episode(env, policy, seed=11)
     assert record.scans == 3 and record.station.startswith("random")
     env.close()
+
+
+def test_an_unknown_policy_name_lists_the_known_ones():
+    with pytest.raises(ValueError, match=r"unknown policy 'gredy' \(did you mean 'greedy'\?\)"):
+        make_policy("gredy")
+    with pytest.raises(ValueError, match="known policies are random, sweep, greedy.*ppo"):
+        make_policy("nonsense")
+    with pytest.raises(ValueError, match="model file 'missing.zip' does not exist"):
+        make_policy("missing.zip")  # a path is taken as a model file
+
+
+def test_a_policy_for_other_spaces_says_which_space_differs():
+    from agents.rl_policy import check_spaces
+
+    box = gym.spaces.Box(0.0, 1.0, (3,), np.float32)
+    obs = gym.spaces.Dict({"a": box, "b": gym.spaces.MultiBinary(4)})
+    check_spaces("p", obs, gym.spaces.Discrete(8), obs, gym.spaces.Discrete(8))  # all agree
+    with pytest.raises(ValueError, match=r"action space Discrete\(8\).*has Discrete\(9\)"):
+        check_spaces("p", obs, gym.spaces.Discrete(8), obs, gym.spaces.Discrete(9))
+    other = gym.spaces.Dict({"a": box, "b": gym.spaces.MultiBinary(5)})
+    with pytest.raises(ValueError, match=r"observation 'b' MultiBinary\(4\).*MultiBinary\(5\)"):
+        check_spaces("p", obs, gym.spaces.Discrete(8), other, gym.spaces.Discrete(8))
+    fewer = gym.spaces.Dict({"a": box})
+    with pytest.raises(ValueError, match=r"observation keys \['a', 'b'\].*missing \['b'\]"):
+        check_spaces("p", obs, gym.spaces.Discrete(8), fewer, gym.spaces.Discrete(8))
