@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import mujoco
@@ -39,6 +39,9 @@ from inspect_env.layout import Layout, load_layout
 from inspect_env.lidar import Lidar, Scan
 from inspect_env.procedural import random_layout
 from inspect_env.station import SURFACE_DENSITY, Station, build_station, surface_samples
+
+if TYPE_CHECKING:
+    from inspect_env.env.frames import EnvFrames
 
 VISITED_DISTANCE = 0.25
 """Joint mode: a scan visits a library viewpoint when the sensor is this close to it, metres,"""
@@ -189,8 +192,8 @@ class InspectStationEnv(gym.Env):
         """(S,) bool: the surface samples (:attr:`sample_component` order) some scan of the
         episode has seen (ground truth, as ``info["coverage"]``)."""
         self.episode_seed: int | None = None
-        self._renderer = None
-        self._viewer = None
+        self._renderer: EnvFrames | None = None
+        self._viewer: Any = None  # mujoco.viewer.Handle (mujoco ships no types)
         if cfg.station != RANDOM_STATION:
             self._set_layout(load_layout(cfg.station))
 
@@ -269,7 +272,11 @@ class InspectStationEnv(gym.Env):
         to every library viewpoint (:func:`~inspect_env.env.motion.travel_times`)."""
         if self.library is None or (q_from is None and self.station is None):
             raise RuntimeError("call reset() before travel_times()")
-        q = self.station.arm_q if q_from is None else np.asarray(q_from, dtype=np.float64)
+        if q_from is not None:
+            q = np.asarray(q_from, dtype=np.float64)
+        else:
+            assert self.station is not None  # checked above
+            q = self.station.arm_q
         return travel_times(q, self.library.qpos, self.joint_speeds)
 
     # ------------------------------------------------------------------ reset / step
@@ -295,6 +302,7 @@ class InspectStationEnv(gym.Env):
         rng = np.random.default_rng(self.episode_seed)
         if cfg.station == RANDOM_STATION:
             self._set_layout(random_layout(rng, name=f"random-{self.episode_seed}"))
+        assert self.layout is not None  # set by __init__ or just above
         self.station = build_station(self.layout, cfg.damage, seed=int(rng.integers(2**31)))
         self._rng = rng
         n = len(self.layout.components)
@@ -345,6 +353,7 @@ class InspectStationEnv(gym.Env):
         k = move["viewpoint"]
         if k is not None:
             self._at = k
+        assert self.seen is not None  # set by reset()
         self.seen[seen] = True
         self.last_scan = scan
         self._scans += 1
@@ -376,18 +385,18 @@ class InspectStationEnv(gym.Env):
 
     def _scan_and_score(self, move: dict[str, Any]):
         """Apply ``move``, scan, register and score: (scan, samples seen, segments, scores)."""
-        station, cfg = self.station, self.config
+        station, cfg, lib, evidence_map = self.station, self.config, self.library, self.evidence_map
+        assert station is not None and lib is not None and evidence_map is not None  # reset()
         station.set_arm(move["waypoints"][-1])
         k = move["viewpoint"]
         if k is None:
             scan, seen = self._scanner.scan(station, self._rng)
         else:
-            lib = self.library
             scan, seen = self._scanner.scan(
                 station, self._rng, lib.nominal_hits(k), lib.nominal_samples(k)
             )
         if cfg.evidence.registration:
-            scan = register_scan(scan, self.evidence_map)
+            scan = register_scan(scan, evidence_map)
         segments = [s for s in split_segments(scan) if len(s) >= self._min_points]
         return scan, seen, segments, self._detector.score_segments(station, scan, segments)
 
@@ -403,13 +412,15 @@ class InspectStationEnv(gym.Env):
         return self._site_findability().best_returns.copy()
 
     def _site_findability(self) -> SiteFindability:
-        if self.station is None:
+        station, library, seed = self.station, self.library, self.episode_seed
+        if station is None:
             raise RuntimeError("call reset() before site_best_returns() or findable_sites()")
+        assert library is not None and seed is not None  # set with the station by reset()
         cfg = self.config
         return self._findability.get(
-            self.episode_seed,
+            seed,
             lambda: scan_every_viewpoint(
-                self.station, self.library, self._scanner, cfg.evidence, cfg.min_site_returns
+                station, library, self._scanner, cfg.evidence, cfg.min_site_returns
             ),
         )
 
@@ -428,6 +439,7 @@ class InspectStationEnv(gym.Env):
     def _move(self, action: Any) -> dict[str, Any]:
         """Validate ``action`` and plan the arm's move (not yet applied)."""
         cfg, station = self.config, self.station
+        assert station is not None and self.library is not None  # set by reset()
         q_now = station.arm_q
         if cfg.action_mode == "viewpoint":
             k = _viewpoint_action(action, cfg.n_viewpoints)
@@ -469,12 +481,14 @@ class InspectStationEnv(gym.Env):
         self.last_point_evidence = evidence
         self.last_point_log_odds = log_odds
         self.last_point_depths = depths
+        assert self.evidence_map is not None  # set by reset()
         self.evidence_map.add_scan(
             scan.points_reported(), scan.component_id, log_odds, self._independent, depths
         )
 
     def _judge_map(self) -> dict[str, Any]:
         """The map rule: sites found by the detections, detections that match none."""
+        assert self.evidence_map is not None  # set by reset()
         detections = self.evidence_map.detections
         centers = np.array([d.center_world for d in detections]).reshape(-1, 3)
         verdict = self._tally.judge_map([d.id for d in detections], centers)
@@ -486,6 +500,7 @@ class InspectStationEnv(gym.Env):
         return {"new_found": new_found, "new_false_alarms": new_false}
 
     def _found_info(self, site_id: int, score: float, detection: int | None) -> dict[str, Any]:
+        assert self.station is not None  # set by reset()
         site = self.station.sites[site_id]
         return {
             "site_id": site_id,
@@ -497,12 +512,14 @@ class InspectStationEnv(gym.Env):
 
     def _detection_info(self, det: Detection) -> dict[str, Any]:
         """A detection as ``info["detections"]`` reports it (no ground truth)."""
+        assert self.layout is not None  # a detection comes from an episode
         return {**det.to_dict(), "component": self.layout.component_names[det.component_id]}
 
     def _judge_segments(
         self, scan: Scan, segments: list[Segment], scores: list[SegmentScore]
     ) -> dict[str, Any]:
         """The segment rule: found sites, false alarms and per-component scores of one scan."""
+        assert self.layout is not None  # set by reset()
         names = self.layout.component_names
         new_found, new_false, seg_info, comp_scores = [], [], [], {}
         for segment, score in zip(segments, scores, strict=True):
@@ -547,7 +564,7 @@ class InspectStationEnv(gym.Env):
     @property
     def coverage(self) -> float:
         """Fraction of the station's surface samples seen so far."""
-        return float(self.seen.mean()) if self.station is not None else 0.0
+        return float(self.seen.mean()) if self.seen is not None else 0.0
 
     @property
     def detections(self) -> list[dict[str, Any]]:
@@ -560,6 +577,7 @@ class InspectStationEnv(gym.Env):
         if k is not None:
             self._visited[k] = 1
             return
+        assert self.station is not None and self.library is not None  # set by reset()
         position, rotation = self.station.sensor_pose()
         lib = self.library
         close = np.linalg.norm(lib.positions - position, axis=1) < VISITED_DISTANCE
@@ -568,8 +586,10 @@ class InspectStationEnv(gym.Env):
 
     # ------------------------------------------------------------------ observation / info
     def _observation(self) -> dict[str, np.ndarray]:
-        cfg = self.config
-        n = len(self.layout.components)
+        cfg, layout, station = self.config, self.layout, self.station
+        assert layout is not None and station is not None and self.seen is not None  # reset()
+        assert self.evidence_map is not None  # set by reset()
+        n = len(layout.components)
         seen = np.bincount(self._coverage.sample_component[self.seen], minlength=n)
         coverage = np.zeros(cfg.max_components, dtype=np.float32)
         coverage[:n] = seen / np.maximum(self._sample_counts, 1)
@@ -582,7 +602,7 @@ class InspectStationEnv(gym.Env):
         open_detections = np.zeros(cfg.max_components, dtype=np.float32)
         open_detections[:n] = np.minimum(summary["detections"], MAX_DETECTIONS_BOUND)
         obs = {
-            "qpos": self.station.arm_q.astype(np.float32),
+            "qpos": station.arm_q.astype(np.float32),
             "coverage": coverage,
             "max_score": self._max_score.copy(),
             "flagged": self._flagged.copy(),
@@ -603,6 +623,7 @@ class InspectStationEnv(gym.Env):
         size = self.config.evidence.candidates
         table = np.zeros((size, len(CANDIDATE_FIELDS)), dtype=np.float32)
         mask = np.zeros(size, dtype=np.int8)
+        assert self.evidence_map is not None  # set by reset()
         top = self.evidence_map.candidates(size)
         if top:
             centers = np.array([c.center_world for c in top])
@@ -616,6 +637,7 @@ class InspectStationEnv(gym.Env):
 
     def _arm_base_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World position and rotation (base -> world) of the arm's base body."""
+        assert self.station is not None  # set by reset()
         model, data = self.station.model, self.station.data
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "arm_base")
         return data.xpos[body].copy(), data.xmat[body].reshape(3, 3).copy()
@@ -636,6 +658,7 @@ class InspectStationEnv(gym.Env):
         return points, mask
 
     def _info(self, step: dict[str, Any], status: str) -> dict[str, Any]:
+        assert self.station is not None  # set by reset()
         position, rotation = self.station.sensor_pose()
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, rotation.ravel())
@@ -703,6 +726,7 @@ class InspectStationEnv(gym.Env):
             )
         import mujoco.viewer
 
+        assert self.station is not None  # render() checks it
         if self._viewer is None:
             self._viewer = mujoco.viewer.launch_passive(self.station.model, self.station.data)
         self._viewer.sync()
