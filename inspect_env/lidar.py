@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from detector.validation import check_finite_fields
-from inspect_env.raycast import RAY_THREADS, SURFACES, cast_rays
+from inspect_env.raycast import RAY_THREADS, SURFACES, cast_rays, site_near
 from inspect_env.station import Station
 
 __all__ = ["DAMAGE_MIN_DEPTH", "RAY_THREADS", "Lidar", "LidarConfig", "RayHits", "Scan"]
@@ -52,11 +52,11 @@ class LidarConfig:
     pose_error_angle: float = 0.0
     """Standard deviation of the sensor's true orientation about the reported one, per axis
     of a small rotation vector, radians."""
-    surfaces: str = "exact"
-    """What the rays hit: ``"exact"``, the components' exact shapes (MuJoCo's box and
-    cylinder) with the damaged meshes near damage sites, or ``"mesh"``, every component's
-    triangle mesh (the reference; up to 0.5 mm off a cylinder). See
-    :mod:`inspect_env.raycast`."""
+    surfaces: str = "nominal"
+    """What the rays hit: ``"nominal"``, the components' nominal shapes (MuJoCo's exact box
+    and cylinder; cones and pyramids as meshes) with the damaged meshes near damage sites, or
+    ``"mesh"``, every component's triangle mesh (the reference; up to 0.5 mm inside a
+    cylinder). See :mod:`inspect_env.raycast`."""
 
     def __post_init__(self) -> None:
         if self.surfaces not in SURFACES:
@@ -285,21 +285,16 @@ def _label_sites(
     below the nominal surface: the flat ground between a site's pits is not damage.
     """
     site_id = np.full(len(component_id), -1, dtype=np.int32)
-    on_sites = np.flatnonzero(np.isin(component_id, station.site_component))
-    hits_world = origin + np.take(vec, on_sites, 0) * np.take(true_range, on_sites)[:, None]
-    on_component = np.take(component_id, on_sites)
-    for site in station.sites:
-        offset = hits_world - site.center_world
-        close = np.einsum("ij,ij->i", offset, offset) < site.radius * site.radius
-        near = np.flatnonzero(close & (on_component == site.component_id))
-        if len(near) == 0:
-            continue
+    near_site = site_near(station, component_id, origin, vec, true_range)
+    for k in np.unique(near_site[near_site >= 0]):
+        site = station.sites[k]
+        near = np.flatnonzero(near_site == k)
+        hits_world = origin + vec[near] * true_range[near, None]
         component = station.components[site.component_id]
         inside = site.crater.region_mask(
-            component.to_local(hits_world[near]),
-            normals_world[on_sites[near]] @ component.rotation,
+            component.to_local(hits_world), normals_world[near] @ component.rotation
         )
-        near = near[inside]
-        depth = -component.signed_distance(hits_world[near])
-        site_id[on_sites[near[depth >= DAMAGE_MIN_DEPTH]]] = site.site_id
+        near, hits_world = near[inside], hits_world[inside]
+        depth = -component.signed_distance(hits_world)
+        site_id[near[depth >= DAMAGE_MIN_DEPTH]] = site.site_id
     return site_id

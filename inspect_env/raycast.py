@@ -1,13 +1,14 @@
 """Ray casting against a station with ``mj_multiRay``: exact shapes first, meshes near damage.
 
-With ``surfaces="exact"`` (the default) a cast takes two passes:
+With ``surfaces="nominal"`` (the default) a cast takes two passes:
 
-1. every ray against the components' exact nominal shapes (:data:`~inspect_env.station.
-   NOMINAL_GROUP`: MuJoCo's box and cylinder, the nominal mesh of cones and pyramids), which
-   costs a fraction of a mesh cast (no triangle BVH to walk for boxes and cylinders);
+1. every ray against the components' exact nominal shapes (``Station.ray_model``, see
+   :func:`~inspect_env.station.nominal_model`: MuJoCo's box and cylinder, the nominal mesh of
+   cones and pyramids, and nothing else), which costs a fraction of a mesh cast: no triangle
+   BVH to walk for boxes and cylinders, and no arm geoms to skip for every ray;
 2. the rays whose first hit lies on a damaged component within :data:`RECAST_FACTOR` x a
-   site's radius (plus :data:`RECAST_MARGIN`) of its centre, again against the damaged
-   meshes (:data:`~inspect_env.station.STATION_GROUP`).
+   site's radius (plus :data:`RECAST_MARGIN`) of its centre, again against the station's
+   damaged meshes (:data:`~inspect_env.station.STATION_GROUP` of ``Station.model``).
 
 Damage only ever moves a surface *inward* (``inspect_env.damage``), and a mesh's cylinder is a
 polygon inside the exact one, so a ray whose nominal hit lies away from every site hits the
@@ -32,16 +33,16 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from inspect_env.station import NOMINAL_GROUP, STATION_GROUP, Station
+from inspect_env.station import STATION_GROUP, Station
 
-SURFACES = ("exact", "mesh")
-"""What rays hit: ``"exact"`` nominal shapes with the damaged meshes near damage, or ``"mesh"``
-every component's (damaged) triangle mesh."""
+SURFACES = ("nominal", "mesh")
+"""What rays hit: ``"nominal"``, the components' nominal shapes (exact boxes and cylinders) with
+the damaged meshes near damage, or ``"mesh"``, every component's (damaged) triangle mesh."""
 
 RAY_THREADS = min(2, os.cpu_count() or 1)
 """Threads a large cast is split over (the parts are joined in ray order)."""
 
-MIN_RAYS_PER_THREAD = 2048
+MIN_RAYS_PER_THREAD = 4096
 """Casts smaller than this per thread (recasts near damage) stay on the calling thread."""
 
 RECAST_FACTOR = 1.25
@@ -68,7 +69,7 @@ def cast_rays(
     origin: np.ndarray,
     directions: np.ndarray,
     cutoff: float,
-    surfaces: str = "exact",
+    surfaces: str = "nominal",
     threads: int = RAY_THREADS,
 ) -> Hits:
     """Cast rays from one origin at the station's geoms (never the arm's).
@@ -88,17 +89,26 @@ def cast_rays(
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
     directions = np.ascontiguousarray(directions, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
+    meshes = (station.model, station.data)
     if surfaces == "mesh":
-        return _multi_ray(station, origin, directions, STATION_GROUP, cutoff, threads)
-    hits = _multi_ray(station, origin, directions, NOMINAL_GROUP, cutoff, threads)
-    component, geom = _nominal_lookup(station)
-    component = component[hits.geom_id]  # -1 (no hit) reads the last entry, -1
-    hits.geom_id[:] = geom[hits.geom_id]
+        return _cut(_multi_ray(*meshes, origin, directions, cutoff, threads), cutoff)
+    hits = _multi_ray(station.ray_model, station.ray_data, origin, directions, cutoff, threads)
+    component = hits.geom_id.copy()  # the nominal model's geom i is component i
+    geom = np.append(station.component_geom, -1)  # -1 (no hit) reads the last entry
+    hits.geom_id[:] = geom[component]
     recast = near_damage(station, component, origin, directions, hits.dist)
     if len(recast):
-        fresh = _multi_ray(station, origin, directions[recast], STATION_GROUP, cutoff, threads)
+        fresh = _multi_ray(*meshes, origin, directions[recast], cutoff, threads)
         hits.geom_id[recast], hits.dist[recast] = fresh.geom_id, fresh.dist
         hits.normal[recast] = fresh.normal
+    return _cut(hits, cutoff)
+
+
+def _cut(hits: Hits, cutoff: float) -> Hits:
+    """No hit beyond the cutoff (``mj_multiRay`` uses it only to skip far geoms)."""
+    far = hits.dist > cutoff
+    if far.any():
+        hits.geom_id[far], hits.dist[far], hits.normal[far] = -1, -1.0, 0.0
     return hits
 
 
@@ -110,62 +120,78 @@ def near_damage(
     dist: np.ndarray,
 ) -> np.ndarray:
     """Indices of the rays whose hit lies on a damaged component within :data:`RECAST_FACTOR`
-    x a site's radius plus :data:`RECAST_MARGIN` of the site's centre, ascending.
+    x a site's radius plus :data:`RECAST_MARGIN` of the site's centre, ascending (arguments
+    as :func:`site_near`)."""
+    near = site_near(station, component, origin, directions, dist, RECAST_FACTOR, RECAST_MARGIN)
+    return np.flatnonzero(near >= 0).astype(np.int32)
+
+
+def site_near(
+    station: Station,
+    component: np.ndarray,
+    origin: np.ndarray,
+    directions: np.ndarray,
+    dist: np.ndarray,
+    factor: float = 1.0,
+    margin: float = 0.0,
+) -> np.ndarray:
+    """Per ray, the index into ``station.sites`` of the site whose centre lies closer than
+    ``factor`` x its radius + ``margin`` to the ray's hit, on the site's component; -1 for
+    none (sites lie apart, so at most one is that close for ``factor`` <= 1.25).
 
     ``component`` (n,) is each ray's hit component (-1 for none); the rays run from ``origin``
-    along ``directions`` (n, 3, world frame) for ``dist`` (n,) metres.
+    along the unit ``directions`` (n, 3, world frame) for ``dist`` (n,) metres.
     """
+    out = np.full(len(component), -1, dtype=np.int32)
     if not station.sites:
-        return np.zeros(0, dtype=np.int32)
+        return out
     damaged = np.zeros(len(station.components) + 1, dtype=bool)  # the last: no hit (-1)
     damaged[station.site_component] = True
-    candidates = np.flatnonzero(damaged[component]).astype(np.int32)
-    points = origin + np.take(directions, candidates, 0) * np.take(dist, candidates)[:, None]
-    mine = np.take(component, candidates)
-    near = np.zeros(len(candidates), dtype=bool)
-    for site in station.sites:
-        offset = points - site.center_world
-        reach = RECAST_FACTOR * site.radius + RECAST_MARGIN
-        close = np.einsum("ij,ij->i", offset, offset) < reach * reach
-        near |= close & (mine == site.component_id)
-    return candidates[near]
-
-
-def _nominal_lookup(station: Station) -> tuple[np.ndarray, np.ndarray]:
-    """Per geom of the station's model, plus a last entry -1 for "no hit": the component of
-    a nominal shape and that component's mesh geom (-1 for every other geom)."""
-    component = np.full(station.model.ngeom + 1, -1, dtype=np.int32)
-    component[station.nominal_geom] = np.arange(len(station.nominal_geom), dtype=np.int32)
-    geom = np.full(station.model.ngeom + 1, -1, dtype=np.int32)
-    geom[station.nominal_geom] = station.component_geom
-    return component, geom
+    candidates = np.flatnonzero(damaged[component])
+    if len(candidates) == 0:
+        return out
+    centres = np.array([site.center_world for site in station.sites])
+    reach = factor * np.array([site.radius for site in station.sites]) + margin
+    offset = origin - centres  # (S, 3)
+    t = np.take(dist, candidates)[:, None]
+    # |o + t d - c|^2 = |o - c|^2 + t (2 d.(o - c) + t) for unit d: one (n, 3) x (3, S) product
+    d2 = np.einsum("ij,ij->i", offset, offset) + t * (
+        2 * (np.take(directions, candidates, 0) @ offset.T) + t
+    )
+    close = (d2 < reach * reach) & (
+        np.take(component, candidates)[:, None] == station.site_component
+    )
+    hit = close.any(axis=1)
+    out[candidates[hit]] = close[hit].argmax(axis=1)
+    return out
 
 
 def _multi_ray(
-    station: Station,
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
     origin: np.ndarray,
     directions: np.ndarray,
-    group: int,
     cutoff: float,
     threads: int,
 ) -> Hits:
-    """One geom group's hits: ``mj_multiRay`` over up to ``threads`` contiguous parts."""
+    """Hits on the :data:`STATION_GROUP` geoms of a model whose geom poses ``data`` holds:
+    ``mj_multiRay`` over up to ``threads`` contiguous parts."""
     n = len(directions)
     vec = directions.ravel()
     geomid = np.empty(n, dtype=np.int32)
     dist = np.empty(n, dtype=np.float64)
     normal = np.empty(3 * n, dtype=np.float64)
     mask = np.zeros(6, dtype=np.uint8)
-    mask[group] = 1
+    mask[STATION_GROUP] = 1
     parts = max(1, min(threads, n // MIN_RAYS_PER_THREAD))
     bounds = np.linspace(0, n, parts + 1).astype(int)
-    datas = [station.data]
+    datas = [data]
 
     def cast_part(k: int) -> None:
         lo, hi = bounds[k], bounds[k + 1]
         if hi > lo:
             mujoco.mj_multiRay(
-                station.model,
+                model,
                 datas[k],
                 origin,
                 vec[3 * lo : 3 * hi],
@@ -183,7 +209,7 @@ def _multi_ray(
         cast_part(0)
     else:
         with _lock:
-            datas = [station.data, *_worker_data(station, parts - 1)]
+            datas = [data, *_worker_data(model, data, parts - 1)]
             futures = [_pool(parts - 1).submit(cast_part, k) for k in range(1, parts)]
             cast_part(0)
             for future in futures:
@@ -192,7 +218,7 @@ def _multi_ray(
 
 
 _pools: dict[tuple[int, int], ThreadPoolExecutor] = {}
-_workers: dict[int, tuple[mujoco.MjModel, list[mujoco.MjData]]] = {}
+_workers: dict[int, tuple[mujoco.MjModel, list[mujoco.MjData]]] = {}  # by id(model)
 _lock = threading.Lock()  # one threaded cast at a time: they share the worker MjData
 
 
@@ -204,17 +230,16 @@ def _pool(workers: int) -> ThreadPoolExecutor:
     return _pools[key]
 
 
-def _worker_data(station: Station, count: int) -> list[mujoco.MjData]:
-    """``count`` private ``MjData`` of the station's model holding its current geom and body
-    poses (all ``mj_multiRay`` reads), for casting on other threads."""
-    if count == 0:
-        return []
-    model, datas = _workers.get(count, (None, []))
-    if model is not station.model:
-        datas = [mujoco.MjData(station.model) for _ in range(count)]
-        _workers.clear()  # one station at a time: the last one scanned
-        _workers[count] = (station.model, datas)
-    source = station.data
+def _worker_data(model: mujoco.MjModel, source: mujoco.MjData, count: int) -> list[mujoco.MjData]:
+    """``count`` private ``MjData`` of ``model`` holding the geom and body poses of ``source``
+    (all ``mj_multiRay`` reads), for casting on other threads."""
+    held_model, datas = _workers.get(id(model), (None, []))
+    if held_model is not model or len(datas) < count:
+        if len(_workers) >= 4:  # the last few models scanned (a station's two)
+            _workers.clear()
+        datas = [mujoco.MjData(model) for _ in range(count)]
+        _workers[id(model)] = (model, datas)
+    datas = datas[:count]
     for data in datas:
         for name in ("geom_xpos", "geom_xmat", "xpos", "xmat", "xipos", "ximat"):
             getattr(data, name)[:] = getattr(source, name)

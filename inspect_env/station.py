@@ -27,11 +27,6 @@ STATION_GROUP = 0
 COLLIDER_GROUP = 3
 """Geom group of the invisible nominal-shape colliders (hidden in renders by default)."""
 
-NOMINAL_GROUP = 4
-"""Geom group of the components' exact nominal shapes for ray casting (hidden in renders by
-default): MuJoCo's box and cylinder for cubes and cylinders, the nominal mesh for cones and
-pyramids. The LiDAR casts against these first and against the meshes only near damage
-(:mod:`inspect_env.raycast`)."""
 
 SURFACE_DENSITY = 100.0
 """Ground-truth surface samples per square metre (about one per 10 cm x 10 cm)."""
@@ -105,15 +100,15 @@ class Station:
         """Component index of every geom (-1 for the arm's geoms)."""
         self.component_geom = np.empty(len(layout.components), dtype=np.int32)
         """Each component's (damaged) mesh geom, in :data:`STATION_GROUP`."""
-        self.nominal_geom = np.empty(len(layout.components), dtype=np.int32)
-        """Each component's exact nominal shape, in :data:`NOMINAL_GROUP`."""
         for i, component in enumerate(layout.components):
             gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, component.name)
             self.geom_component[gid] = i
             self.component_geom[i] = gid
-            self.nominal_geom[i] = mujoco.mj_name2id(
-                model, mujoco.mjtObj.mjOBJ_GEOM, f"{component.name}_nominal"
-            )
+        self.ray_model = nominal_model(layout)
+        """The components' exact nominal shapes alone, geom ``i`` for component ``i`` (shared
+        by every station of the layout; see :func:`nominal_model`)."""
+        self.ray_data = mujoco.MjData(self.ray_model)
+        mujoco.mj_kinematics(self.ray_model, self.ray_data)
         self.site_component = np.array([s.component_id for s in sites], dtype=np.int32)
         self.set_arm(self.kinematics.home)
 
@@ -200,7 +195,7 @@ def build_station(
     for i, component in enumerate(layout.components):
         mine = [(sid, crater) for sid, (cid, crater) in enumerate(craters) if cid == i]
         if not mine:
-            meshes.append(nominal[i])  # the same object: its mesh asset is the nominal shape
+            meshes.append(nominal[i])
             continue
         damaged = damage_mesh(nominal[i], [crater for _, crater in mine])
         meshes.append(damaged.mesh)
@@ -220,7 +215,7 @@ def build_station(
                 )
             )
     sites.sort(key=lambda s: s.site_id)
-    model = _compile(layout, meshes, nominal, base_entry)
+    model = _compile(layout, meshes, base_entry)
     return Station(
         layout,
         model,
@@ -340,15 +335,13 @@ def _arm_xml() -> str:
     return ARM_XML.read_text()
 
 
-def _compile(
-    layout: Layout, meshes: list[trimesh.Trimesh], nominal: list[trimesh.Trimesh], base
-) -> mujoco.MjModel:
+def _compile(layout: Layout, meshes: list[trimesh.Trimesh], base) -> mujoco.MjModel:
     spec = mujoco.MjSpec.from_string(_arm_xml())
     spec.meshdir = str(ARM_XML.parent)
     arm_base = spec.body("arm_base")
     arm_base.pos = base.pos
     arm_base.quat = base.quat
-    for component, mesh, shape in zip(layout.components, meshes, nominal, strict=True):
+    for component, mesh in zip(layout.components, meshes, strict=True):
         _add_mesh(spec, f"{component.name}_mesh", mesh)
         geom = spec.worldbody.add_geom()
         geom.name = component.name
@@ -359,7 +352,6 @@ def _compile(
         geom.group = STATION_GROUP
         geom.rgba = COMPONENT_RGBA
         geom.contype = geom.conaffinity = 0  # rays and rendering only; see _add_collider
-        _add_nominal(spec, component, None if mesh is shape else shape)
         _add_collider(spec, component)
     _add_scene(spec, layout)
     return spec.compile()
@@ -373,26 +365,26 @@ def _add_mesh(spec: mujoco.MjSpec, name: str, mesh: trimesh.Trimesh) -> None:
     spec_mesh.userface = mesh.faces.ravel().tolist()
 
 
-def _add_nominal(
-    spec: mujoco.MjSpec, component: Component, nominal: trimesh.Trimesh | None
-) -> None:
-    """The component's exact nominal shape for ray casting (group :data:`NOMINAL_GROUP`).
+@lru_cache(maxsize=32)
+def nominal_model(layout: Layout) -> mujoco.MjModel:
+    """A model of the layout's exact nominal shapes alone, for fast ray casting (cached).
 
-    Cubes and cylinders are MuJoCo's box and cylinder (exact: the mesh's cylinder is a polygon
-    within ``shapes.SAGITTA`` inside it); cones and pyramids, which MuJoCo lacks, are their
-    nominal mesh: the station's own mesh asset when undamaged (``nominal`` None), else a copy
-    of the undamaged one. Visible to rays (MuJoCo skips fully transparent geoms) and to no
-    contact; hidden in renders by its group.
+    Geom ``i`` is component ``i``: MuJoCo's box or cylinder for a cube or a cylinder (exact:
+    a mesh's cylinder is a polygon within ``shapes.SAGITTA`` inside it), the nominal mesh for
+    a cone or a pyramid, which MuJoCo lacks. It holds no arm and no damage, so a ray costs
+    little (``mj_multiRay`` visits every geom of a model for every ray); damage never moves a
+    surface outward, so what it hits bounds the station's hits (:mod:`inspect_env.raycast`).
     """
-    geom = _placed_geom(spec, component, "nominal", NOMINAL_GROUP)
-    geom.rgba = COMPONENT_RGBA
-    geom.contype = geom.conaffinity = 0
-    if not _set_primitive(geom, component):
-        geom.type = mujoco.mjtGeom.mjGEOM_MESH
-        geom.meshname = f"{component.name}_mesh"
-        if nominal is not None:
-            geom.meshname = f"{component.name}_nominal_mesh"
-            _add_mesh(spec, geom.meshname, nominal)
+    spec = mujoco.MjSpec()
+    for component in layout.components:
+        geom = _placed_geom(spec, component, "nominal", STATION_GROUP)
+        geom.rgba = COMPONENT_RGBA  # MuJoCo's rays skip fully transparent geoms
+        geom.contype = geom.conaffinity = 0
+        if not _set_primitive(geom, component):
+            _add_mesh(spec, f"{component.name}_mesh", cached_mesh(component.shape, component.size))
+            geom.type = mujoco.mjtGeom.mjGEOM_MESH
+            geom.meshname = f"{component.name}_mesh"
+    return spec.compile()
 
 
 def _add_collider(spec: mujoco.MjSpec, component: Component) -> None:

@@ -9,7 +9,6 @@ import trimesh
 
 from inspect_env import Lidar, LidarConfig
 from inspect_env.lidar import DAMAGE_MIN_DEPTH
-from inspect_env.station import NOMINAL_GROUP, STATION_GROUP
 
 IDEAL = LidarConfig(range_noise=0.0, dropout=0.0)
 
@@ -23,7 +22,7 @@ def at_site(station, site_views):
     station.set_arm(station.kinematics.home)
 
 
-@pytest.mark.parametrize("surfaces", ["exact", "mesh"])
+@pytest.mark.parametrize("surfaces", ["nominal", "mesh"])
 def test_multiray_parts_cover_every_ray_with_cutoff_and_static_flag(
     station, at_site, monkeypatch, surfaces
 ):
@@ -37,19 +36,19 @@ def test_multiray_parts_cover_every_ray_with_cutoff_and_static_flag(
     monkeypatch.setattr(mujoco, "mj_multiRay", spy)
     config = LidarConfig(max_range=6.5, surfaces=surfaces)
     Lidar(config, threads=2).scan(station, np.random.default_rng(0))
-    group = NOMINAL_GROUP if surfaces == "exact" else STATION_GROUP
-    first = [args for args in calls if args[4][group]]
+    model = station.ray_model if surfaces == "nominal" else station.model
+    first = [args for args in calls if args[0] is model]
     assert len(first) == 2  # one part per thread
     assert sum(args[-2] for args in first) == config.n_rays
-    assert all(args[4].sum() == 1 for args in calls)  # one group: never the arm's geoms
-    recast = [args for args in calls if args[4][STATION_GROUP]]
-    assert len(recast) == (1 if surfaces == "exact" else 2)  # the rays near the site
+    recast = [args for args in calls if args[0] is station.model]
+    assert len(recast) == (1 if surfaces == "nominal" else 2)  # the rays near the site
     for args in calls:
+        assert list(args[4]) == [1, 0, 0, 0, 0, 0]  # the station's group: never the arm's
         assert args[5] == 1  # flg_static: the fixed station is hit
         assert args[-1] == 6.5  # cutoff = max range
 
 
-@pytest.mark.parametrize(("threads", "surfaces"), [(2, "exact"), (3, "exact"), (2, "mesh")])
+@pytest.mark.parametrize(("threads", "surfaces"), [(2, "nominal"), (3, "nominal"), (2, "mesh")])
 def test_threaded_scan_equals_one_call_bit_for_bit(station, at_site, threads, surfaces):
     one = Lidar(LidarConfig(surfaces=surfaces), threads=1)
     many = Lidar(LidarConfig(surfaces=surfaces), threads=threads)

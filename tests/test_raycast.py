@@ -8,7 +8,6 @@ from inspect_env import DamageConfig, build_station, load_layout
 from inspect_env.layout import layout_from_dict
 from inspect_env.raycast import cast_rays, near_damage
 from inspect_env.shapes import SAGITTA
-from inspect_env.station import NOMINAL_GROUP
 
 KEEP = ("habitat", "thruster_nozzle", "logistics_block", "sensor_mast")
 
@@ -37,19 +36,17 @@ def _rays(station, rng, per_view=1500):
     return out
 
 
-def test_nominal_shapes_are_hidden_ray_only_geoms(small):
-    model = small.model
+def test_the_ray_model_holds_each_component_s_exact_shape_alone(small):
+    model = small.ray_model
+    assert model.ngeom == len(small.components) and model.nbody == 1  # no arm
+    assert build_station(small.layout, seed=1).ray_model is model  # one per layout
     types = {"cube": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
-    damaged = set(small.site_component)
-    for i, (component, gid) in enumerate(zip(small.components, small.nominal_geom, strict=True)):
-        assert model.geom_group[gid] == NOMINAL_GROUP >= 3  # not drawn by default
-        assert model.geom_contype[gid] == model.geom_conaffinity[gid] == 0
-        assert model.geom_rgba[gid, 3] > 0  # MuJoCo's rays skip transparent geoms
-        expected = types.get(component.shape, mujoco.mjtGeom.mjGEOM_MESH)
-        assert model.geom_type[gid] == expected
-        if expected == mujoco.mjtGeom.mjGEOM_MESH:
-            shared = model.geom_dataid[gid] == model.geom_dataid[small.component_geom[i]]
-            assert shared == (i not in damaged)  # undamaged: the station's own mesh
+    for i, component in enumerate(small.components):
+        assert model.geom_type[i] == types.get(component.shape, mujoco.mjtGeom.mjGEOM_MESH)
+        assert model.geom_contype[i] == model.geom_conaffinity[i] == 0
+        assert model.geom_rgba[i, 3] > 0  # MuJoCo's rays skip transparent geoms
+        if component.shape in types:  # (MuJoCo moves a mesh geom to the mesh's centroid)
+            np.testing.assert_allclose(small.ray_data.geom_xpos[i], component.pos, atol=1e-9)
 
 
 def test_exact_hits_match_the_meshes_within_the_tessellation(small):
@@ -57,7 +54,7 @@ def test_exact_hits_match_the_meshes_within_the_tessellation(small):
     shapes = np.array([c.shape for c in small.components])
     total = differ = 0
     for origin, directions in _rays(small, rng):
-        exact = cast_rays(small, origin, directions, 8.0, "exact")
+        exact = cast_rays(small, origin, directions, 8.0, "nominal")
         mesh = cast_rays(small, origin, directions, 8.0, "mesh")
         total += len(directions)
         differ += np.count_nonzero(exact.geom_id != mesh.geom_id)  # silhouettes only
@@ -79,7 +76,7 @@ def test_rays_at_damage_see_the_damaged_mesh_bit_for_bit(small):
         origin = site.center_world + 1.0 * site.normal_world  # clear of others out to 1 m
         d = -site.normal_world + 0.8 * site.radius * _unit_disc(rng, 3000, site.normal_world)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        exact = cast_rays(small, origin, d, 8.0, "exact")
+        exact = cast_rays(small, origin, d, 8.0, "nominal")
         mesh = cast_rays(small, origin, d, 8.0, "mesh")
         assert np.all(small.geom_component[exact.geom_id] == site.component_id)
         component = small.geom_component[exact.geom_id]
@@ -101,15 +98,15 @@ def _unit_disc(rng, n, normal):
 def test_exact_cast_is_the_same_bit_for_bit_on_any_thread_count(small, threads):
     rng = np.random.default_rng(2)
     origin, directions = _rays(small, rng, per_view=7000)[-1]  # a site in view: recasts too
-    one = cast_rays(small, origin, directions, 8.0, "exact", threads=1)
-    many = cast_rays(small, origin, directions, 8.0, "exact", threads=threads)
+    one = cast_rays(small, origin, directions, 8.0, "nominal", threads=1)
+    many = cast_rays(small, origin, directions, 8.0, "nominal", threads=threads)
     for name in ("geom_id", "dist", "normal"):
         np.testing.assert_array_equal(getattr(one, name), getattr(many, name))
 
 
 def test_bad_surfaces_and_threads_are_refused(small):
     origin, directions = np.zeros(3), np.array([[1.0, 0.0, 0.0]])
-    with pytest.raises(ValueError, match="surfaces.*exact.*mesh"):
+    with pytest.raises(ValueError, match="surfaces.*nominal.*mesh"):
         cast_rays(small, origin, directions, 8.0, "smooth")
     with pytest.raises(ValueError, match="threads"):
-        cast_rays(small, origin, directions, 8.0, "exact", threads=0)
+        cast_rays(small, origin, directions, 8.0, "nominal", threads=0)
