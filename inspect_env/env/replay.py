@@ -15,7 +15,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -27,7 +27,7 @@ from inspect_env.env.frames import EnvFrames, caption, detection_marks
 from inspect_env.env.motion import interpolate, path_time
 from inspect_env.layout import layout_from_dict
 from inspect_env.progress import progress
-from inspect_env.station import build_station
+from inspect_env.station import DamageSite, build_station
 
 FORMAT = "inspect-episode"
 VERSION = 1
@@ -74,7 +74,7 @@ class Episode:
             "stats": self.stats,
             "final_info": self.final_info,
         }
-        arrays = {
+        arrays: dict[str, Any] = {  # Any: np.savez's **kwds would also match allow_pickle
             "meta": np.array(json.dumps(meta)),
             "final_qpos": np.asarray(self.final_qpos, dtype=np.float64),
             "waypoint_counts": np.array([len(w) for w in self.waypoints], dtype=np.int64),
@@ -176,7 +176,8 @@ class RecordEpisode(gym.Wrapper):
     def reset(self, **kwargs):
         self._flush()
         obs, info = self.env.reset(**kwargs)
-        u: InspectStationEnv = self.env.unwrapped
+        u = cast(InspectStationEnv, self.env.unwrapped)
+        assert u.layout is not None and u.station is not None and u.episode_seed is not None
         self.episode = Episode(
             config=u.config.to_dict(),
             episode_seed=u.episode_seed,
@@ -189,8 +190,10 @@ class RecordEpisode(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        u: InspectStationEnv = self.env.unwrapped
+        u = cast(InspectStationEnv, self.env.unwrapped)
         ep = self.episode
+        assert ep is not None and u.station is not None, "call reset() before step()"
+        assert u.last_scan is not None and u.last_point_evidence is not None  # set by step()
         ep.actions.append(np.asarray(action).tolist())
         ep.waypoints.append(np.stack(u.last_waypoints))
         ep.points_world.append(u.last_scan.points_world.copy())
@@ -278,7 +281,10 @@ def render_episode(
     out.parent.mkdir(parents=True, exist_ok=True)
     kwargs = {"fps": fps} if out.suffix.lower() == ".mp4" else {"duration": 1000 / fps, "loop": 0}
     writer = imageio.get_writer(out, **kwargs)
-    points, evidence, found, marks = None, None, [], None
+    points: np.ndarray | None = None
+    evidence: np.ndarray | None = None
+    found: list[DamageSite] = []
+    marks: np.ndarray | None = None
     text = _caption(episode, -1, len(station.sites))
     try:
         for t in progress(range(len(episode)), "replay", show_progress):
