@@ -12,6 +12,7 @@ damage dents a surface inward.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any, ClassVar, cast
 
 import torch
 import torch.nn.functional as F
@@ -22,6 +23,8 @@ from detector.model import Fused, shared_max_fused
 
 class TupleFields:
     """Dataclass mixin: a plain-JSON ``to_dict`` (tuples as lists) and its ``from_dict``."""
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]  # set by @dataclass on the subclass
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -66,12 +69,14 @@ def mlp(widths: list[int], norm: bool) -> nn.Sequential:
 
 def fused_layers(layers: nn.Sequential) -> Fused:
     """(weight (C_in, C_out), bias) per linear layer of an :func:`mlp`, eval-mode BN folded in."""
-    modules, fused, i = list(layers), [], 0
+    modules, i = list(layers), 0
+    fused: Fused = []
     while i < len(modules):
-        linear = modules[i]
-        weight, bias = linear.weight, linear.bias
-        if i + 1 < len(modules) and isinstance(modules[i + 1], nn.BatchNorm1d):
-            bn = modules[i + 1]
+        linear = cast(nn.Linear, modules[i])  # mlp(): Linear, (BatchNorm1d,) ReLU
+        weight: torch.Tensor = linear.weight
+        bias: torch.Tensor = linear.bias
+        if i + 1 < len(modules) and isinstance(bn := modules[i + 1], nn.BatchNorm1d):
+            assert bn.running_var is not None and bn.running_mean is not None  # tracked stats
             scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
             weight, bias = weight * scale[:, None], (bias - bn.running_mean) * scale + bn.bias
             i += 1
