@@ -45,13 +45,15 @@ RAY_THREADS = min(2, os.cpu_count() or 1)
 MIN_RAYS_PER_THREAD = 4096
 """Casts smaller than this per thread (recasts near damage) stay on the calling thread."""
 
-RECAST_FACTOR = 1.25
-"""Site radii around a site centre inside which rays are cast against the meshes (the
-displaced region is ``r < R``; faces touching it reach at most one refined edge, below
-``R / 5``, beyond)."""
+RECAST_FACTOR = 1.2
+"""Site radii around a site centre inside which rays are cast against the meshes: the
+displaced region is ``r < R`` and the faces touching it reach at most one refined edge
+(``cell_size / 4 <= 0.175 R``) beyond. Within the environment's own recast rule
+(``inspect_env.env.scanning``, 1.25 R + 2 cm), so its scans equal full ones."""
 
-RECAST_MARGIN = 0.02
-"""Extra recast distance, metres."""
+RECAST_MARGIN = 0.005
+"""Extra recast distance, metres: where an oblique ray crosses the exact surface above a
+mesh face lies up to ``SAGITTA * tan(80 deg)`` (2.8 mm) beside the face."""
 
 
 @dataclass(frozen=True)
