@@ -6,7 +6,11 @@ import argparse
 import json
 import sys
 
+from agents.rl_config import TrainConfig
+from agents.survey import SurveyConfig
 from detector.parallel import add_ray_arguments, from_args
+from inspect_env.env.config import InspectStationConfig
+from inspect_env.lidar import LidarConfig
 
 
 def _sites(text: str) -> int | tuple[int, int]:
@@ -32,29 +36,33 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
 
     sv = sub.add_parser("survey", help="survey a station with one policy; write a report")
+    s = SurveyConfig
     sv.add_argument(
-        "--policy", default="greedy", help="random, sweep, greedy, confirm, ppo, or a .zip"
+        "--policy", default=s.policy, help="random, sweep, greedy, confirm, ppo, or a .zip"
     )
-    sv.add_argument("--station", default="gateway-mock", help="shipped name, JSON path or 'random'")
-    sv.add_argument("--seed", type=int, default=0)
-    sv.add_argument("--out", default="runs/demo", help="output folder")
-    sv.add_argument("--detector", default="pointnet", help="pointnet, oracle, nominal or a .pt")
-    sv.add_argument("--tier", default="medium", help="damage tier: easy, medium or hard")
-    sv.add_argument("--sites", type=_sites, default=3, help="damage sites: N or LO-HI")
+    sv.add_argument("--station", default=s.station, help="shipped name, JSON path or 'random'")
+    sv.add_argument("--seed", type=int, default=s.seed)
+    sv.add_argument("--out", default=s.out, help="output folder")
+    sv.add_argument("--detector", default=s.detector, help="pointnet, oracle, nominal or a .pt")
+    sv.add_argument("--tier", default=s.damage_tier, help="damage tier: easy, medium or hard")
+    sv.add_argument("--sites", type=_sites, default=s.damage_sites, help="damage sites: N or LO-HI")
     sv.add_argument(
         "--budget",
         type=int,
-        default=60,
-        help="scan budget (60: a survey of the whole station; the benchmark budget is 20)",
+        default=s.scan_budget,
+        help=f"scan budget ({s.scan_budget}: a survey of the whole station; the benchmark "
+        f"budget is {InspectStationConfig.scan_budget})",
     )
     sv.add_argument("--no-video", action="store_true", help="skip replay.mp4")
 
     tr = sub.add_parser("train", help="train a stable-baselines3 policy (resumes)")
-    tr.add_argument("--algo", default="ppo", help="ppo or dqn")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--out", default="runs/train", help="run folder (resumes from its checkpoints)")
+    tr.add_argument("--algo", default=TrainConfig.algo, help="ppo or dqn")
+    tr.add_argument("--seed", type=int, default=TrainConfig.seed)
+    tr.add_argument(
+        "--out", default=TrainConfig.out, help="run folder (resumes from its checkpoints)"
+    )
     tr.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
-    _training_arguments(tr, n_envs=2)
+    _training_arguments(tr, n_envs=TrainConfig.n_envs)
 
     sw = sub.add_parser("sweep", help="PPO seeds x search space on Ray Tune, ASHA (resumes)")
     sw.add_argument("--out", default="runs/ppo-sweep", help="sweep folder: best.json, tune/")
@@ -80,10 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         default="held-out",
         help="held-out (the reported comparison), validation (for tuning), or an env station",
     )
-    ev.add_argument("--detector", default="pointnet")
-    ev.add_argument("--tier", default="medium")
-    ev.add_argument("--sites", type=_sites, default=(1, 4))
-    ev.add_argument("--budget", type=int, default=20)
+    env = InspectStationConfig
+    ev.add_argument("--detector", default=env.detector)
+    ev.add_argument("--tier", default=env.damage_tier)
+    ev.add_argument("--sites", type=_sites, default=env.damage_sites)
+    ev.add_argument("--budget", type=int, default=env.scan_budget)
     ev.add_argument(
         "--finding",
         default="map",
@@ -102,14 +111,18 @@ def main(argv: list[str] | None = None) -> int:
     sr = sub.add_parser("site-returns", help="most returns one library scan puts on each site")
     sr.add_argument("--stations", default="gateway-mock", help="held-out, validation or a station")
     sr.add_argument("--episodes", type=int, default=6, help="damage draws")
-    sr.add_argument("--viewpoints", type=int, default=96, help="library viewpoints")
-    sr.add_argument("--standoffs", default="2.0,3.5,5.0", help="library stand-offs, m")
-    sr.add_argument("--raster", type=int, default=128, help="LiDAR rows = cols")
+    sr.add_argument("--viewpoints", type=int, default=env.n_viewpoints, help="library viewpoints")
+    sr.add_argument(
+        "--standoffs",
+        default=",".join(str(d) for d in env.viewpoint_standoffs),
+        help="library stand-offs, m",
+    )
+    sr.add_argument("--raster", type=int, default=LidarConfig.rows, help="LiDAR rows = cols")
 
     args = parser.parse_args(argv)
     try:
         if args.command == "survey":
-            from agents.survey import SurveyConfig, survey
+            from agents.survey import survey
 
             report = survey(
                 SurveyConfig(
@@ -192,21 +205,22 @@ def main(argv: list[str] | None = None) -> int:
 
 def _training_arguments(parser: argparse.ArgumentParser, n_envs: int) -> None:
     """Options shared by ``train`` and ``sweep``: the env and the training schedule."""
-    parser.add_argument("--timesteps", type=int, default=20_000, help="total env steps")
+    t = TrainConfig
+    parser.add_argument("--timesteps", type=int, default=t.timesteps, help="total env steps")
     parser.add_argument("--n-envs", type=int, default=n_envs)
-    parser.add_argument("--station", default="random")
-    parser.add_argument("--detector", default="pointnet")
-    parser.add_argument("--arch", default="viewpoint", help="viewpoint (shared scorer) or mlp")
-    parser.add_argument("--eval-freq", type=int, default=2_000)
-    parser.add_argument("--checkpoint-freq", type=int, default=2_000)
-    parser.add_argument("--pool-size", type=int, default=16, help="procedural training stations")
+    parser.add_argument("--station", default=t.station)
+    parser.add_argument("--detector", default=t.detector)
+    parser.add_argument("--arch", default=t.arch, help="viewpoint (shared scorer) or mlp")
+    parser.add_argument("--eval-freq", type=int, default=t.eval_freq)
+    parser.add_argument("--checkpoint-freq", type=int, default=t.checkpoint_freq)
+    parser.add_argument(
+        "--pool-size", type=int, default=t.pool_size, help="procedural training stations"
+    )
     parser.add_argument("--env", type=_env_options, default={}, help="more env options, JSON")
 
 
 def _train_config(args, **fields):
     """The :class:`agents.rl.TrainConfig` of :func:`_training_arguments` options (+ fields)."""
-    from agents.rl import TrainConfig
-
     return TrainConfig(
         timesteps=args.timesteps,
         n_envs=args.n_envs,

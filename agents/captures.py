@@ -37,9 +37,9 @@ import numpy as np
 
 from agents.policies import SCRIPTED, make_policy
 from agents.pool import HELD_OUT_SEED, pool_layouts
+from detector.constants import DAMAGE_TIERS
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
 from inspect_env.captures import read_progress, resume_point, write_progress
-from inspect_env.damage import TIERS as DAMAGE_TIERS
 from inspect_env.env.config import InspectStationConfig
 from inspect_env.lidar import LidarConfig, Scan
 from inspect_env.progress import progress
@@ -58,10 +58,10 @@ class SurveyCaptureConfig:
     stations: int = 60
     episodes_per_station: int = 4
     """Episodes per layout (one library build each layout), a new damage draw each."""
-    scans: int = 20
+    scans: int = InspectStationConfig.scan_budget
     """Scan budget of every episode (the env's default)."""
     planners: tuple[str, ...] = ("greedy", "random")
-    tiers: tuple[str, ...] = ("easy", "medium", "hard")
+    tiers: tuple[str, ...] = DAMAGE_TIERS
     n_sites: tuple[int, int] = (1, 4)
     clean_fraction: float = 0.2
     pose_error_fraction: float = 0.3
@@ -69,7 +69,7 @@ class SurveyCaptureConfig:
     """Standard deviation (m) of the sensor position error in those episodes."""
     pose_error_angle: float = 0.005
     """Standard deviation (rad) of the sensor angle error in those episodes."""
-    min_points: int = InspectStationConfig().min_segment_points
+    min_points: int = InspectStationConfig.min_segment_points
     seed: int = 0
     first_layout_seed: int = 100_000
     lidar: LidarConfig = field(default_factory=LidarConfig)

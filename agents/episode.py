@@ -10,6 +10,8 @@ import numpy as np
 from tqdm import tqdm
 
 from agents.policies.base import Policy
+from inspect_env.env.config import InspectStationConfig
+from inspect_env.env.evidence import EvidenceConfig
 
 
 @dataclass(frozen=True)
@@ -60,9 +62,9 @@ class EpisodeRecord:
     """Ground truth, for the evaluator: every site's centre (world, metres) ..."""
     site_radii: tuple[float, ...] = ()
     """... and radius."""
-    match_tolerance: float = 0.05
+    match_tolerance: float = EvidenceConfig.match_tolerance
     """The env's ``evidence.match_tolerance``: how far beyond its radius a site is matched."""
-    finding: str = "map"
+    finding: str = InspectStationConfig.finding
     """The env's finding rule."""
 
     @property

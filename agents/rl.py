@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import warnings
 import zipfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -23,59 +23,8 @@ from tqdm import tqdm
 
 from agents.features import ViewpointFeatures
 from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from agents.rl_config import TrainConfig
 from detector.atomic import atomic_write
-from detector.validation import check_finite_fields
-
-ALGOS = ("ppo", "dqn")
-ARCHS = ("viewpoint", "mlp")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Options of ``python -m agents train`` (all validated)."""
-
-    algo: str = "ppo"
-    timesteps: int = 20_000
-    n_envs: int = 2
-    station: str = "random"
-    detector: str = "pointnet"
-    arch: str = "viewpoint"
-    seed: int = 0
-    out: str = "runs/train"
-    eval_freq: int = 2_000
-    eval_episodes: int = 8
-    pool_size: int = 16
-    layouts_dir: str = "runs/layouts"
-    checkpoint_freq: int = 2_000
-    resume: bool = True
-    threads: int = 1
-    """Torch threads: one is much faster than two when other jobs share the two cores."""
-    env_kwargs: dict = field(default_factory=dict)
-    learning_rate: float = 3e-4
-    n_steps: int = 256
-    batch_size: int = 128
-    gamma: float = 0.98
-    ent_coef: float = 0.01
-
-    def __post_init__(self) -> None:
-        check_finite_fields(self)
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
-        if self.arch not in ARCHS:
-            raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
-        for name in (
-            "timesteps",
-            "n_envs",
-            "eval_freq",
-            "eval_episodes",
-            "checkpoint_freq",
-            "pool_size",
-            "threads",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
-            raise ValueError("batch_size must divide n_envs * n_steps")
 
 
 def make_env(

@@ -10,12 +10,14 @@ import gymnasium as gym
 
 from agents.episode import run_episode
 from agents.report import StationTruth, build_report, write_report
+from detector.validation import check_int
 from inspect_env.env.replay import RecordEpisode, load_episode, render_episode
 
 
 @dataclass(frozen=True)
 class SurveyConfig:
-    """Options of ``python -m agents survey``; the defaults survey the shipped station."""
+    """Options of ``python -m agents survey``; the defaults survey the shipped station (the
+    command's defaults are these)."""
 
     policy: str = "greedy"
     station: str = "gateway-mock"
@@ -24,17 +26,17 @@ class SurveyConfig:
     detector: str = "pointnet"
     damage_tier: str = "medium"
     damage_sites: int | tuple[int, int] = 3
-    scan_budget: int = 20
+    scan_budget: int = 60
+    """Scans: 60 survey the whole station (the benchmark budget, ``InspectStationConfig``'s,
+    is 20)."""
     video: bool = True
     video_fps: int = 10
     video_speedup: float = 40.0
     """Arm moves play at this many times real time in the replay."""
 
     def __post_init__(self) -> None:
-        if self.scan_budget < 1:
-            raise ValueError(f"scan_budget must be >= 1, got {self.scan_budget}")
-        if self.video_fps < 1:
-            raise ValueError(f"video_fps must be >= 1, got {self.video_fps}")
+        check_int("SurveyConfig", "scan_budget", self.scan_budget, 1)
+        check_int("SurveyConfig", "video_fps", self.video_fps, 1)
 
 
 def survey(config: SurveyConfig, show_progress: bool = True) -> dict:

@@ -7,8 +7,14 @@ import json
 import sys
 
 from detector.device import DEFAULT_DEVICE, DEVICES
+from detector.model import PointNetConfig
 from detector.parallel import add_ray_arguments
 from detector.scan_scoring import CHUNK_POINTS
+from detector.scoring import ModelConfig
+from detector.train import TrainConfig
+
+MODEL = ModelConfig()
+"""The default model settings, the shipped detector's: the training options' defaults."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -17,8 +23,10 @@ def main(argv: list[str] | None = None) -> int:
 
     train = sub.add_parser("train", help="train (or resume) a detector on a dataset")
     train.add_argument("--out", required=True, help="run folder: last.pt, best.pt, log.csv")
-    train.add_argument("--lr", type=float, default=1e-3)
-    train.add_argument("--base-width", type=int, default=32, help="PointNet base width")
+    train.add_argument("--lr", type=float, default=TrainConfig.learning_rate)
+    train.add_argument(
+        "--base-width", type=int, default=MODEL.classifier.base_width, help="PointNet base width"
+    )
     _training_arguments(train)
     train.add_argument(
         "--threads",
@@ -129,18 +137,27 @@ def main(argv: list[str] | None = None) -> int:
 def _training_arguments(parser: argparse.ArgumentParser) -> None:
     """Options shared by ``train`` and ``sweep``: the data, the base model and training."""
     parser.add_argument("--data", required=True, help="dataset folder (inspect-clouds format)")
-    parser.add_argument("--epochs", type=int, default=30)
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--patience", type=int, default=5, help="early-stopping patience")
-    parser.add_argument("--max-minutes", type=float, default=30.0)
-    parser.add_argument("--points", type=int, default=1024, help="points per cloud for patches")
+    t, m = TrainConfig, MODEL
+    parser.add_argument("--epochs", type=int, default=t.epochs)
+    parser.add_argument("--batch-size", type=int, default=t.batch_size)
+    parser.add_argument("--patience", type=int, default=t.patience, help="early-stopping patience")
+    parser.add_argument("--max-minutes", type=float, default=t.max_minutes)
     parser.add_argument(
-        "--classifier-points", type=int, default=512, help="points per cloud for the classifier"
+        "--points", type=int, default=m.scoring.n_points, help="points per cloud for patches"
     )
     parser.add_argument(
-        "--top-k", type=int, default=20, help="highest point scores averaged into a cloud's score"
+        "--classifier-points",
+        type=int,
+        default=m.classifier.n_points,
+        help="points per cloud for the classifier",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--top-k",
+        type=int,
+        default=m.scoring.top_k,
+        help="highest point scores averaged into a cloud's score",
+    )
+    parser.add_argument("--seed", type=int, default=t.seed)
     _device_argument(parser)
 
 
@@ -153,11 +170,13 @@ def _device_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _training(args: argparse.Namespace, base_width: int = 32, learning_rate: float = 1e-3):
+def _training(
+    args: argparse.Namespace,
+    base_width: int = MODEL.classifier.base_width,
+    learning_rate: float = TrainConfig.learning_rate,
+):
     """The (ModelConfig, TrainConfig) of :func:`_training_arguments` options."""
-    from detector.model import PointNetConfig
-    from detector.scoring import ModelConfig, ScoringConfig
-    from detector.train import TrainConfig
+    from detector.scoring import ScoringConfig
 
     model = ModelConfig(
         classifier=PointNetConfig(n_points=args.classifier_points, base_width=base_width),

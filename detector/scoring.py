@@ -50,8 +50,10 @@ the patch covariances (squares of coordinates) stay finite in float32."""
 class ScoringConfig:
     """How a cloud is turned into scores (validated)."""
 
-    n_points: int = 2048
-    top_k: int = 10
+    n_points: int = 1024
+    """Points a cloud is resampled to for the patch networks (the shipped detector's)."""
+    top_k: int = 20
+    """Highest point logits averaged into the cloud's score (the shipped detector's)."""
     patches: PatchConfig = field(default_factory=PatchConfig)
     reconstruction_score: bool = True
     """Compute the thesis's Chamfer score too (about half the scoring time at 2,048 points)."""
@@ -65,12 +67,13 @@ class ScoringConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Both networks and the scoring settings of a detector."""
+    """Both networks and the scoring settings of a detector; the defaults are the shipped
+    detector's (``python -m detector train`` takes its defaults from here)."""
 
-    classifier: PointNetConfig = field(default_factory=lambda: PointNetConfig(n_points=1024))
+    classifier: PointNetConfig = field(default_factory=lambda: PointNetConfig(n_points=512))
     patch_ae: PatchAEConfig = field(default_factory=PatchAEConfig)
     point_head: PointHeadConfig = field(default_factory=PointHeadConfig)
-    scoring: ScoringConfig = field(default_factory=lambda: ScoringConfig(n_points=1024))
+    scoring: ScoringConfig = field(default_factory=ScoringConfig)
 
     def to_dict(self) -> dict:
         return {

@@ -12,6 +12,8 @@ import numpy as np
 from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.parallel import add_ray_arguments, from_args
 from inspect_env.baselines import BaselineConfig
+from inspect_env.captures import CaptureConfig
+from inspect_env.env.config import InspectStationConfig
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,9 +37,10 @@ def main(argv: list[str] | None = None) -> int:
     record.add_argument("--out", default="runs/episodes", help="folder for episode-NNNN.npz")
     record.add_argument("--seed", type=int, default=0)
     record.add_argument("--detector", default="oracle", help="pointnet, oracle, nominal or a path")
-    record.add_argument("--station", default="gateway-mock")
-    record.add_argument("--action-mode", default="viewpoint", help="viewpoint or joint")
-    record.add_argument("--budget", type=int, default=20, help="scan budget")
+    env = InspectStationConfig
+    record.add_argument("--station", default=env.station)
+    record.add_argument("--action-mode", default=env.action_mode, help="viewpoint or joint")
+    record.add_argument("--budget", type=int, default=env.scan_budget, help="scan budget")
 
     replay = sub.add_parser("replay", help="re-render a recorded episode to MP4 or GIF")
     replay.add_argument("episode", help="an episode .npz file (see `record`)")
@@ -48,10 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     replay.add_argument("--height", type=int, default=None)
 
     cap = sub.add_parser("capture", help="LiDAR segments of random stations (detector dataset)")
-    cap.add_argument("--stations", type=int, default=20)
-    cap.add_argument("--scans", type=int, default=12, help="scans per station")
-    cap.add_argument("--tiers", default="easy,medium,hard", help="comma-separated damage tiers")
-    cap.add_argument("--seed", type=int, default=0)
+    c = CaptureConfig
+    cap.add_argument("--stations", type=int, default=c.stations)
+    cap.add_argument("--scans", type=int, default=c.scans_per_station, help="scans per station")
+    cap.add_argument("--tiers", default=",".join(c.tiers), help="comma-separated damage tiers")
+    cap.add_argument("--seed", type=int, default=c.seed)
     cap.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
     add_ray_arguments(cap)
 
@@ -118,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"wrote {out} ({len(episode)} steps)")
         elif args.command == "capture":
-            from inspect_env.captures import CaptureConfig, capture
+            from inspect_env.captures import capture
 
             config = CaptureConfig(
                 stations=args.stations,

@@ -1,0 +1,56 @@
+"""The options of RL training (``python -m agents train``), apart from the training code so
+that reading them (the command line's defaults) needs no stable-baselines3."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from detector.validation import check_choice, check_finite_fields, check_int
+
+ALGOS = ("ppo", "dqn")
+ARCHS = ("viewpoint", "mlp")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Options of ``python -m agents train`` (all validated)."""
+
+    algo: str = "ppo"
+    timesteps: int = 20_000
+    n_envs: int = 2
+    station: str = "random"
+    detector: str = "pointnet"
+    arch: str = "viewpoint"
+    seed: int = 0
+    out: str = "runs/train"
+    eval_freq: int = 2_000
+    eval_episodes: int = 8
+    pool_size: int = 16
+    layouts_dir: str = "runs/layouts"
+    checkpoint_freq: int = 2_000
+    resume: bool = True
+    threads: int = 1
+    """Torch threads: one is much faster than two when other jobs share the two cores."""
+    env_kwargs: dict = field(default_factory=dict)
+    learning_rate: float = 3e-4
+    n_steps: int = 256
+    batch_size: int = 128
+    gamma: float = 0.98
+    ent_coef: float = 0.01
+
+    def __post_init__(self) -> None:
+        check_finite_fields(self)
+        check_choice("TrainConfig", "algo", self.algo, ALGOS)
+        check_choice("TrainConfig", "arch", self.arch, ARCHS)
+        for name in (
+            "timesteps",
+            "n_envs",
+            "eval_freq",
+            "eval_episodes",
+            "checkpoint_freq",
+            "pool_size",
+            "threads",
+        ):
+            check_int("TrainConfig", name, getattr(self, name), 1)
+        if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
+            raise ValueError("batch_size must divide n_envs * n_steps")
