@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from detector.constants import LABEL_MAP as LABEL_MAP  # re-exported
 from detector.constants import SHAPES
-from detector.validation import check_finite_fields
+from detector.validation import check_finite_fields, check_int
 
 LABELS: tuple[str, ...] = SHAPES
 """Class names in label order (the thesis's alphabetical map: cone 0, cube 1, cylinder 2,
@@ -45,11 +45,6 @@ Activation = Literal["relu", "tanh"]
 _ACTIVATIONS = ("relu", "tanh")
 _FUSED_ROWS = 8192
 """Points per block in the fused eval path (8,192 x 512 float32 = 16 MiB at base width 32)."""
-
-
-def _positive_int(value: Any, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"PointNetConfig.{name} must be a positive int, got {value!r}")
 
 
 def _multiples(value: Any, name: str, min_len: int) -> tuple[int, ...]:
@@ -105,7 +100,7 @@ class PointNetConfig:
     def __post_init__(self) -> None:
         check_finite_fields(self)
         for name in ("n_points", "base_width"):
-            _positive_int(getattr(self, name), name)
+            check_int("PointNetConfig", name, getattr(self, name), 1)
         if isinstance(self.n_classes, bool) or not isinstance(self.n_classes, int | np.integer):
             raise ValueError(
                 f"PointNetConfig.n_classes must be an int >= 2, got {self.n_classes!r}"

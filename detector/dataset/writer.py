@@ -35,6 +35,7 @@ from detector.dataset.format import (
 )
 from detector.dataset.reader import Dataset
 from detector.dataset.record import CloudRecord, chunk_records
+from detector.validation import check_int
 
 
 def write_meta(root: Path, meta: dict[str, Any]) -> None:
@@ -99,8 +100,9 @@ class DatasetWriter:
         overwrite: bool = False,
     ) -> None:
         self.root = Path(root)
-        self.chunk_size = _check_positive_int(chunk_size, "chunk_size")
-        self.seed = _check_seed(seed)
+        check_int("DatasetWriter", "chunk_size", chunk_size, 1)
+        check_int("DatasetWriter", "seed", seed, 0)
+        self.chunk_size, self.seed = int(chunk_size), int(seed)
         self.source_names = _check_sources(sources)
         if not isinstance(description, str):
             raise ValueError(f"DatasetWriter.description must be a str, got {description!r}")
@@ -300,18 +302,6 @@ class DatasetWriter:
             f"DatasetWriter({str(self.root)!r}, n_done={self.n_done}, "
             f"n_records={self.n_records}, closed={self._closed})"
         )
-
-
-def _check_positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"DatasetWriter.{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _check_seed(seed: Any) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"DatasetWriter.seed must be a non-negative integer, got {seed!r}")
-    return int(seed)
 
 
 def _check_sources(sources: Any) -> tuple[str, ...]:
