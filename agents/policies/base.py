@@ -13,6 +13,7 @@ from typing import Any, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
+from inspect_env.env.motion import travel_times
 from inspect_env.station import surface_samples
 
 Observation = dict[str, np.ndarray]
@@ -111,12 +112,9 @@ class Geometry:
         )
 
     def travel_time(self, q: np.ndarray) -> np.ndarray:
-        """(K,) joint-space travel time from ``q`` to every viewpoint, seconds.
-
-        Joints move together, so a move takes as long as its slowest joint:
-        ``max_i |dq_i| / speed_i``.
-        """
-        return np.max(np.abs(self.qpos - np.asarray(q, float)[None, :]) / self.joint_speeds, axis=1)
+        """(K,) joint-space travel time from ``q`` to every viewpoint, seconds: the env's own
+        move time (:func:`inspect_env.env.motion.travel_times`, as slow as the slowest joint)."""
+        return travel_times(q, self.qpos, self.joint_speeds)
 
 
 def segment_flagged(segment: dict) -> bool:
