@@ -15,7 +15,7 @@ import sys
 
 PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
-_libc = None
+_libc: ctypes.CDLL | bool | None = None  # None: not looked up yet; False: no libc
 
 
 def trim_heap() -> None:
@@ -27,7 +27,7 @@ def trim_heap() -> None:
     if _libc is None:
         name = ctypes.util.find_library("c")
         _libc = ctypes.CDLL(name) if name else False
-    if _libc and hasattr(_libc, "malloc_trim"):
+    if isinstance(_libc, ctypes.CDLL) and hasattr(_libc, "malloc_trim"):
         _libc.malloc_trim(0)
 
 
