@@ -75,26 +75,25 @@ class ArmChain:
         self._site_pos = m.site_pos[site].astype(np.float64)
         self._site_rot = _quat_to_mat(m.site_quat[site])
 
-    def forward(
-        self, q: np.ndarray
-    ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    def forward(self, q: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
         """Forward kinematics of joint vectors ``q`` (B, 7), world frame.
 
         Returns the site positions (B, 3), the site rotation's columns (three (B, 3): the
-        scan x, y axes and the boresight), and per joint its anchor and axis ((B, 3) each).
+        scan x, y axes and the boresight), and the joint anchors and axes (B, 7, 3).
         """
         n = len(q)
         pos = np.broadcast_to(self._base_pos, (n, 3))
         cols = [np.broadcast_to(self._base_rot[:, k], (n, 3)) for k in range(3)]
-        anchors, axes = [], []
+        anchors = np.empty((n, 7, 3))
+        axes = np.empty((n, 7, 3))
         angle = q - self._qpos0
         sin, cos = np.sin(angle), np.cos(angle)
         for j, (a, sign) in enumerate(self._hinges):
             pos = pos + _times(cols, self._body_pos[j])
             cols = _rotate(cols, self._body_rot[j])
             anchor = pos + _times(cols, self._jnt_pos[j])
-            anchors.append(anchor)
-            axes.append(cols[a] * sign if sign < 0 else cols[a])
+            anchors[:, j] = anchor
+            axes[:, j] = cols[a] * sign if sign < 0 else cols[a]
             b, c = (a + 1) % 3, (a + 2) % 3
             s, co = sign * sin[:, j, None], cos[:, j, None]
             cols = list(cols)
@@ -102,6 +101,11 @@ class ArmChain:
             pos = anchor - _times(cols, self._jnt_pos[j])
         site = pos + _times(cols, self._site_pos)
         return site, _rotate(cols, self._site_rot), anchors, axes
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot product over the last axis (of length 3)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _times(cols: list[np.ndarray], v: np.ndarray) -> np.ndarray | float:
@@ -212,10 +216,10 @@ class Descents:
         w = cfg.orientation_weight
         pos, cols, anchors, axes = self.chain.forward(self.q)
         err = self.target - pos
-        dist = np.sqrt(np.einsum("bi,bi->b", err, err))
+        dist = np.sqrt(_dot(err, err))
         cross = _cross(cols[2], self.direction)  # boresight x wanted direction
-        sin_a = np.sqrt(np.einsum("bi,bi->b", cross, cross))
-        angle = np.arctan2(sin_a, np.einsum("bi,bi->b", cols[2], self.direction))
+        sin_a = np.sqrt(_dot(cross, cross))
+        angle = np.arctan2(sin_a, _dot(cols[2], self.direction))
         converged = (dist <= cfg.position_tolerance) & (angle <= cfg.angle_tolerance)
         total = dist + w * angle  # stall detection on the weighted task error
         better = total < 0.99 * self._best
@@ -231,8 +235,7 @@ class Descents:
                 a[go] for a in (err, dist, cross, sin_a, angle, pos)
             )
             cols = [c[go] for c in cols]
-            anchors = [a[go] for a in anchors]
-            axes = [a[go] for a in axes]
+            anchors, axes = anchors[go], axes[go]
         if len(self.q):
             self._descend(err, dist, cross, sin_a, angle, pos, cols, anchors, axes)
         return finished
@@ -243,21 +246,22 @@ class Descents:
         w = cfg.orientation_weight
         aligned = sin_a <= 1e-9
         scale = np.where(aligned, 0.0, w * angle / np.where(aligned, 1.0, sin_a))
-        ox = np.where(aligned, w * angle, scale * np.einsum("bi,bi->b", cols[0], cross))
-        oy = scale * np.einsum("bi,bi->b", cols[1], cross)
+        ox = np.where(aligned, w * angle, scale * _dot(cols[0], cross))
+        oy = scale * _dot(cols[1], cross)
         shrink = np.minimum(1.0, _MAX_TASK_STEP / np.maximum(dist, 1e-300))
         rhs = [err[:, 0] * shrink, err[:, 1] * shrink, err[:, 2] * shrink, ox, oy]
-        axis = np.stack(axes, axis=1)  # (B, 7, 3)
-        jac = np.empty((len(err), 5, 7))
-        jac[:, :3] = _cross(axis, pos[:, None, :] - np.stack(anchors, axis=1)).transpose(0, 2, 1)
-        jac[:, 3] = w * np.einsum("bji,bi->bj", axis, cols[0])
-        jac[:, 4] = w * np.einsum("bji,bi->bj", axis, cols[1])
+        linear = _cross(axes, pos[:, None, :] - anchors)  # (B, 7, 3)
+        jac = [linear[..., 0], linear[..., 1], linear[..., 2]]  # five (B, 7) task rows
+        jac.append(w * _dot(axes, cols[0][:, None, :]))
+        jac.append(w * _dot(axes, cols[1][:, None, :]))
         # dq = J^T (J J^T + lambda^2 I)^-1 e
-        gram = np.einsum("bij,bkj->ibk", jac, jac)
         damp = cfg.damping**2
-        rows = [[gram[i, :, k] + (damp if i == k else 0.0) for k in range(5)] for i in range(5)]
-        sol = np.stack(_solve_spd5(rows, rhs), axis=1)
-        dq = np.einsum("bkj,bk->bj", jac, sol)
+        gram = [[None] * 5 for _ in range(5)]
+        for i in range(5):
+            for k in range(i + 1):
+                gram[i][k] = gram[k][i] = (jac[i] * jac[k]).sum(axis=1) + (damp if i == k else 0.0)
+        sol = _solve_spd5(gram, rhs)
+        dq = sum(row * x[:, None] for row, x in zip(jac, sol, strict=True))
         step = np.abs(dq).max(axis=1)
         dq *= np.minimum(1.0, cfg.max_step / np.maximum(step, 1e-300))[:, None]
         self.q = np.clip(self.q + dq, self.lower, self.upper)

@@ -42,7 +42,8 @@ LINE_OF_SIGHT_TOLERANCE = 0.05
 
 _TARGETS_PER_VIEW = 12  # targets a component may try per viewpoint it still owes
 _POOL = 768  # IK descents run at once
-_AHEAD = 36  # (candidate, start) pairs a target may have in the pool at once
+_AHEAD = 18  # (candidate, start) pairs a target may have in the pool at once
+_CLEARANCE_BLOCK = 16  # targets whose candidates' clearance is computed together
 _PAIRS = 1 << 20  # a descent's tag: target index * _PAIRS + pair index
 
 
@@ -169,6 +170,7 @@ class _Search:
                 mine = mine[_spread(surface.points_world[mine].astype(float), count)]
             self._samples.append(mine)
         self.targets: list[list[_Target]] = [[] for _ in max_targets]
+        self._clearance: dict[tuple[int, int], np.ndarray] = {}
         self._all: list[_Target] = []  # every target made, in order (its index is its tag)
 
     def views(self, c: int) -> list[Viewpoint]:
@@ -227,7 +229,9 @@ class _Search:
             mine.append(self._new_target(c, len(mine)))
             pending += 1
 
-    def _new_target(self, c: int, j: int) -> _Target:
+    def _candidates(self, c: int, j: int) -> tuple[tuple[float, ...], np.ndarray, np.ndarray]:
+        """Target ``j`` of ``c``: its stand-off order, candidate positions (stand-off major)
+        and view axes."""
         surface = self.station.surface
         sample = self._samples[c][j]
         look_at = surface.points_world[sample].astype(float)
@@ -235,8 +239,16 @@ class _Search:
         shift = j % len(self.standoffs)
         standoffs = self.standoffs[shift:] + self.standoffs[:shift]
         axes = view_axes(normal, TILTS)
-        flat_positions = (look_at + np.multiply.outer(np.asarray(standoffs), axes)).reshape(-1, 3)
-        clear = _clearance(self.station, flat_positions) >= SENSOR_CLEARANCE
+        positions = (look_at + np.multiply.outer(np.asarray(standoffs), axes)).reshape(-1, 3)
+        return standoffs, positions, axes
+
+    def _new_target(self, c: int, j: int) -> _Target:
+        surface = self.station.surface
+        sample = self._samples[c][j]
+        look_at = surface.points_world[sample].astype(float)
+        normal = surface.normals_world[sample].astype(float)
+        standoffs, flat_positions, axes = self._candidates(c, j)
+        clear = self._clear(c, j, flat_positions)
         self.tally.candidates += len(flat_positions)
         self.tally.clear += int(clear.sum())
         kin = self.kinematics
@@ -248,29 +260,50 @@ class _Search:
         self._all.append(target)
         return target
 
+    def _clear(self, c: int, j: int, positions: np.ndarray) -> np.ndarray:
+        """(C,) whether each candidate of target ``j`` of ``c`` clears the station; computed
+        for :data:`_CLEARANCE_BLOCK` targets at once (one distance call per component)."""
+        block = self._clearance.get((c, j))
+        if block is None:
+            ahead = [(c, j)]
+            for i in range(j + 1, min(j + _CLEARANCE_BLOCK, len(self._samples[c]))):
+                ahead.append((c, i))
+            points = [positions] + [self._candidates(c, i)[1] for _, i in ahead[1:]]
+            clear = _clearance(self.station, np.concatenate(points)) >= SENSOR_CLEARANCE
+            for key, part in zip(ahead, np.split(clear, len(ahead)), strict=True):
+                self._clearance[key] = part
+            block = self._clearance[(c, j)]
+        return block
+
     def _fill(self) -> None:
-        """Hand pairs to the pool, earliest targets first, up to its size."""
+        """Hand pairs to the pool, one more per open target in turn (earliest first), up to
+        :data:`_AHEAD` in flight per target and the pool's size."""
         room = _POOL - len(self.pool)
         n_starts = len(self.starts)
-        q0, goal, look, tags = [], [], [], []
-        for i, t in enumerate(self._all):
-            if room <= 0:
-                break
-            if t.done:
-                continue
-            total = len(t.flat) * n_starts
+        open_targets = [(i, t) for i, t in enumerate(self._all) if not t.done]
+        for _, t in open_targets:
             t.issued = max(t.issued, t.walk)
-            count = min(total - t.issued, _AHEAD - (t.issued - t.walk), room)
-            if count <= 0:
+        grant = dict.fromkeys(range(len(open_targets)), 0)
+        while room > 0:
+            before = room
+            for n, (_, t) in enumerate(open_targets):
+                issued = t.issued + grant[n]
+                if room > 0 and issued < len(t.flat) * n_starts and issued - t.walk < _AHEAD:
+                    grant[n] += 1
+                    room -= 1
+            if room == before:
+                break
+        q0, goal, look, tags = [], [], [], []
+        for n, (i, t) in enumerate(open_targets):
+            if not grant[n]:
                 continue
-            pairs = np.arange(t.issued, t.issued + count)
+            pairs = np.arange(t.issued, t.issued + grant[n])
             cand = pairs // n_starts
             q0.append(self.starts[pairs % n_starts])
             goal.append(t.positions[cand])
             look.append(t.look_at - t.positions[cand])
             tags.append(i * _PAIRS + pairs)
-            t.issued += count
-            room -= count
+            t.issued += grant[n]
         if tags:
             direction = np.concatenate(look)
             direction /= np.linalg.norm(direction, axis=1, keepdims=True)
