@@ -22,7 +22,7 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
+def atomic_write(path: Path, write: Callable[[IO[bytes]], object]) -> None:
     """Write ``path`` through a temporary file in the same folder, then :func:`os.replace`.
 
     ``write(file)`` fills the temporary file ``.NAME.tmp`` (a binary file object); it is

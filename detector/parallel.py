@@ -178,6 +178,7 @@ def ray_session(config: RayConfig) -> Iterator[int]:
     if ray.is_initialized():
         yield config.workers or _cluster_cpus(ray)
     elif config.address is None:
+        assert config.workers is not None  # enabled without an address
         with local_ray(config.workers):
             yield config.workers
     else:
@@ -231,6 +232,7 @@ class _Worker:
 
     def run(self, item: Any) -> Any:
         if not self._ready:
+            assert self._make_state is not None  # _ready starts True without one
             self._state, self._ready = self._make_state(), True
         return self._work(self._state, item)
 
@@ -279,7 +281,10 @@ def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
     import ray
 
     actor_cls = ray.remote(num_cpus=1, max_restarts=RETRIES, max_task_retries=RETRIES)(_Worker)
-    actors = [actor_cls.remote(make_state, work) for _ in range(min(workers, len(items)))]
+    # Any: Ray's ActorHandle types do not give the actor's methods their ``.remote``
+    actors: list[Any] = [
+        actor_cls.remote(make_state, work) for _ in range(min(workers, len(items)))
+    ]
     window = 4 * len(actors)
     pending: dict[Any, tuple[Any, int]] = {}  # future -> (actor, item index)
     done: dict[int, Any] = {}
@@ -372,6 +377,7 @@ def run_sweep(
         if errors and len(errors) == len(grid):
             raise RuntimeError(f"every trial of the sweep in {path} failed: {errors[0]}")
         best = grid.get_best_result(metric=metric, mode=mode, scope="all")
+        assert best.config is not None and best.metrics is not None  # a trial that reported
         return SweepResult(
             config=dict(best.config),
             metrics={k: v for k, v in best.metrics.items() if _plain(v)},

@@ -133,5 +133,6 @@ def write_scored_ply(path: str | Path, points: np.ndarray, probability: np.ndarr
     cloud.vertex_attributes[PROBABILITY_PROPERTY] = probability
     path = Path(path)
     data = cloud.export(file_type="ply", encoding="binary")
+    assert isinstance(data, bytes)  # trimesh's export returns bytes for a binary PLY
     atomic_write(path, lambda f: f.write(data))
     return path

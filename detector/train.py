@@ -332,7 +332,7 @@ def _validate(
 ):
     rng = np.random.default_rng(config.seed + 1)
     gen = torch.Generator().manual_seed(config.seed + 1)
-    c_losses, p_losses, h_losses, correct = [], [], [], 0
+    c_losses, p_losses, h_losses, correct = [], [], [], 0.0
     for i in range(0, len(val_idx), config.batch_size):
         batch = val_idx[i : i + config.batch_size]
         sampled, mask = _masked_batch(

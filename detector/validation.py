@@ -11,7 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import fields
 from numbers import Integral, Real
-from typing import Any
+from typing import Any, TypeGuard
 
 
 def check_finite_fields(config: Any) -> None:
@@ -36,8 +36,9 @@ def check_finite_fields(config: Any) -> None:
             raise ValueError(f"{type(config).__name__}.{f.name} must be {noun}, got {value!r}")
 
 
-def is_real(value: object) -> bool:
-    """A finite int or float, numpy scalars included (bools are not numbers here)."""
+def is_real(value: object) -> TypeGuard[float]:
+    """A finite int or float, numpy scalars included (bools are not numbers here); typed as
+    a guard for ``float``, which these compare and convert like."""
     return isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(float(value))
 
 
