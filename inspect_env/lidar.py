@@ -156,6 +156,9 @@ class RayHits:
     geom_id: np.ndarray  # (M,) int32, geom hit, -1 for none
     dist: np.ndarray  # (M,) float64, distance along the ray, metres
     normal: np.ndarray  # (M, 3) float64, surface normal at the hit, world frame
+    recast: np.ndarray | None = None
+    """(M,) bool, the rays cast again on the meshes near damage (``raycast.Hits.recast``):
+    only they can be on a site. None: unknown (every return is tested)."""
 
 
 class Lidar:
@@ -215,7 +218,7 @@ class Lidar:
             directions = np.take(self.directions_sensor, index, 0) @ rotation.T
         cfg = self.config
         hits = cast_rays(station, origin, directions, cfg.max_range, cfg.surfaces, self.threads)
-        return RayHits(index, hits.geom_id, hits.dist, hits.normal)
+        return RayHits(index, hits.geom_id, hits.dist, hits.normal, hits.recast)
 
     def finish(
         self,
@@ -252,7 +255,10 @@ class Lidar:
         if rng is not None and cfg.range_noise > 0:
             ranges = true_range + rng.normal(0.0, cfg.range_noise, len(index))
         component_id = np.take(station.geom_component, np.take(geomid, index))
-        site_id = _label_sites(station, origin, vec, true_range, normals_world, component_id)
+        maybe = (
+            component_id if hits.recast is None else np.where(hits.recast[index], component_id, -1)
+        )
+        site_id = _label_sites(station, origin, vec, true_range, normals_world, maybe)
         return Scan(
             points_world=(origin + vec * ranges[:, None]).astype(np.float32),
             points_sensor=(directions * ranges[:, None]).astype(np.float32),
@@ -282,7 +288,8 @@ def _label_sites(
 
     A return is on site ``s`` when its true hit point lies in the site's region (the crater's
     own rule: within the radius, on the site's side) *and* at least :data:`DAMAGE_MIN_DEPTH`
-    below the nominal surface: the flat ground between a site's pits is not damage.
+    below the nominal surface: the flat ground between a site's pits is not damage. Returns
+    whose ``component_id`` is -1 are not tested.
     """
     site_id = np.full(len(component_id), -1, dtype=np.int32)
     near_site = site_near(station, component_id, origin, vec, true_range)

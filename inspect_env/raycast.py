@@ -64,6 +64,9 @@ class Hits:
     geom_id: np.ndarray  # (n,) int32
     dist: np.ndarray  # (n,) float64
     normal: np.ndarray  # (n, 3) float64
+    recast: np.ndarray | None = None
+    """(n,) bool with ``surfaces="nominal"``: the rays cast again on the meshes. Every ray
+    whose hit lies within a site's radius is one of them."""
 
 
 def cast_rays(
@@ -99,6 +102,8 @@ def cast_rays(
     geom = np.append(station.component_geom, -1)  # -1 (no hit) reads the last entry
     hits.geom_id[:] = geom[component]
     recast = near_damage(station, component, origin, directions, hits.dist)
+    hits = Hits(hits.geom_id, hits.dist, hits.normal, np.zeros(len(component), dtype=bool))
+    hits.recast[recast] = True
     if len(recast):
         fresh = _multi_ray(*meshes, origin, directions[recast], cutoff, threads)
         hits.geom_id[recast], hits.dist[recast] = fresh.geom_id, fresh.dist
@@ -152,19 +157,15 @@ def site_near(
     candidates = np.flatnonzero(damaged[component])
     if len(candidates) == 0:
         return out
-    centres = np.array([site.center_world for site in station.sites])
-    reach = factor * np.array([site.radius for site in station.sites]) + margin
-    offset = origin - centres  # (S, 3)
-    t = np.take(dist, candidates)[:, None]
-    # |o + t d - c|^2 = |o - c|^2 + t (2 d.(o - c) + t) for unit d: one (n, 3) x (3, S) product
-    d2 = np.einsum("ij,ij->i", offset, offset) + t * (
-        2 * (np.take(directions, candidates, 0) @ offset.T) + t
-    )
-    close = (d2 < reach * reach) & (
-        np.take(component, candidates)[:, None] == station.site_component
-    )
-    hit = close.any(axis=1)
-    out[candidates[hit]] = close[hit].argmax(axis=1)
+    t = np.take(dist, candidates)
+    rays = np.take(directions, candidates, 0)
+    mine = np.take(component, candidates)
+    for k, site in enumerate(station.sites):  # 1-D work per site: cheaper than (n, S) arrays
+        offset = origin - site.center_world
+        reach = factor * site.radius + margin
+        # |o + t d - c|^2 = |o - c|^2 + t (2 d.(o - c) + t) for a unit d
+        d2 = offset @ offset + t * (2 * (rays @ offset) + t)
+        out[candidates[(d2 < reach * reach) & (mine == site.component_id)]] = k
     return out
 
 

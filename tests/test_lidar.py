@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from inspect_env import Lidar, LidarConfig
-from inspect_env.lidar import DAMAGE_MIN_DEPTH
+from inspect_env.lidar import DAMAGE_MIN_DEPTH, RayHits
 
 IDEAL = LidarConfig(range_noise=0.0, dropout=0.0)
 
@@ -221,3 +221,17 @@ def test_nominal_depth_is_zero_off_damage_and_deep_on_it(station, at_site):
     assert on.sum() >= 10
     assert depth[~on].max() < 0.001  # facets sit within 0.5 mm of the true curved surfaces
     assert depth[on].min() >= DAMAGE_MIN_DEPTH - 1e-4
+
+
+def test_labels_from_the_recast_rays_equal_labels_from_every_return(station, at_site):
+    lidar = Lidar(IDEAL)
+    origin, rotation = station.sensor_pose()
+    hits = lidar.cast(station, origin, rotation)
+    assert hits.recast is not None and hits.recast.any()
+    plain = RayHits(hits.index, hits.geom_id, hits.dist, hits.normal)  # recast unknown
+    fast, slow = (
+        lidar.finish(station, hits, origin, rotation),
+        lidar.finish(station, plain, origin, rotation),
+    )
+    assert (fast.site_id == at_site.site_id).sum() >= 10
+    np.testing.assert_array_equal(fast.site_id, slow.site_id)
