@@ -72,3 +72,22 @@ def test_cpu_and_auto_train_identically(tmp_path):
 def test_the_commands_refuse_cuda_without_a_gpu(tmp_path, capsys):
     assert main(["bench", "--device", "cuda", "--points", "64"]) == 2
     assert "torch sees no CUDA GPU" in capsys.readouterr().err
+
+
+def test_the_env_config_checks_its_detector_device():
+    from inspect_env.env.config import InspectStationConfig
+
+    with pytest.raises(ValueError, match="InspectStationConfig.detector_device is 'tpu'"):
+        InspectStationConfig(detector_device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="InspectStationConfig.detector_device is 'cuda'"):
+            InspectStationConfig(detector_device="cuda")
+
+
+def test_the_env_loads_its_learned_detector_on_the_device_asked_for(tmp_path):
+    from inspect_env.env.detectors import resolve_detector
+
+    torch.manual_seed(0)
+    path = save_detector(tmp_path / "det.pt", Detector(DetectorNet(TINY), threshold=0.5), {})
+    adapter = resolve_detector(str(path), 10, 0.0015, 4.0, device="cpu")
+    assert adapter.model.device.type == "cpu"
