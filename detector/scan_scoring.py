@@ -28,7 +28,7 @@ import numpy as np
 
 from detector.atomic import atomic_write
 from detector.scoring import MIN_POINTS
-from detector.validation import check_finite_fields
+from detector.validation import check_finite_fields, check_int, check_real
 
 if TYPE_CHECKING:
     from detector.scoring import Detector
@@ -38,6 +38,8 @@ CHUNK_POINTS = 16384
 
 CHUNK_EXTENT = 4.0
 """Default largest chunk span, metres (training segments span up to about 3.7 m)."""
+
+_OWNER = "ScanScoringConfig"
 
 
 @dataclass(frozen=True)
@@ -57,23 +59,11 @@ class ScanScoringConfig:
         check_finite_fields(self)
         if len(self.sensor) != 3:
             raise ValueError(f"ScanScoringConfig.sensor must be 3 numbers, got {self.sensor!r}")
-        checks = {
-            "chunk_points": self.chunk_points >= 2 * MIN_POINTS,
-            "chunk_extent": self.chunk_extent > 0,
-            "margin": 0 <= self.margin <= 1,
-            "batch": self.batch >= 1,
-        }
-        allowed = {
-            "chunk_points": f">= {2 * MIN_POINTS}",
-            "chunk_extent": "> 0",
-            "margin": "in [0, 1]",
-            "batch": ">= 1",
-        }
-        for name, ok in checks.items():
-            if not ok:
-                raise ValueError(
-                    f"ScanScoringConfig.{name} must be {allowed[name]}, got {getattr(self, name)!r}"
-                )
+        check_int(_OWNER, "chunk_points", self.chunk_points, 2 * MIN_POINTS)
+        check_real(_OWNER, "chunk_extent", self.chunk_extent, positive=True)
+        if not 0 <= self.margin <= 1:
+            raise ValueError(f"ScanScoringConfig.margin must be in [0, 1], got {self.margin!r}")
+        check_int(_OWNER, "batch", self.batch, 1)
 
 
 @dataclass(frozen=True)

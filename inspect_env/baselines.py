@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from detector.dataset import TIERS
 from detector.metrics import auroc, tpr_at_fpr
+from detector.validation import check_int, check_real
 from inspect_env.cad_registration import registered_depth
 from inspect_env.captures import CaptureConfig, segments, station_scans
 from inspect_env.env.detectors import NOMINAL_TOP_K
@@ -59,12 +60,9 @@ class BaselineConfig:
 
     def __post_init__(self) -> None:
         for name in ("stations", "scans_per_station", "top_k"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"BaselineConfig.{name} must be >= 1, got {getattr(self, name)}")
+            check_int("BaselineConfig", name, getattr(self, name), 1)
         for name in ("pose_error_position", "pose_error_angle"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"BaselineConfig.{name} must be a finite number >= 0")
+            check_real("BaselineConfig", name, getattr(self, name))
 
     @property
     def capture(self) -> CaptureConfig:

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from detector.validation import check_int, check_real
 from inspect_env.layout import Component
 
 
@@ -45,12 +46,9 @@ class CadRegistrationConfig:
 
     def __post_init__(self) -> None:
         for name in ("iterations", "max_points"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"CadRegistrationConfig.{name} must be >= 1")
+            check_int("CadRegistrationConfig", name, getattr(self, name), 1)
         for name in ("huber", "max_distance", "damping", "max_translation", "max_rotation"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"CadRegistrationConfig.{name} must be > 0, got {value!r}")
+            check_real("CadRegistrationConfig", name, getattr(self, name), positive=True)
 
 
 def _gradient(component: Component, points: np.ndarray, step: float = 1e-4) -> np.ndarray:
