@@ -13,6 +13,7 @@ one BLAS product per joint.
 from __future__ import annotations
 
 import math
+from typing import Any, cast
 
 import mujoco
 import numpy as np
@@ -121,7 +122,8 @@ def _rotate(cols: list[np.ndarray], mat: np.ndarray) -> list[np.ndarray]:
     """Columns of ``R @ mat`` for a constant ``mat`` (3, 3) (the identity is free)."""
     if np.array_equal(mat, np.eye(3)):
         return cols
-    return [_times(cols, mat[:, k]) for k in range(3)]
+    # a rotation's columns are nonzero, so each is an array
+    return [cast(np.ndarray, _times(cols, mat[:, k])) for k in range(3)]
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -137,20 +139,20 @@ def _solve_spd5(gram: list[list[np.ndarray]], rhs: list[np.ndarray]) -> list[np.
     """Solve ``gram x = rhs`` per row by Cholesky; ``gram`` (5 x 5 of (B,)) is symmetric
     positive definite (damped), ``rhs`` five (B,) arrays."""
     size = len(rhs)
-    low = [[None] * size for _ in range(size)]
+    low: list[list[Any]] = [[None] * size for _ in range(size)]
     for i in range(size):
         for k in range(i + 1):
             acc = gram[i][k]
             for p in range(k):
                 acc = acc - low[i][p] * low[k][p]
             low[i][k] = np.sqrt(acc) if i == k else acc / low[k][k]
-    y = []
+    y: list[np.ndarray] = []
     for i in range(size):
         acc = rhs[i]
         for p in range(i):
             acc = acc - low[i][p] * y[p]
         y.append(acc / low[i][i])
-    x = [None] * size
+    x: list[Any] = [None] * size
     for i in reversed(range(size)):
         acc = y[i]
         for p in range(i + 1, size):
@@ -256,7 +258,7 @@ class Descents:
         jac.append(w * _dot(axes, cols[1][:, None, :]))
         # dq = J^T (J J^T + lambda^2 I)^-1 e
         damp = cfg.damping**2
-        gram = [[None] * 5 for _ in range(5)]
+        gram: list[list[Any]] = [[None] * 5 for _ in range(5)]
         for i in range(5):
             for k in range(i + 1):
                 gram[i][k] = gram[k][i] = (jac[i] * jac[k]).sum(axis=1) + (damp if i == k else 0.0)

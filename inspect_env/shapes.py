@@ -18,6 +18,7 @@ enough segments that the facets stay within ``SAGITTA`` of the true surface.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -40,7 +41,7 @@ SAGITTA = 0.0005
 """Largest distance between a facet and the true curved surface, metres."""
 
 
-def check_shape(shape: str, size: np.ndarray | list[float], where: str = "component") -> None:
+def check_shape(shape: str, size: np.ndarray | Sequence[float], where: str = "component") -> None:
     """Raise ``ValueError`` naming ``where`` unless ``shape`` and ``size`` are valid."""
     if shape not in SIZE_FIELDS:
         raise ValueError(f"{where}: field 'shape' is {shape!r}; allowed: {', '.join(SHAPES)}")
@@ -64,7 +65,7 @@ def cached_mesh(shape: str, size: tuple[float, ...], edge: float = EDGE) -> trim
 
 
 def primitive_mesh(
-    shape: str, size: np.ndarray | list[float], edge: float = EDGE
+    shape: str, size: np.ndarray | Sequence[float], edge: float = EDGE
 ) -> trimesh.Trimesh:
     """Closed tessellated mesh of a primitive in its local frame (a fresh copy each call).
 
@@ -139,7 +140,8 @@ def _revolved(profile: np.ndarray, n_seg: int):
     """
     angles = np.linspace(0, 2 * np.pi, n_seg, endpoint=False)
     ring = np.stack([np.cos(angles), np.sin(angles)], 1)
-    vertices, index = [], []
+    vertices: list[list[float]] = []
+    index: list[list[int]] = []
     for rho, z in profile:
         if rho == 0:
             index.append([len(vertices)] * n_seg)
@@ -148,18 +150,17 @@ def _revolved(profile: np.ndarray, n_seg: int):
             start = len(vertices)
             index.append(list(range(start, start + n_seg)))
             vertices.extend(np.column_stack([rho * ring, np.full(n_seg, z)]).tolist())
-    faces = []
+    quads = []
     for lower, upper in zip(index[:-1], index[1:], strict=True):
         for k in range(n_seg):
             a, b = lower[k], lower[(k + 1) % n_seg]
             c, d = upper[(k + 1) % n_seg], upper[k]
-            faces += [[a, b, c], [a, c, d]]
-    faces = np.asarray(faces)
+            quads += [[a, b, c], [a, c, d]]
+    faces = np.asarray(quads)
     keep = (
         (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     )
-    faces = faces[keep]
-    return np.asarray(vertices, dtype=float), faces
+    return np.asarray(vertices, dtype=float), faces[keep]
 
 
 def _polyline(a: tuple[float, float], b: tuple[float, float], edge: float) -> np.ndarray:
@@ -190,7 +191,8 @@ def _cone(size, edge):
 
 def _triangle_patch(a: np.ndarray, b: np.ndarray, c: np.ndarray, n: int):
     """Triangle ``abc`` split into ``n*n`` similar triangles."""
-    vertices, index = [], {}
+    vertices: list[np.ndarray] = []
+    index: dict[tuple[int, int], int] = {}
     for i in range(n + 1):
         for j in range(n + 1 - i):
             index[i, j] = len(vertices)
@@ -234,7 +236,7 @@ def sample_surface(
 
 
 def signed_distance(
-    shape: str, size: np.ndarray | list[float], points_local: np.ndarray
+    shape: str, size: np.ndarray | Sequence[float], points_local: np.ndarray
 ) -> np.ndarray:
     """Exact signed distance from points to the nominal primitive (negative inside).
 

@@ -140,17 +140,19 @@ class Station:
         rotation = self.data.site_xmat[self.lidar_site_id].reshape(3, 3).copy()
         return position, rotation
 
-    def solve_ik(self, position: Sequence[float], look_at: Sequence[float]) -> np.ndarray | None:
+    def solve_ik(
+        self, position: np.ndarray | Sequence[float], look_at: np.ndarray | Sequence[float]
+    ) -> np.ndarray | None:
         """Joint vector putting the LiDAR at ``position`` looking at ``look_at``, or None.
 
         None means unreachable: out of reach, beyond the joint limits, or every solution found
         collides with the station or with the arm itself. Deterministic; the arm is not moved.
         """
-        position = np.asarray(position, dtype=float)
-        direction = np.asarray(look_at, dtype=float) - position
+        origin = np.asarray(position, dtype=float)
+        direction = np.asarray(look_at, dtype=float) - origin
         if np.linalg.norm(direction) < 1e-9:
             raise ValueError("look_at must differ from position")
-        return self.kinematics.solve_ik(position, direction / np.linalg.norm(direction))
+        return self.kinematics.solve_ik(origin, direction / np.linalg.norm(direction))
 
     def in_collision(self, q: Sequence[float] | np.ndarray | None = None) -> bool:
         """Whether the arm at ``q`` (default: now) is closer than the clearance to anything."""

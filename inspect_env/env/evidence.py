@@ -264,7 +264,7 @@ class EvidenceMap:
             keys, return_index=True, return_inverse=True, return_counts=True
         )
         cells = self._cells_for(unique, np.asarray(component_id)[first])
-        lo = np.bincount(inverse, weights=np.asarray(point_log_odds, np.float64))
+        lo: np.ndarray = np.bincount(inverse, weights=np.asarray(point_log_odds, np.float64))
         if not independent:
             lo = lo / counts
         c = self.config.clamp
