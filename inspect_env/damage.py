@@ -42,8 +42,9 @@ patch sit on vertices that never move and the surface stays closed. The first ``
 a damaged mesh are the input's, in order.
 """
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import numpy as np
 import trimesh
@@ -146,7 +147,7 @@ def _check_range(
 ) -> tuple[float, float]:
     bound = f"{'(' if low_open else '['}{low:g}, {high:g}]"
     try:
-        lo, hi = (float(x) for x in value)  # type: ignore[union-attr]
+        lo, hi = (float(x) for x in cast(Iterable[Any], value))  # TypeError if not
     except (TypeError, ValueError):
         raise ValueError(
             f"{name}: must be a (lo, hi) pair of numbers within {bound}, got {value!r}"
@@ -650,7 +651,7 @@ def _refine(
                 f"damage: faces still longer than cell_size * {CELL_EDGE_FRACTION} after "
                 f"{MAX_SUBDIVISION_ITERATIONS} subdivision rounds (longest {longest.max():.3g} m)"
             )
-        reaching = relevant.any(axis=0)
+        reaching = cast(np.ndarray, relevant.any(axis=0))  # (faces,) bool
         if (reaching & ~select).any():
             select = _close_selection(lf[start:], select, reaching)
         n_split = int(select.sum())
@@ -730,7 +731,7 @@ def damage_whole_object(
         raise ValueError(f"max_depth_fraction: must lie in (0, 1], got {max_depth_fraction!r}")
     bounds = np.asarray(mesh.bounds, dtype=np.float64) if len(mesh.vertices) else None
     diagonal = 0.0 if bounds is None else float(np.linalg.norm(bounds[1] - bounds[0]))
-    if diagonal <= 0:
+    if bounds is None or diagonal <= 0:
         raise ValueError("mesh: needs a non-empty extent for whole-object damage")
     cell = float(rng.uniform(lo, hi)) * diagonal
     randomness = float(rng.uniform(*config.randomness))

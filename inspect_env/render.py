@@ -69,10 +69,11 @@ class CameraView:
         forward = np.asarray(target, float) - np.asarray(eye, float)
         azimuth = float(np.degrees(np.arctan2(forward[1], forward[0])))
         elevation = float(np.degrees(np.arcsin(forward[2] / np.linalg.norm(forward))))
+        x, y, z = (float(t) for t in target)
         return cls(
             azimuth=azimuth,
             elevation=elevation,
-            lookat=tuple(float(t) for t in target),
+            lookat=(x, y, z),
             distance=float(distance or np.linalg.norm(forward)),
         )
 

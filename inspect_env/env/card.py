@@ -71,8 +71,8 @@ def _role(match: re.Match[str]) -> str:
 def _default(field: dataclasses.Field) -> str:
     if field.default is not dataclasses.MISSING:
         return f"`{field.default!r}`"
-    if field.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-        factory = field.default_factory  # type: ignore[misc]
+    if field.default_factory is not dataclasses.MISSING:
+        factory = field.default_factory
         return f"`{getattr(factory, '__name__', repr(factory))}()`"
     return "required"
 

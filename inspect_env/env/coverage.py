@@ -33,9 +33,10 @@ class Coverage:
         """(N, NEIGHBOURS) int32: the samples each return sees (-1 pads)."""
         if len(points_world) == 0:
             return np.zeros((0, NEIGHBOURS), dtype=np.int32)
-        _, index = self._tree.query(
+        _, found = self._tree.query(
             points_world, k=NEIGHBOURS, distance_upper_bound=COVERAGE_RADIUS
         )
+        index = np.asarray(found)  # (N, NEIGHBOURS) for k > 1
         hit = index < self.n_samples
         index[~hit] = 0
         same = self.sample_component[index] == np.asarray(component_id)[:, None]

@@ -107,14 +107,18 @@ class SegmentDetector(Protocol):
     """Segments with fewer returns are not scored."""
     point_scale: float
     """Point score that counts as full damage evidence (for colouring renders)."""
-    threshold: float | None
-    """Segment score above which a segment is flagged; None where another rule flags."""
     independent_returns: bool
     """The evidence map sums a cell's point log-odds (True) or averages them (False)."""
     cell_threshold: float
     """Default fused log-odds above which a map cell is hot."""
     detection_evidence: float
     """Default total log-odds at which a blob of hot cells is reported as a detection."""
+
+    @property
+    def threshold(self) -> float | None:
+        """Segment score above which a segment is flagged; None where another rule flags
+        (read-only here, so that a detector may fix it to a float or to None)."""
+        ...
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]

@@ -61,7 +61,10 @@ class EnvFrames:
                 radii = np.maximum(marks[:, 3], MIN_DETECTION_RADIUS)
                 add_spheres(scene, marks[:, :3], radii, DETECTION_RGBA)
 
-        rgba = None if points_world is None else score_colours(evidence)
+        rgba = None
+        if points_world is not None:
+            assert evidence is not None, "points_world needs its evidence"
+            rgba = score_colours(evidence)
         frame = self.renderer.render(
             station, None, self.view, rgba, overlay=overlay, points_world=points_world
         )

@@ -58,6 +58,7 @@ class Scanner:
             hits = lidar.cast(station, true_origin, true_rotation)
             scan = lidar.finish(station, hits, true_origin, true_rotation, rng, origin, rotation)
             return scan, self._seen(scan, hits, np.ones(lidar.config.n_rays, dtype=bool))
+        assert nominal_samples is not None  # passed with nominal
         recast = recast_rays(lidar, station, nominal, origin, rotation)
         hits = nominal
         if len(recast):
@@ -77,6 +78,7 @@ class Scanner:
         """Samples seen by the scan's returns whose rays are marked in ``rays`` (R,) bool."""
         pick = rays[scan.ray_index]
         index = scan.ray_index[pick]
+        assert scan.true_sensor_rotation is not None  # Scan.__post_init__ fills it
         directions = self.lidar.directions_sensor[index] @ scan.true_sensor_rotation.T
         true_hits = scan.true_sensor_position + directions * hits.dist[index, None]
         return self.coverage.seen_by(true_hits, scan.component_id[pick])
