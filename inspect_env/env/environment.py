@@ -30,6 +30,13 @@ from inspect_env.env.motion import (
     segment_is_free,
     travel_times,
 )
+from inspect_env.env.observation import (
+    MAX_DETECTIONS_BOUND,
+    MAX_SCORE_BOUND,
+    candidate_observation,
+    observation_space,
+    point_observation,
+)
 from inspect_env.env.registration import register_scan
 from inspect_env.env.scanning import Scanner
 from inspect_env.env.task import FindingTally
@@ -49,19 +56,6 @@ VISITED_ANGLE = np.radians(10.0)
 """... and its boresight within this angle of the viewpoint's."""
 
 REWARD_TERMS = ("found", "false_alarm", "motion", "scan", "collision")
-
-MAX_SCORE_BOUND = 1000.0
-"""Upper bound of the ``max_score`` observation (scores are clipped to it; real detector
-scores are metres or fractions, far below)."""
-
-CANDIDATE_FIELDS = ("x", "y", "z", "confidence", "scans", "reported")
-"""Columns of the ``obs_mode="map"`` candidate table (position in the arm-base frame, m)."""
-
-CANDIDATE_BOUND = 100.0
-"""Bound of the candidate table's entries (positions are clipped to it, metres)."""
-
-MAX_DETECTIONS_BOUND = 1000.0
-"""Upper bound of the ``open_detections`` observation entries."""
 
 
 class InspectStationEnv(gym.Env):
@@ -99,8 +93,8 @@ class InspectStationEnv(gym.Env):
     ``obs_mode="pointcloud"`` adds ``points`` (obs_points, 3), the last scan in the sensor frame,
     and ``points_mask`` (obs_points,). ``obs_mode="map"`` adds ``candidates``
     (evidence.candidates, 6), the strongest clusters of positive evidence (columns
-    :data:`CANDIDATE_FIELDS`: centre in the arm-base frame, confidence, scans, reported), and
-    ``candidates_mask``. Nothing comes from ground truth.
+    :data:`~inspect_env.env.observation.CANDIDATE_FIELDS`: centre in the arm-base frame,
+    confidence, scans, reported), and ``candidates_mask``. Nothing comes from ground truth.
 
     Rewards
     -------
@@ -171,7 +165,7 @@ class InspectStationEnv(gym.Env):
             if cfg.action_mode == "viewpoint"
             else spaces.Box(-1.0, 1.0, (len(ARM_JOINTS),), np.float32)
         )
-        self.observation_space = self._observation_space()
+        self.observation_space = observation_space(cfg, self._lower, self._upper)
 
         self.layout: Layout | None = None
         self.library: ViewpointLibrary | None = None
@@ -196,33 +190,6 @@ class InspectStationEnv(gym.Env):
         self._viewer: Any = None  # mujoco.viewer.Handle (mujoco ships no types)
         if cfg.station != RANDOM_STATION:
             self._set_layout(load_layout(cfg.station))
-
-    # ------------------------------------------------------------------ spaces
-    def _observation_space(self) -> spaces.Dict:
-        cfg = self.config
-        m, k = cfg.max_components, cfg.n_viewpoints
-        entries: dict[str, spaces.Space] = {
-            "qpos": spaces.Box(self._lower.astype(np.float32), self._upper.astype(np.float32)),
-            "coverage": spaces.Box(0.0, 1.0, (m,), np.float32),
-            "max_score": spaces.Box(0.0, MAX_SCORE_BOUND, (m,), np.float32),
-            "flagged": spaces.MultiBinary(m),
-            "map_seen": spaces.Box(0.0, 1.0, (m,), np.float32),
-            "max_evidence": spaces.Box(0.0, 1.0, (m,), np.float32),
-            "open_detections": spaces.Box(0.0, MAX_DETECTIONS_BOUND, (m,), np.float32),
-            "component_mask": spaces.MultiBinary(m),
-            "visited": spaces.MultiBinary(k),
-            "scans_left": spaces.Box(0.0, float(cfg.scan_budget), (1,), np.float32),
-        }
-        if cfg.obs_mode == "pointcloud":
-            r = float(cfg.lidar.max_range)
-            entries["points"] = spaces.Box(-r, r, (cfg.obs_points, 3), np.float32)
-            entries["points_mask"] = spaces.MultiBinary(cfg.obs_points)
-        if cfg.obs_mode == "map":
-            n = cfg.evidence.candidates
-            b = CANDIDATE_BOUND
-            entries["candidates"] = spaces.Box(-b, b, (n, len(CANDIDATE_FIELDS)), np.float32)
-            entries["candidates_mask"] = spaces.MultiBinary(n)
-        return spaces.Dict(entries)
 
     # ------------------------------------------------------------------ geometry attributes
     def _set_layout(self, layout: Layout) -> None:
@@ -614,26 +581,14 @@ class InspectStationEnv(gym.Env):
             "scans_left": np.array([cfg.scan_budget - self._scans], dtype=np.float32),
         }
         if cfg.obs_mode == "pointcloud":
-            obs["points"], obs["points_mask"] = self._point_observation()
+            obs["points"], obs["points_mask"] = point_observation(
+                self.last_scan, cfg.obs_points, cfg.lidar.max_range
+            )
         if cfg.obs_mode == "map":
-            obs["candidates"], obs["candidates_mask"] = self._candidate_observation()
+            obs["candidates"], obs["candidates_mask"] = candidate_observation(
+                self.evidence_map, cfg.evidence.candidates, self._base_position, self._base_rotation
+            )
         return obs
-
-    def _candidate_observation(self) -> tuple[np.ndarray, np.ndarray]:
-        size = self.config.evidence.candidates
-        table = np.zeros((size, len(CANDIDATE_FIELDS)), dtype=np.float32)
-        mask = np.zeros(size, dtype=np.int8)
-        assert self.evidence_map is not None  # set by reset()
-        top = self.evidence_map.candidates(size)
-        if top:
-            centers = np.array([c.center_world for c in top])
-            local = (centers - self._base_position) @ self._base_rotation
-            table[: len(top), :3] = np.clip(local, -CANDIDATE_BOUND, CANDIDATE_BOUND)
-            table[: len(top), 3] = [c.confidence for c in top]
-            table[: len(top), 4] = np.minimum([c.scans for c in top], CANDIDATE_BOUND)
-            table[: len(top), 5] = [float(c.id >= 0) for c in top]
-            mask[: len(top)] = 1
-        return table, mask
 
     def _arm_base_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World position and rotation (base -> world) of the arm's base body."""
@@ -641,21 +596,6 @@ class InspectStationEnv(gym.Env):
         model, data = self.station.model, self.station.data
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "arm_base")
         return data.xpos[body].copy(), data.xmat[body].reshape(3, 3).copy()
-
-    def _point_observation(self) -> tuple[np.ndarray, np.ndarray]:
-        size = self.config.obs_points
-        points = np.zeros((size, 3), dtype=np.float32)
-        mask = np.zeros(size, dtype=np.int8)
-        scan = self.last_scan
-        if scan is not None and len(scan):
-            if len(scan) > size:
-                pick = np.linspace(0, len(scan) - 1, size).astype(int)
-            else:
-                pick = np.arange(len(scan))
-            r = float(self.config.lidar.max_range)
-            points[: len(pick)] = np.clip(scan.points_sensor[pick], -r, r)
-            mask[: len(pick)] = 1
-        return points, mask
 
     def _info(self, step: dict[str, Any], status: str) -> dict[str, Any]:
         assert self.station is not None  # set by reset()
