@@ -95,8 +95,8 @@ def split_chunks(
 ) -> list[np.ndarray]:
     """Indices of spatial chunks of ``points`` (N, 3) that partition it (see module docstring).
 
-    Deterministic: a chunk is cut at the median of its longest axis (stable sort), and chunks
-    of fewer than ``2 * MIN_POINTS`` points are never cut.
+    Deterministic: a chunk is cut at the median of its longest axis (a partition, O(n) per
+    cut), and chunks of fewer than ``2 * MIN_POINTS`` points are never cut.
     """
     out: list[np.ndarray] = []
     stack = [np.arange(len(points))]
@@ -108,8 +108,8 @@ def split_chunks(
         if not too_big or len(index) < 2 * MIN_POINTS:
             out.append(index)
             continue
-        order = np.argsort(part[:, int(span.argmax())], kind="stable")
         half = len(index) // 2
+        order = np.argpartition(part[:, int(span.argmax())], half)
         stack += [index[order[half:]], index[order[:half]]]  # low half popped first
     return out
 
@@ -124,12 +124,16 @@ def score_scan(
     cloud = check_cloud(points)
     local = (cloud - np.asarray(config.sensor, np.float64)).astype(np.float32)
     chunks = split_chunks(local, config.chunk_points, config.chunk_extent)
+    boxes = np.array([[local[c].min(axis=0), local[c].max(axis=0)] for c in chunks])
     point_scores = np.zeros(len(local), np.float32)
     chunk_of = np.zeros(len(local), np.int64)
     chunk_scores = np.zeros(len(chunks))
     for start in range(0, len(chunks), config.batch):
         batch = chunks[start : start + config.batch]
-        inputs = [local[_with_context(local, index, config.margin)] for index in batch]
+        inputs = [
+            local[_with_context(local, chunks, boxes, start + c, config.margin)]
+            for c in range(len(batch))
+        ]
         results = detector.score_batch(inputs, classify=False)
         for c, (index, result) in enumerate(zip(batch, results, strict=True)):
             point_scores[index] = result.point_scores[: len(index)]  # the chunk's own points
@@ -147,17 +151,23 @@ def score_scan(
     )
 
 
-def _with_context(points: np.ndarray, index: np.ndarray, margin: float) -> np.ndarray:
-    """Indices of the chunk ``index`` (first, in order) and then of the points within
-    ``margin`` x its longest span of its bounding box."""
-    part = points[index]
-    lo, hi = part.min(axis=0), part.max(axis=0)
+def _with_context(
+    points: np.ndarray, chunks: list[np.ndarray], boxes: np.ndarray, i: int, margin: float
+) -> np.ndarray:
+    """Indices of chunk ``i`` (first, in order) and then, sorted, of the other points within
+    ``margin`` x its longest span of its bounding box. ``boxes`` (C, 2, 3) are the chunks'
+    bounding boxes: only the chunks whose box meets the padded one are searched."""
+    lo, hi = boxes[i]
     pad = margin * float((hi - lo).max())
-    if pad <= 0 or len(index) == len(points):
-        return index
-    near = np.all((points >= lo - pad) & (points <= hi + pad), axis=1)
-    near[index] = False
-    return np.concatenate([index, np.flatnonzero(near)])
+    if pad <= 0 or len(chunks) == 1:
+        return chunks[i]
+    meets = np.all((boxes[:, 0] <= hi + pad) & (boxes[:, 1] >= lo - pad), axis=1)
+    meets[i] = False
+    if not meets.any():
+        return chunks[i]
+    candidates = np.concatenate([chunks[j] for j in np.flatnonzero(meets)])
+    near = np.all((points[candidates] >= lo - pad) & (points[candidates] <= hi + pad), axis=1)
+    return np.concatenate([chunks[i], np.sort(candidates[near])])
 
 
 def checkpoint_sha256(path: str | Path) -> str:

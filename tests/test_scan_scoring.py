@@ -87,6 +87,24 @@ def test_a_large_cloud_is_scored_in_chunks_and_every_point_gets_a_probability(ti
     assert 0 < first.sum() < len(cloud)
 
 
+def test_each_chunk_is_scored_with_the_points_around_it(tiny_detector, cloud):
+    config = ScanScoringConfig(chunk_points=128, margin=0.2)
+    result = score_scan(tiny_detector, cloud, config)
+    local = cloud.astype(np.float32)
+    chunks = split_chunks(local, config.chunk_points, config.chunk_extent)
+    for i in (0, len(chunks) - 1):
+        own = chunks[i]
+        lo, hi = local[own].min(axis=0), local[own].max(axis=0)
+        pad = config.margin * (hi - lo).max()
+        near = np.all((local >= lo - pad) & (local <= hi + pad), axis=1)
+        near[own] = False
+        context = np.concatenate([own, np.flatnonzero(near)])
+        assert len(context) > len(own)
+        expected = tiny_detector.score_batch([local[context]], classify=False)[0]
+        np.testing.assert_allclose(result.point_scores[own], expected.point_scores[: len(own)])
+        assert result.chunk_scores[i] == pytest.approx(expected.score)
+
+
 def test_the_sensor_position_moves_the_cloud_into_the_sensor_frame(tiny_detector, cloud):
     sensor = (5.0, -2.0, 1.0)
     moved = score_scan(tiny_detector, cloud + sensor, ScanScoringConfig(sensor=sensor))
