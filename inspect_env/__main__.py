@@ -97,9 +97,9 @@ def main(argv: list[str] | None = None) -> int:
             for line in run(args.repeats):
                 print(line)
         elif args.command == "soak":
-            from inspect_env.env.soak import run
+            from inspect_env.env.soak import run as run_soak
 
-            for line in run(args.steps, args.warmup, args.detector):
+            for line in run_soak(args.steps, args.warmup, args.detector):
                 print(line, flush=True)
         elif args.command == "bench-env":
             from inspect_env.env.bench import run as run_env_bench
@@ -134,20 +134,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{len(dataset)} segments ({int(dataset.damaged.sum())} damaged) in {args.out}")
         elif args.command == "baselines":
             import detector
-            from inspect_env.baselines import run
+            from inspect_env.baselines import run as run_baselines
 
             if args.threads:
                 import torch
 
                 torch.set_num_threads(args.threads)
-            config = BaselineConfig(
+            baselines = BaselineConfig(
                 stations=args.stations,
                 scans_per_station=args.scans,
                 seed=args.seed,
                 pose_error_position=args.pose_error_position,
                 pose_error_angle=args.pose_error_angle,
             )
-            print(run(detector.load(args.model, args.device), config, args.out))
+            print(run_baselines(detector.load(args.model, args.device), baselines, args.out))
         elif args.command == "env-card":
             from inspect_env.env.card import PAGE, update_page
 

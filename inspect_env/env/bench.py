@@ -52,6 +52,7 @@ def _map_cost(env: InspectStationEnv, scans: int) -> str:
     for _ in range(scans):
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
         scan = env.last_scan
+        assert scan is not None and env.last_point_log_odds is not None  # set by step()
         inputs.append((scan.points_reported(), scan.component_id, env.last_point_log_odds))
         if terminated or truncated:
             env.reset()
@@ -101,7 +102,8 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     yield f"InspectStation-v1 on gateway-mock, {rays:,} rays per scan, {steps} random steps each"
     yield f"env construction (library from the disk cache or built): {built:.1f} s"
     env.reset(seed=0)
-    lib = env.library
+    lib, layout = env.library, env.layout
+    assert lib is not None and layout is not None and env.station is not None  # reset()
     start = time.perf_counter()
     before = len(lib.paths)
     pairs = lib.warm_paths(env.station)
@@ -131,7 +133,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"
     seeds = iter(range(resets))
     times = time_calls(
-        lambda: build_station(env.layout, env.config.damage, seed=next(seeds)), resets, warmup=0
+        lambda: build_station(layout, env.config.damage, seed=next(seeds)), resets, warmup=0
     )
     yield f"  of which build_station (damage + MjSpec compile), alone: {_median_iqr(times)}"
     if random_resets:
@@ -168,7 +170,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     frames.render()  # GL context
     k = iter(range(1, 10**6))
     times = time_calls(
-        lambda: (frames.step(next(k) % frames.action_space.n), frames.render()), 10, warmup=0
+        lambda: (frames.step(next(k) % frames.config.n_viewpoints), frames.render()), 10, warmup=0
     )
     render = times.median - 1.0 / oracle  # less the step
     yield f"render, rgb_array 640x480 with the scan: {1.0 / render:.1f} frames/s"

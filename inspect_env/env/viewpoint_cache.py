@@ -25,7 +25,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 
@@ -141,7 +141,7 @@ def save_viewpoints(path: Path, key: str, viewpoints: Sequence[Viewpoint]) -> No
             for v in viewpoints
         ],
     }
-    arrays = dict(
+    arrays: dict[str, Any] = dict(  # Any: np.savez's **kwds would also match allow_pickle
         meta=np.array(json.dumps(meta)),
         qpos=np.stack([v.qpos for v in viewpoints]),
         position=np.stack([v.position for v in viewpoints]),
@@ -223,7 +223,9 @@ def write_scans(path: Path, scans: dict[int, tuple], n_viewpoints: int, n_rays: 
     index = np.array(sorted(merged), dtype=np.int32)
     names = ("geom", "dist", "normal", "samples")
     keys = index.tolist()
-    arrays = {name: np.stack([merged[k][i] for k in keys]) for i, name in enumerate(names)}
+    arrays: dict[str, Any] = {  # Any: as in save_viewpoints
+        name: np.stack([merged[k][i] for k in keys]) for i, name in enumerate(names)
+    }
     write_atomically(path, lambda f: np.savez(f, index=index, **arrays))
 
 

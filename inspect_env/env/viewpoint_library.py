@@ -126,6 +126,7 @@ class ViewpointLibrary:
             origin, rotation,
         )  # fmt: skip
         samples = np.full((len(hits.index), NEIGHBOURS), -1, dtype=np.int32)
+        assert self._coverage is not None  # made with the scanner
         samples[ideal.ray_index] = self._coverage.samples_near(
             ideal.points_world.astype(np.float64), ideal.component_id
         )
