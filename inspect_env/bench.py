@@ -3,11 +3,13 @@
 Figures printed:
 
 * LiDAR rays/s end to end (``Lidar.scan``: transform, raycast, noise, dropout, ground-truth
-  labels) on :data:`~inspect_env.lidar.RAY_THREADS` threads and on one, against a bare
-  ``mujoco.mj_multiRay`` call on the same model and rays;
+  labels) on :data:`~inspect_env.lidar.RAY_THREADS` threads and on one, the same scan cast
+  against every mesh (``LidarConfig(surfaces="mesh")``), and a bare ``mujoco.mj_multiRay``
+  call on the meshes with the same rays;
 * the same rays cast by Embree (trimesh + embreex, the ``dev`` extra) on the same (damaged,
   world-frame) meshes, giving what ``Lidar.cast`` gives (hit, distance, normal): the reference
-  (target: the scan end to end is at least as fast); the number of rays whose hit differs;
+  (target: the scan end to end is at least as fast); the number of rays whose hit differs
+  and the largest range difference on the returns both keep;
 * ``build_station`` wall time with 3 damage sites (target median <= 150 ms);
 * how deep the LiDAR's damage returns lie below the nominal surface, per tier.
 """
@@ -16,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -61,9 +63,10 @@ def _scan_pose(station: Station) -> None:
 
 
 def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[str, float]:
-    """Seconds per scan of ``Lidar.scan`` (threaded and one thread), a bare ``mj_multiRay``
-    and Embree on the same rays (NaN without embreex)."""
+    """Seconds per scan of ``Lidar.scan`` (threaded and one thread; on every mesh), a bare
+    ``mj_multiRay`` on the meshes and Embree on the same rays (NaN without embreex)."""
     lidar, single = Lidar(config), Lidar(config, threads=1)
+    mesh = Lidar(replace(config, surfaces="mesh"))
     rng = np.random.default_rng(0)
     origin, rotation = station.sensor_pose()
     vec = (lidar.directions_sensor @ rotation.T).ravel()
@@ -93,31 +96,36 @@ def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[s
         "bare_s": bare,
         "scan_s": lambda: lidar.scan(station, rng),
         "scan1_s": lambda: single.scan(station, rng),
+        "mesh_s": lambda: mesh.scan(station, rng),
         **({"embree_s": embree} if embree else {}),
     }
-    # interleaved, so that machine noise hits all alike
+    # interleaved in rounds, each in another order, so that machine noise hits all alike
     samples: dict[str, list[float]] = {name: [] for name in calls}
-    for _ in range(5):
-        for name, fn in calls.items():
-            samples[name].append(time_calls(fn, max(1, repeats // 5)).median)
+    names = list(calls)
+    for k in range(10):
+        for name in names[k % len(names) :] + names[: k % len(names)]:
+            samples[name].append(time_calls(calls[name], max(1, repeats // 10), warmup=1).median)
     out: dict[str, float] = {name: float(np.median(t)) for name, t in samples.items()}
     out.setdefault("embree_s", float("nan"))
     out["rays"] = n
     out["returns"] = len(lidar.scan(station, rng))
-    out["differ"] = float("nan")
+    out["differ"] = out["max_dist_mm"] = float("nan")
     if embree:
-        hit, _ = embree()
+        hit, dist, normal = embree()
         mine = lidar.cast(station, origin, rotation)
         near = (mine.geom_id >= 0) & (mine.dist <= config.max_range)
         out["differ"] = int(np.count_nonzero(near != hit))
+        facing = -np.einsum("ij,ij->i", normal, vec.reshape(-1, 3)) >= np.cos(config.max_incidence)
+        both = near & hit & facing  # returns both keep (not grazing)
+        out["max_dist_mm"] = 1e3 * float(np.abs(mine.dist - dist)[both].max(initial=0.0))
     return out
 
 
 def _embree_caster(
     station: Station, origin: np.ndarray, directions: np.ndarray, max_range: float
-) -> Callable[[], tuple[np.ndarray, np.ndarray]] | None:
-    """Embree on the station's world-frame meshes: per ray, whether it hits within range and
-    the distance and normal (what ``Lidar.cast`` returns); None without embreex."""
+) -> Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+    """Embree on the station's world-frame meshes: per ray, whether it hits within range, the
+    distance and the normal (what ``Lidar.cast`` returns); None without embreex."""
     try:
         from trimesh.ray.ray_pyembree import RayMeshIntersector
     except ImportError:
@@ -132,7 +140,7 @@ def _embree_caster(
     origins = np.repeat(origin[None], len(directions), 0)
     face_normals = world.face_normals
 
-    def cast() -> tuple[np.ndarray, np.ndarray]:
+    def cast() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tri, ray, where = caster.intersects_id(
             origins, directions, multiple_hits=False, return_locations=True
         )
@@ -140,7 +148,7 @@ def _embree_caster(
         dist[ray] = np.linalg.norm(where - origin, axis=1)
         normal = np.zeros((len(directions), 3))
         normal[ray] = face_normals[tri]
-        return dist <= max_range, normal
+        return dist <= max_range, dist, normal
 
     cast()  # builds its BVH, untimed
     return cast
@@ -226,18 +234,24 @@ def run(repeats: int = 50) -> list[str]:
     station = build_station(load_layout("gateway-mock"), DamageConfig(n_sites=3), seed=0)
     _scan_pose(station)
     lines.append(
-        f"{'LiDAR rays':>10} {'scan rays/s':>12} {'1 thread':>10} {'bare 1 call':>12} "
-        f"{'Embree':>10} {'scan/Embree':>12} {'hits differ':>12}"
+        f"{'LiDAR rays':>10} {'scan rays/s':>12} {'1 thread':>10} {'mesh scan':>10} "
+        f"{'bare mesh':>10} {'Embree':>10} {'scan/Embree':>12} {'1 thr/Embree':>12} "
+        f"{'hits differ':>12} {'max dr mm':>10}"
     )
     for rows, cols in ((64, 64), (128, 128)):
         f = lidar_figures(station, LidarConfig(rows=rows, cols=cols), repeats)
         lines.append(
             f"{f['rays']:>10d} {f['rays'] / f['scan_s']:>12,.0f} "
-            f"{f['rays'] / f['scan1_s']:>10,.0f} {f['rays'] / f['bare_s']:>12,.0f} "
-            f"{f['rays'] / f['embree_s']:>10,.0f} {f['embree_s'] / f['scan_s']:>12.2f} "
-            f"{f['differ']:>12.0f}"
+            f"{f['rays'] / f['scan1_s']:>10,.0f} {f['rays'] / f['mesh_s']:>10,.0f} "
+            f"{f['rays'] / f['bare_s']:>10,.0f} {f['rays'] / f['embree_s']:>10,.0f} "
+            f"{f['embree_s'] / f['scan_s']:>12.2f} {f['embree_s'] / f['scan1_s']:>12.2f} "
+            f"{f['differ']:>12.0f} {f['max_dist_mm']:>10.2f}"
         )
-    lines.append(f"  scan: Lidar.scan end to end, {RAY_THREADS} threads; Embree: trimesh + embreex")
+    lines.append(
+        f"  scan: Lidar.scan end to end on {RAY_THREADS} threads (exact shapes, meshes near "
+        "damage); mesh scan: the same on every mesh; bare mesh: one mj_multiRay on the meshes; "
+        "Embree: trimesh + embreex on the meshes"
+    )
     build = build_figures(max(5, repeats // 3))
     lines.append(
         f"build_station, 3 damage sites: median {build.median * 1e3:.0f} ms "

@@ -172,6 +172,7 @@ class Lidar:
         self.directions_sensor = self.config.ray_directions()
         self._all = np.arange(self.config.n_rays, dtype=np.int32)
         self._cos_incidence = math.cos(self.config.max_incidence)
+        self._last_directions: tuple[np.ndarray, np.ndarray] | None = None
 
     def scan(self, station: Station, rng: np.random.Generator | None = None) -> Scan:
         """Scan from the arm's current pose.
@@ -212,13 +213,23 @@ class Lidar:
         ``rotation`` is sensor -> world. ``geom_id`` is the hit component's mesh geom.
         """
         if index is None:
-            index, directions = self._all, self.directions_sensor @ rotation.T
+            index, directions = self._all, self._world_directions(rotation)
         else:
             index = np.asarray(index, dtype=np.int32)
             directions = np.take(self.directions_sensor, index, 0) @ rotation.T
         cfg = self.config
         hits = cast_rays(station, origin, directions, cfg.max_range, cfg.surfaces, self.threads)
         return RayHits(index, hits.geom_id, hits.dist, hits.normal, hits.recast)
+
+    def _world_directions(self, rotation: np.ndarray) -> np.ndarray:
+        """All rays' directions in the world frame (the last rotation's kept: a scan's cast
+        and finish share it)."""
+        last = self._last_directions
+        if last is None or not np.array_equal(last[0], rotation):
+            directions = self.directions_sensor @ rotation.T
+            directions.flags.writeable = False  # shared between calls
+            last = self._last_directions = (rotation.copy(), directions)
+        return last[1]
 
     def finish(
         self,
@@ -239,7 +250,7 @@ class Lidar:
         if len(hits.index) != cfg.n_rays:
             raise ValueError(f"hits must hold all {cfg.n_rays} rays, got {len(hits.index)}")
         geomid, dist, normal = hits.geom_id, hits.dist, hits.normal
-        vec = self.directions_sensor @ rotation.T
+        vec = self._world_directions(rotation)
         cos_incidence = -np.einsum("ij,ij->i", normal, vec)
         keep = (geomid >= 0) & (dist >= cfg.min_range) & (dist <= cfg.max_range)
         keep &= cos_incidence >= self._cos_incidence

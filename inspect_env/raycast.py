@@ -187,7 +187,7 @@ def _multi_ray(
     mask = np.zeros(6, dtype=np.uint8)
     mask[STATION_GROUP] = 1
     parts = max(1, min(threads, n // MIN_RAYS_PER_THREAD))
-    bounds = np.linspace(0, n, parts + 1).astype(int)
+    bounds = [n * k // parts for k in range(parts + 1)]
     datas = [data]
 
     def cast_part(k: int) -> None:
