@@ -9,8 +9,8 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 import mujoco
 import numpy as np
-from gymnasium import spaces
 
+from inspect_env.env.actions import action_space, joint_action, viewpoint_action
 from inspect_env.env.config import RANDOM_STATION, InspectStationConfig
 from inspect_env.env.coverage import Coverage
 from inspect_env.env.detectors import (
@@ -41,7 +41,7 @@ from inspect_env.env.registration import register_scan
 from inspect_env.env.scanning import Scanner
 from inspect_env.env.task import FindingTally
 from inspect_env.env.viewpoint_library import ViewpointLibrary, get_library
-from inspect_env.kinematics import ARM_JOINTS, arm_joint_limits
+from inspect_env.kinematics import arm_joint_limits
 from inspect_env.layout import Layout, load_layout
 from inspect_env.lidar import Lidar, Scan
 from inspect_env.procedural import random_layout
@@ -160,11 +160,7 @@ class InspectStationEnv(gym.Env):
         self._independent = bool(self._detector.independent_returns)
         self._findability = FindabilityCache()
         self._lower, self._upper = arm_joint_limits()
-        self.action_space = (
-            spaces.Discrete(cfg.n_viewpoints)
-            if cfg.action_mode == "viewpoint"
-            else spaces.Box(-1.0, 1.0, (len(ARM_JOINTS),), np.float32)
-        )
+        self.action_space = action_space(cfg)
         self.observation_space = observation_space(cfg, self._lower, self._upper)
 
         self.layout: Layout | None = None
@@ -409,12 +405,12 @@ class InspectStationEnv(gym.Env):
         assert station is not None and self.library is not None  # set by reset()
         q_now = station.arm_q
         if cfg.action_mode == "viewpoint":
-            k = _viewpoint_action(action, cfg.n_viewpoints)
+            k = viewpoint_action(action, cfg.n_viewpoints)
             waypoints = self.library.path(station, self._at, k)
             waypoints = [q_now, *waypoints[1:]]
             collided = False
         else:
-            delta = _joint_action(action)
+            delta = joint_action(action)
             target = np.clip(q_now + cfg.joint_step * delta, self._lower, self._upper)
             collided = not segment_is_free(station, q_now, target)
             waypoints = [q_now] if collided else [q_now, target]
@@ -700,32 +696,6 @@ def _empty_step() -> dict[str, Any]:
         "motion_time": 0.0,
         "collided": False,
     }
-
-
-def _viewpoint_action(action: Any, k: int) -> int:
-    value = np.asarray(action)
-    if value.shape not in ((), (1,)) or not np.issubdtype(value.dtype, np.integer):
-        raise ValueError(f"action must be an integer viewpoint index in [0, {k}), got {action!r}")
-    index = int(value.reshape(()))
-    if not 0 <= index < k:
-        raise ValueError(f"action must be an integer viewpoint index in [0, {k}), got {index}")
-    return index
-
-
-def _joint_action(action: Any) -> np.ndarray:
-    raw = np.asarray(action)
-    if raw.dtype.kind not in "iuf":
-        raise ValueError(
-            f"action must be 7 real joint deltas in [-1, 1], got dtype {raw.dtype} ({action!r})"
-        )
-    value = raw.astype(np.float64)
-    if value.shape != (len(ARM_JOINTS),):
-        raise ValueError(f"action must be 7 joint deltas in [-1, 1], got shape {value.shape}")
-    if not np.all(np.isfinite(value)):
-        raise ValueError(f"action must be finite joint deltas in [-1, 1], got {value.tolist()}")
-    if np.any(np.abs(value) > 1.0 + 1e-6):
-        raise ValueError(f"action must be joint deltas in [-1, 1], got {value.tolist()}")
-    return np.clip(value, -1.0, 1.0)
 
 
 def _has_display() -> bool:
