@@ -38,7 +38,7 @@ def _plant_candidate(env, evidence_per_return: float) -> int:
 
 def test_with_an_empty_map_it_explores_like_greedy(env):
     obs, _ = env.reset(seed=1)
-    greedy, infogain = GreedyPolicy(), InfoGainPolicy()
+    greedy, infogain = GreedyPolicy(), InfoGainPolicy(lookahead=1)
     greedy.reset(env, seed=1)
     infogain.reset(env, seed=1)
     visited = infogain.visited(obs)

@@ -18,10 +18,17 @@ The utility of viewpoint ``k`` is
 
     ``(site_density * explore_k + relook_weight * relook_k) * exp(-t_k / travel_scale)``
 
-with ``t_k`` the joint-space travel time. With ``lookahead=2`` the planner adds the best
-second step's utility (computed after the first, discounted by ``discount``) for the
-``beam`` best first steps. It reads the observation, the layout's geometry and the evidence
-map the env exposes (``env.unwrapped.evidence_map``), never ground truth.
+with ``t_k`` the joint-space travel time. With ``lookahead=2`` (the default) the planner adds
+the best second step's exploration utility (computed after the first, from the first's pose,
+discounted by ``discount``) for the ``beam`` best first steps. It reads the observation, the
+layout's geometry and the evidence map the env exposes (``env.unwrapped.evidence_map``), never
+ground truth.
+
+The defaults were chosen on the validation stations with the shipped detector
+(``experiments/planner_tuning.py``, seeds 0 and 1, 24 episodes each): the two-step lookahead
+found 0.26 of the sites against one step's 0.16 (greedy's settings otherwise). The second-look
+term was neutral there (one step, 48 episodes: 0.16 with and without it; two steps, 24
+episodes: 0.22 with, 0.23 without) and is kept at its principled weight.
 """
 
 from __future__ import annotations
@@ -72,7 +79,7 @@ class InfoGainPolicy(GreedyPolicy):
         relook_weight: float = 1.0,
         candidate_radius: float = 0.15,
         candidates: int = 16,
-        lookahead: int = 1,
+        lookahead: int = 2,
         beam: int = 8,
         discount: float = 0.9,
     ) -> None:
