@@ -76,14 +76,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "train":
-            from detector.train import train
+            from detector.train import train as train_detector
 
             if args.threads:
                 import torch
 
                 torch.set_num_threads(args.threads)
             model, config = _training(args, base_width=args.base_width, learning_rate=args.lr)
-            print(f"best model: {train(args.data, args.out, model, config)}")
+            print(f"best model: {train_detector(args.data, args.out, model, config)}")
         elif args.command == "sweep":
             from detector.parallel import from_args
             from detector.sweep import SweepConfig, sweep
@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             cloud = read_cloud(args.scan)
             config = ScanScoringConfig(sensor=tuple(args.sensor), chunk_points=args.chunk_points)
             model = detector.load(args.checkpoint, args.device)
-            result = score_scan(model, cloud, config)
-            ply, summary = write_scored(result, args.scan, args.out)
+            scored = score_scan(model, cloud, config)
+            ply, summary = write_scored(scored, args.scan, args.out)
             print(json.dumps(summary, indent=2))
             print(f"wrote {ply}")
         else:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -194,6 +194,7 @@ class _Dense(nn.Module):
     def fused(self) -> tuple[Tensor, Tensor]:
         """Weight (C_in, C_out) and bias (C_out,) of linear + eval-mode batch norm in one."""
         bn = self.bn
+        assert bn.running_var is not None and bn.running_mean is not None  # tracked stats
         scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
         weight = (self.linear.weight * scale[:, None]).t()
         bias = (self.linear.bias - bn.running_mean) * scale + bn.bias
@@ -209,6 +210,11 @@ def _stack(c_in: int, widths: Sequence[int], momentum: float, activation: str) -
 
 
 Fused = list[tuple[Tensor, Tensor]]
+
+
+def _fused_stack(layers: nn.ModuleList) -> Fused:
+    """:meth:`_Dense.fused` of each layer of a :func:`_stack`."""
+    return [cast(_Dense, m).fused() for m in layers]
 
 
 def apply_fused(x: Tensor, layers: Fused, activation: str) -> Tensor:
@@ -269,7 +275,7 @@ class TNet(nn.Module):
         return self.out(h).view(b, k, k)
 
     def fused_params(self) -> tuple[Fused, Fused]:
-        return [m.fused() for m in self.shared], [m.fused() for m in self.head]
+        return _fused_stack(self.shared), _fused_stack(self.head)
 
     def forward_fused(self, x: Tensor, params: tuple[Fused, Fused], activation: str) -> Tensor:
         shared, head = params
@@ -306,8 +312,9 @@ class PointNet(nn.Module):
         self.logits = nn.Linear(cls_w[-1] if cls_w else widths[-1], cfg.n_classes)
         if cfg.decoder:
             dec_w = cfg.decoder_widths
-            self.decoder = _stack(widths[-1], dec_w, mom, act)
-            self.reconstruction = nn.Linear(dec_w[-1] if dec_w else widths[-1], cfg.n_points * 3)
+            self.decoder: nn.ModuleList | None = _stack(widths[-1], dec_w, mom, act)
+            width = dec_w[-1] if dec_w else widths[-1]
+            self.reconstruction: nn.Linear | None = nn.Linear(width, cfg.n_points * 3)
         else:
             self.decoder = None
             self.reconstruction = None
@@ -319,6 +326,7 @@ class PointNet(nn.Module):
         if include_bn_statistics:
             for m in self.modules():
                 if isinstance(m, nn.BatchNorm1d):
+                    assert m.running_mean is not None and m.running_var is not None  # tracked
                     n += m.running_mean.numel() + m.running_var.numel()
         return n
 
@@ -411,7 +419,7 @@ class PointNet(nn.Module):
         cfg = self.config
         act = cfg.activation
         b, n, _ = points.shape
-        convs = [m.fused() for m in self.convs]
+        convs = _fused_stack(self.convs)
         tin = self.input_tnet.fused_params() if self.input_tnet is not None else None
         tfeat = self.feature_tnet.fused_params() if self.feature_tnet is not None else None
         reg = points.new_zeros(())
@@ -434,11 +442,11 @@ class PointNet(nn.Module):
                 pooled.append(shared_max_fused(x, convs, act))
         g = pooled[0] if len(pooled) == 1 else torch.cat(pooled)
 
-        c = apply_fused(g, [m.fused() for m in self.classifier], act)
-        logits = torch.addmm(self.logits.bias, c, self.logits.weight.t())
+        hidden = apply_fused(g, _fused_stack(self.classifier), act)
+        logits = torch.addmm(self.logits.bias, hidden, self.logits.weight.t())
         rec = None
         if self.decoder is not None and self.reconstruction is not None:
-            d = apply_fused(g, [m.fused() for m in self.decoder], act)
+            d = apply_fused(g, _fused_stack(self.decoder), act)
             out = self.reconstruction
             rec = torch.addmm(out.bias, d, out.weight.t()).view(b, cfg.n_points, 3)
         return PointNetOutput(logits, rec, g, reg * (cfg.tnet_reg / b))

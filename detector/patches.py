@@ -60,8 +60,9 @@ class Patches:
     radius: torch.Tensor  # (B, P): largest in-plane distance of a member, metres
     members: torch.Tensor  # (B, P, K) long: indices of the member points in their cloud
 
-    def rows(self, index: torch.Tensor) -> Patches:
-        """The patches of the clouds ``index`` selects (a bool mask or indices over B)."""
+    def rows(self, index: torch.Tensor | slice) -> Patches:
+        """The patches of the clouds ``index`` selects (a bool mask, indices or a slice over
+        B)."""
         return Patches(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 

@@ -255,7 +255,7 @@ class DatasetWriter:
         sizes = np.fromiter((r.points.shape[0] for r in records), dtype=np.int64, count=n)
         offsets = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(sizes, out=offsets[1:])
-        arrays = {
+        arrays: dict[str, Any] = {  # Any: np.savez's **kwds would also match allow_pickle
             "points": np.concatenate([r.points for r in records]).astype(np.float32, copy=False),
             "offsets": offsets,
             "damage_mask": np.concatenate([r.damage_mask for r in records]).astype(np.bool_),
