@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     bp.add_argument("--workers", type=int, default=BenchConfig.workers)
 
     ev = sub.add_parser("evaluate", help="compare policies on the same stations and seeds")
-    ev.add_argument("--policies", default="random,sweep,greedy,confirm,ppo")
+    ev.add_argument("--policies", default="random,sweep,greedy,confirm,infogain,ppo")
     ev.add_argument("--episodes", type=int, default=20)
     ev.add_argument(
         "--stations",
