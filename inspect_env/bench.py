@@ -40,15 +40,22 @@ class Timing:
     q75: float
 
 
-def time_calls(fn: Callable[[], object], repeats: int, warmup: int = 2) -> Timing:
-    """Time ``fn`` ``repeats`` times after ``warmup`` untimed calls."""
+def time_calls(
+    fn: Callable[[], object],
+    repeats: int,
+    warmup: int = 2,
+    clock: Callable[[], float] = time.perf_counter,
+) -> Timing:
+    """Time ``fn`` ``repeats`` times after ``warmup`` untimed calls (wall time; pass
+    ``clock=time.process_time`` for this process's CPU time, which other jobs on the same
+    cores disturb far less)."""
     for _ in range(warmup):
         fn()
     samples = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         fn()
-        samples.append(time.perf_counter() - start)
+        samples.append(clock() - start)
     q25, median, q75 = np.percentile(samples, [25, 50, 75])
     return Timing(float(median), float(q25), float(q75))
 
@@ -64,7 +71,8 @@ def _scan_pose(station: Station) -> None:
 
 def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[str, float]:
     """Seconds per scan of ``Lidar.scan`` (threaded and one thread; on every mesh), a bare
-    ``mj_multiRay`` on the meshes and Embree on the same rays (NaN without embreex)."""
+    ``mj_multiRay`` on the meshes and Embree on the same rays (NaN without embreex), wall
+    time; ``*_cpu_s``: CPU time of the one-thread scan and of Embree."""
     lidar, single = Lidar(config), Lidar(config, threads=1)
     mesh = Lidar(replace(config, surfaces="mesh"))
     rng = np.random.default_rng(0)
@@ -99,14 +107,20 @@ def lidar_figures(station: Station, config: LidarConfig, repeats: int) -> dict[s
         "mesh_s": lambda: mesh.scan(station, rng),
         **({"embree_s": embree} if embree else {}),
     }
+    # one thread's CPU time too: a fairer comparison while other jobs share the cores
+    cpu = {"scan1_cpu_s": calls["scan1_s"], **({"embree_cpu_s": embree} if embree else {})}
+    calls.update(cpu)
     # interleaved in rounds, each in another order, so that machine noise hits all alike
     samples: dict[str, list[float]] = {name: [] for name in calls}
     names = list(calls)
     for k in range(10):
         for name in names[k % len(names) :] + names[: k % len(names)]:
-            samples[name].append(time_calls(calls[name], max(1, repeats // 10), warmup=1).median)
+            clock = time.process_time if name in cpu else time.perf_counter
+            timing = time_calls(calls[name], max(1, repeats // 10), warmup=1, clock=clock)
+            samples[name].append(timing.median)
     out: dict[str, float] = {name: float(np.median(t)) for name, t in samples.items()}
     out.setdefault("embree_s", float("nan"))
+    out.setdefault("embree_cpu_s", float("nan"))
     out["rays"] = n
     out["returns"] = len(lidar.scan(station, rng))
     out["differ"] = out["max_dist_mm"] = float("nan")
@@ -246,6 +260,11 @@ def run(repeats: int = 50) -> list[str]:
             f"{f['rays'] / f['bare_s']:>10,.0f} {f['rays'] / f['embree_s']:>10,.0f} "
             f"{f['embree_s'] / f['scan_s']:>12.2f} {f['embree_s'] / f['scan1_s']:>12.2f} "
             f"{f['differ']:>12.0f} {f['max_dist_mm']:>10.2f}"
+        )
+        lines.append(
+            f"{'':>10} CPU time, one thread: scan {f['rays'] / f['scan1_cpu_s']:,.0f} rays/s, "
+            f"Embree {f['rays'] / f['embree_cpu_s']:,.0f} rays/s, scan/Embree "
+            f"{f['embree_cpu_s'] / f['scan1_cpu_s']:.2f}"
         )
     lines.append(
         f"  scan: Lidar.scan end to end on {RAY_THREADS} threads (exact shapes, meshes near "

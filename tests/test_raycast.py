@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from inspect_env import DamageConfig, build_station, load_layout
+from inspect_env import DamageConfig, LidarConfig, build_station, load_layout
 from inspect_env.layout import layout_from_dict
 from inspect_env.raycast import cast_rays, near_damage
 from inspect_env.shapes import SAGITTA
@@ -110,3 +110,17 @@ def test_bad_surfaces_and_threads_are_refused(small):
         cast_rays(small, origin, directions, 8.0, "smooth")
     with pytest.raises(ValueError, match="threads"):
         cast_rays(small, origin, directions, 8.0, "nominal", threads=0)
+
+
+def test_the_benchmark_s_embree_reference_agrees_with_the_scan(station, site_views):
+    pytest.importorskip("embreex")
+    from inspect_env.bench import lidar_figures
+
+    station.set_arm(next(q for q in site_views if q is not None))
+    try:
+        f = lidar_figures(station, LidarConfig(rows=32, cols=32), repeats=10)
+    finally:
+        station.set_arm(station.kinematics.home)
+    assert f["returns"] > 500 and f["differ"] <= 2  # silhouette rays at most
+    assert f["max_dist_mm"] < 1e3 * SAGITTA / np.cos(np.radians(80))  # the tessellation
+    assert all(f[k] > 0 for k in ("scan_s", "scan1_s", "mesh_s", "embree_s", "scan1_cpu_s"))
