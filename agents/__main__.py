@@ -164,13 +164,14 @@ def main(argv: list[str] | None = None) -> int:
             for line in run(config):
                 print(line, flush=True)
         elif args.command == "site-returns":
-            from agents.site_returns import report, site_returns
+            from agents.site_returns import report as returns_table
+            from agents.site_returns import site_returns
 
             standoffs = tuple(float(x) for x in args.standoffs.split(","))
             best = site_returns(
                 args.stations, args.episodes, args.viewpoints, standoffs, args.raster
             )
-            print("\n".join(report(best)))
+            print("\n".join(returns_table(best)))
         else:
             from agents.evaluate import evaluate_rules, table, write_results
 

@@ -120,6 +120,12 @@ def _held(values: list, budget: int) -> np.ndarray:
     return out
 
 
+def _xyz(point) -> tuple[float, float, float]:
+    """A point (3,) as a tuple of three floats."""
+    x, y, z = (float(v) for v in point)
+    return x, y, z
+
+
 def run_episode(
     env: gym.Env,
     policy: Policy,
@@ -174,7 +180,7 @@ def run_episode(
         steps=steps,
         reported=reported() if callable(reported) else None,
         findable_sites=tuple(int(i) for i in findable()) if callable(findable) else None,
-        site_centers=tuple(tuple(float(v) for v in s.center_world) for s in sites),
+        site_centers=tuple(_xyz(s.center_world) for s in sites),
         site_radii=tuple(float(s.radius) for s in sites),
         match_tolerance=float(base.config.evidence.match_tolerance),
         finding=str(base.config.finding),

@@ -9,7 +9,7 @@ across stations.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -46,12 +46,13 @@ class ViewpointFeatures(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        config: Any = env.unwrapped.config
+        base: Any = env.unwrapped
+        config = base.config
         if config.action_mode != "viewpoint":
             raise ValueError(
                 f"action_mode must be 'viewpoint' for ViewpointFeatures, got {config.action_mode!r}"
             )
-        self.n_actions = int(env.action_space.n)
+        self.n_actions = int(cast(spaces.Discrete, env.action_space).n)
         self.budget = float(config.scan_budget)
         self.observation_space = spaces.Dict(
             {
@@ -76,6 +77,7 @@ class ViewpointFeatures(gym.ObservationWrapper):
 
     def observation(self, obs: dict) -> dict[str, np.ndarray]:
         g = self._planner.geometry
+        assert g is not None, "call reset() before observation()"
         k = g.n_viewpoints
         visited = self._planner.visited(obs)
         seen = self._planner.expected_seen(visited)

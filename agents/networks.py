@@ -9,6 +9,8 @@ critic reads mean- and max-pooled embeddings. Use it as ``PPO(ViewpointPolicy, e
 
 from __future__ import annotations
 
+from typing import cast
+
 import gymnasium as gym
 import torch
 from stable_baselines3.common.policies import MultiInputActorCriticPolicy
@@ -24,8 +26,8 @@ class ViewpointExtractor(BaseFeaturesExtractor):
     """Embeds each viewpoint row: output ``[embeddings (K*H), available (K), pooled (2H)]``."""
 
     def __init__(self, observation_space: gym.spaces.Dict, hidden: int = 64) -> None:
-        k, f = observation_space["viewpoints"].shape
-        g = observation_space["global"].shape[0]
+        k, f = cast(gym.spaces.Box, observation_space["viewpoints"]).shape
+        g = cast(gym.spaces.Box, observation_space["global"]).shape[0]
         super().__init__(observation_space, features_dim=k * hidden + k + 2 * hidden)
         self.k, self.hidden = k, hidden
         self.embed = nn.Sequential(
@@ -81,14 +83,18 @@ class ViewpointPolicy(MultiInputActorCriticPolicy):
         super().__init__(*args, **kwargs)
 
     def _build_mlp_extractor(self) -> None:
-        k = self.observation_space["viewpoints"].shape[0]
-        self.mlp_extractor = ViewpointHeads(k, self._hidden)
+        space = cast(gym.spaces.Dict, self.observation_space)
+        k = cast(gym.spaces.Box, space["viewpoints"]).shape[0]
+        # SB3 annotates mlp_extractor as its MlpExtractor; it calls only what ViewpointHeads has
+        self.mlp_extractor = ViewpointHeads(k, self._hidden)  # type: ignore[assignment]
 
     def _build(self, lr_schedule) -> None:
         super()._build(lr_schedule)
         self.action_net = nn.Identity()  # the heads already give the logits
-        nn.init.orthogonal_(self.mlp_extractor.score.weight, gain=0.01)
-        nn.init.zeros_(self.mlp_extractor.score.bias)
-        self.optimizer = self.optimizer_class(
+        heads = cast(ViewpointHeads, self.mlp_extractor)
+        nn.init.orthogonal_(heads.score.weight, gain=0.01)
+        nn.init.zeros_(heads.score.bias)
+        # SB3 types optimizer_class as type[Optimizer], whose base __init__ has no lr
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )

@@ -14,11 +14,12 @@ import warnings
 import zipfile
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from tqdm import tqdm
 
 from agents.features import ViewpointFeatures
@@ -85,7 +86,7 @@ def train(
         model = algo_cls.load(checkpoint, env=venv, tensorboard_log=str(out / "tb"))
         buffer = checkpoint.with_name(checkpoint.name.replace("model_", "model_replay_buffer_"))
         buffer = buffer.with_suffix(".pkl")
-        if config.algo == "dqn" and buffer.exists():
+        if isinstance(model, DQN) and buffer.exists():  # config.algo == "dqn"
             model.load_replay_buffer(buffer)
     else:
         model = _new_model(config, algo_cls, venv, out)
@@ -153,10 +154,14 @@ class AtomicCheckpoint(CheckpointCallback):
         if self.n_calls % self.save_freq:
             return True
         buffer = getattr(self.model, "replay_buffer", None)
+        # SB3 annotates the file of save / save_replay_buffer as BufferedIOBase; any binary
+        # file object works (it writes through it), hence the arg-type ignores
         if self.save_replay_buffer and buffer is not None:
             path = self._checkpoint_path("replay_buffer_", extension="pkl")
-            atomic_write(Path(path), self.model.save_replay_buffer)
-        atomic_write(Path(self._checkpoint_path(extension="zip")), self.model.save)
+            off_policy = cast(OffPolicyAlgorithm, self.model)  # it has a replay buffer
+            atomic_write(Path(path), off_policy.save_replay_buffer)  # type: ignore[arg-type]
+        model_path = Path(self._checkpoint_path(extension="zip"))
+        atomic_write(model_path, self.model.save)  # type: ignore[arg-type]
         return True
 
 

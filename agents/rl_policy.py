@@ -45,10 +45,11 @@ class SB3Policy:
     def reset(self, env: gym.Env, seed: int | None = None) -> None:
         """Start an episode of ``env``; ValueError naming the space that differs when the model
         was trained for other observation or action spaces."""
+        observation = None
         if self.uses_features:
             self._features = ViewpointFeatures(env)
             self._features.refresh()
-        observation = self._features.observation_space if self.uses_features else None
+            observation = self._features.observation_space
         check_spaces(
             self.name,
             self.model.observation_space,
@@ -58,7 +59,10 @@ class SB3Policy:
         )
 
     def act(self, obs: Observation) -> Action:
-        x = self._features.observation(obs) if self.uses_features else obs
+        x = obs
+        if self.uses_features:
+            assert self._features is not None, "call reset(env) before act(obs)"
+            x = self._features.observation(obs)
         action, _ = self.model.predict(x, deterministic=True)
         return int(np.asarray(action).item())
 

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 
 from agents.episode import run_episode
 from agents.report import StationTruth, build_report, write_report
 from detector.validation import check_int
+from inspect_env.env.environment import InspectStationEnv
 from inspect_env.env.replay import RecordEpisode, load_episode, render_episode
 
 
@@ -66,7 +67,7 @@ def survey(config: SurveyConfig, show_progress: bool = True) -> dict:
         truth = StationTruth.from_env(recorder)
         meta: dict[str, Any] = {
             **asdict(config),
-            "env_config": recorder.unwrapped.config.to_dict(),
+            "env_config": cast(InspectStationEnv, recorder.unwrapped).config.to_dict(),
             "episode_file": recorder.paths[-1].name,
         }
         if config.video:

@@ -14,9 +14,9 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
 from agents.rl import TrainConfig, train
 from detector.parallel import RayConfig, run_sweep, trial_folder
@@ -62,7 +62,8 @@ class _ReportEvaluation(BaseCallback):
     def _on_step(self) -> bool:
         from ray import tune
 
-        reward = float(self.parent.last_mean_reward)
+        evaluation = cast(EvalCallback, self.parent)  # the EvalCallback it is the hook of
+        reward = float(evaluation.last_mean_reward)
         tune.report({METRIC: reward, "timesteps": int(self.num_timesteps)})
         return True
 

@@ -124,4 +124,5 @@ def segment_flagged(segment: dict) -> bool:
 
 def action_mode(env: gym.Env) -> str:
     """The env's action mode, ``"viewpoint"`` or ``"joint"``."""
-    return str(env.unwrapped.config.action_mode)
+    base: Any = env.unwrapped
+    return str(base.config.action_mode)

@@ -87,6 +87,7 @@ class ViewpointPlanner:
             self._target is not None
             and np.max(np.abs(g.qpos[self._target] - q)) <= ARRIVAL_TOLERANCE
         ):
+            assert self._visited_joint is not None  # set by reset()
             self._visited_joint[self._target] = True
             self._target = None
         if self._target is None:
@@ -103,7 +104,8 @@ class ViewpointPlanner:
 
 def detector_threshold(env: gym.Env) -> float | None:
     """The env's detector flag threshold on segment scores, or None where it has none."""
-    threshold = env.unwrapped.detector.threshold
+    base: Any = env.unwrapped
+    threshold = base.detector.threshold
     return None if threshold is None else float(threshold)
 
 

@@ -36,7 +36,7 @@ A learned detector trained on another value is warned about
 def match_detections(
     centers_world: np.ndarray,
     site_centers_world: np.ndarray,
-    site_radii: np.ndarray,
+    site_radii: np.ndarray | Sequence[float],
     tolerance: float,
 ) -> np.ndarray:
     """(D,) the site each detection centre finds (index into the sites), -1 for none.
