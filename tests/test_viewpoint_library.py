@@ -186,3 +186,16 @@ def test_a_base_whose_arm_collides_at_home_fails_at_once_naming_it(gateway):
     layout = dataclasses.replace(gateway, arm_bases=(base,))
     with pytest.raises(ValueError, match=f"base {base.name!r}.*{module.name!r}.*home pose"):
         build_library(layout, 6, STANDOFFS, LIDAR)  # before any IK: no minutes-long search
+
+
+def test_a_random_station_is_a_new_layout_at_every_reset_and_replays(cache):
+    from inspect_env import InspectStationEnv
+
+    env = InspectStationEnv(station="random", detector="oracle", n_viewpoints=8, lidar=LIDAR)
+    _, first = env.reset(seed=0)
+    layout, qpos = env.layout, env.library.qpos
+    env.reset()
+    assert env.layout.to_dict() != layout.to_dict() and env.library is not None
+    env.reset(options={"episode_seed": first["episode_seed"]})
+    assert env.layout.to_dict() == layout.to_dict()
+    assert np.array_equal(env.library.qpos, qpos)

@@ -155,8 +155,22 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
             times = time_calls(lambda: rnd.reset(seed=next(seeds)), random_resets, warmup=0)
             yield (
                 f"reset, station='random', new layout (builds its library: IK for "
-                f"{env.config.n_viewpoints} views, home-move checks, ideal scans): "
+                f"{env.config.n_viewpoints} views and their home-move checks; scans on first "
+                f"use): "
                 f"{_median_iqr(times)} over {random_resets}"
+            )
+            per_step = []
+            for seed in range(random_resets):  # the layouts just built, in an episode each
+                rnd.reset(seed=seed)
+                rnd.action_space.seed(seed)
+                start, done, n = time.perf_counter(), False, 0
+                while not done:
+                    done = any(rnd.step(rnd.action_space.sample())[2:4])
+                    n += 1
+                per_step.append((time.perf_counter() - start) / n)
+            yield (
+                f"  steps/s on those layouts (a viewpoint's first scan also makes its nominal "
+                f"scan): {1.0 / np.median(per_step):.0f}"
             )
             viewpoint_cache.clear_memory()
             seeds = iter(range(random_resets))
