@@ -20,6 +20,7 @@ import argparse
 import itertools
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,11 +38,11 @@ def record(detector: str, episodes: int, budget: int, name: str | None = None) -
     paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
     env = StationPool(paths, detector=detector, scan_budget=budget)
     policy = GreedyPolicy()
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[str, Any] = {}  # Any: np.savez's **kwds would also match allow_pickle
     for i in range(episodes):
         obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
         policy.reset(env, seed=FIRST_SEED + i)
-        u = env.unwrapped
+        u: Any = env.unwrapped
         sites = u.station.sites
         arrays[f"e{i}_site_center"] = np.array([s.center_world for s in sites]).reshape(-1, 3)
         arrays[f"e{i}_site_radius"] = np.array([s.radius for s in sites])

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,7 @@ def run(policy: str, grid: dict, episodes: int, seed: int, env_kwargs: dict) -> 
             record = run_episode(env, planner, reset_seed, options={"layout_index": layout})
             damaged = {site.component for site in env.unwrapped.station.sites}
             metrics.append(episode_metrics(record, damaged))
-        row = {"setting": setting}
+        row: dict[str, Any] = {"setting": setting}
         for column in COLUMNS:
             row[column] = float(np.nanmean([getattr(m, column) for m in metrics]))
         rows.append(row)

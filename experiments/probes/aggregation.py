@@ -12,6 +12,7 @@ positives per damage tier, and the per-point AUROC.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from functools import partial
 
 import numpy as np
@@ -48,7 +49,9 @@ def report(det: detector.Detector, dataset: Dataset) -> list[str]:
     damaged, tiers = np.asarray(dataset.damaged), np.asarray(dataset.tiers)
     masks = np.concatenate([dataset[i].damage_mask for i in range(len(dataset))])
     lines = [f"per-point AUROC {auroc(np.concatenate(logits), masks):.3f}"]
-    rules = {f"top{k}": partial(top_mean, k=k) for k in (1, 3, 5, 10, 20, 40)}
+    rules: dict[str, Callable[[np.ndarray], float]] = {
+        f"top{k}": partial(top_mean, k=k) for k in (1, 3, 5, 10, 20, 40)
+    }
     rules["count>0"] = lambda x: float((x > 0).sum())
     for name, rule in rules.items():
         scores = np.array([rule(x) for x in logits])

@@ -66,13 +66,14 @@ def main(argv: list[str] | None = None) -> None:
         optimizer.step()
         steps += 1
     detector = Detector(net, threshold=1.0)
-    scores, point_scores = [], []
+    score_list: list[float] = []
+    point_scores = []
     for i in range(0, len(test), 64):
         clouds = [test[j].points for j in range(i, min(i + 64, len(test)))]
         for out in detector.score_batch(clouds):
-            scores.append(out.score)
+            score_list.append(out.score)
             point_scores.append(out.point_scores)
-    scores, damaged, tiers = np.array(scores), np.asarray(test.damaged), np.asarray(test.tiers)
+    scores, damaged, tiers = np.array(score_list), np.asarray(test.damaged), np.asarray(test.tiers)
     result = {
         "args": vars(args),
         "steps": steps,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -51,8 +52,8 @@ def segments(env: StationPool, episodes: int) -> None:
             obs, _, terminated, truncated, info = env.step(policy.act(obs))
             policy.observe(obs, info)
             done = terminated or truncated
-            scan = env.unwrapped.last_scan
-            names = env.unwrapped.component_names
+            base: Any = env.unwrapped
+            scan, names = base.last_scan, base.component_names
             by_component = {names[s.component_id]: s for s in split_segments(scan)}
             for seg in info["segments"]:
                 sites = scan.site_id[by_component[seg["component"]].index]
@@ -76,7 +77,8 @@ def confirm(env: StationPool, episodes: int, fractions: list[float]) -> None:
         metrics = []
         for i in range(episodes):
             record = run_episode(env, make(), FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
-            damaged = {s.component for s in env.unwrapped.station.sites}
+            base: Any = env.unwrapped
+            damaged = {s.component for s in base.station.sites}
             metrics.append(episode_metrics(record, damaged))
         recall = np.nanmean([m.recall for m in metrics])
         alarms = np.mean([m.false_alarms for m in metrics])

@@ -53,13 +53,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from experiments.thesis.reproduce import reproduce
 
-            config = ThesisConfig(
+            thesis_config = ThesisConfig(
                 train_per_object=args.per_object,
                 classifier_epochs=args.epochs,
                 autoencoder_epochs=args.epochs,
                 seed=args.seed,
             )
-            reproduce(args.out, config, threads=args.threads, chapter4=not args.skip_ch4)
+            reproduce(args.out, thesis_config, threads=args.threads, chapter4=not args.skip_ch4)
             print((Path(args.out) / "README.md").read_text())
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

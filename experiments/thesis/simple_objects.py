@@ -191,11 +191,13 @@ def simple_object_cloud(
     else:
         on_damage = None
         if style == "damaged":
+            assert displacement is not None  # set above for "damaged"
             on_damage = displacement > DAMAGE_POINT_FRACTION * displacement.max()
         keep = _random_slice(points, rng, n_points, on_damage)
     chosen = keep[_resample(len(keep), n_points, rng)]
     mask = np.zeros(n_points, dtype=bool)
     if style == "damaged":
+        assert on_damage is not None  # set above for "damaged"
         mask = on_damage[chosen]
         if mask.sum() < DAMAGED_MIN_POINTS:
             mask[:] = False  # a slice that misses the damage is a normal cloud
