@@ -144,12 +144,12 @@ def _embree_caster(
         from trimesh.ray.ray_pyembree import RayMeshIntersector
     except ImportError:
         return None
-    world = trimesh.util.concatenate(
-        [
-            trimesh.Trimesh(c.to_world(m.vertices), m.faces, process=False)
-            for c, m in zip(station.components, station.meshes, strict=True)
-        ]
-    )
+    parts = [
+        trimesh.Trimesh(c.to_world(m.vertices), m.faces, process=False)
+        for c, m in zip(station.components, station.meshes, strict=True)
+    ]
+    world = trimesh.util.concatenate(parts)
+    assert isinstance(world, trimesh.Trimesh)  # as its parts are
     caster = RayMeshIntersector(world)
     origins = np.repeat(origin[None], len(directions), 0)
     face_normals = world.face_normals

@@ -102,8 +102,9 @@ def cast_rays(
     geom = np.append(station.component_geom, -1)  # -1 (no hit) reads the last entry
     hits.geom_id[:] = geom[component]
     recast = near_damage(station, component, origin, directions, hits.dist)
-    hits = Hits(hits.geom_id, hits.dist, hits.normal, np.zeros(len(component), dtype=bool))
-    hits.recast[recast] = True
+    recast_mask = np.zeros(len(component), dtype=bool)
+    recast_mask[recast] = True
+    hits = Hits(hits.geom_id, hits.dist, hits.normal, recast_mask)
     if len(recast):
         fresh = _multi_ray(*meshes, origin, directions[recast], cutoff, threads)
         hits.geom_id[recast], hits.dist[recast] = fresh.geom_id, fresh.dist
