@@ -303,7 +303,8 @@ def test_findable_sites_are_what_scanning_every_viewpoint_finds(finding):
 
 # (found sites, false alarms, reward) after each scan of viewpoints 0, 8, 16, ... on gateway-mock
 # (3 easy sites, reset seed 5), recorded with InspectStation-v0 before the evidence map existed
-# (commit 0e7382f): the segment rule must keep giving them.
+# (commit 0e7382f), when the LiDAR cast on the meshes: the segment rule must keep giving them
+# (with lidar surfaces="mesh"; the shipped detector sees the exact cylinders differently).
 V0_EPISODES = {
     "oracle": [
         [0, 0, -0.144284903],
@@ -341,7 +342,12 @@ V0_EPISODES["nominal"] = V0_EPISODES["oracle"]  # the same: neither raised a fal
 @pytest.mark.parametrize("detector", sorted(V0_EPISODES))
 def test_segment_rule_reproduces_v0(detector):
     env = gym.make(
-        "InspectStation-v0", detector=detector, scan_budget=12, damage_sites=3, damage_tier="easy"
+        "InspectStation-v0",
+        detector=detector,
+        scan_budget=12,
+        damage_sites=3,
+        damage_tier="easy",
+        lidar={"surfaces": "mesh"},
     )
     assert env.unwrapped.config.finding == "segment"
     env.reset(seed=5)
