@@ -245,7 +245,7 @@ def _result(name, seeds, records, metrics, seed) -> PolicyResult:
 
 
 def table(results: list[PolicyResult]) -> str:
-    """A Markdown table: IQM [95 % CI] of each metric, plus medians in a second table."""
+    """Markdown tables: IQM [95 % CI] of each metric, then medians [95 % CI], then means."""
     head = "| policy | " + " | ".join(h for _, h in TABLE_METRICS) + " | all found |"
     sep = "| --- " * (len(TABLE_METRICS) + 2) + "|"
     rows = [head, sep]
@@ -270,7 +270,18 @@ def table(results: list[PolicyResult]) -> str:
             s = r.summaries[f]
             cells.append(f"{s.median:.2f} [{s.median_ci[0]:.2f}, {s.median_ci[1]:.2f}]")
         med.append(f"| {r.policy} | " + " | ".join(cells) + " |")
-    return "\n".join(rows + med) + "\n"
+    means = ["", "Means over episodes (what docs/results.md quotes):", "", med[3], med[4]]
+    for r in results:
+        cells = [f"{_mean([getattr(m, f) for m in r.metrics]):.2f}" for f, _ in TABLE_METRICS]
+        means.append(f"| {r.policy} | " + " | ".join(cells) + " |")
+    return "\n".join(rows + med + means) + "\n"
+
+
+def _mean(values: list[float]) -> float:
+    """Mean of the finite values (NaN marks an episode where a metric does not apply)."""
+    finite = np.asarray(values, float)
+    finite = finite[np.isfinite(finite)]
+    return float(finite.mean()) if len(finite) else float("nan")
 
 
 def write_results(results: list[PolicyResult], out: Path, meta: dict[str, Any]) -> list[Path]:

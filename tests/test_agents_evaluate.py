@@ -31,7 +31,18 @@ def test_table_is_reproducible_under_a_seed(tmp_path):
     assert all(f.stat().st_size > 0 for f in files)
     data = json.loads((tmp_path / "comparison.json").read_text())
     assert set(data["policies"]) == {"random", "greedy"}
-    assert "| greedy |" in (tmp_path / "comparison.md").read_text()
+    md = (tmp_path / "comparison.md").read_text()
+    assert "| greedy |" in md
+    means = md.split("Means over episodes")[1]
+    row = next(line for line in means.splitlines() if line.startswith("| greedy |"))
+    auc_coverage = np.mean([m.auc_coverage for m in a[1].metrics])
+    assert row.split(" | ")[6] == f"{auc_coverage:.2f}"  # the AUC coverage column
+
+
+def test_validation_plan_is_its_own_pool():
+    held, val = episode_plan("held-out", 8), episode_plan("validation", 8)
+    assert {layout for _, layout in val} == {0, 1, 2, 3}
+    assert not {s for s, _ in held} & {s for s, _ in val}
 
 
 def test_held_out_plan_never_touches_training_seeds():
