@@ -63,7 +63,7 @@ class ArmChain:
         self._base_pos = data.xpos[base_id].copy()
         self._base_rot = data.xmat[base_id].reshape(3, 3).copy()
         self._body_pos = m.body_pos[chain].astype(np.float64)
-        self._body_rot = [_quat_to_mat(m.body_quat[b]) for b in chain]
+        self._body_rot = [_unless_identity(_quat_to_mat(m.body_quat[b])) for b in chain]
         self._jnt_pos = m.jnt_pos[joints].astype(np.float64)
         self._hinges = []  # (axis index a, sign): rotation about +-e_a of the body frame
         for j in joints:
@@ -74,7 +74,7 @@ class ArmChain:
             self._hinges.append((a, float(np.sign(axis[a]))))
         self._qpos0 = m.qpos0[kinematics.qpos_indices].astype(np.float64)
         self._site_pos = m.site_pos[site].astype(np.float64)
-        self._site_rot = _quat_to_mat(m.site_quat[site])
+        self._site_rot = _unless_identity(_quat_to_mat(m.site_quat[site]))
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
         """Forward kinematics of joint vectors ``q`` (B, 7), world frame.
@@ -118,12 +118,16 @@ def _times(cols: list[np.ndarray], v: np.ndarray) -> np.ndarray | float:
     return out
 
 
-def _rotate(cols: list[np.ndarray], mat: np.ndarray) -> list[np.ndarray]:
-    """Columns of ``R @ mat`` for a constant ``mat`` (3, 3) (the identity is free)."""
-    if np.array_equal(mat, np.eye(3)):
+def _rotate(cols: list[np.ndarray], mat: np.ndarray | None) -> list[np.ndarray]:
+    """Columns of ``R @ mat`` for a constant ``mat`` (3, 3); None is the identity."""
+    if mat is None:
         return cols
     # a rotation's columns are nonzero, so each is an array
     return [cast(np.ndarray, _times(cols, mat[:, k])) for k in range(3)]
+
+
+def _unless_identity(mat: np.ndarray) -> np.ndarray | None:
+    return None if np.array_equal(mat, np.eye(3)) else mat
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -325,6 +325,9 @@ class ArmKinematics:
         self._pierce_caps, self._pierce_boxes = arr[:, 0], arr[:, 1]
         self._pierce_half_length = m.geom_size[self._pierce_caps, 1][:, None]
         self._pierce_half = m.geom_size[self._pierce_boxes]
+        self._pierce_cap_ids, self._pierce_cap_of_pair = np.unique(
+            self._pierce_caps, return_inverse=True
+        )
 
     def _excluded(self, body1: int, body2: int) -> bool:
         signatures = np.asarray(self.model.exclude_signature).ravel()
@@ -416,15 +419,19 @@ class ArmKinematics:
         """
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, 7)
         out = np.zeros(len(qs), dtype=bool)
-        pierce = self._pierce_caps.size > 0
-        poses = [np.empty((len(qs), *a.shape)) for a in self._pierce_poses()] if pierce else []
+        d = self._data
+        caps = self._pierce_cap_ids  # each capsule once; only the arm moves between configs
+        cap_pos = np.empty((len(qs), len(caps), 3))
+        cap_mat = np.empty((len(qs), len(caps), 9))
         for i, q in enumerate(qs):
             self._set_q(q)
             out[i] = bool(self._mujoco_contacts())
-            for buffer, pose in zip(poses, self._pierce_poses() if pierce else (), strict=True):
-                buffer[i] = pose
-        if pierce:
-            out |= self._pierced(*poses).any(axis=1)
+            cap_pos[i], cap_mat[i] = d.geom_xpos[caps], d.geom_xmat[caps]
+        if self._pierce_caps.size > 0:
+            pair = self._pierce_cap_of_pair
+            box_pos = d.geom_xpos[self._pierce_boxes]
+            box_rot = d.geom_xmat[self._pierce_boxes].reshape(-1, 3, 3)
+            out |= self._pierced(cap_pos[:, pair], cap_mat[:, pair, 2::3], box_pos, box_rot).any(-1)
         return out
 
     def in_collision(self, q: np.ndarray | list[float] | tuple[float, ...]) -> bool:

@@ -21,6 +21,7 @@ same result whenever it runs.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -48,6 +49,8 @@ __all__ = [
     "build_library",
     "get_library",
 ]
+
+_SCAN_LOCK = threading.Lock()  # module-level: libraries pickle with the envs that hold them
 
 NominalScan = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 """One viewpoint's ideal scan of the undamaged station: per ray its geom id (R,) int32,
@@ -106,8 +109,10 @@ class ViewpointLibrary:
         """Viewpoint ``k``'s ideal scan of the undamaged station (made on first use)."""
         k = self._original(k)
         if k not in self.scans:
-            self.scans[k] = self._scan(k)
-            self._visibility = None
+            with _SCAN_LOCK:  # a library's station is shared by the envs of a process
+                if k not in self.scans:
+                    self.scans[k] = self._scan(k)
+                    self._visibility = None
         return self.scans[k]
 
     def _scan(self, k: int) -> NominalScan:
