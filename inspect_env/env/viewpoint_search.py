@@ -42,7 +42,11 @@ LINE_OF_SIGHT_TOLERANCE = 0.05
 
 _TARGETS_PER_VIEW = 12  # targets a component may try per viewpoint it still owes
 _POOL = 768  # IK descents run at once
-_AHEAD = 18  # (candidate, start) pairs a target may have in the pool at once
+_AHEAD = 72  # (candidate, start) pairs a target may have in the pool at once
+_OPEN_PER_VIEW = 1  # targets a component keeps open per view it still needs
+# (_POOL, _AHEAD, _OPEN_PER_VIEW) = (768, 72, 1) minimise 0.4 ms a pool step + 1.4 us a descent-
+# iteration over random layouts 0-2: 2,060 steps and 775,000 descent-iterations in all, against
+# 4,262 and 1,063,000 at (768, 18, 2); opening more targets than needed only adds work.
 _CLEARANCE_BLOCK = 16  # targets whose candidates' clearance is computed together
 _PAIRS = 1 << 20  # a descent's tag: target index * _PAIRS + pair index
 
@@ -220,12 +224,12 @@ class _Search:
                 self.pool.keep(self.pool.tag % _PAIRS >= first[owner])
 
     def _add_targets(self, c: int, want: int) -> None:
-        """Open more of ``c``'s targets while the open ones (half of them) and the views found
-        fall short of ``want``."""
+        """Open more of ``c``'s targets while the open ones (over :data:`_OPEN_PER_VIEW`) and
+        the views found fall short of ``want``."""
         mine = self.targets[c]
         found = sum(t.view is not None for t in mine if t.done)
         pending = sum(not t.done for t in mine)
-        while found + pending // 2 < want and len(mine) < len(self._samples[c]):
+        while found + pending // _OPEN_PER_VIEW < want and len(mine) < len(self._samples[c]):
             mine.append(self._new_target(c, len(mine)))
             pending += 1
 
