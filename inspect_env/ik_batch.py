@@ -19,14 +19,11 @@ import mujoco
 import numpy as np
 
 from inspect_env.kinematics import (
-    _MAX_TASK_STEP,
-    _STALL_WINDOW,
     ARM_BASE_BODY,
+    MAX_TASK_STEP,
+    STALL_WINDOW,
     ArmKinematics,
 )
-
-RUNNING, CONVERGED, FAILED = 0, 1, 2
-"""Outcome codes of a descent after a step."""
 
 
 def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
@@ -231,7 +228,7 @@ class Descents:
         better = total < 0.99 * self._best
         self._best = np.where(better, total, self._best)
         self._best_it = np.where(better, self._it, self._best_it)
-        stalled = ~better & (self._it - self._best_it >= _STALL_WINDOW)
+        stalled = ~better & (self._it - self._best_it >= STALL_WINDOW)
         done = converged | stalled | (self._it >= cfg.max_iterations)
         finished = (self.tag[done], converged[done], self.q[done].copy())
         if done.any():
@@ -254,7 +251,7 @@ class Descents:
         scale = np.where(aligned, 0.0, w * angle / np.where(aligned, 1.0, sin_a))
         ox = np.where(aligned, w * angle, scale * _dot(cols[0], cross))
         oy = scale * _dot(cols[1], cross)
-        shrink = np.minimum(1.0, _MAX_TASK_STEP / np.maximum(dist, 1e-300))
+        shrink = np.minimum(1.0, MAX_TASK_STEP / np.maximum(dist, 1e-300))
         rhs = [err[:, 0] * shrink, err[:, 1] * shrink, err[:, 2] * shrink, ox, oy]
         linear = _cross(axes, pos[:, None, :] - anchors)  # (B, 7, 3)
         jac = [linear[..., 0], linear[..., 1], linear[..., 2]]  # five (B, 7) task rows

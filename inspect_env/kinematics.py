@@ -51,9 +51,13 @@ about 5.7 m out and 2.2 m above the mount; wrist rolled 90 deg so the scan axes 
 (site +x = base +y) and upright (site +y = base +z). Within limits and collision-free on a flat
 mount."""
 
-# Internal IK constants.
-_MAX_TASK_STEP = 1.0  # metres: the position error fed to one DLS step is clipped to this norm
-_STALL_WINDOW = 15  # iterations without a 1 % improvement of the task error end a start early
+# IK constants (inspect_env.ik_batch runs the same descents).
+MAX_TASK_STEP = 1.0
+"""Metres: the position error fed to one DLS step is clipped to this norm."""
+
+STALL_WINDOW = 15
+"""DLS iterations without a 1 % improvement of the task error that end a start early."""
+
 _RESTART_DRAWS = 200  # draws tried per restart configuration to find a collision-free one
 
 
@@ -514,7 +518,7 @@ class ArmKinematics:
             total = dist + w * angle  # stall detection on the weighted task error
             if total < 0.99 * best:
                 best, best_iter = total, it
-            elif it - best_iter >= _STALL_WINDOW:
+            elif it - best_iter >= STALL_WINDOW:
                 break
             # Rotation vector turning z_site onto direction, in site x / y components.
             if sin_a > 1e-9:
@@ -523,8 +527,8 @@ class ArmKinematics:
                 oy = scale * (r01 * cx + r11 * cy + r21 * cz)
             else:  # aligned (angle ~ 0) or anti-parallel: rotate about site x
                 ox, oy = w * angle, 0.0
-            if dist > _MAX_TASK_STEP:
-                shrink = _MAX_TASK_STEP / dist
+            if dist > MAX_TASK_STEP:
+                shrink = MAX_TASK_STEP / dist
                 ex, ey, ez = ex * shrink, ey * shrink, ez * shrink
             err5[:] = (ex, ey, ez, ox, oy)
             mujoco.mj_comPos(m, d)
