@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 import trimesh
 
+from detector.constants import DAMAGE_TIERS, TIER_CODES
 from inspect_env.damage import DamageConfig
 from inspect_env.layout import load_layout
 from inspect_env.lidar import RAY_THREADS, Lidar, LidarConfig
@@ -189,7 +190,7 @@ def damage_depth_figures(stations: int = 8) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(0)
     lidar = Lidar(LidarConfig())
     result = {}
-    for tier in ("easy", "medium", "hard"):
+    for tier in DAMAGE_TIERS:
         depths = []
         for j in range(stations):
             layout = random_layout(np.random.default_rng(100 + j))
@@ -231,7 +232,9 @@ def nominal_ceiling(stations: int = 24, top_k: int = 10) -> dict[str, tuple[floa
                 point_labels.append(on_damage)
     s, d, t = np.array(scores), np.array(damaged), np.array(tiers)
     result = {}
-    for code, name in ((1, "easy"), (2, "medium"), (3, "hard")):
+    for code, name in enumerate(TIER_CODES):
+        if code == 0:
+            continue  # "none": the undamaged segments
         keep = ~d | (t == code)
         if (d & (t == code)).any():
             result[name] = (auroc(s[keep], d[keep]), tpr_at_fpr(s[keep], d[keep]))
