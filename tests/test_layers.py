@@ -1,4 +1,4 @@
-"""The layers of docs/dev (experiments -> agents -> inspect_env -> detector): imports point down.
+"""The layers (experiments -> agents -> inspect_env -> detector -> assets): imports point down.
 
 Every module of the packages is parsed with :mod:`ast` (imports inside functions count too):
 no package imports a layer above it, no module imports another module's underscore-private
@@ -14,9 +14,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("detector", "inspect_env", "agents", "experiments")
+PACKAGES = ("assets", "detector", "inspect_env", "agents", "experiments")
 """Our top-level packages, lowest layer first."""
 FORBIDDEN = {
+    "assets": {"detector", "inspect_env", "agents", "experiments"},
     "detector": {"inspect_env", "agents", "experiments"},
     "inspect_env": {"agents", "experiments"},
     "agents": {"experiments"},
