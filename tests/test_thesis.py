@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 import experiments.thesis.simple_objects as so
 from detector.dataset import LABELS, Dataset
@@ -11,13 +12,14 @@ from detector.model import PointNet
 from experiments.thesis.__main__ import main
 from experiments.thesis.reproduce import ThesisConfig, reproduce
 from experiments.thesis.simple_objects import (
+    STYLES,
     SimpleObjectsConfig,
     generate_simple_objects,
     hidden_point_removal,
     random_slice_mask,
     simple_object_cloud,
 )
-from experiments.thesis.training import original_config, tuned_config
+from experiments.thesis.training import original_config, predict_pointnet, tuned_config
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -134,3 +136,29 @@ def test_reproduction_writes_every_table(tmp_path):
     assert (tmp_path / "results.png").stat().st_size > 0 and "results.png" in text
     again = reproduce(tmp_path, config, chapter4=False)  # Ch. 5-6 only, Ch. 4 kept
     assert again["ch4"] == results["ch4"]
+
+
+def test_damaged_and_normal_test_clouds_are_drawn_alike():
+    """The Ch. 5-6 test sets differ only by the damage: same point count, same slice style,
+    same coordinates (a mismatch there would be scored instead of the damage)."""
+    normal = [simple_object_cloud(s, "random", np.random.default_rng(5), 256) for s in LABELS]
+    damaged = [simple_object_cloud(s, "damaged", np.random.default_rng(5), 256) for s in LABELS]
+    for a, b in zip(normal, damaged, strict=True):
+        assert a.points.shape == b.points.shape and a.points.dtype == b.points.dtype
+        assert a.source == STYLES.index("random") and b.source == STYLES.index("damaged")
+        # both are partial slices of the same 2 m object in its own frame
+        for cloud in (a.points, b.points):
+            assert np.all(np.abs(cloud) <= 1.0 + 1e-6) and np.ptp(cloud, axis=0).min() < 1.99
+    assert not any(a.damaged for a in normal) and all(b.damaged for b in damaged)
+
+
+def test_models_see_the_thesis_coordinates():
+    """The thesis feeds clouds in the objects' frame: no per-cloud scaling unless asked."""
+    torch.manual_seed(0)
+    model = PointNet(tuned_config(n_points=32)).eval()
+    cloud = simple_object_cloud("cube", "random", np.random.default_rng(6), 64).points
+    _, raw = predict_pointnet(model, [cloud, cloud * 2])
+    _, scaled = predict_pointnet(model, [cloud, cloud * 2], normalize=True)
+    assert not np.isclose(raw[0], raw[1])
+    assert np.isclose(scaled[0], scaled[1], rtol=1e-4)
+    assert not ThesisConfig().normalize

@@ -37,6 +37,11 @@ def main(argv: list[str] | None = None) -> int:
         "--threads", type=int, default=2, help="torch CPU threads (1 when other jobs share cores)"
     )
     thesis.add_argument(
+        "--normalize",
+        action="store_true",
+        help="scale every cloud to unit size (the first runs; the thesis did not)",
+    )
+    thesis.add_argument(
         "--skip-ch4", action="store_true", help="rerun Ch. 5-6 only, keep Ch. 4 from results.json"
     )
 
@@ -58,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
                 classifier_epochs=args.epochs,
                 autoencoder_epochs=args.epochs,
                 seed=args.seed,
+                normalize=args.normalize,
             )
             reproduce(args.out, thesis_config, threads=args.threads, chapter4=not args.skip_ch4)
             print((Path(args.out) / "README.md").read_text())

@@ -56,6 +56,9 @@ class ThesisConfig:
     classifier_epochs: int = 12
     autoencoder_epochs: int = 12
     seed: int = 0
+    normalize: bool = False
+    """Scale every cloud to unit size before the models (the thesis did not: its clouds stay in
+    the objects' coordinates; per-cloud scaling inverts the Ch. 5-6 direction, see README)."""
 
 
 def _clouds(dataset: Dataset) -> list[np.ndarray]:
@@ -111,8 +114,9 @@ def reproduce(
             PointNetConfig(n_points=n, decoder=False),
             config.classifier_epochs,
             seed=config.seed,
+            normalize=config.normalize,
         )
-        probs, _ = predict_pointnet(model, test_clouds)
+        probs, _ = predict_pointnet(model, test_clouds, normalize=config.normalize)
         accuracy = float((probs.argmax(1) == test_labels).mean())
         if chapter4:
             results["ch4"][style] = accuracy
@@ -123,7 +127,7 @@ def reproduce(
     is_damaged = np.concatenate([np.zeros(len(test_clouds), bool), np.ones(len(damaged), bool)])
 
     model, clouds, labels = classifiers["random"]
-    train_probs, _ = predict_pointnet(model, clouds)
+    train_probs, _ = predict_pointnet(model, clouds, normalize=config.normalize)
     confidence = train_probs.max(1)
     stats = {
         name: {
@@ -132,7 +136,7 @@ def reproduce(
         }
         for k, name in enumerate(LABELS)
     }
-    probs, _ = predict_pointnet(model, eval_clouds)
+    probs, _ = predict_pointnet(model, eval_clouds, normalize=config.normalize)
     z = zscore_confidence(probs.max(1), probs.argmax(1), stats)
     results["ch5.1"] = binary_report(z, is_damaged, 1.0).to_dict()
 
@@ -149,14 +153,15 @@ def reproduce(
             model_config,
             config.autoencoder_epochs,
             seed=config.seed,
+            normalize=config.normalize,
         )
-        _, train_cd = predict_pointnet(model, random_train[1])
+        _, train_cd = predict_pointnet(model, random_train[1], normalize=config.normalize)
         threshold = (
             threshold_mean_std(train_cd, 0.5)
             if rule == "mean_0.5std"
             else threshold_percentile(train_cd, 75.0)
         )
-        probs, cd = predict_pointnet(model, eval_clouds)
+        probs, cd = predict_pointnet(model, eval_clouds, normalize=config.normalize)
         report = binary_report(cd, is_damaged, threshold).to_dict()
         report["classification_accuracy"] = float((probs.argmax(1) == eval_labels).mean())
         report["threshold_rule"] = rule

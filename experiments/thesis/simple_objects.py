@@ -133,7 +133,7 @@ def random_slice_mask(points: np.ndarray, rng: np.random.Generator) -> np.ndarra
     return np.all(np.abs(local) <= half, axis=1)
 
 
-def _random_slice(
+def random_slice(
     points: np.ndarray, rng: np.random.Generator, n_points: int, on_damage: np.ndarray | None
 ) -> np.ndarray:
     """Indices of a random slice with at least ``MIN_SLICE_FRACTION * n_points`` points.
@@ -193,7 +193,7 @@ def simple_object_cloud(
         if style == "damaged":
             assert displacement is not None  # set above for "damaged"
             on_damage = displacement > DAMAGE_POINT_FRACTION * displacement.max()
-        keep = _random_slice(points, rng, n_points, on_damage)
+        keep = random_slice(points, rng, n_points, on_damage)
     chosen = keep[_resample(len(keep), n_points, rng)]
     mask = np.zeros(n_points, dtype=bool)
     if style == "damaged":

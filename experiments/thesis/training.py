@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from detector.chamfer import chamfer_distance
 from detector.model import PointNet, PointNetConfig, normalize_clouds
 from detector.scoring import canonical_resample
-from detector.train import classifier_loss, resample_batch
+from detector.train import resample_batch
 
 
 def original_config(**overrides: Any) -> PointNetConfig:
@@ -39,13 +41,17 @@ def fit_pointnet(
     jitter: float = 0.01,
     seed: int = 0,
     show_progress: bool = True,
+    normalize: bool = False,
+    after_epoch: Callable[[int, PointNet], None] | None = None,
 ) -> PointNet:
     """Train a bare PointNet the thesis's way (Ch. 4-6), for reproducing its experiments.
 
     Each step resamples every cloud to ``config.n_points`` points (a new random subset, which
-    also shuffles them), adds uniform jitter in ``[-jitter, jitter]`` (the thesis's 0.01) and
-    normalises to unit size. Loss: cross-entropy, plus ``chamfer_weight`` x Chamfer distance on
-    the ``normal`` clouds when the model has a decoder.
+    also shuffles them) and adds uniform jitter in ``[-jitter, jitter]`` (the thesis's 0.01).
+    The thesis feeds the clouds in the objects' own coordinates; ``normalize=True`` scales each
+    to unit size first (centroid at the origin, farthest point at 1). Loss: cross-entropy, plus
+    ``chamfer_weight`` x Chamfer distance on the ``normal`` clouds when the model has a decoder.
+    ``after_epoch(epoch, model)`` runs after each epoch with the model in eval mode.
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -63,22 +69,29 @@ def fit_pointnet(
                 continue
             sampled = resample_batch([clouds[i] for i in batch], config.n_points, rng)
             sampled += torch.empty_like(sampled).uniform_(-jitter, jitter)
-            loss, _ = classifier_loss(
-                model, sampled, labels_t[batch], normal_t[batch], chamfer_weight
-            )
+            inputs = normalize_clouds(sampled)[0] if normalize else sampled
+            out = model(inputs)
+            loss = F.cross_entropy(out.logits, labels_t[batch]) + out.regularizer
+            fit = normal_t[batch]
+            if out.reconstruction is not None and chamfer_weight > 0 and fit.any():
+                cd = chamfer_distance(inputs[fit], out.reconstruction[fit])
+                loss = loss + chamfer_weight * cd.mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
+        if after_epoch is not None:
+            after_epoch(epoch + 1, model.eval())
     return model.eval()
 
 
 @torch.inference_mode()
 def predict_pointnet(
-    model: PointNet, clouds: list[np.ndarray], batch_size: int = 64
+    model: PointNet, clouds: list[np.ndarray], batch_size: int = 64, normalize: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Class probabilities (M, C) and the thesis's Chamfer score (M,) (NaN without decoder).
 
-    Clouds are resampled canonically (order-independent) to the model's ``n_points``.
+    Clouds are resampled canonically (order-independent) to the model's ``n_points`` and, with
+    ``normalize`` (as the model was trained), scaled to unit size.
     """
     probs, chamfer = [], []
     for i in range(0, len(clouds), batch_size):
@@ -90,7 +103,7 @@ def predict_pointnet(
                 ]
             )
         )
-        normalized, _, _ = normalize_clouds(sampled)
+        normalized = normalize_clouds(sampled)[0] if normalize else sampled
         out = model(normalized)
         probs.append(torch.softmax(out.logits, -1).numpy())
         if out.reconstruction is None:
