@@ -1,4 +1,4 @@
-"""Command line: ``python -m detector {train,sweep,eval,bench,score}``."""
+"""Command line: ``python -m detector {train,train-classifier,sweep,eval,bench,score}``."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from detector.parallel import add_ray_arguments
 from detector.scan_scoring import CHUNK_POINTS
 from detector.scoring import ModelConfig
 from detector.train import TrainConfig
+from detector.train_classifier import ClassifierTrainConfig
 
 MODEL = ModelConfig()
 """The default model settings, the shipped detector's: the training options' defaults."""
@@ -34,6 +35,19 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="torch CPU threads (default: torch's; 1 is faster when other jobs share the cores)",
     )
+
+    tc = sub.add_parser(
+        "train-classifier",
+        help="train the metric-scale classification head on a frozen detector",
+    )
+    tc.add_argument(
+        "--data", required=True, action="append", help="dataset folder (repeat for several)"
+    )
+    tc.add_argument("--out", required=True, help="run folder: detector.pt, report.json")
+    tc.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    tc.add_argument("--epochs", type=int, default=ClassifierTrainConfig.epochs)
+    tc.add_argument("--seed", type=int, default=ClassifierTrainConfig.seed)
+    tc.add_argument("--threads", type=int, default=1, help="torch CPU threads")
 
     sw = sub.add_parser("sweep", help="Ray Tune search over training settings (resumes)")
     sw.add_argument("--out", default="runs/detector-sweep", help="sweep folder: best.json, tune/")
@@ -84,6 +98,16 @@ def main(argv: list[str] | None = None) -> int:
                 torch.set_num_threads(args.threads)
             model, config = _training(args, base_width=args.base_width, learning_rate=args.lr)
             print(f"best model: {train_detector(args.data, args.out, model, config)}")
+        elif args.command == "train-classifier":
+            import torch
+
+            import detector
+            from detector.train_classifier import train_classifier
+
+            torch.set_num_threads(args.threads)
+            config = ClassifierTrainConfig(epochs=args.epochs, seed=args.seed)
+            base = detector.load(args.model, "cpu")
+            print(f"wrote {train_classifier(base, args.data, args.out, config)}")
         elif args.command == "sweep":
             from detector.parallel import from_args
             from detector.sweep import SweepConfig, sweep

@@ -2,7 +2,7 @@
 
 The file is ``torch.save`` of a plain dict, loadable with ``torch.load(weights_only=True)``::
 
-    {"format": "inspect-detector", "format_version": 2,
+    {"format": "inspect-detector", "format_version": 3,
      "config": {PointNetConfig fields}, "state_dict": {name: tensor},
      "weights_sha256": {name: hex digest of the tensor's dtype, shape and bytes},
      "label_map": {class name: index}, "normalization": {...},
@@ -13,8 +13,8 @@ numpy scalars and arrays are converted to Python numbers and lists on saving. Fi
 atomically (a temporary file in the same folder, then ``os.replace``).
 
 On loading every tensor must match its stored hash and be finite, or a :class:`CheckpointError`
-names the file and the tensor. Version 1 files (no hashes) still load: their tensors are checked
-for finiteness and the zip's CRCs for overwritten bytes.
+names the file and the tensor. Version 1 and 2 files still load; version 1 files (no hashes)
+have their tensors checked for finiteness and the zip's CRCs for overwritten bytes.
 """
 
 from __future__ import annotations
@@ -40,8 +40,10 @@ from detector.scoring import Detector, DetectorNet, ModelConfig
 FORMAT = "inspect-detector"
 """Marker stored under ``"format"``."""
 
-FORMAT_VERSION = 2
-"""Newest ``format_version`` this code writes and reads (2 added ``weights_sha256``)."""
+FORMAT_VERSION = 3
+"""Newest ``format_version`` this code writes and reads (2 added ``weights_sha256``; 3 lets a
+detector's config hold ``shape_head``, the metric classification head, whose weights are the
+state dict's ``shape_head.*`` entries)."""
 
 DEFAULT_THRESHOLD = "default"
 """Name under which a single float ``threshold`` is stored."""

@@ -22,7 +22,7 @@ from detector.dataset import LABELS, TIERS
 from detector.metrics import (
     auroc,
     binary_report,
-    confusion_matrix,
+    classification_report,
     reliability,
     roc_curve,
     threshold_at_fpr,
@@ -32,7 +32,7 @@ from detector.scoring import Detector
 
 def score_dataset(detector: Detector, dataset, batch: int = 64) -> dict[str, np.ndarray]:
     """Scores, predictions and ground truth of every record of ``dataset``."""
-    scores, preds, confidence, point_scores, masks = [], [], [], [], []
+    scores, preds, pointnet_preds, confidence, point_scores, masks = [], [], [], [], [], []
     for start in range(0, len(dataset), batch):
         records = [dataset[i] for i in range(start, min(start + batch, len(dataset)))]
         for record, out in zip(
@@ -40,12 +40,14 @@ def score_dataset(detector: Detector, dataset, batch: int = 64) -> dict[str, np.
         ):
             scores.append(out.score)
             preds.append(out.label)
-            confidence.append(float(out.class_probs.max()))
+            pointnet_preds.append(int(out.pointnet_probs.argmax()))
+            confidence.append(float(out.pointnet_probs.max()))
             point_scores.append(out.point_scores)
             masks.append(np.asarray(record.damage_mask))
     return {
         "score": np.array(scores),
         "pred": np.array(preds),
+        "pointnet_pred": np.array(pointnet_preds),
         "confidence": np.array(confidence),
         "label": np.asarray(dataset.labels, int),
         "damaged": np.asarray(dataset.damaged, bool),
@@ -111,9 +113,10 @@ def evaluate(detector: Detector, dataset) -> dict:
         "n_clouds": int(len(damaged)),
         "n_damaged": int(damaged.sum()),
         "classification": {
-            "accuracy": float((s["pred"] == s["label"]).mean()),
-            "confusion_matrix": confusion_matrix(s["label"], s["pred"], len(LABELS)).tolist(),
+            **classification_report(s["label"], s["pred"], len(LABELS)),
             "labels": list(LABELS),
+            "by": "shape head" if detector.net.shape_head is not None else "PointNet",
+            "pointnet_accuracy": float((s["pointnet_pred"] == s["label"]).mean()),
         },
         "thresholds": detector.thresholds,
     }
@@ -138,7 +141,7 @@ def evaluate(detector: Detector, dataset) -> dict:
         result["recall_by_damage_points"] = recall_by_damage_points(s)
         stats = detector.metadata.get("confidence_stats")
         if stats:
-            z = zscore_confidence(s["confidence"], s["pred"], stats)
+            z = zscore_confidence(s["confidence"], s["pointnet_pred"], stats)
             result["zscore_baseline"] = binary_report(z, damaged, 1.0).to_dict()
     if s["point_mask"].any() and not s["point_mask"].all():
         result["per_point_auroc"] = auroc(s["point_scores"], s["point_mask"])
@@ -169,8 +172,7 @@ def _markdown(result: dict, title: str) -> str:
         "",
         f"{result['n_clouds']} clouds, {result['n_damaged']} damaged.",
         "",
-        f"Classification accuracy: **{result['classification']['accuracy']:.2%}**",
-        "",
+        *_classification_markdown(result["classification"]),
     ]
     if "detection" in result:
         lines += [
@@ -237,6 +239,23 @@ def _markdown(result: dict, title: str) -> str:
         lines += ["", "![reliability](reliability.png)"]
     lines.append("")
     return "\n".join(lines)
+
+
+def _classification_markdown(c: dict) -> list[str]:
+    """Accuracy, per-class recall and the confusion matrix as markdown lines."""
+    lines = [
+        f"Classification accuracy ({c['by']}): **{c['accuracy']:.2%}** "
+        f"(the PointNet alone: {c['pointnet_accuracy']:.2%})",
+        "",
+        "| true \\ predicted | " + " | ".join(c["labels"]) + " | segments | recall |",
+        "| --- |" + " --- |" * (len(c["labels"]) + 2),
+    ]
+    for name, row, recall in zip(
+        c["labels"], c["confusion_matrix"], c["per_class_recall"], strict=True
+    ):
+        shown = "-" if recall is None else f"{recall:.2%}"
+        lines.append(f"| {name} | " + " | ".join(map(str, row)) + f" | {sum(row)} | {shown} |")
+    return [*lines, ""]
 
 
 def _plots(s: dict, result: dict, out: Path) -> None:

@@ -126,6 +126,20 @@ def confusion_matrix(true: np.ndarray, predicted: np.ndarray, n_classes: int) ->
     return matrix
 
 
+def classification_report(true: np.ndarray, predicted: np.ndarray, n_classes: int) -> dict:
+    """Accuracy, per-class recall (None for a class absent from ``true``) and the confusion
+    matrix (rows true, columns predicted) as plain data."""
+    matrix = confusion_matrix(true, predicted, n_classes)
+    rows = matrix.sum(axis=1)
+    return {
+        "accuracy": float(np.trace(matrix) / max(matrix.sum(), 1)),
+        "per_class_recall": [
+            float(matrix[c, c] / rows[c]) if rows[c] else None for c in range(n_classes)
+        ],
+        "confusion_matrix": matrix.tolist(),
+    }
+
+
 RELIABILITY_BINS = (0.0, 0.01, 0.03, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
 """Probability bin edges of :func:`reliability` (fine at the low end, where most points lie)."""
 

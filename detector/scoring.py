@@ -1,6 +1,6 @@
 """Point clouds in, damage scores out: the public scorer behind ``detector.load().score``.
 
-A :class:`Detector` holds two networks:
+A :class:`Detector` holds these networks:
 
 * the thesis's multi-output PointNet (:class:`detector.model.PointNet`) on the whole cloud,
   normalised to unit size: the component's class, and the thesis's reconstruction score
@@ -9,7 +9,10 @@ A :class:`Detector` holds two networks:
   point is taken into the frame of its nearest patch and its residual is how far (metres) it
   lies below the reconstructed surface there;
 * the point head (:class:`detector.point_head.PointHead`): from a point's residual, its place
-  in the patch and a summary of the patch, the probability that the point lies on damage.
+  in the patch and a summary of the patch, the probability that the point lies on damage;
+* optionally the shape head (:class:`detector.shape_head.ShapeHead`): the component's class
+  from the raw cloud's metric descriptors (:mod:`detector.descriptors`); where present it
+  gives ``label`` and ``class_probs`` in place of the PointNet's softmax.
 
 The cloud's anomaly score is the sigmoid of the mean of its ``top_k`` highest point logits, so
 a small crater is not averaged away by a large clean skin.
@@ -30,6 +33,7 @@ from torch import nn
 
 from detector.chamfer import chamfer_distance
 from detector.constants import MIN_POINTS
+from detector.descriptors import descriptors_batch
 from detector.model import LABELS, PointNet, PointNetConfig, normalize_clouds
 from detector.patch_model import PatchAE, PatchAEConfig, surface_height
 from detector.patches import (
@@ -40,6 +44,7 @@ from detector.patches import (
     to_patch_frame,
 )
 from detector.point_head import PointHead, PointHeadConfig, point_features
+from detector.shape_head import ShapeHead, ShapeHeadConfig
 
 MAX_COORDINATE = 1e6
 """Largest accepted coordinate magnitude, metres: far beyond any scan, and small enough that
@@ -74,14 +79,20 @@ class ModelConfig:
     patch_ae: PatchAEConfig = field(default_factory=PatchAEConfig)
     point_head: PointHeadConfig = field(default_factory=PointHeadConfig)
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    shape_head: ShapeHeadConfig | None = None
+    """The metric-scale classification head (:mod:`detector.shape_head`); without one the
+    PointNet's softmax is the class."""
 
     def to_dict(self) -> dict:
-        return {
+        out = {
             "classifier": self.classifier.to_dict(),
             "patch_ae": self.patch_ae.to_dict(),
             "point_head": self.point_head.to_dict(),
             "scoring": {**asdict(self.scoring), "patches": asdict(self.scoring.patches)},
         }
+        if self.shape_head is not None:
+            out["shape_head"] = self.shape_head.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> ModelConfig:
@@ -92,6 +103,9 @@ class ModelConfig:
             patch_ae=PatchAEConfig.from_dict(data["patch_ae"]),
             point_head=PointHeadConfig.from_dict(data["point_head"]),
             scoring=ScoringConfig(**scoring),
+            shape_head=(
+                ShapeHeadConfig.from_dict(data["shape_head"]) if "shape_head" in data else None
+            ),
         )
 
 
@@ -102,7 +116,10 @@ class DamageScore:
     label: int
     """Predicted component class (index into :data:`detector.model.LABELS`); -1 if not asked."""
     class_probs: np.ndarray = field(repr=False)
-    """(4,) softmax probabilities over cone, cube, cylinder, pyramid."""
+    """(4,) probabilities over cone, cube, cylinder, pyramid: the shape head's where the
+    detector has one, else the PointNet's softmax."""
+    pointnet_probs: np.ndarray = field(repr=False)
+    """(4,) the thesis PointNet's softmax (its confidence is the Ch. 5.1 Z-score's input)."""
     score: float
     """Anomaly score in (0, 1): sigmoid of the mean of the ``top_k`` largest point logits."""
     is_damaged: bool
@@ -120,7 +137,7 @@ class DamageScore:
 
 
 class DetectorNet(nn.Module):
-    """The two networks of a detector, as one module (one state dict, one checkpoint)."""
+    """The networks of a detector, as one module (one state dict, one checkpoint)."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -128,6 +145,7 @@ class DetectorNet(nn.Module):
         self.classifier = PointNet(config.classifier)
         self.patch_ae = PatchAE(config.patch_ae)
         self.point_head = PointHead(config.point_head)
+        self.shape_head = ShapeHead(config.shape_head) if config.shape_head else None
 
 
 def canonical_resample(points: np.ndarray, n_points: int) -> np.ndarray:
@@ -266,9 +284,9 @@ class Detector:
         """Score clouds of any sizes together: the resampled clouds go through the networks as
         one batch, then every return of each cloud is scored against its own patches.
 
-        ``classify=False`` skips the classifier and the thesis's Chamfer score (about a third
-        of the time), for callers that need only the damage scores: ``label`` is then -1 and
-        ``class_probs`` and ``reconstruction_score`` are NaN.
+        ``classify=False`` skips the classifier, the shape head and the thesis's Chamfer score
+        (about a third of the time), for callers that need only the damage scores: ``label`` is
+        then -1 and ``class_probs``, ``pointnet_probs`` and ``reconstruction_score`` are NaN.
         """
         if len(clouds) == 0:
             return []
@@ -277,13 +295,15 @@ class Detector:
         sampled = torch.from_numpy(np.stack([canonical_resample(a, n) for a in arrays]))
         sampled = sampled.to(self.device)
         probs = np.full((len(arrays), len(LABELS)), np.nan, dtype=np.float32)
-        recon = np.full(len(arrays), np.nan)
+        pointnet_probs, recon = probs, np.full(len(arrays), np.nan)
         if classify:
             normalized = classifier_input(sampled, self.net.config.classifier.n_points)
             out = self.net.classifier(normalized)
-            probs = torch.softmax(out.logits, dim=-1).cpu().numpy()
+            probs = pointnet_probs = torch.softmax(out.logits, dim=-1).cpu().numpy()
             if out.reconstruction is not None and self.config.reconstruction_score:
                 recon = chamfer_distance(normalized, out.reconstruction).cpu().numpy()
+            if self.net.shape_head is not None:
+                probs = self._shape_probs(arrays, out.global_feature)
         patches, heights = patch_surfaces(self.net, sampled, self.config.patches)
         results = []
         for i, a in enumerate(arrays):
@@ -302,6 +322,7 @@ class Detector:
                 DamageScore(
                     label=int(probs[i].argmax()) if classify else -1,
                     class_probs=probs[i],
+                    pointnet_probs=pointnet_probs[i],
                     score=score,
                     is_damaged=score > self.threshold,
                     point_scores=_sigmoid(point_logits).astype(np.float32),
@@ -310,6 +331,14 @@ class Detector:
                 )
             )
         return results
+
+    def _shape_probs(self, arrays: list[np.ndarray], global_feature: torch.Tensor) -> np.ndarray:
+        """(B, 4) class probabilities of the shape head from the raw clouds' descriptors."""
+        head = self.net.shape_head
+        assert head is not None
+        desc = torch.from_numpy(descriptors_batch(arrays, head.config.descriptors))
+        logits = head(head.inputs(desc.to(self.device), global_feature))
+        return torch.softmax(logits, dim=-1).cpu().numpy()
 
 
 def _sigmoid(x: np.ndarray | float) -> np.ndarray:

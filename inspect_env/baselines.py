@@ -112,8 +112,9 @@ def score_segments(detector, config: BaselineConfig, show_progress: bool = True)
                 out["point_mask"].append(on_damage)
                 z = np.nan
                 if stats:
-                    confidence = np.array([result.class_probs.max()])
-                    z = float(zscore_confidence(confidence, np.array([result.label]), stats)[0])
+                    probs = result.pointnet_probs  # the thesis PointNet's, as in Ch. 5.1
+                    confidence, pred = np.array([probs.max()]), np.array([probs.argmax()])
+                    z = float(zscore_confidence(confidence, pred, stats)[0])
                 component = station.components[cid]
                 points = scan.points_sensor[mine].astype(np.float64)
                 for pose, (rotation, position) in poses.items():

@@ -1,0 +1,112 @@
+"""Classification head at metric scale: the component class from a segment's metric
+descriptors (:mod:`detector.descriptors`), optionally with the thesis PointNet's global feature.
+
+The PointNet sees clouds normalised to unit size and so cannot tell a large cylinder seen
+close up from a flat panel; the descriptors keep the extents and curvatures in metres. The
+head is a small MLP; its input standardisation (mean and scale of every input on the training
+data) is part of its state dict, so a checkpoint carries all of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from detector.descriptors import N_DESCRIPTORS, DescriptorConfig
+from detector.patch_model import TupleFields, mlp
+from detector.validation import check_bool, check_int
+
+
+@dataclass(frozen=True)
+class ShapeHeadConfig(TupleFields):
+    """Shape of the classification head (validated)."""
+
+    widths: tuple[int, ...] = (64, 64)
+    """Hidden layer widths."""
+    use_global_feature: bool = False
+    """Also feed the PointNet's max-pooled global feature (width ``global_dim``)."""
+    global_dim: int = 512
+    """Width of that feature (the classifier's ``feature_dim``); ignored when not used."""
+    n_classes: int = 4
+    descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
+
+    def __post_init__(self) -> None:
+        if not self.widths or min(self.widths) < 1:
+            raise ValueError(f"ShapeHeadConfig.widths must be positive ints, got {self.widths}")
+        check_bool("ShapeHeadConfig", "use_global_feature", self.use_global_feature)
+        check_int("ShapeHeadConfig", "global_dim", self.global_dim, 1)
+        check_int("ShapeHeadConfig", "n_classes", self.n_classes, 2)
+        if not isinstance(self.descriptors, DescriptorConfig):
+            raise ValueError(
+                "ShapeHeadConfig.descriptors must be a DescriptorConfig, "
+                f"got {type(self.descriptors).__name__}"
+            )
+
+    @property
+    def n_inputs(self) -> int:
+        return N_DESCRIPTORS + (self.global_dim if self.use_global_feature else 0)
+
+    def to_dict(self) -> dict:
+        return {**super().to_dict(), "descriptors": asdict(self.descriptors)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ShapeHeadConfig:
+        data = dict(data)
+        data["descriptors"] = DescriptorConfig(**data.get("descriptors", {}))
+        data["widths"] = tuple(data["widths"])
+        return cls(**data)
+
+
+class ShapeHead(nn.Module):
+    """Class logits (B, n_classes) from descriptors (B, D) [and global features (B, F)]."""
+
+    input_mean: torch.Tensor
+    input_scale: torch.Tensor
+
+    def __init__(self, config: ShapeHeadConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or ShapeHeadConfig()
+        self.register_buffer("input_mean", torch.zeros(config.n_inputs))
+        self.register_buffer("input_scale", torch.ones(config.n_inputs))
+        self.net = nn.Sequential(
+            mlp([config.n_inputs, *config.widths], norm=False),
+            nn.Linear(config.widths[-1], config.n_classes),
+        )
+
+    def set_standardisation(self, inputs: np.ndarray) -> None:
+        """Centre and scale every input by its mean and standard deviation over ``inputs``."""
+        x = torch.as_tensor(np.asarray(inputs, dtype=np.float32))
+        if x.ndim != 2 or x.shape[1] != self.config.n_inputs:
+            raise ValueError(
+                f"inputs must have shape (n, {self.config.n_inputs}), got {tuple(x.shape)}"
+            )
+        self.input_mean.copy_(x.mean(dim=0))
+        self.input_scale.copy_(x.std(dim=0).clamp_min(1e-6))
+
+    def inputs(
+        self, descriptors: torch.Tensor, global_feature: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The head's input rows (B, n_inputs), before standardisation."""
+        if descriptors.ndim != 2 or descriptors.shape[1] != N_DESCRIPTORS:
+            raise ValueError(
+                f"descriptors must have shape (B, {N_DESCRIPTORS}), got {tuple(descriptors.shape)}"
+            )
+        if not self.config.use_global_feature:
+            return descriptors
+        if global_feature is None or global_feature.shape != (
+            len(descriptors),
+            self.config.global_dim,
+        ):
+            shape = None if global_feature is None else tuple(global_feature.shape)
+            raise ValueError(
+                f"global_feature must have shape ({len(descriptors)}, {self.config.global_dim}) "
+                f"for this head, got {shape}"
+            )
+        return torch.cat([descriptors, global_feature], dim=1)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        """Logits of input rows (B, n_inputs) from :meth:`inputs`."""
+        return self.net((inputs - self.input_mean) / self.input_scale)

@@ -1,0 +1,228 @@
+"""Training the metric-scale classification head (:mod:`detector.shape_head`) on top of a
+trained detector, whose networks stay frozen (its damage scores do not change).
+
+``python -m detector train-classifier --data D1 --data D2 --out OUT`` computes every
+segment's descriptors and the frozen PointNet's global feature, holds out the last
+``val_fraction`` of each dataset (its last stations) for validation, trains one head on the
+descriptors alone and one on the descriptors with the global feature, keeps the one with the
+higher validation accuracy, refits that choice on all the rows (training and validation),
+and writes the detector with the refitted head to ``OUT/detector.pt`` with
+``OUT/report.json`` (both candidates' validation accuracy and confusion matrix).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from detector.descriptors import descriptors_batch
+from detector.metrics import classification_report
+from detector.scoring import Detector, DetectorNet, canonical_resample, classifier_input
+from detector.shape_head import ShapeHead, ShapeHeadConfig
+from detector.validation import check_bool, check_finite_fields, check_int
+
+
+@dataclass(frozen=True)
+class ClassifierTrainConfig:
+    """Settings of :func:`train_shape_head` (validated)."""
+
+    epochs: int = 150
+    batch_size: int = 256
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.2
+    """Share of each dataset's records, taken from its end (its last stations), held out."""
+    seed: int = 0
+    refit: bool = True
+    """Retrain the chosen head on training and validation rows together before writing it."""
+    head: ShapeHeadConfig = field(default_factory=ShapeHeadConfig)
+
+    def __post_init__(self) -> None:
+        check_finite_fields(self)
+        for name in ("epochs", "batch_size"):
+            check_int("ClassifierTrainConfig", name, getattr(self, name), 1)
+        for name in ("learning_rate", "weight_decay"):
+            if getattr(self, name) < 0 or (name == "learning_rate" and self.learning_rate == 0):
+                raise ValueError(
+                    f"ClassifierTrainConfig.{name} must be "
+                    f"{'> 0' if name == 'learning_rate' else '>= 0'}, got {getattr(self, name)!r}"
+                )
+        check_bool("ClassifierTrainConfig", "refit", self.refit)
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(
+                f"ClassifierTrainConfig.val_fraction must be in (0, 1), got {self.val_fraction!r}"
+            )
+
+
+@dataclass(frozen=True)
+class Features:
+    """What the head learns from, one row per segment."""
+
+    descriptors: np.ndarray
+    """(n, N_DESCRIPTORS) float32."""
+    global_feature: np.ndarray
+    """(n, F) float32: the frozen PointNet's max-pooled feature."""
+    labels: np.ndarray
+    """(n,) int64 class index."""
+
+    @classmethod
+    def concat(cls, parts: Sequence[Features]) -> Features:
+        """The rows of ``parts``, in order."""
+        return cls(
+            *(
+                np.concatenate([getattr(p, name) for p in parts])
+                for name in ("descriptors", "global_feature", "labels")
+            )
+        )
+
+
+@torch.inference_mode()
+def global_features(detector: Detector, clouds: Sequence[np.ndarray]) -> np.ndarray:
+    """(B, F) PointNet global features of clouds, computed as :meth:`Detector.score_batch` does."""
+    n = detector.config.n_points
+    sampled = torch.from_numpy(np.stack([canonical_resample(np.asarray(c), n) for c in clouds]))
+    normalized = classifier_input(
+        sampled.to(detector.device), detector.net.config.classifier.n_points
+    )
+    return detector.net.classifier(normalized).global_feature.cpu().numpy()
+
+
+def dataset_features(
+    detector: Detector, dataset, config: ShapeHeadConfig, batch: int = 64
+) -> Features:
+    """:class:`Features` of every record of ``dataset`` (an ``inspect-clouds`` dataset)."""
+    desc, glob = [], []
+    for start in range(0, len(dataset), batch):
+        clouds = [dataset[i].points for i in range(start, min(start + batch, len(dataset)))]
+        desc.append(descriptors_batch(clouds, config.descriptors))
+        glob.append(global_features(detector, clouds))
+    return Features(
+        np.concatenate(desc), np.concatenate(glob), np.asarray(dataset.labels, dtype=np.int64)
+    )
+
+
+def tail_split(sizes: Sequence[int], val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Train and validation indices into the concatenation of datasets of ``sizes``: the last
+    ``val_fraction`` of each dataset validates."""
+    train, val, offset = [], [], 0
+    for n in sizes:
+        n_val = max(1, int(round(n * val_fraction)))
+        train.append(np.arange(offset, offset + n - n_val))
+        val.append(np.arange(offset + n - n_val, offset + n))
+        offset += n
+    return np.concatenate(train), np.concatenate(val)
+
+
+def _inputs(features: Features, rows: np.ndarray, head: ShapeHead) -> torch.Tensor:
+    glob = torch.from_numpy(features.global_feature[rows])
+    return head.inputs(torch.from_numpy(features.descriptors[rows]), glob)
+
+
+def train_shape_head(
+    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig
+) -> ShapeHead:
+    """A head trained on rows ``train_idx`` of ``features`` with Adam and cross-entropy
+    (each class weighted by the inverse of its share); deterministic under ``config.seed``."""
+    torch.manual_seed(config.seed)
+    head = ShapeHead(config.head)
+    x = _inputs(features, train_idx, head)
+    y = torch.from_numpy(features.labels[train_idx])
+    head.set_standardisation(x.numpy())
+    counts = torch.bincount(y, minlength=config.head.n_classes).float().clamp_min(1)
+    loss_fn = torch.nn.CrossEntropyLoss(weight=counts.sum() / counts / config.head.n_classes)
+    optimizer = torch.optim.AdamW(
+        head.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.epochs)
+    generator = torch.Generator().manual_seed(config.seed)
+    head.train()
+    for _ in range(config.epochs):
+        order = torch.randperm(len(y), generator=generator)
+        for start in range(0, len(y), config.batch_size):
+            batch = order[start : start + config.batch_size]
+            loss = loss_fn(head(x[batch]), y[batch])
+            if not math.isfinite(float(loss.detach())):
+                raise ValueError("the classification loss is not finite; check the features")
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        schedule.step()
+    return head.eval()
+
+
+@torch.inference_mode()
+def head_report(head: ShapeHead, features: Features, rows: np.ndarray) -> dict:
+    """Accuracy, per-class recall and the confusion matrix of ``head`` on ``rows``."""
+    pred = head(_inputs(features, rows, head)).argmax(dim=1).numpy()
+    return classification_report(features.labels[rows], pred, head.config.n_classes)
+
+
+def choose_head(
+    features: Features, sizes: Sequence[int], config: ClassifierTrainConfig
+) -> tuple[ShapeHead, dict]:
+    """Train a descriptors-only head and one with the global feature; keep the better on the
+    validation split. Returns the head and a report of both candidates."""
+    train_idx, val_idx = tail_split(sizes, config.val_fraction)
+    candidates, report = {}, {}
+    for name, use in (("descriptors", False), ("descriptors+global", True)):
+        head_config = replace(
+            config.head, use_global_feature=use, global_dim=features.global_feature.shape[1]
+        )
+        head = train_shape_head(features, train_idx, replace(config, head=head_config))
+        candidates[name] = head
+        report[name] = {
+            "train": head_report(head, features, train_idx),
+            "validation": head_report(head, features, val_idx),
+        }
+    chosen = max(report, key=lambda k: report[k]["validation"]["accuracy"])
+    summary = {
+        "chosen": chosen,
+        "candidates": report,
+        "n_train": int(len(train_idx)),
+        "n_validation": int(len(val_idx)),
+        "config": {**asdict(config), "head": candidates[chosen].config.to_dict()},
+    }
+    return candidates[chosen], summary
+
+
+def with_head(detector: Detector, head: ShapeHead) -> Detector:
+    """A detector with ``detector``'s damage networks and classifier and ``head`` as its shape
+    head (replacing any it had)."""
+    net = DetectorNet(replace(detector.net.config, shape_head=head.config))
+    state = {k: v for k, v in detector.net.state_dict().items() if not k.startswith("shape_head.")}
+    net.load_state_dict(state | {f"shape_head.{k}": v for k, v in head.state_dict().items()})
+    return Detector(
+        net.to(detector.device), detector.threshold, detector.thresholds, detector.metadata
+    )
+
+
+def train_classifier(
+    detector: Detector, data: Sequence[str | Path], out: str | Path, config: ClassifierTrainConfig
+) -> Path:
+    """Train and choose the head on datasets ``data``; write ``out/detector.pt`` and
+    ``out/report.json``. Returns the checkpoint path."""
+    from detector.checkpoint import save_detector
+    from detector.dataset import Dataset
+
+    if not data:
+        raise ValueError("data: need at least one dataset folder")
+    datasets = [Dataset(d) for d in data]
+    features = Features.concat([dataset_features(detector, ds, config.head) for ds in datasets])
+    head, summary = choose_head(features, [len(ds) for ds in datasets], config)
+    if config.refit:
+        rows = np.arange(len(features.labels))
+        head = train_shape_head(features, rows, replace(config, head=head.config))
+    summary |= {"data": [str(d) for d in data], "refit_on_all_rows": config.refit}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(summary, indent=2) + "\n")
+    keys = ("chosen", "data", "n_train", "n_validation", "refit_on_all_rows")
+    metadata = {k: v for k, v in detector.metadata.items() if k != "path"}
+    metadata["shape_head"] = {k: summary[k] for k in keys}
+    return save_detector(out / "detector.pt", with_head(detector, head), metadata)
