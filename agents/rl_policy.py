@@ -16,7 +16,7 @@ SHIPPED = assets.path("agents", "ppo.zip")
 
 
 class SB3Policy:
-    """Acts with a saved PPO or DQN model, deterministically.
+    """Acts with a saved PPO or DQN model, deterministically, in either action mode.
 
     Models trained on :class:`agents.features.ViewpointFeatures` (observation key
     ``"viewpoints"``) get the features computed here; others act on the raw observation.
@@ -64,6 +64,8 @@ class SB3Policy:
             assert self._features is not None, "call reset(env) before act(obs)"
             x = self._features.observation(obs)
         action, _ = self.model.predict(x, deterministic=True)
+        if isinstance(self.model.action_space, gym.spaces.Box):  # action_mode="joint"
+            return np.asarray(action, dtype=self.model.action_space.dtype)
         return int(np.asarray(action).item())
 
     def observe(self, obs: Observation, info: dict) -> None:

@@ -1,5 +1,7 @@
 """Training with stable-baselines3 runs, checkpoints, resumes; the trained policy acts."""
 
+from dataclasses import replace
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -108,6 +110,18 @@ def test_dqn_trains_on_the_discrete_mode(tmp_path, torch_one_thread):
     obs, _ = env.reset(seed=1)
     policy.reset(env, seed=1)
     assert env.action_space.contains(np.int64(policy.act(obs)))
+    env.close()
+
+
+def test_ppo_trains_and_acts_in_joint_mode(tmp_path, torch_one_thread):
+    config = _config(tmp_path, timesteps=64)
+    joint = {**ENV, "action_mode": "joint"}
+    final = train(replace(config, arch="mlp", env_kwargs=joint), progress=False)
+    policy = SB3Policy.load(str(final))
+    env = gym.make("InspectStation-v1", detector="oracle", **joint)
+    record = run_episode(env, policy, seed=1)
+    assert record.scans == ENV["scan_budget"]
+    assert all(env.action_space.contains(np.asarray(s.action, np.float32)) for s in record.steps)
     env.close()
 
 
