@@ -10,7 +10,7 @@ import experiments.thesis.simple_objects as so
 from detector.dataset import LABELS, Dataset
 from detector.model import PointNet
 from experiments.thesis.__main__ import main
-from experiments.thesis.reproduce import ThesisConfig, reproduce
+from experiments.thesis.reproduce import NOTES_HEADING, ThesisConfig, reproduce
 from experiments.thesis.simple_objects import (
     STYLES,
     SimpleObjectsConfig,
@@ -20,6 +20,7 @@ from experiments.thesis.simple_objects import (
     simple_object_cloud,
 )
 from experiments.thesis.training import original_config, predict_pointnet, tuned_config
+from inspect_env.shapes import signed_distance
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -134,8 +135,11 @@ def test_reproduction_writes_every_table(tmp_path):
     text = (tmp_path / "README.md").read_text()
     assert "| mixed |" in text and "97.8%" in text and "Ch. 6 tuned" in text
     assert (tmp_path / "results.png").stat().st_size > 0 and "results.png" in text
+    notes = f"{NOTES_HEADING}\n\nhand-written, with its own commands\n"
+    (tmp_path / "README.md").write_text(text + notes)
     again = reproduce(tmp_path, config, chapter4=False)  # Ch. 5-6 only, Ch. 4 kept
     assert again["ch4"] == results["ch4"]
+    assert (tmp_path / "README.md").read_text().endswith(notes)  # the notes survive a rerun
 
 
 def test_damaged_and_normal_test_clouds_are_drawn_alike():
@@ -148,8 +152,20 @@ def test_damaged_and_normal_test_clouds_are_drawn_alike():
         assert a.source == STYLES.index("random") and b.source == STYLES.index("damaged")
         # both are partial slices of the same 2 m object in its own frame
         for cloud in (a.points, b.points):
-            assert np.all(np.abs(cloud) <= 1.0 + 1e-6) and np.ptp(cloud, axis=0).min() < 1.99
+            assert np.abs(cloud.mean(0)).max() < 1.5 and np.ptp(cloud, axis=0).min() < 2.0
     assert not any(a.damaged for a in normal) and all(b.damaged for b in damaged)
+
+
+def test_damage_is_the_node_groups_outward_offset():
+    """Thesis 3.2: offset = ramp(F1) x normal, so damaged points lie on or outside the object
+    (raised, with pits back down to the nominal surface), never inside it."""
+    for shape in LABELS:
+        normal = simple_object_cloud(shape, "random", np.random.default_rng(8), 512).points
+        damaged = simple_object_cloud(shape, "damaged", np.random.default_rng(8), 512).points
+        size = so.SIMPLE_SIZES[shape]
+        assert np.abs(signed_distance(shape, size, normal)).max() < 2e-3  # faceted mesh
+        outside = signed_distance(shape, size, damaged)
+        assert outside.min() > -2e-3 and outside.max() > 0.01
 
 
 def test_models_see_the_thesis_coordinates():

@@ -32,6 +32,12 @@ def main(argv: list[str] | None = None) -> int:
         help="training clouds per object",
     )
     thesis.add_argument("--epochs", type=int, default=ThesisConfig.classifier_epochs)
+    thesis.add_argument(
+        "--ae-points",
+        type=int,
+        default=ThesisConfig.autoencoder_points,
+        help="points the multi-output models reconstruct",
+    )
     thesis.add_argument("--seed", type=int, default=ThesisConfig.seed)
     thesis.add_argument(
         "--threads", type=int, default=2, help="torch CPU threads (1 when other jobs share cores)"
@@ -62,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                 train_per_object=args.per_object,
                 classifier_epochs=args.epochs,
                 autoencoder_epochs=args.epochs,
+                autoencoder_points=args.ae_points,
                 seed=args.seed,
                 normalize=args.normalize,
             )

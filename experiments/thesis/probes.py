@@ -36,6 +36,7 @@ from experiments.thesis.simple_objects import (
     THESIS_DAMAGE_DEPTH_FRACTION,
     random_slice,
     simple_object_cloud,
+    thesis_raised_vertices,
 )
 from experiments.thesis.training import fit_pointnet, predict_pointnet, tuned_config
 from inspect_env.damage import DamageConfig, damage_whole_object
@@ -67,12 +68,9 @@ def paired_slice(
     """
     mesh = primitive_mesh(shape, SIMPLE_SIZES[shape], edge=0.5)
     damaged, crater = damage_whole_object(mesh, rng, DamageConfig(), max_depth_fraction=depth)
-    assert damaged.nominal_vertices is not None and damaged.vertex_normals is not None
+    assert damaged.nominal_vertices is not None  # damage_mesh always records them
     faces = damaged.mesh.faces
-    vertices = damaged.mesh.vertices
-    if raised:
-        offset = crater.depth_scale - damaged.vertex_displacement
-        vertices = damaged.nominal_vertices + offset[:, None] * damaged.vertex_normals
+    vertices = thesis_raised_vertices(damaged, crater) if raised else damaged.mesh.vertices
     nominal_mesh = trimesh.Trimesh(damaged.nominal_vertices, faces, process=False)
     nominal, face, bary = sample_surface(nominal_mesh, DENSE_POINTS, rng)
     moved = np.einsum("nk,nkd->nd", bary, vertices[faces[face]])

@@ -69,7 +69,7 @@ def _data(out: Path, style: str, per_object: int, seed: int, n_points: int) -> D
     config = SimpleObjectsConfig(style=style, per_object=per_object, n_points=n_points, seed=seed)
     name = f"{style}-{per_object}-{seed}"
     if style == "damaged":
-        name += f"-depth{config.damage_depth_fraction}"
+        name += f"-depth{config.damage_depth_fraction}-raised"
     return generate_simple_objects(out / "data" / name, config)
 
 
@@ -171,16 +171,37 @@ def reproduce(
     return results
 
 
+def _command(config: dict) -> str:
+    """The command line that reruns ``config`` (its non-default options)."""
+    default = asdict(ThesisConfig())
+    flags = {
+        "train_per_object": "--per-object",
+        "classifier_epochs": "--epochs",
+        "autoencoder_points": "--ae-points",
+        "seed": "--seed",
+    }
+    line = "python -m experiments.thesis reproduce --out docs/thesis-reproduction"
+    for key, flag in flags.items():
+        if config.get(key, default[key]) != default[key]:
+            line += f" {flag} {config[key]}"
+    return line + (" --normalize" if config.get("normalize") else "")
+
+
+NOTES_HEADING = "## Why the direction was wrong"
+"""A rerun keeps the README from this heading on (hand-written notes with their own commands)."""
+
+
 def _write(out: Path, results: dict) -> None:
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    readme = out / "README.md"
+    earlier = readme.read_text() if readme.exists() else ""
+    notes = earlier[earlier.index(NOTES_HEADING) :] if NOTES_HEADING in earlier else ""
     c = results["config"]
     ch4 = results["ch4"]
     lines = [
         "# Thesis reproduction: Simple Objects",
         "",
-        "Written by `python -m experiments.thesis reproduce --out docs/thesis-reproduction`. "
-        "Sizes (thesis "
-        "in brackets): "
+        f"Written by `{_command(c)}`. Sizes (thesis in brackets): "
         f"{c['train_per_object']} training clouds per object and style (2,000 random), "
         f"{c['test_per_object']} random test clouds per object (1,000), "
         f"{c['damaged_per_object']} damaged random clouds per object (616 kept of 1,000), "
@@ -235,7 +256,7 @@ def _write(out: Path, results: dict) -> None:
         "",
     ]
     lines += ["![ours beside the thesis](results.png)", ""]
-    (out / "README.md").write_text("\n".join(lines))
+    readme.write_text("\n".join(lines) + ("\n" + notes if notes else ""))
     _plot(out, results)
 
 

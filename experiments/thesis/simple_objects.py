@@ -15,9 +15,10 @@ style          what it is
 ``random``     a random slice: the cloud's bounding box rotated by roll/pitch/yaw uniform in
                0-180 deg about its centre and shifted by 0.1-0.9 of each extent in a random
                direction; the points inside are kept (3.1.4)
-``damaged``    ``random`` slices of whole-object damaged meshes (3.2); a slice counts as damaged
-               when at least ``DAMAGED_MIN_POINTS`` of its points lie on damage, which replaces
-               the thesis's visual check
+``damaged``    ``random`` slices of whole-object damaged meshes (3.2, the node group's outward
+               offset, :func:`thesis_raised_vertices`); a slice counts as damaged when at
+               least ``DAMAGED_MIN_POINTS`` of its points lie in the pits, which replaces the
+               thesis's visual check
 =============  ==========================================================================
 
 Every cloud is resampled to ``n_points`` (without replacement when it has enough points). Cloud
@@ -31,12 +32,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from detector.dataset import LABELS, CloudRecord, Dataset, DatasetWriter, resume_range
 from detector.validation import check_finite_fields
-from inspect_env.damage import DamageConfig, damage_whole_object
+from inspect_env.damage import Crater, DamageConfig, DamagedMesh, damage_whole_object
 from inspect_env.progress import progress
 from inspect_env.shapes import primitive_mesh, sample_surface
 
@@ -107,6 +109,22 @@ class SimpleObjectsConfig:
             )
 
 
+def thesis_raised_vertices(damaged: DamagedMesh, crater: Crater) -> np.ndarray:
+    """Vertices of the thesis's node group read literally (thesis 3.2, Fig. 3-11 - 3-13).
+
+    Its Set Position offset is ``ramp(F1) x normal`` with a ramp from 0 at the Voronoi feature
+    points up to the value slider: outward, zero at the feature points and the full depth
+    between them, so the surface is raised with pits back down to the nominal one.
+    :func:`inspect_env.damage.damage_whole_object` digs the same pits inward from the nominal
+    surface instead (``depth_scale x ramp`` inward); this is its pattern shifted outward by
+    ``depth_scale``.
+    """
+    if damaged.nominal_vertices is None or damaged.vertex_normals is None:
+        raise ValueError("damaged: needs nominal vertices and normals (from damage_mesh)")
+    offset = crater.depth_scale - damaged.vertex_displacement
+    return damaged.nominal_vertices + offset[:, None] * damaged.vertex_normals
+
+
 def hidden_point_removal(points: np.ndarray, camera: np.ndarray, radius: float) -> np.ndarray:
     """Indices of the points visible from ``camera`` (Katz et al. 2007, as Open3D's).
 
@@ -171,10 +189,12 @@ def simple_object_cloud(
     label, source = LABELS.index(shape), STYLES.index(style)
     displacement = None
     if style == "damaged":
-        damaged, _ = damage_whole_object(
+        damaged, crater = damage_whole_object(
             mesh, rng, DamageConfig(), max_depth_fraction=damage_depth_fraction
         )
-        mesh, vertex_disp = damaged.mesh, damaged.vertex_displacement
+        raised = thesis_raised_vertices(damaged, crater)
+        mesh = trimesh.Trimesh(raised, damaged.mesh.faces, process=False)
+        vertex_disp = damaged.vertex_displacement
     points, faces, bary = sample_surface(mesh, DENSE_POINTS, rng)
     if style == "damaged":
         displacement = np.einsum("nk,nk->n", bary, vertex_disp[mesh.faces[faces]])
