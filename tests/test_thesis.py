@@ -138,7 +138,7 @@ def test_reproduction_writes_every_table(tmp_path):
     notes = f"{NOTES_HEADING}\n\nhand-written, with its own commands\n"
     (tmp_path / "README.md").write_text(text + notes)
     again = reproduce(tmp_path, config, chapter4=False)  # Ch. 5-6 only, Ch. 4 kept
-    assert again["ch4"] == results["ch4"]
+    assert again["ch4"] == results["ch4"] and again["ch4_config"] == results["config"]
     assert (tmp_path / "README.md").read_text().endswith(notes)  # the notes survive a rerun
 
 

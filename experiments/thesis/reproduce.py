@@ -100,7 +100,9 @@ def reproduce(
     test_clouds, test_labels = _clouds(test), np.asarray(test.labels)
     results: dict = {"config": asdict(config), "ch4": {}}
     if not chapter4:
-        results["ch4"] = json.loads(earlier.read_text())["ch4"]
+        kept = json.loads(earlier.read_text())
+        results["ch4"] = kept["ch4"]
+        results["ch4_config"] = kept.get("ch4_config", kept["config"])
 
     classifiers = {}
     for style in ("full", "targeted", "random", "mixed") if chapter4 else ("random",):
@@ -184,7 +186,7 @@ def _command(config: dict) -> str:
     for key, flag in flags.items():
         if config.get(key, default[key]) != default[key]:
             line += f" {flag} {config[key]}"
-    return line + (" --normalize" if config.get("normalize") else "")
+    return line + (" --normalize" if config.get("normalize", True) else "")  # old runs scaled
 
 
 NOTES_HEADING = "## Why the direction was wrong"
@@ -211,6 +213,18 @@ def _write(out: Path, results: dict) -> None:
         "",
         "## Ch. 4: training style vs classification accuracy on random partial scans",
         "",
+    ]
+    kept = results.get("ch4_config", c)
+    if kept != c:
+        lines += [
+            f"Kept from an earlier run (`{_command(kept)}`; "
+            f"{kept['train_per_object']} clouds per object and style, "
+            f"{kept['classifier_epochs']} epochs, "
+            + ("unit-size clouds" if kept.get("normalize", True) else "the objects' coordinates")
+            + "); this run trained only Ch. 5-6 (`--skip-ch4`).",
+            "",
+        ]
+    lines += [
         "| trained on | ours | thesis |",
         "| --- | --- | --- |",
     ]
