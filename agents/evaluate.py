@@ -15,7 +15,7 @@ from tqdm import tqdm
 from agents.episode import EpisodeRecord, run_episode
 from agents.metrics import METRIC_NAMES, EpisodeMetrics, detection_curves, episode_metrics
 from agents.pool import HELD_OUT_SEED, VALIDATION_SEED, StationPool, pool_layouts
-from agents.stats import Summary, summarize
+from agents.stats import Summary, finite_mean, summarize
 from detector.parallel import RayConfig, ordered_map, preflight, ray_session
 
 TABLE_METRICS: tuple[tuple[str, str], ...] = (
@@ -204,14 +204,21 @@ class EpisodeRunner:
         self, policy: int, seed: int, layout: int | None
     ) -> tuple[EpisodeRecord, EpisodeMetrics]:
         """One episode of policy number ``policy`` and its metrics."""
-        env = self.env
-        options = None if layout is None else {"layout_index": layout}
-        record = run_episode(env, self.policies[policy], seed, options=options)
-        damaged = {site.component for site in env.unwrapped.station.sites}
-        return record, episode_metrics(record, damaged)
+        return run_scored_episode(self.env, self.policies[policy], seed, layout)
 
     def close(self) -> None:
         self.env.close()
+
+
+def run_scored_episode(
+    env, policy, seed: int, layout: int | None = None
+) -> tuple[EpisodeRecord, EpisodeMetrics]:
+    """One episode of ``policy`` on ``env`` (a pool's layout ``layout``, or the env's own
+    station when None) from reset seed ``seed``, and its metrics."""
+    options = None if layout is None else {"layout_index": layout}
+    record = run_episode(env, policy, seed, options=options)
+    damaged = {site.component for site in env.unwrapped.station.sites}
+    return record, episode_metrics(record, damaged)
 
 
 def _run_batch(
@@ -272,16 +279,12 @@ def table(results: list[PolicyResult]) -> str:
         med.append(f"| {r.policy} | " + " | ".join(cells) + " |")
     means = ["", "Means over episodes (what docs/results.md quotes):", "", med[3], med[4]]
     for r in results:
-        cells = [f"{_mean([getattr(m, f) for m in r.metrics]):.2f}" for f, _ in TABLE_METRICS]
+        cells = [
+            f"{finite_mean([getattr(m, f) for m in r.metrics]):.{_DIGITS.get(f, 2)}f}"
+            for f, _ in TABLE_METRICS
+        ]
         means.append(f"| {r.policy} | " + " | ".join(cells) + " |")
     return "\n".join(rows + med + means) + "\n"
-
-
-def _mean(values: list[float]) -> float:
-    """Mean of the finite values (NaN marks an episode where a metric does not apply)."""
-    finite = np.asarray(values, float)
-    finite = finite[np.isfinite(finite)]
-    return float(finite.mean()) if len(finite) else float("nan")
 
 
 def write_results(results: list[PolicyResult], out: Path, meta: dict[str, Any]) -> list[Path]:

@@ -52,6 +52,14 @@ class Summary:
         }
 
 
+def finite_mean(values) -> float:
+    """Mean of the finite values (NaN marks an episode where a metric does not apply); NaN
+    when there are none."""
+    x = np.asarray(values, dtype=float).ravel()
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if len(x) else float("nan")
+
+
 def summarize(
     values: np.ndarray, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
 ) -> Summary:

@@ -17,12 +17,9 @@ import itertools
 import json
 from typing import Any
 
-import numpy as np
-
-from agents.episode import run_episode
-from agents.evaluate import episode_plan, make_eval_env
-from agents.metrics import episode_metrics
+from agents.evaluate import episode_plan, make_eval_env, run_scored_episode
 from agents.policies import SCRIPTED
+from agents.stats import finite_mean
 
 COLUMNS = ("recall", "findable_recall", "recall_at_10", "false_alarms", "precision", "coverage")
 
@@ -36,14 +33,10 @@ def run(policy: str, grid: dict, episodes: int, seed: int, env_kwargs: dict) -> 
     for values in itertools.product(*(grid[n] for n in names)):
         setting = dict(zip(names, values, strict=True))
         planner = SCRIPTED[policy](**setting)
-        metrics = []
-        for reset_seed, layout in plan:
-            record = run_episode(env, planner, reset_seed, options={"layout_index": layout})
-            damaged = {site.component for site in env.unwrapped.station.sites}
-            metrics.append(episode_metrics(record, damaged))
+        metrics = [run_scored_episode(env, planner, *episode)[1] for episode in plan]
         row: dict[str, Any] = {"setting": setting}
         for column in COLUMNS:
-            row[column] = float(np.nanmean([getattr(m, column) for m in metrics]))
+            row[column] = finite_mean([getattr(m, column) for m in metrics])
         rows.append(row)
         print(json.dumps(row), flush=True)
     env.close()
