@@ -114,10 +114,11 @@ class InfoGainPolicy(GreedyPolicy):
                 self._trees[c] = (cKDTree(g.sample_positions[idx]), idx)
 
     # --- the two terms ------------------------------------------------------------------
-    def explore_gain(self, visited: np.ndarray) -> np.ndarray:
-        """(K,) surface samples each viewpoint would newly resolve (greedy's gain)."""
+    def explore_gain(self, resolved: np.ndarray) -> np.ndarray:
+        """(K,) surface samples each viewpoint would newly resolve (greedy's gain), given the
+        (S,) resolution the visited viewpoints reached (:meth:`resolved`)."""
         g = self._geom
-        gain = g.visibility * np.maximum(0.0, self.quality()[:, None] - self.resolved(visited))
+        gain = g.visibility * np.maximum(0.0, self.quality()[:, None] - resolved[None, :])
         return gain.sum(axis=1)
 
     def relook_gain(self) -> np.ndarray:
@@ -150,18 +151,22 @@ class InfoGainPolicy(GreedyPolicy):
         g = self._geom
         q = np.asarray(obs["qpos"], dtype=float)
         relook = self.relook_weight * self.relook_gain()
-        first = self._step_utility(visited, g.travel_time(q), relook)
+        resolved = self.resolved(visited)
+        first = self._step_utility(visited, resolved, g.travel_time(q), relook)
         if self.lookahead == 1:
             return first
         total = first.copy()
         order = np.argsort(-first, kind="stable")[: self.beam]
+        quality = self.quality()
         for k in order:
             if not np.isfinite(first[k]):
                 continue
             after = visited.copy()
             after[k] = True
-            # what a second scan would reveal of a candidate is unknown: explore only
-            second = self._step_utility(after, g.travel_time(g.qpos[k]), 0.0)
+            # the resolution after scanning from k; what a second scan would reveal of a
+            # candidate is unknown: explore only
+            resolved_after = np.maximum(resolved, g.visibility[k] * quality[k])
+            second = self._step_utility(after, resolved_after, g.travel_time(g.qpos[k]), 0.0)
             best = second[np.isfinite(second)]
             total[k] = first[k] + self.discount * (best.max() if len(best) else 0.0)
         outside = np.ones(len(total), bool)
@@ -170,9 +175,13 @@ class InfoGainPolicy(GreedyPolicy):
         return total
 
     def _step_utility(
-        self, visited: np.ndarray, travel: np.ndarray, relook: np.ndarray | float
+        self,
+        visited: np.ndarray,
+        resolved: np.ndarray,
+        travel: np.ndarray,
+        relook: np.ndarray | float,
     ) -> np.ndarray:
-        gain = self.site_density * self.explore_gain(visited) + relook
+        gain = self.site_density * self.explore_gain(resolved) + relook
         utility = gain * np.exp(-travel / self.travel_scale)
         utility[visited] = -np.inf
         return utility
