@@ -9,7 +9,7 @@ import sys
 from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.model import PointNetConfig
 from detector.parallel import add_ray_arguments
-from detector.scan_scoring import CHUNK_POINTS
+from detector.scan_scoring import CHUNK_POINTS, SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
 from detector.scoring import ModelConfig
 from detector.train import TrainConfig
 from detector.train_classifier import ClassifierTrainConfig
@@ -60,6 +60,16 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     ev.add_argument("--data", required=True, help="dataset folder")
     ev.add_argument("--out", required=True, help="report folder")
+    ev.add_argument(
+        "--chunk-points",
+        type=int,
+        default=SEGMENT_CHUNK_POINTS,
+        help="score damage in spatial chunks of at most this many returns, as the env does "
+        "(0: whole clouds)",
+    )
+    ev.add_argument(
+        "--chunk-extent", type=float, default=SEGMENT_CHUNK_EXTENT, help="largest chunk span, m"
+    )
     _device_argument(ev)
 
     bench = sub.add_parser("bench", help="inference throughput and latency")
@@ -131,7 +141,10 @@ def main(argv: list[str] | None = None) -> int:
             from detector.dataset import Dataset
             from detector.evaluate import evaluate, write_report
 
-            result = evaluate(detector.load(args.model, args.device), Dataset(args.data))
+            chunks = (args.chunk_points, args.chunk_extent) if args.chunk_points > 0 else None
+            result = evaluate(
+                detector.load(args.model, args.device), Dataset(args.data), chunks=chunks
+            )
             report = write_report(result, args.out)
             print(report.read_text())
         elif args.command == "score":

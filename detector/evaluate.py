@@ -27,22 +27,33 @@ from detector.metrics import (
     roc_curve,
     threshold_at_fpr,
 )
+from detector.scan_scoring import score_in_chunks
 from detector.scoring import Detector
 
 
-def score_dataset(detector: Detector, dataset, batch: int = 64) -> dict[str, np.ndarray]:
-    """Scores, predictions and ground truth of every record of ``dataset``."""
+def score_dataset(
+    detector: Detector, dataset, batch: int = 64, chunks: tuple[int, float] | None = None
+) -> dict[str, np.ndarray]:
+    """Scores, predictions and ground truth of every record of ``dataset``.
+
+    ``chunks`` (most returns, largest span in metres): damage scores come from scoring each
+    cloud in spatial chunks (:func:`detector.scan_scoring.score_in_chunks`, as the environment
+    does), classes from the whole cloud; None: everything from the whole cloud.
+    """
     scores, preds, pointnet_preds, confidence, point_scores, masks = [], [], [], [], [], []
     for start in range(0, len(dataset), batch):
         records = [dataset[i] for i in range(start, min(start + batch, len(dataset)))]
-        for record, out in zip(
-            records, detector.score_batch([r.points for r in records]), strict=True
-        ):
-            scores.append(out.score)
+        clouds = [r.points for r in records]
+        outs = detector.score_batch(clouds)
+        damage: list = outs
+        if chunks is not None:
+            damage = score_in_chunks(detector, clouds, *chunks)
+        for record, out, scored in zip(records, outs, damage, strict=True):
+            scores.append(scored.score)
             preds.append(out.label)
             pointnet_preds.append(int(out.pointnet_probs.argmax()))
             confidence.append(float(out.pointnet_probs.max()))
-            point_scores.append(out.point_scores)
+            point_scores.append(scored.point_scores)
             masks.append(np.asarray(record.damage_mask))
     return {
         "score": np.array(scores),
@@ -105,11 +116,17 @@ def zscore_confidence(confidence: np.ndarray, pred: np.ndarray, stats: dict) -> 
     return (mean - confidence) / std
 
 
-def evaluate(detector: Detector, dataset) -> dict:
-    """All metrics of ``detector`` on ``dataset`` (see the module docstring) as plain data."""
-    s = score_dataset(detector, dataset)
+def evaluate(detector: Detector, dataset, chunks: tuple[int, float] | None = None) -> dict:
+    """All metrics of ``detector`` on ``dataset`` (see the module docstring) as plain data;
+    ``chunks`` as in :func:`score_dataset`."""
+    s = score_dataset(detector, dataset, chunks=chunks)
     damaged = s["damaged"]
     result: dict = {
+        "scoring": (
+            "whole clouds"
+            if chunks is None
+            else f"damage in chunks of at most {chunks[0]} returns and {chunks[1]:g} m"
+        ),
         "n_clouds": int(len(damaged)),
         "n_damaged": int(damaged.sum()),
         "classification": {
@@ -170,7 +187,8 @@ def _markdown(result: dict, title: str) -> str:
     lines = [
         f"# {title}",
         "",
-        f"{result['n_clouds']} clouds, {result['n_damaged']} damaged.",
+        f"{result['n_clouds']} clouds, {result['n_damaged']} damaged; damage scored on "
+        f"{result.get('scoring', 'whole clouds')}.",
         "",
         *_classification_markdown(result["classification"]),
     ]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -38,6 +39,14 @@ CHUNK_POINTS = 16384
 
 CHUNK_EXTENT = 4.0
 """Default largest chunk span, metres (training segments span up to about 3.7 m)."""
+
+SEGMENT_CHUNK_POINTS = 2048
+SEGMENT_CHUNK_EXTENT = CHUNK_EXTENT
+"""How a LiDAR segment of the environment is best cut (at most this many returns and metres of
+span per chunk): the patches are cut from a fixed 1,024-point resample of what is scored, so a
+large segment's patches are coarse and a grazed site in it is smoothed away. Chosen on the
+validation split of the survey captures (``docs/detector-notes.md``, "Scoring survey segments
+in chunks"); the environment and ``python -m detector eval`` use it."""
 
 _OWNER = "ScanScoringConfig"
 
@@ -114,6 +123,66 @@ def split_chunks(
     return out
 
 
+@dataclass(frozen=True)
+class ChunkedScore:
+    """One cloud scored chunk by chunk (:func:`score_in_chunks`)."""
+
+    point_scores: np.ndarray
+    """(N,) damage probability of every point."""
+    point_depths: np.ndarray
+    """(N,) depth below the reconstructed local surface, metres."""
+    chunk: np.ndarray
+    """(N,) index of the chunk each point was scored in."""
+    chunk_scores: np.ndarray
+    """(C,) each chunk's cloud score."""
+
+    @property
+    def score(self) -> float:
+        """The cloud's score: its highest chunk score."""
+        return float(self.chunk_scores.max())
+
+
+def score_in_chunks(
+    detector: Detector,
+    clouds: Sequence[np.ndarray],
+    chunk_points: int = CHUNK_POINTS,
+    chunk_extent: float = CHUNK_EXTENT,
+    margin: float = 0.1,
+    batch: int | None = None,
+) -> list[ChunkedScore]:
+    """Score every point of each cloud (N_i, 3), sensor frame, chunk by chunk (module
+    docstring, steps 2-3), the chunks of all clouds ``batch`` at a time (None: all in one
+    :meth:`~detector.scoring.Detector.score_batch` call). Damage scores only (no classifier)."""
+    check_int("score_in_chunks", "chunk_points", chunk_points, 2 * MIN_POINTS)
+    check_real("score_in_chunks", "chunk_extent", chunk_extent, positive=True)
+    jobs: list[tuple[int, np.ndarray, np.ndarray]] = []  # (cloud, own points, with context)
+    for k, cloud in enumerate(clouds):
+        chunks = split_chunks(cloud, chunk_points, chunk_extent)
+        boxes = np.array([[cloud[c].min(axis=0), cloud[c].max(axis=0)] for c in chunks])
+        for c, own in enumerate(chunks):
+            jobs.append((k, own, _with_context(cloud, chunks, boxes, c, margin)))
+    step = len(jobs) if batch is None else batch
+    results = []
+    for start in range(0, len(jobs), max(step, 1)):
+        inputs = [clouds[k][context] for k, _, context in jobs[start : start + step]]
+        results += detector.score_batch(inputs, classify=False)
+    out = []
+    for k, cloud in enumerate(clouds):
+        point_scores = np.zeros(len(cloud), np.float32)
+        point_depths = np.zeros(len(cloud), np.float32)
+        chunk_of = np.zeros(len(cloud), np.int64)
+        chunk_scores = []
+        for (owner, own, _), result in zip(jobs, results, strict=True):
+            if owner != k:
+                continue
+            point_scores[own] = result.point_scores[: len(own)]  # the chunk's own points
+            point_depths[own] = result.point_depths[: len(own)]
+            chunk_of[own] = len(chunk_scores)
+            chunk_scores.append(result.score)
+        out.append(ChunkedScore(point_scores, point_depths, chunk_of, np.array(chunk_scores)))
+    return out
+
+
 def score_scan(
     detector: Detector, points: np.ndarray, config: ScanScoringConfig | None = None
 ) -> ScanScore:
@@ -123,28 +192,15 @@ def score_scan(
     config = config or ScanScoringConfig()
     cloud = check_cloud(points)
     local = (cloud - np.asarray(config.sensor, np.float64)).astype(np.float32)
-    chunks = split_chunks(local, config.chunk_points, config.chunk_extent)
-    boxes = np.array([[local[c].min(axis=0), local[c].max(axis=0)] for c in chunks])
-    point_scores = np.zeros(len(local), np.float32)
-    chunk_of = np.zeros(len(local), np.int64)
-    chunk_scores = np.zeros(len(chunks))
-    for start in range(0, len(chunks), config.batch):
-        batch = chunks[start : start + config.batch]
-        inputs = [
-            local[_with_context(local, chunks, boxes, start + c, config.margin)]
-            for c in range(len(batch))
-        ]
-        results = detector.score_batch(inputs, classify=False)
-        for c, (index, result) in enumerate(zip(batch, results, strict=True)):
-            point_scores[index] = result.point_scores[: len(index)]  # the chunk's own points
-            chunk_of[index] = start + c
-            chunk_scores[start + c] = result.score
+    (scored,) = score_in_chunks(
+        detector, [local], config.chunk_points, config.chunk_extent, config.margin, config.batch
+    )
     return ScanScore(
         points=cloud,
-        point_scores=point_scores,
-        chunk=chunk_of,
-        chunk_scores=chunk_scores,
-        score=float(chunk_scores.max()),
+        point_scores=scored.point_scores,
+        chunk=scored.chunk,
+        chunk_scores=scored.chunk_scores,
+        score=scored.score,
         threshold=float(detector.threshold),
         config=config,
         checkpoint=str(detector.metadata.get("path", "")),

@@ -10,7 +10,14 @@ import trimesh
 from detector.__main__ import main
 from detector.checkpoint import save_detector
 from detector.scan_io import PROBABILITY_PROPERTY, probability_colours, read_cloud
-from detector.scan_scoring import ScanScoringConfig, score_scan, split_chunks
+from detector.scan_scoring import (
+    SEGMENT_CHUNK_EXTENT,
+    SEGMENT_CHUNK_POINTS,
+    ScanScoringConfig,
+    score_in_chunks,
+    score_scan,
+    split_chunks,
+)
 from detector.scoring import Detector, DetectorNet
 from tests.test_detector import TINY, skin
 
@@ -103,6 +110,37 @@ def test_each_chunk_is_scored_with_the_points_around_it(tiny_detector, cloud):
         expected = tiny_detector.score_batch([local[context]], classify=False)[0]
         np.testing.assert_allclose(result.point_scores[own], expected.point_scores[: len(own)])
         assert result.chunk_scores[i] == pytest.approx(expected.score)
+
+
+def test_clouds_chunked_together_score_as_each_alone(tiny_detector, cloud):
+    local = cloud.astype(np.float32)
+    other = (local[::2] * 1.5).astype(np.float32)
+    together = score_in_chunks(tiny_detector, [local, other], chunk_points=128)
+    for points, scored in zip([local, other], together, strict=True):
+        (alone,) = score_in_chunks(tiny_detector, [points], chunk_points=128, batch=3)
+        np.testing.assert_allclose(scored.point_scores, alone.point_scores, atol=1e-5)
+        np.testing.assert_allclose(scored.point_depths, alone.point_depths, atol=1e-6)
+        np.testing.assert_array_equal(scored.chunk, alone.chunk)
+        assert scored.score == pytest.approx(alone.score, abs=1e-6)
+    assert len(together[0].chunk_scores) >= 4
+
+
+def test_the_env_scores_the_shipped_kind_of_detector_in_chunks(tiny_detector, cloud):
+    from inspect_env.env.detectors import BatchDetector, Segment
+
+    adapter = BatchDetector(tiny_detector)
+    assert (adapter.chunk_points, adapter.chunk_extent) == (
+        SEGMENT_CHUNK_POINTS,
+        SEGMENT_CHUNK_EXTENT,
+    )
+    adapter.chunk_points = 128
+    scan = type("Scan", (), {"points_sensor": cloud.astype(np.float32)})()
+    (segment,) = adapter.score_segments(None, scan, [Segment(0, np.arange(len(cloud)))])
+    (expected,) = score_in_chunks(tiny_detector, [scan.points_sensor], 128, adapter.chunk_extent)
+    np.testing.assert_allclose(segment.point_scores, expected.point_scores)
+    np.testing.assert_allclose(segment.point_depths, expected.point_depths)
+    assert segment.score == pytest.approx(expected.score)
+    assert segment.is_damaged == (expected.score > tiny_detector.threshold)
 
 
 def test_the_sensor_position_moves_the_cloud_into_the_sensor_frame(tiny_detector, cloud):

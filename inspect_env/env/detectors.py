@@ -35,6 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from detector.constants import MIN_POINTS
+from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS, score_in_chunks
 from inspect_env.env.evidence import logit
 from inspect_env.env.task import segment_has_findable_site
 from inspect_env.lidar import Scan
@@ -65,7 +66,7 @@ NOMINAL_DETECTION_EVIDENCE = 10.0
 (``experiments/map_calibration.py``)."""
 
 LEARNED_LOG_ODDS_OFFSET = -2.0
-LEARNED_CELL_THRESHOLD = 2.0
+LEARNED_CELL_THRESHOLD = 1.5
 LEARNED_DETECTION_EVIDENCE = 16.0
 """A learned detector's map settings where its checkpoint's metadata stores none
 (``map_log_odds_offset``, ``map_cell_threshold``, ``detection_evidence``): its point log-odds
@@ -248,6 +249,16 @@ class BatchDetector:
         self.detection_evidence = float(
             metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)
         )
+        # The shipped kind is scored chunk by chunk (detector.scan_scoring.SEGMENT_CHUNK_*,
+        # overridden by the checkpoint's map_chunk_points / map_chunk_extent).
+        self.chunk_points: int | None = (
+            int(metadata.get("map_chunk_points", SEGMENT_CHUNK_POINTS))
+            if isinstance(model, Detector)
+            else None
+        )
+        """Most returns of a chunk a segment is scored in (None: whole segments)."""
+        self.chunk_extent = float(metadata.get("map_chunk_extent", SEGMENT_CHUNK_EXTENT))
+        """Largest span of a chunk, metres."""
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
@@ -260,16 +271,24 @@ class BatchDetector:
         threads = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:
-            results = self.model.score_batch(clouds, **self._options)
+            if self.chunk_points is None:
+                results = self.model.score_batch(clouds, **self._options)
+                flags = [bool(r.is_damaged) for r in results]
+            else:
+                results = score_in_chunks(self.model, clouds, self.chunk_points, self.chunk_extent)
+                flags = [r.score > self.model.threshold for r in results]
         finally:
             torch.set_num_threads(threads)
         if len(results) != len(segments):
             raise ValueError(
                 f"detector {self.name!r} returned {len(results)} scores for {len(segments)} clouds"
             )
-        return [self._segment_score(r, len(s)) for r, s in zip(results, segments, strict=True)]
+        return [
+            self._segment_score(r, flag, len(s))
+            for r, flag, s in zip(results, flags, segments, strict=True)
+        ]
 
-    def _segment_score(self, result: Any, n: int) -> SegmentScore:
+    def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
         points = np.asarray(result.point_scores, dtype=np.float64).ravel()
         if len(points) != n:
             raise ValueError(
@@ -285,7 +304,7 @@ class BatchDetector:
         depths = getattr(result, "point_depths", None)
         return SegmentScore(
             float(result.score),
-            bool(result.is_damaged),
+            is_damaged,
             points.astype(np.float32),
             np.clip(
                 logit(points, POINT_LOG_ODDS_LIMIT) - self.log_odds_offset,
