@@ -215,7 +215,10 @@ def _training_arguments(parser: argparse.ArgumentParser, n_envs: int) -> None:
     parser.add_argument("--eval-freq", type=int, default=t.eval_freq)
     parser.add_argument("--checkpoint-freq", type=int, default=t.checkpoint_freq)
     parser.add_argument(
-        "--pool-size", type=int, default=t.pool_size, help="procedural training stations"
+        "--pool-size",
+        type=int,
+        default=t.pool_size,
+        help="procedural training stations (0: a new station at every reset)",
     )
     parser.add_argument("--env", type=_env_options, default={}, help="more env options, JSON")
 

@@ -2,9 +2,11 @@
 
 The raw observation says what has been seen per component but not what each viewpoint would
 add; on a new random station the action indices mean new poses. :class:`ViewpointFeatures`
-turns the observation plus the station's geometry (never ground truth) into a table with one
-row per library viewpoint, so a network can score viewpoints with shared weights and transfer
-across stations.
+turns the observation, the station's geometry and the evidence map (never ground truth) into
+a table with one row per library viewpoint, so a network can score viewpoints with shared
+weights and transfer across stations. Two columns are the scripted planners' own rankings
+(``greedy``'s resolution gain and ``infogain``'s one-step utility on the map), so a learned
+policy can start from them and learn when to leave them.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from agents.policies.infogain import InfoGainPolicy
 from agents.policies.planner import detector_threshold
 from agents.policies.scripted import GreedyPolicy
 
@@ -28,11 +31,19 @@ VIEWPOINT_FEATURES: tuple[str, ...] = (
     "comp_flagged",  # the detector has flagged the component
     "comp_seen_here",  # fraction of what the viewpoint sees that is already seen
     "nbv_utility",  # the greedy planner's utility (resolution gain x travel) / the largest
+    "ig_utility",  # the infogain planner's one-step utility (evidence map) / the largest
+    "relook",  # unreported map candidates a scan from here would push towards a detection
     "available",  # a real, unvisited viewpoint (1) or not (0): the action mask
 )
 AVAILABLE = VIEWPOINT_FEATURES.index("available")
 
-GLOBAL_FEATURES: tuple[str, ...] = ("scans_left", "coverage", "flagged_fraction")
+GLOBAL_FEATURES: tuple[str, ...] = (
+    "scans_left",
+    "coverage",
+    "flagged_fraction",
+    "detections",  # the evidence map's reported detections / 4
+    "candidates",  # its unreported candidates with positive evidence / 16
+)
 
 FEATURE_CLIP = 5.0
 
@@ -62,7 +73,7 @@ class ViewpointFeatures(gym.ObservationWrapper):
                 "global": spaces.Box(0.0, FEATURE_CLIP, (len(GLOBAL_FEATURES),), np.float32),
             }
         )
-        self._planner = GreedyPolicy()
+        self._planner = InfoGainPolicy(lookahead=1)
         self._threshold: float | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -102,15 +113,26 @@ class ViewpointFeatures(gym.ObservationWrapper):
         table[:k, 5] = scores[c]
         table[:k, 6] = flagged[c]
         table[:k, 7] = seen_by / np.maximum(total_by, 1.0)
-        utility = np.where(visited, 0.0, self._planner.utility(obs, visited))
+        utility = np.where(visited, 0.0, GreedyPolicy.utility(self._planner, obs, visited))
         table[:k, 8] = utility / max(float(utility.max()), 1e-9)
+        utility = np.where(visited, 0.0, self._planner.utility(obs, visited))
+        table[:k, 9] = utility / max(float(utility.max()), 1e-9)
+        table[:k, 10] = np.where(visited, 0.0, self._planner.relook_gain())
         table[:k, AVAILABLE] = ~visited
         n_comp = max(int(mask.sum()), 1)
+        evidence_map: Any = self.env.unwrapped.evidence_map  # type: ignore[attr-defined]
+        detections = candidates = 0
+        if evidence_map is not None:
+            for cand in evidence_map.candidates(16):
+                detections += cand.id >= 0
+                candidates += cand.id < 0 and cand.evidence > 0
         glob = np.array(
             [
                 float(np.asarray(obs["scans_left"]).ravel()[0]) / self.budget,
                 float(coverage[mask].mean()) if mask.any() else 0.0,
                 float(flagged[mask].sum()) / n_comp,
+                detections / 4.0,
+                candidates / 16.0,
             ],
             dtype=np.float32,
         )

@@ -1,7 +1,8 @@
 """Reinforcement learning with stable-baselines3: PPO and DQN on ``InspectStation-v1``.
 
 With ``station="random"`` training draws its stations from a pool of procedural layouts with
-seeds ``0 .. pool_size - 1`` (:class:`agents.pool.StationPool`); the periodic evaluation uses
+seeds ``0 .. pool_size - 1`` (:class:`agents.pool.StationPool`), or with ``pool_size=0`` a new
+layout at every reset (the env's own ``"random"`` station); the periodic evaluation uses
 the pool layouts ``VALIDATION_SEED ..`` and the comparison's held-out stations come from the
 env's own ``"random"`` stations reset with seeds from :data:`agents.pool.HELD_OUT_SEED` on, so
 training never sees either.
@@ -71,7 +72,8 @@ def train(
     n = config.n_envs
     pool = val_pool = None
     if config.station == "random":
-        pool = pool_layouts(config.pool_size, Path(config.layouts_dir))
+        if config.pool_size:
+            pool = pool_layouts(config.pool_size, Path(config.layouts_dir))
         val_pool = pool_layouts(4, Path(config.layouts_dir), first_seed=VALIDATION_SEED)
     vec_cls = SubprocVecEnv if n > 1 else DummyVecEnv
     venv = vec_cls([_env_fn(config, pool) for _ in range(n)])
@@ -166,8 +168,12 @@ class AtomicCheckpoint(CheckpointCallback):
 
 
 def _env_fn(config: TrainConfig, pool: list[Path] | None):
+    env_kwargs = dict(config.env_kwargs)
+    if config.station == "random" and not pool:
+        env_kwargs.setdefault("viewpoint_cache", "memory")  # a new library every episode
+
     def make() -> gym.Env:
-        return make_env(config.station, config.detector, config.arch, pool, **config.env_kwargs)
+        return make_env(config.station, config.detector, config.arch, pool, **env_kwargs)
 
     return make
 

@@ -26,6 +26,8 @@ class TrainConfig:
     eval_freq: int = 2_000
     eval_episodes: int = 8
     pool_size: int = 16
+    """``station="random"``: train on this many procedural layouts (seeds 0 ..), or with 0 on
+    a new layout at every reset (libraries kept in memory only, ``viewpoint_cache``)."""
     layouts_dir: str = "runs/layouts"
     checkpoint_freq: int = 2_000
     resume: bool = True
@@ -48,9 +50,9 @@ class TrainConfig:
             "eval_freq",
             "eval_episodes",
             "checkpoint_freq",
-            "pool_size",
             "threads",
         ):
             check_int("TrainConfig", name, getattr(self, name), 1)
+        check_int("TrainConfig", "pool_size", self.pool_size, 0)
         if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
             raise ValueError("batch_size must divide n_envs * n_steps")

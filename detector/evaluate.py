@@ -125,7 +125,7 @@ def evaluate(detector: Detector, dataset, chunks: tuple[int, float] | None = Non
         "scoring": (
             "whole clouds"
             if chunks is None
-            else f"damage in chunks of at most {chunks[0]} returns and {chunks[1]:g} m"
+            else f"chunks of at most {chunks[0]} returns and {chunks[1]:g} m, as the env scores"
         ),
         "n_clouds": int(len(damaged)),
         "n_damaged": int(damaged.sum()),
@@ -187,7 +187,7 @@ def _markdown(result: dict, title: str) -> str:
     lines = [
         f"# {title}",
         "",
-        f"{result['n_clouds']} clouds, {result['n_damaged']} damaged; damage scored on "
+        f"{result['n_clouds']} clouds, {result['n_damaged']} damaged. Damage scored on "
         f"{result.get('scoring', 'whole clouds')}.",
         "",
         *_classification_markdown(result["classification"]),

@@ -59,6 +59,29 @@ def test_nbv_utility_feature_points_at_the_greedy_choice():
     env.close()
 
 
+def test_map_features_follow_the_infogain_planner_and_the_evidence_map():
+    from agents.features import GLOBAL_FEATURES
+    from agents.policies import InfoGainPolicy
+
+    env = gym.make("InspectStation-v1", detector="oracle", **ENV)
+    features, planner = ViewpointFeatures(env), InfoGainPolicy(lookahead=1)
+    column = VIEWPOINT_FEATURES.index("ig_utility")
+    detections = GLOBAL_FEATURES.index("detections")
+    obs, _ = env.reset(seed=0)
+    features.refresh()
+    planner.reset(env)
+    for _ in range(4):
+        table = features.observation(obs)
+        utility = table["viewpoints"][:, column]
+        choice = planner.act(obs)
+        assert int(np.argmax(utility)) == choice and utility[choice] == pytest.approx(1.0)
+        reported = sum(c.id >= 0 for c in env.unwrapped.evidence_map.candidates(16))
+        assert table["global"][detections] == pytest.approx(reported / 4)
+        obs, *_ = env.step(choice)
+    assert features.observation(obs)["viewpoints"][choice, column] == 0.0  # visited
+    env.close()
+
+
 def test_ppo_trains_checkpoints_and_resumes(tmp_path, torch_one_thread):
     first = _config(tmp_path, timesteps=128)
     final = train(first, progress=False)

@@ -10,7 +10,7 @@ from detector.model import PointNetConfig
 from detector.patch_model import PatchAEConfig
 from detector.patches import PatchConfig
 from detector.scoring import Detector, DetectorNet, ModelConfig, ScoringConfig
-from experiments.probes import aggregation, detector_speed, patch_ae, validation
+from experiments.probes import aggregation, chunking, detector_speed, patch_ae, validation
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -58,6 +58,16 @@ def test_aggregation_reports_every_rule(data):
     rules = [line.split()[0] for line in lines[1:]]
     assert rules == ["top1", "top3", "top5", "top10", "top20", "top40", "count>0"]
     assert all("easy" in line and "hard" in line for line in lines[1:])
+
+
+def test_chunking_probe_reports_every_setting(data):
+    from detector.dataset import Dataset
+
+    det = Detector(DetectorNet(TINY), threshold=0.5)
+    lines = chunking.report(det, Dataset(data / "test"), [(16384, 4.0), (64, 4.0)])
+    assert [line.split(":")[0] for line in lines] == ["16384 returns, 4 m", "64 returns, 4 m"]
+    assert all("per-return AUROC" in line and "recall at 5 % FPR" in line for line in lines)
+    assert "12 chunks" in lines[0] and "12 chunks" not in lines[1]  # 200-point clouds get cut
 
 
 def test_patch_ae_probe_trains_and_scores(data, capsys):

@@ -199,3 +199,33 @@ def test_a_random_station_is_a_new_layout_at_every_reset_and_replays(cache):
     env.reset(options={"episode_seed": first["episode_seed"]})
     assert env.layout.to_dict() == layout.to_dict()
     assert np.array_equal(env.library.qpos, qpos)
+
+
+def test_a_memory_cache_writes_nothing_to_disk_and_keeps_the_same_library(cache):
+    from inspect_env import InspectStationEnv
+
+    env = InspectStationEnv(
+        station="random", detector="oracle", n_viewpoints=8, lidar=LIDAR, viewpoint_cache="memory"
+    )
+    env.reset(seed=0)
+    assert env.visibility.any()  # every viewpoint's ideal scan
+    env.step(0)
+    assert env.library.file is None
+    assert not any(viewpoint_cache.cache_dir().rglob("*"))
+    viewpoint_cache.clear_memory()
+    on_disk = InspectStationEnv(station="random", detector="oracle", n_viewpoints=8, lidar=LIDAR)
+    on_disk.reset(seed=0)
+    assert np.array_equal(env.library.qpos, on_disk.library.qpos)
+    assert any(viewpoint_cache.cache_dir().rglob("*.npz"))
+
+
+def test_a_layout_whose_first_targets_are_all_out_of_reach_still_gets_its_library(cache):
+    # a procedural station (drawn in training) where a component's first targets had no
+    # reachable candidate: the search used to stop with "made no progress"
+    from inspect_env.env.viewpoint_library import build_library
+    from inspect_env.procedural import random_layout
+
+    seed = 1806023869286229167
+    layout = random_layout(np.random.default_rng(seed), name=f"random-{seed}")
+    library = build_library(layout, 96, (2.0, 3.5, 5.0), LidarConfig())
+    assert len(library) == 96

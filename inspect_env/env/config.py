@@ -21,6 +21,7 @@ from inspect_env.lidar import LidarConfig
 
 ACTION_MODES = ("viewpoint", "joint")
 OBS_MODES = ("state", "pointcloud", "map")
+VIEWPOINT_CACHES = ("disk", "memory")
 RANDOM_STATION = "random"
 _OWNER = "InspectStationConfig"
 
@@ -61,6 +62,11 @@ class InspectStationConfig:
     """K, the size of the viewpoint library (and of the Discrete action space)."""
     viewpoint_standoffs: tuple[float, ...] = (2.0, 3.5, 5.0)
     """Sensor-to-surface distances of the library's viewpoints, metres."""
+    viewpoint_cache: str = "disk"
+    """Where viewpoint libraries are kept: ``"disk"`` (under ``$INSPECT_ENV_CACHE``, shared
+    by processes and runs) or ``"memory"`` (this process only). A library's ideal scans take
+    about 60 MB on disk once a planner has read every viewpoint's view, so ``station="random"``
+    runs that draw a new layout at every reset (training) should use ``"memory"``."""
     joint_step: float = 0.2
     """Joint mode: radians per unit of action (the largest move of a joint per step)."""
     obs_points: int = 1024
@@ -84,8 +90,10 @@ class InspectStationConfig:
     reward_false_alarm: float = 0.25
     """Penalty per false alarm: a detection matching no site (``finding="segment"``: a
     flagged segment without damage)."""
-    reward_motion: float = 0.005
-    """Penalty per second of arm motion."""
+    reward_motion: float = 0.001
+    """Penalty per second of arm motion (a 20-scan survey moves for about 300 s: 0.3, against
+    1 per site found; at 0.005 motion outweighed the finds and PPO learned to stay still,
+    ``assets/agents/README.md``)."""
     reward_scan: float = 0.01
     """Penalty per scan."""
     reward_collision: float = 0.1
@@ -116,6 +124,7 @@ class InspectStationConfig:
         resolve_device(self.detector_device, f"{_OWNER}.detector_device")
         check_choice(_OWNER, "action_mode", self.action_mode, ACTION_MODES)
         check_choice(_OWNER, "obs_mode", self.obs_mode, OBS_MODES)
+        check_choice(_OWNER, "viewpoint_cache", self.viewpoint_cache, VIEWPOINT_CACHES)
         check_choice(_OWNER, "finding", self.finding, FINDING_RULES)
         for name, minimum in (
             ("scan_budget", 1),

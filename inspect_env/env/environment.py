@@ -196,7 +196,13 @@ class InspectStationEnv(gym.Env):
                 f"InspectStationConfig.max_components={cfg.max_components}; raise max_components"
             )
         self.layout = layout
-        self.library = get_library(layout, cfg.n_viewpoints, cfg.viewpoint_standoffs, cfg.lidar)
+        self.library = get_library(
+            layout,
+            cfg.n_viewpoints,
+            cfg.viewpoint_standoffs,
+            cfg.lidar,
+            disk=cfg.viewpoint_cache == "disk",
+        )
         self._coverage = Coverage(surface_samples(layout))
         self._scanner = Scanner(self._lidar, self._coverage)
         self._sample_counts = np.bincount(

@@ -224,13 +224,22 @@ def build_library(
 
 
 def get_library(
-    layout: Layout, n_viewpoints: int, standoffs: Sequence[float], lidar: LidarConfig
+    layout: Layout,
+    n_viewpoints: int,
+    standoffs: Sequence[float],
+    lidar: LidarConfig,
+    disk: bool = True,
 ) -> ViewpointLibrary:
     """The library for these settings: from memory, from the disk cache (a damaged file is
-    rebuilt, with a warning), or built and cached (:mod:`inspect_env.env.viewpoint_cache`)."""
+    rebuilt, with a warning), or built and cached (:mod:`inspect_env.env.viewpoint_cache`);
+    ``disk=False`` keeps it in this process's memory only."""
     key = cache.library_key(layout, n_viewpoints, standoffs, lidar)
     library = cache.recall(key)
     if isinstance(library, ViewpointLibrary):
+        return library
+    if not disk:
+        library = build_library(layout, n_viewpoints, standoffs, lidar, key)
+        cache.remember(key, library)
         return library
     path = cache.library_path(layout, key)
     viewpoints = cache.load_viewpoints(path, key) if path.exists() else None

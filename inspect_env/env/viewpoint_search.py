@@ -199,12 +199,16 @@ class _Search:
             open_components = [c for c, n in want.items() if not self._satisfied(c, n)]
             if not open_components:
                 return
+            opened = len(self._all)
             for c in open_components:
                 self._add_targets(c, want[c])
+            opened = len(self._all) - opened
             self._fill()
             if not len(self.pool):
-                # nothing in flight: every open target waits on nothing, so judge it now
-                if not any(self._judge(t) for t in self._all if not t.done):
+                # nothing in flight: every open target waits on nothing, so judge it now;
+                # targets just opened with no reachable candidate are done already, and the
+                # next round opens the ones after them
+                if not any(self._judge(t) for t in self._all if not t.done) and not opened:
                     raise RuntimeError("viewpoint search made no progress")  # a bug, not input
                 continue
             tags, converged, qs = self.pool.step()
