@@ -24,7 +24,9 @@ from inspect_env.procedural import random_layout  # noqa: E402
 from inspect_env.station import DamageSite, Station, SurfaceSamples, build_station  # noqa: E402
 
 ENV_ID = "InspectStation-v1"
-DEPRECATED_ENV_IDS = {"InspectStation-v0": {"finding": "segment"}}
+DEPRECATED_ENV_IDS = {
+    "InspectStation-v0": {"finding": "segment", "reward_motion": 0.005, "detector_chunk_points": 0}
+}
 """Older versions still registered, with the defaults that reproduce them."""
 
 

@@ -3,7 +3,8 @@ pose error (``python -m inspect_env baselines``).
 
 Scorers, each giving a segment score and (where it has one) a per-return score:
 
-* ``learned``: the detector (segment score, point probabilities), which sees only the
+* ``learned``: the detector (segment score, point probabilities; damage scored in chunks as
+  the environment scores, :data:`detector.scan_scoring.SEGMENT_CHUNK_POINTS`), which sees only the
   returns in the sensor frame, so a pose error does not reach it;
 * ``thesis_zscore``: the thesis's Ch. 5.1 rule, how far the classifier's confidence lies below
   its class's mean on normal training clouds (:func:`detector.evaluate.zscore_confidence`);
@@ -34,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from detector.dataset import TIERS
 from detector.metrics import auroc, tpr_at_fpr
+from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS, score_in_chunks
 from detector.validation import check_int, check_real
 from inspect_env.cad_registration import registered_depth
 from inspect_env.captures import CaptureConfig, segments, station_scans
@@ -104,8 +106,10 @@ def score_segments(detector, config: BaselineConfig, show_progress: bool = True)
             parts = list(segments(capture, scan))
             if not parts:
                 continue
-            results = detector.score_batch([scan.points_sensor[mine] for _, mine in parts])
-            for (cid, mine), result in zip(parts, results, strict=True):
+            clouds = [scan.points_sensor[mine] for _, mine in parts]
+            results = detector.score_batch(clouds)
+            chunked = score_in_chunks(detector, clouds, SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT)
+            for (cid, mine), result, damage in zip(parts, results, chunked, strict=True):
                 on_damage = scan.site_id[mine] >= 0
                 out["damaged"].append(on_damage.sum() >= capture.min_damage_points)
                 out["tier"].append(tier)
@@ -126,8 +130,8 @@ def score_segments(detector, config: BaselineConfig, show_progress: bool = True)
                     for name, depth in depths.items():
                         out.setdefault(f"{name}/{pose}", []).append(_top_k(depth, config.top_k))
                         out.setdefault(f"{name}/{pose}/points", []).append(depth)
-                    out.setdefault(f"learned/{pose}", []).append(result.score)
-                    out.setdefault(f"learned/{pose}/points", []).append(result.point_scores)
+                    out.setdefault(f"learned/{pose}", []).append(damage.score)
+                    out.setdefault(f"learned/{pose}/points", []).append(damage.point_scores)
                     out.setdefault(f"thesis_zscore/{pose}", []).append(z)
     return {
         key: np.concatenate(value)

@@ -141,6 +141,11 @@ def test_the_env_scores_the_shipped_kind_of_detector_in_chunks(tiny_detector, cl
     np.testing.assert_allclose(segment.point_depths, expected.point_depths)
     assert segment.score == pytest.approx(expected.score)
     assert segment.is_damaged == (expected.score > tiny_detector.threshold)
+    whole = BatchDetector(tiny_detector, chunk_points=0)  # detector_chunk_points=0
+    assert whole.chunk_points is None
+    (segment,) = whole.score_segments(None, scan, [Segment(0, np.arange(len(cloud)))])
+    plain = tiny_detector.score_batch([scan.points_sensor], classify=False)[0]
+    np.testing.assert_allclose(segment.point_scores, plain.point_scores)
 
 
 def test_the_sensor_position_moves_the_cloud_into_the_sensor_frame(tiny_detector, cloud):

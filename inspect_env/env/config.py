@@ -82,6 +82,11 @@ class InspectStationConfig:
     """torch threads while a learned detector scores a step's segments. 1 is the robust choice
     where other processes share the cores (vector envs, training); 2 are faster on an idle
     2-core machine (``python -m inspect_env bench-env`` measures both)."""
+    detector_chunk_points: int | None = None
+    """A learned detector of the shipped kind scores each segment in spatial chunks of at
+    most this many returns (:func:`detector.scan_scoring.score_in_chunks`): None, its
+    checkpoint's ``map_chunk_points`` or ``detector.scan_scoring.SEGMENT_CHUNK_POINTS``
+    (2,048); 0, whole segments (2.2x faster, blunter point scores)."""
     detector_device: str = DEFAULT_DEVICE
     """Where a learned detector named by ``detector`` runs: ``auto`` (CUDA where torch sees a
     GPU, else CPU), ``cpu`` or ``cuda``."""
@@ -125,6 +130,15 @@ class InspectStationConfig:
         check_choice(_OWNER, "action_mode", self.action_mode, ACTION_MODES)
         check_choice(_OWNER, "obs_mode", self.obs_mode, OBS_MODES)
         check_choice(_OWNER, "viewpoint_cache", self.viewpoint_cache, VIEWPOINT_CACHES)
+        chunk = self.detector_chunk_points
+        if chunk is not None and chunk != 0:
+            try:
+                check_int(_OWNER, "detector_chunk_points", chunk, 32)
+            except ValueError:
+                raise ValueError(
+                    f"{_OWNER}.detector_chunk_points must be None (the detector's own), 0 "
+                    f"(whole segments) or an integer >= 32, got {chunk!r}"
+                ) from None
         check_choice(_OWNER, "finding", self.finding, FINDING_RULES)
         for name, minimum in (
             ("scan_budget", 1),

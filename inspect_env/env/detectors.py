@@ -229,7 +229,9 @@ class NominalDetector:
 class BatchDetector:
     """Adapter for any object with the detector protocol's ``score_batch`` (sensor frame)."""
 
-    def __init__(self, model: Any, name: str = "pointnet", threads: int = 1) -> None:
+    def __init__(
+        self, model: Any, name: str = "pointnet", threads: int = 1, chunk_points: int | None = None
+    ) -> None:
         from detector.scoring import Detector
 
         self.model = model
@@ -250,11 +252,12 @@ class BatchDetector:
             metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)
         )
         # The shipped kind is scored chunk by chunk (detector.scan_scoring.SEGMENT_CHUNK_*,
-        # overridden by the checkpoint's map_chunk_points / map_chunk_extent).
+        # overridden by the checkpoint's map_chunk_points / map_chunk_extent, then by
+        # chunk_points: InspectStationConfig.detector_chunk_points, 0 for whole segments).
+        if chunk_points is None:
+            chunk_points = int(metadata.get("map_chunk_points", SEGMENT_CHUNK_POINTS))
         self.chunk_points: int | None = (
-            int(metadata.get("map_chunk_points", SEGMENT_CHUNK_POINTS))
-            if isinstance(model, Detector)
-            else None
+            chunk_points if isinstance(model, Detector) and chunk_points > 0 else None
         )
         """Most returns of a chunk a segment is scored in (None: whole segments)."""
         self.chunk_extent = float(metadata.get("map_chunk_extent", SEGMENT_CHUNK_EXTENT))
@@ -322,14 +325,16 @@ def resolve_detector(
     nominal_sigmas: float,
     threads: int = 1,
     device: str = "auto",
+    chunk_points: int | None = None,
 ) -> SegmentDetector:
     """The detector a config's ``detector`` field names (see the module docstring).
 
     ``device`` (``auto``, ``cpu``, ``cuda``) is where a learned detector loaded here runs; a
-    detector object is used where it already is.
+    detector object is used where it already is. ``chunk_points``: see
+    :class:`BatchDetector` (None: the checkpoint's or the default chunking; 0: whole segments).
     """
     if hasattr(value, "score_batch"):
-        return _learned(value, type(value).__name__, threads, min_site_returns)
+        return _learned(value, type(value).__name__, threads, min_site_returns, chunk_points)
     if value == "oracle":
         return OracleDetector(min_site_returns)
     if value == "nominal":
@@ -344,8 +349,9 @@ def resolve_detector(
                 f"{error}. Until the shipped detector exists, pass detector='oracle' or "
                 "detector='nominal' (or a checkpoint path) to InspectStation-v1"
             ) from None
-        return _learned(model, "pointnet", threads, min_site_returns)
-    return _learned(detector.load(Path(value), device), str(value), threads, min_site_returns)
+        return _learned(model, "pointnet", threads, min_site_returns, chunk_points)
+    model = detector.load(Path(value), device)
+    return _learned(model, str(value), threads, min_site_returns, chunk_points)
 
 
 def labelling_min_damage_points(metadata: dict[str, Any] | None) -> int | None:
@@ -373,6 +379,8 @@ def check_labelling(metadata: dict[str, Any] | None, min_site_returns: int, name
         )
 
 
-def _learned(model: Any, name: str, threads: int, min_site_returns: int) -> BatchDetector:
+def _learned(
+    model: Any, name: str, threads: int, min_site_returns: int, chunk_points: int | None
+) -> BatchDetector:
     check_labelling(getattr(model, "metadata", None), min_site_returns, name)
-    return BatchDetector(model, name=name, threads=threads)
+    return BatchDetector(model, name=name, threads=threads, chunk_points=chunk_points)

@@ -14,6 +14,7 @@ from inspect_env.env.actions import action_space, joint_action, viewpoint_action
 from inspect_env.env.config import RANDOM_STATION, InspectStationConfig
 from inspect_env.env.coverage import Coverage
 from inspect_env.env.detectors import (
+    MIN_DETECTOR_POINTS,
     Segment,
     SegmentDetector,
     SegmentScore,
@@ -21,6 +22,7 @@ from inspect_env.env.detectors import (
     split_segments,
 )
 from inspect_env.env.evidence import Detection, EvidenceMap
+from inspect_env.env.fused_cloud import FusedCloud, ScanLog
 from inspect_env.env.ground_truth import FindabilityCache, SiteFindability, scan_every_viewpoint
 from inspect_env.env.heap import trim_heap
 from inspect_env.env.motion import (
@@ -48,6 +50,7 @@ from inspect_env.procedural import random_layout
 from inspect_env.station import SURFACE_DENSITY, Station, build_station, surface_samples
 
 if TYPE_CHECKING:
+    from detector.scan_scoring import ScanScore
     from inspect_env.env.frames import EnvFrames
 
 VISITED_DISTANCE = 0.25
@@ -155,6 +158,7 @@ class InspectStationEnv(gym.Env):
             cfg.nominal_sigmas,
             cfg.detector_threads,
             cfg.detector_device,
+            cfg.detector_chunk_points,
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._independent = bool(self._detector.independent_returns)
@@ -167,6 +171,7 @@ class InspectStationEnv(gym.Env):
         self.library: ViewpointLibrary | None = None
         self.station: Station | None = None
         self.last_scan: Scan | None = None
+        self._scan_log = ScanLog()
         self.last_point_evidence: np.ndarray | None = None
         """Per return of ``last_scan``: detector point score / the detector's point scale
         (1 = full evidence of damage), NaN where the segment was not scored."""
@@ -292,6 +297,7 @@ class InspectStationEnv(gym.Env):
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
         self._done = False
         self.last_scan = None
+        self._scan_log.clear()
         self.last_point_evidence = None
         self.last_point_log_odds = None
         self.last_point_depths = None
@@ -454,6 +460,36 @@ class InspectStationEnv(gym.Env):
         self.evidence_map.add_scan(
             scan.points_reported(), scan.component_id, log_odds, self._independent, depths
         )
+        self._scan_log.add(scan)
+
+    def fused_cloud(self, center_world: Any, component_id: int, radius: float = 0.3) -> FusedCloud:
+        """The returns of every scan so far on component ``component_id`` within ``radius``
+        metres of ``center_world``, placed as the evidence map placed them (reported or
+        registered pose); see :mod:`inspect_env.env.fused_cloud`."""
+        return self._scan_log.local_cloud(center_world, component_id, radius)
+
+    def rescore(self, center_world: Any, component_id: int, radius: float = 0.3) -> ScanScore:
+        """The learned detector's verdict on :meth:`fused_cloud`: a candidate judged again with
+        everything the episode has seen of it (per-point probabilities and a cloud score, as
+        ``python -m detector score`` gives for a user's scan). Needs a learned detector."""
+        from detector.scan_scoring import ScanScoringConfig, score_scan
+        from detector.scoring import Detector
+
+        model = getattr(self._detector, "model", None)
+        if not isinstance(model, Detector):
+            raise ValueError(
+                f"rescore needs a learned detector (detector='pointnet' or a checkpoint); this "
+                f"env's detector is {self._detector.name!r}"
+            )
+        cloud = self.fused_cloud(center_world, component_id, radius)
+        if len(cloud) < MIN_DETECTOR_POINTS:
+            raise ValueError(
+                f"rescore: {len(cloud)} returns of component {component_id} lie within "
+                f"radius={radius} m of {np.round(np.asarray(center_world, float), 3).tolist()}; "
+                f"the detector needs {MIN_DETECTOR_POINTS}: scan there first or widen the radius"
+            )
+        config = ScanScoringConfig(sensor=tuple(float(x) for x in cloud.sensor_world))
+        return score_scan(model, cloud.points_world, config)
 
     def _judge_map(self) -> dict[str, Any]:
         """The map rule: sites found by the detections, detections that match none."""

@@ -1,0 +1,79 @@
+"""Does a second look at the fused cloud separate true candidates from false ones better than
+the map's own evidence? Measured on the validation stations (never the held-out ones)::
+
+    python experiments/rescoring.py --episodes 12
+
+Runs ``greedy`` for 20 scans per episode on the validation stations with the shipped detector,
+then takes the evidence map's strongest clusters (reported or not) and scores each one's fused
+cloud (:meth:`InspectStationEnv.rescore`, 0.3 m around its centre). A cluster is true when its
+centre lies on a site (the env's matching rule). Prints the AUROC of the map evidence and of
+the rescored cloud score over all clusters, and the number of true and false clusters.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+from agents.policies import GreedyPolicy
+from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from detector.metrics import auroc
+from inspect_env.env.task import match_detections
+
+LAYOUTS = 4
+FIRST_SEED = VALIDATION_SEED + 100
+
+
+def run(episodes: int, radius: float, candidates: int) -> dict[str, np.ndarray]:
+    from pathlib import Path
+
+    paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
+    env = StationPool(paths, detector="pointnet", scan_budget=20)
+    policy = GreedyPolicy()
+    evidence, rescored, truth = [], [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
+        policy.reset(env, seed=FIRST_SEED + i)
+        u: Any = env.unwrapped
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            policy.observe(obs, info)
+            done = terminated or truncated
+        clusters = u.evidence_map.candidates(candidates)
+        sites = u.station.sites
+        centers = np.array([c.center_world for c in clusters]).reshape(-1, 3)
+        site_centers = np.array([s.center_world for s in sites]).reshape(-1, 3)
+        radii = [s.radius for s in sites]
+        matched = match_detections(centers, site_centers, radii, u.config.evidence.match_tolerance)
+        for cluster, site in zip(clusters, matched, strict=True):
+            try:
+                score = u.rescore(cluster.center_world, cluster.component_id, radius).score
+            except ValueError:  # too few returns around it
+                continue
+            evidence.append(cluster.evidence)
+            rescored.append(score)
+            truth.append(site >= 0)
+        print(f"episode {i}: {len(clusters)} clusters, {int((matched >= 0).sum())} true")
+    env.close()
+    return {"evidence": np.array(evidence), "rescored": np.array(rescored), "true": np.array(truth)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=12)
+    parser.add_argument("--radius", type=float, default=0.3)
+    parser.add_argument("--candidates", type=int, default=16)
+    args = parser.parse_args()
+    r = run(args.episodes, args.radius, args.candidates)
+    true = r["true"]
+    print(f"{int(true.sum())} true and {int((~true).sum())} false clusters")
+    if true.any() and not true.all():
+        print(f"AUROC map evidence {auroc(r['evidence'], true):.3f}")
+        print(f"AUROC rescored fused cloud {auroc(r['rescored'], true):.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""The episode's returns kept in the world, to fuse a candidate's surroundings over every scan.
+
+The evidence map keeps cells, not returns. To judge a candidate again with everything seen of
+it, the environment keeps each scan's returns placed with the *reported* sensor pose (as the
+map places them) and cuts out the returns of one component within a radius of a point: a
+:class:`FusedCloud`, which the learned detector scores as one cloud
+(:meth:`inspect_env.env.environment.InspectStationEnv.rescore`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from detector.validation import check_int, check_real
+from inspect_env.lidar import Scan
+
+
+@dataclass(frozen=True)
+class FusedCloud:
+    """One component's returns near a point, over every scan that saw them."""
+
+    points_world: np.ndarray
+    """(N, 3) float64, metres, placed with each scan's reported pose."""
+    scan: np.ndarray
+    """(N,) index (0-based, in episode order) of the scan each return came from."""
+    sensor_world: np.ndarray
+    """(3,) the contributing scans' sensor positions, weighted by their returns here: where
+    the fused cloud is seen from."""
+
+    def __len__(self) -> int:
+        return len(self.points_world)
+
+    @property
+    def n_scans(self) -> int:
+        return int(len(np.unique(self.scan)))
+
+
+@dataclass
+class ScanLog:
+    """Every scan's returns in the world (reported pose) and components, in episode order."""
+
+    points: list[np.ndarray] = field(default_factory=list)
+    components: list[np.ndarray] = field(default_factory=list)
+    sensors: list[np.ndarray] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def add(self, scan: Scan) -> None:
+        self.points.append(scan.points_reported().astype(np.float32))
+        self.components.append(np.asarray(scan.component_id, np.int32))
+        self.sensors.append(np.asarray(scan.sensor_position, np.float64))
+
+    def clear(self) -> None:
+        self.points.clear()
+        self.components.clear()
+        self.sensors.clear()
+
+    def local_cloud(self, center_world: np.ndarray, component_id: int, radius: float) -> FusedCloud:
+        """The returns on ``component_id`` within ``radius`` metres of ``center_world``."""
+        check_int("local_cloud", "component_id", component_id, 0)
+        check_real("local_cloud", "radius", radius, positive=True)
+        center = np.asarray(center_world, np.float64).reshape(3)
+        parts, scans, weights = [], [], []
+        for i, (points, components) in enumerate(zip(self.points, self.components, strict=True)):
+            near = (components == component_id) & (
+                np.einsum("ij,ij->i", points - center, points - center) <= radius * radius
+            )
+            if near.any():
+                parts.append(points[near].astype(np.float64))
+                scans.append(np.full(int(near.sum()), i))
+                weights.append(float(near.sum()))
+        if not parts:
+            return FusedCloud(np.zeros((0, 3)), np.zeros(0, int), center.copy())
+        sensor = np.average(
+            np.array([self.sensors[int(s[0])] for s in scans]), axis=0, weights=weights
+        )
+        return FusedCloud(np.concatenate(parts), np.concatenate(scans), sensor)
