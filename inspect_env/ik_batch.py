@@ -6,8 +6,9 @@ iteration per :meth:`Descents.step`. Descents join and leave the pool between st
 caller can keep it full while it walks its own start order (see
 :mod:`inspect_env.env.viewpoint_search`). Forward kinematics and the site Jacobian come from
 the compiled model's serial chain (one hinge per body, ``arm_base`` to the ``lidar`` site),
-computed as ``mj_kinematics`` / ``mj_jacSite`` do, with the small matrix products batched as
-one BLAS product per joint.
+computed as ``mj_kinematics`` / ``mj_jacSite`` do, on component-major arrays ((3, B) vectors,
+(3, 7, B) joint anchors and axes) so that every numpy operation runs over contiguous rows of
+the whole pool.
 """
 
 from __future__ import annotations
@@ -72,33 +73,53 @@ class ArmChain:
         self._qpos0 = m.qpos0[kinematics.qpos_indices].astype(np.float64)
         self._site_pos = m.site_pos[site].astype(np.float64)
         self._site_rot = _unless_identity(_quat_to_mat(m.site_quat[site]))
+        # for forward: each vector's nonzero entries, the hinges' signs
+        self._body_terms = [_terms(v) for v in self._body_pos]
+        self._jnt_terms = [_terms(v) for v in self._jnt_pos]
+        self._site_terms = _terms(self._site_pos)
+        self._signs = np.array([sign for _, sign in self._hinges])[:, None]
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
-        """Forward kinematics of joint vectors ``q`` (B, 7), world frame.
+        """Forward kinematics of joint vectors ``q`` (B, 7), world frame, component-major.
 
-        Returns the site positions (B, 3), the site rotation's columns (three (B, 3): the
-        scan x, y axes and the boresight), and the joint anchors and axes (B, 7, 3).
+        Returns the site positions (3, B), the site rotation's columns (three (3, B): the
+        scan x, y axes and the boresight), and the joint anchors and axes (3, 7, B).
         """
         n = len(q)
-        pos = np.broadcast_to(self._base_pos, (n, 3))
-        cols = [np.broadcast_to(self._base_rot[:, k], (n, 3)) for k in range(3)]
-        anchors = np.empty((n, 7, 3))
-        axes = np.empty((n, 7, 3))
-        angle = q - self._qpos0
-        sin, cos = np.sin(angle), np.cos(angle)
+        pos: Any = self._base_pos[:, None]
+        cols: list[Any] = [self._base_rot[:, k, None] for k in range(3)]
+        anchors = np.empty((3, 7, n))
+        axes = np.empty((3, 7, n))
+        angle = np.ascontiguousarray((q - self._qpos0).T)
+        sin, cos = np.sin(angle) * self._signs, np.cos(angle)  # (7, B)
         for j, (a, sign) in enumerate(self._hinges):
-            pos = pos + _times(cols, self._body_pos[j])
+            pos = _plus(pos, cols, self._body_terms[j])
             cols = _rotate(cols, self._body_rot[j])
-            anchor = pos + _times(cols, self._jnt_pos[j])
+            anchor = _plus(pos, cols, self._jnt_terms[j])
             anchors[:, j] = anchor
             axes[:, j] = cols[a] * sign if sign < 0 else cols[a]
             b, c = (a + 1) % 3, (a + 2) % 3
-            s, co = sign * sin[:, j, None], cos[:, j, None]
+            s, co = sin[j], cos[j]
             cols = list(cols)
             cols[b], cols[c] = co * cols[b] + s * cols[c], co * cols[c] - s * cols[b]
-            pos = anchor - _times(cols, self._jnt_pos[j])
-        site = pos + _times(cols, self._site_pos)
+            pos = _plus(anchor, cols, self._jnt_terms[j], -1.0)
+        site = _plus(pos, cols, self._site_terms)
         return site, _rotate(cols, self._site_rot), anchors, axes
+
+
+def _terms(v: np.ndarray) -> list[tuple[int, float]]:
+    return [(i, float(v[i])) for i in range(3) if v[i] != 0.0]
+
+
+def _plus(pos: Any, cols: list[Any], terms: list[tuple[int, float]], sign: float = 1.0) -> Any:
+    """``pos + sign * R @ v`` for a rotation given by its columns and a constant vector given
+    by its nonzero ``terms`` (the sums as :func:`_times` forms them)."""
+    if not terms:
+        return pos
+    out = None
+    for i, value in terms:
+        out = value * cols[i] if out is None else out + value * cols[i]
+    return pos + out if sign > 0 else pos - out
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -125,6 +146,20 @@ def _rotate(cols: list[np.ndarray], mat: np.ndarray | None) -> list[np.ndarray]:
 
 def _unless_identity(mat: np.ndarray) -> np.ndarray | None:
     return None if np.array_equal(mat, np.eye(3)) else mat
+
+
+def _dot0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot product over the first axis (of length 3)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the first axis (of length 3)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -217,12 +252,13 @@ class Descents:
         """
         cfg = self.config
         w = cfg.orientation_weight
-        pos, cols, anchors, axes = self.chain.forward(self.q)
-        err = self.target - pos
-        dist = np.sqrt(_dot(err, err))
-        cross = _cross(cols[2], self.direction)  # boresight x wanted direction
-        sin_a = np.sqrt(_dot(cross, cross))
-        angle = np.arctan2(sin_a, _dot(cols[2], self.direction))
+        pos, cols, anchors, axes = self.chain.forward(self.q)  # component-major: (3, B), ...
+        direction = self.direction.T
+        err = self.target.T - pos
+        dist = np.sqrt(_dot0(err, err))
+        cross = _cross0(cols[2], direction)  # boresight x wanted direction
+        sin_a = np.sqrt(_dot0(cross, cross))
+        angle = np.arctan2(sin_a, _dot0(cols[2], direction))
         converged = (dist <= cfg.position_tolerance) & (angle <= cfg.angle_tolerance)
         total = dist + w * angle  # stall detection on the weighted task error
         better = total < 0.99 * self._best
@@ -231,41 +267,38 @@ class Descents:
         stalled = ~better & (self._it - self._best_it >= STALL_WINDOW)
         done = converged | stalled | (self._it >= cfg.max_iterations)
         finished = (self.tag[done], converged[done], self.q[done].copy())
-        if done.any():
-            go = ~done
-            self.keep(go)
-            err, dist, cross, sin_a, angle, pos = (
-                a[go] for a in (err, dist, cross, sin_a, angle, pos)
-            )
-            cols = [c[go] for c in cols]
-            anchors, axes = anchors[go], axes[go]
-        if len(self.q):
+        if len(self.q):  # every row steps (the finished ones leave afterwards)
             self._descend(err, dist, cross, sin_a, angle, pos, cols, anchors, axes)
+        if done.any():
+            self.keep(~done)
         return finished
 
     def _descend(self, err, dist, cross, sin_a, angle, pos, cols, anchors, axes) -> None:
-        """The DLS step of :meth:`ArmKinematics._descend` for every row (see there)."""
+        """The DLS step of :meth:`ArmKinematics._descend` for every row (see there), on the
+        component-major arrays of :meth:`ArmChain.forward`."""
         cfg = self.config
         w = cfg.orientation_weight
         aligned = sin_a <= 1e-9
         scale = np.where(aligned, 0.0, w * angle / np.where(aligned, 1.0, sin_a))
-        ox = np.where(aligned, w * angle, scale * _dot(cols[0], cross))
-        oy = scale * _dot(cols[1], cross)
+        ox = np.where(aligned, w * angle, scale * _dot0(cols[0], cross))
+        oy = scale * _dot0(cols[1], cross)
         shrink = np.minimum(1.0, MAX_TASK_STEP / np.maximum(dist, 1e-300))
-        rhs = [err[:, 0] * shrink, err[:, 1] * shrink, err[:, 2] * shrink, ox, oy]
-        linear = _cross(axes, pos[:, None, :] - anchors)  # (B, 7, 3)
-        jac = [linear[..., 0], linear[..., 1], linear[..., 2]]  # five (B, 7) task rows
-        jac.append(w * _dot(axes, cols[0][:, None, :]))
-        jac.append(w * _dot(axes, cols[1][:, None, :]))
+        rhs = [err[0] * shrink, err[1] * shrink, err[2] * shrink, ox, oy]
+        linear = _cross0(axes, pos[:, None, :] - anchors)  # (3, 7, B)
+        jac = [linear[0], linear[1], linear[2]]  # five (7, B) task rows
+        jac.append(w * _dot0(axes, cols[0][:, None, :]))
+        jac.append(w * _dot0(axes, cols[1][:, None, :]))
         # dq = J^T (J J^T + lambda^2 I)^-1 e
         damp = cfg.damping**2
         gram: list[list[Any]] = [[None] * 5 for _ in range(5)]
         for i in range(5):
             for k in range(i + 1):
-                gram[i][k] = gram[k][i] = (jac[i] * jac[k]).sum(axis=1) + (damp if i == k else 0.0)
+                gram[i][k] = gram[k][i] = (jac[i] * jac[k]).sum(axis=0) + (damp if i == k else 0.0)
         sol = _solve_spd5(gram, rhs)
-        dq = sum(row * x[:, None] for row, x in zip(jac, sol, strict=True))
-        step = np.abs(dq).max(axis=1)
-        dq *= np.minimum(1.0, cfg.max_step / np.maximum(step, 1e-300))[:, None]
-        self.q = np.clip(self.q + dq, self.lower, self.upper)
+        dq = jac[0] * sol[0]
+        for row, x in zip(jac[1:], sol[1:], strict=True):
+            dq += row * x
+        step = np.abs(dq).max(axis=0)
+        dq *= np.minimum(1.0, cfg.max_step / np.maximum(step, 1e-300))
+        self.q = np.clip(self.q + dq.T, self.lower, self.upper)
         self._it = self._it + 1

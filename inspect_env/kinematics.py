@@ -195,6 +195,9 @@ class ArmKinematics:
         self.upper = model.jnt_range[self._jnt_ids, 1].astype(np.float64).copy()
         for arr in (self.qpos_indices, self.dof_indices, self.lower, self.upper):
             arr.setflags(write=False)
+        first = int(self.qpos_indices[0])  # a slice writes qpos faster, where it can
+        contiguous = np.array_equal(self.qpos_indices, np.arange(first, first + len(jnt_ids)))
+        self._qpos_span = slice(first, first + len(jnt_ids)) if contiguous else self.qpos_indices
 
         self._site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, LIDAR_SITE)
         if self._site_id < 0:
@@ -248,6 +251,7 @@ class ArmKinematics:
         self.shoulder_position = anchors[0].copy()
         self.shoulder_position.setflags(write=False)
         self.max_reach = float(np.linalg.norm(np.diff(anchors, axis=0), axis=1).sum())
+        self._init_wrist_reach(anchors)
 
         # Preallocated work arrays.
         self._jacp = np.zeros((3, model.nv))
@@ -273,9 +277,45 @@ class ArmKinematics:
         self._restarts = restarts
         self._restarts.setflags(write=False)
 
+    def _init_wrist_reach(self, anchors: np.ndarray) -> None:
+        """The wrist bound of :meth:`wrist_reachable`, where the arm has its shape: the
+        second joint's anchor fixed, the sixth joint's anchor a fixed distance behind the site
+        along the boresight (checked on a few configurations), else no bound."""
+        self._wrist_offset = float(np.linalg.norm(anchors[-1] - anchors[5]))
+        self._wrist_base = anchors[1].copy()
+        self._wrist_reach = float(np.linalg.norm(np.diff(anchors[1:6], axis=0), axis=1).sum())
+        d, rng = self._data, np.random.default_rng(0)
+        for _ in range(16):
+            self._set_q(rng.uniform(self.lower, self.upper))
+            wrist = (
+                d.site_xpos[self._site_id]
+                - self._wrist_offset * d.site_xmat[self._site_id].reshape(3, 3)[:, 2]
+            )
+            base = d.xanchor[self._jnt_ids[1]]
+            if (
+                max(
+                    np.abs(wrist - d.xanchor[self._jnt_ids[5]]).max(),
+                    np.abs(base - self._wrist_base).max(),
+                )
+                > 1e-9
+            ):
+                self._wrist_reach = math.inf
+                break
+
+    def wrist_reachable(self, positions: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(N,) bool: False where no configuration puts the LiDAR within the IK tolerances of
+        ``positions`` (N, 3) looking along unit ``directions`` (N, 3), so :meth:`solve_ik`
+        cannot succeed: the wrist point (the sixth joint, a fixed distance behind the site on
+        the boresight) would lie beyond the links' reach from the second joint."""
+        cfg = self.config
+        wrist = np.asarray(positions, float) - self._wrist_offset * np.asarray(directions, float)
+        slack = cfg.position_tolerance + self._wrist_offset * cfg.angle_tolerance + 1e-9
+        distance = np.linalg.norm(wrist - self._wrist_base, axis=1)
+        return distance <= self._wrist_reach + slack
+
     # ------------------------------------------------------------------ forward kinematics
     def _set_q(self, q: np.ndarray) -> None:
-        self._data.qpos[self.qpos_indices] = q
+        self._data.qpos[self._qpos_span] = q
         mujoco.mj_kinematics(self.model, self._data)
 
     def _check_q(self, q: np.ndarray | list[float] | tuple[float, ...]) -> np.ndarray:
@@ -329,9 +369,11 @@ class ArmKinematics:
         self._pierce_caps, self._pierce_boxes = arr[:, 0], arr[:, 1]
         self._pierce_half_length = m.geom_size[self._pierce_caps, 1][:, None]
         self._pierce_half = m.geom_size[self._pierce_boxes]
-        self._pierce_cap_ids, self._pierce_cap_of_pair = np.unique(
-            self._pierce_caps, return_inverse=True
+        # a capsule axis farther than this from its box's centre cannot pass through the box
+        self._pierce_reach = self._pierce_half_length[:, 0] + np.linalg.norm(
+            self._pierce_half, axis=1
         )
+        self._pierce_cap_ids = np.unique(self._pierce_caps)
 
     def _excluded(self, body1: int, body2: int) -> bool:
         signatures = np.asarray(self.model.exclude_signature).ravel()
@@ -350,7 +392,8 @@ class ArmKinematics:
         """
         if self._pierce_caps.size == 0:
             return []
-        hit = self._pierced(*self._pierce_poses())[0]
+        cap_pos, cap_axis, box_pos, box_rot = self._pierce_poses()
+        hit = self._pierced_near(cap_pos[None], cap_axis[None], box_pos, box_rot)[0]
         caps, boxes = self._pierce_caps[hit], self._pierce_boxes[hit]
         radius = self.model.geom_size[caps, 0]
         return [(int(c), int(b), -float(r)) for c, b, r in zip(caps, boxes, radius, strict=True)]
@@ -366,15 +409,37 @@ class ArmKinematics:
             d.geom_xmat[boxes].reshape(-1, 3, 3),
         )
 
-    def _pierced(
+    def _pierced_near(
         self, cap_pos: np.ndarray, cap_axis: np.ndarray, box_pos: np.ndarray, box_rot: np.ndarray
     ) -> np.ndarray:
-        """(..., P) bool slab test of each pair's capsule segment against its box, for poses
-        with leading batch dimensions (as :meth:`_pierce_poses` returns them)."""
-        axis = cap_axis * self._pierce_half_length
+        """(B, P) bool: :meth:`_pierced` of the pairs of ``B`` configurations (capsule poses
+        (B, P, 3), box poses (P, 3) and (P, 3, 3)), run only where the capsule's axis segment
+        can reach its box (the others are False: the segment stays outside the box's
+        circumsphere)."""
+        offset = cap_pos - box_pos
+        near = np.sqrt(np.einsum("bpi,bpi->bp", offset, offset)) <= self._pierce_reach + 1e-9
+        out = np.zeros(near.shape, dtype=bool)
+        if near.any():
+            row, pair = np.nonzero(near)
+            out[row, pair] = self._pierced(
+                cap_pos[row, pair], cap_axis[row, pair], box_pos[pair], box_rot[pair], pair
+            )
+        return out
+
+    def _pierced(
+        self,
+        cap_pos: np.ndarray,
+        cap_axis: np.ndarray,
+        box_pos: np.ndarray,
+        box_rot: np.ndarray,
+        pairs: np.ndarray,
+    ) -> np.ndarray:
+        """(N,) bool slab test of capsule segments against boxes: poses (N, 3), (N, 3),
+        (N, 3) and (N, 3, 3) of ``N`` instances of the piercing pairs ``pairs`` (N,)."""
+        axis = cap_axis * self._pierce_half_length[pairs]
         start = np.einsum("...pji,...pj->...pi", box_rot, cap_pos - axis - box_pos)  # box frame
         delta = np.einsum("...pji,...pj->...pi", box_rot, 2.0 * axis)
-        half = self._pierce_half
+        half = self._pierce_half[pairs]
         parallel = np.abs(delta) < 1e-12
         with np.errstate(divide="ignore", invalid="ignore"):
             t1 = (-half - start) / delta
@@ -386,8 +451,12 @@ class ArmKinematics:
 
     def _mujoco_contacts(self) -> list[tuple[int, int, float]]:
         """Counted contacts MuJoCo finds for the configuration already set."""
+        mujoco.mj_collision(self.model, self._data)
+        return self._counted_contacts()
+
+    def _counted_contacts(self) -> list[tuple[int, int, float]]:
+        """The counted ones of the contacts of the last collision pass."""
         m, d = self.model, self._data
-        mujoco.mj_collision(m, d)
         ncon = d.ncon
         if not ncon:
             return []
@@ -418,24 +487,33 @@ class ArmKinematics:
     def in_collision_many(self, qs: np.ndarray) -> np.ndarray:
         """(B,) bool: :meth:`in_collision` of each configuration of ``qs`` (B, 7), radians.
 
-        MuJoCo's collision pass runs per configuration; the box-piercing test runs once for
-        all of them.
+        MuJoCo's collision pass runs per configuration (reading the arm's capsule poses as one
+        slice of geoms); the box-piercing test runs once for all of them, on the pairs whose
+        capsule can reach its box.
         """
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, 7)
         out = np.zeros(len(qs), dtype=bool)
-        d = self._data
+        m, d = self.model, self._data
         caps = self._pierce_cap_ids  # each capsule once; only the arm moves between configs
-        cap_pos = np.empty((len(qs), len(caps), 3))
-        cap_mat = np.empty((len(qs), len(caps), 9))
+        span = slice(int(caps.min()), int(caps.max()) + 1) if caps.size else slice(0, 0)
+        cap_pos = np.empty((len(qs), span.stop - span.start, 3))  # geoms caps[0] to caps[-1]
+        cap_mat = np.empty((len(qs), span.stop - span.start, 9))
+        qpos, xpos, xmat = d.qpos, d.geom_xpos, d.geom_xmat  # views of d's buffers
+        index = self._qpos_span
         for i, q in enumerate(qs):
-            self._set_q(q)
-            out[i] = bool(self._mujoco_contacts())
-            cap_pos[i], cap_mat[i] = d.geom_xpos[caps], d.geom_xmat[caps]
+            qpos[index] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_collision(m, d)
+            if d.ncon:
+                out[i] = bool(self._counted_contacts())
+            cap_pos[i], cap_mat[i] = xpos[span], xmat[span]
         if self._pierce_caps.size > 0:
-            pair = self._pierce_cap_of_pair
+            pair = self._pierce_caps - span.start
             box_pos = d.geom_xpos[self._pierce_boxes]
             box_rot = d.geom_xmat[self._pierce_boxes].reshape(-1, 3, 3)
-            out |= self._pierced(cap_pos[:, pair], cap_mat[:, pair, 2::3], box_pos, box_rot).any(-1)
+            out |= self._pierced_near(
+                cap_pos[:, pair], cap_mat[:, pair, 2::3], box_pos, box_rot
+            ).any(-1)
         return out
 
     def in_collision(self, q: np.ndarray | list[float] | tuple[float, ...]) -> bool:

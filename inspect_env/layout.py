@@ -111,6 +111,18 @@ class Component:
         """Exact signed distance (N,) from world points to the nominal component."""
         return signed_distance(self.shape, self.size, self.to_local(points_world))
 
+    def clear_of(self, points_world: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """(N,) bool: ``signed_distance(points_world) > margin``, the distance computed only
+        for the points near the bounding sphere (the others are farther than ``margin``)."""
+        points = np.asarray(points_world, dtype=float).reshape(-1, 3)
+        offset = points - self.pos
+        reach = self.bounding_radius() + margin
+        near = np.einsum("ni,ni->n", offset, offset) <= reach * reach * (1 + 1e-9) + 1e-12
+        clear = np.ones(len(points), dtype=bool)
+        if near.any():
+            clear[near] = self.signed_distance(points[near]) > margin
+        return clear
+
     def bounding_radius(self) -> float:
         """Radius of a sphere about ``pos`` that holds the component."""
         s = np.asarray(self.size)
@@ -331,6 +343,48 @@ def check_arm_bases(layout: Layout) -> None:
                 )
 
 
+class SightLines:
+    """The stand-off sight lines of :func:`is_viewable` for one component, and which of them
+    are still clear of the components tested so far (:meth:`block`).
+
+    Parameters are those of :func:`is_viewable`.
+    """
+
+    def __init__(self, component: Component, bases: np.ndarray, samples: int = 300, seed: int = 1):
+        points, normals = surface_points(component, samples, seed=seed)
+        self.probes: list[np.ndarray] = []
+        """Per stand-off with an eye point in reach: (8, M, 3) probe points at 8 fractions of
+        the M sight lines from those eyes back to their surface points."""
+        self.clear: list[np.ndarray] = []
+        """Per entry of :attr:`probes`: which sight lines are clear so far."""
+        for standoff in VIEW_STANDOFFS:
+            eye = points + standoff * normals
+            near = np.linalg.norm(eye[:, None] - bases[None], axis=2).min(1) <= ARM_REACH
+            if not near.any():
+                continue
+            eye, target = eye[near], points[near]
+            self.probes.append(
+                np.stack([eye + t * (target - eye) for t in np.linspace(0.1, 0.95, 8)])
+            )
+            self.clear.append(np.ones(len(eye), dtype=bool))
+
+    def block(self, other: Component) -> list[np.ndarray]:
+        """:attr:`clear` once ``other`` is tested too (this object is left as it is)."""
+        out = []
+        for probes, clear in zip(self.probes, self.clear, strict=True):
+            lines = np.flatnonzero(clear)
+            clear = clear.copy()
+            if len(lines):  # a line is clear when all its probes are
+                clear[lines] = other.clear_of(probes[:, lines].reshape(-1, 3)).reshape(8, -1).all(0)
+            out.append(clear)
+        return out
+
+    @staticmethod
+    def viewable(clear: list[np.ndarray]) -> bool:
+        """Whether some sight line of ``clear`` (as :meth:`block` returns it) is clear."""
+        return any(c.any() for c in clear)
+
+
 def is_viewable(
     component: Component,
     components: tuple[Component, ...] | list[Component],
@@ -345,23 +399,10 @@ def is_viewable(
     back to the surface. This is a fast necessary check; the viewpoint library (IK + LiDAR) is
     the full test.
     """
-    points, normals = surface_points(component, samples, seed=seed)
-    for standoff in VIEW_STANDOFFS:
-        eye = points + standoff * normals
-        near = np.linalg.norm(eye[:, None] - bases[None], axis=2).min(1) <= ARM_REACH
-        if not near.any():
-            continue
-        eye, target = eye[near], points[near]
-        clear = np.ones(len(eye), dtype=bool)
-        for t in np.linspace(0.1, 0.95, 8):
-            probe = eye + t * (target - eye)
-            for other in components:
-                clear[clear] &= other.signed_distance(probe[clear]) > 0.0
-                if not clear.any():
-                    break
-        if clear.any():
-            return True
-    return False
+    sight = SightLines(component, bases, samples, seed)
+    for other in components:
+        sight.clear = sight.block(other)
+    return sight.viewable(sight.clear)
 
 
 def check_viewable(layout: Layout) -> None:
@@ -381,6 +422,7 @@ __all__ = [
     "ARM_SHOULDER_HEIGHT",
     "ArmBase",
     "Component",
+    "SightLines",
     "Layout",
     "check_arm_bases",
     "check_overlaps",

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from inspect_env.layout import (
     OVERLAP_TOLERANCE,
     Layout,
-    is_viewable,
+    SightLines,
     layout_from_dict,
     overlap_depth,
     parse_component,
@@ -44,6 +44,7 @@ class _Builder:
         self.rng = rng
         self.components: list[dict] = []
         self.parts: list = []
+        self.sights: list[SightLines] = []  # each part's sight lines (see try_add)
 
     def uniform(self, lo: float, hi: float) -> float:
         return float(self.rng.uniform(lo, hi))
@@ -74,22 +75,36 @@ class _Builder:
         }
 
     def try_add(self, entry: dict, mount_positions: np.ndarray) -> bool:
-        """Keep ``entry`` if it overlaps nothing, is viewable and hides nothing already there."""
+        """Keep ``entry`` if it overlaps nothing, is viewable and hides nothing already there.
+
+        Viewable as :func:`~inspect_env.layout.is_viewable` says with the same samples (seed =
+        index + 1) as the final ``check_viewable``, so they cannot disagree; each part's sight
+        lines are kept with what blocks them so far, so a new part tests only itself.
+        """
         new = parse_component(entry)
+        # an overlap either way rejects: the old parts' samples first (they need no new mesh)
         for old in self.parts:
-            if max(overlap_depth(new, old), overlap_depth(old, new)) > OVERLAP_TOLERANCE:
+            if overlap_depth(old, new) > OVERLAP_TOLERANCE:
                 return False
-        everything = self.parts + [new]
-        # the same samples (seed = index + 1) as the final check_viewable, so it cannot disagree
-        if not is_viewable(new, everything, mount_positions, seed=len(self.parts) + 1):
+        for old in self.parts:
+            if overlap_depth(new, old) > OVERLAP_TOLERANCE:
+                return False
+        sight = SightLines(new, mount_positions, seed=len(self.parts) + 1)
+        for other in self.parts + [new]:
+            sight.clear = sight.block(other)
+        if not sight.viewable(sight.clear):
             return False
-        if not all(
-            is_viewable(old, everything, mount_positions, seed=i + 1)
-            for i, old in enumerate(self.parts)
-        ):
-            return False
+        blocked = []
+        for old in self.sights:
+            clear = old.block(new)
+            if not old.viewable(clear):
+                return False
+            blocked.append(clear)
+        for old, clear in zip(self.sights, blocked, strict=True):
+            old.clear = clear
         self.components.append(entry)
         self.parts.append(new)
+        self.sights.append(sight)
         return True
 
 
@@ -129,6 +144,9 @@ def random_layout(
         }
     ]
     mount_positions = np.array([m["pos"] for m in mounts])
+    core_sight = SightLines(b.parts[0], mount_positions, seed=1)
+    core_sight.clear = core_sight.block(b.parts[0])
+    b.sights.append(core_sight)
     # docking ports: (anchor point, outward direction, parent radius) — ends first, then sides
     ports: list[tuple[np.ndarray, np.ndarray, float]] = [
         (x_axis * length / 2, x_axis, radius),
@@ -168,4 +186,6 @@ def random_layout(
             extent = size[1] if shape == "cylinder" else size[2]
             next_radius = size[0] if shape == "cylinder" else min(size[0], size[1]) / 2
             ports.append((anchor + direction * extent, direction, next_radius))
-    return layout_from_dict({"name": name, "components": b.components, "arm_bases": mounts})
+    # every part passed check_viewable's own test as the builder kept it (try_add): not rerun
+    layout = {"name": name, "components": b.components, "arm_bases": mounts}
+    return layout_from_dict(layout, check_visibility=False)

@@ -140,27 +140,27 @@ def _revolved(profile: np.ndarray, n_seg: int):
     """
     angles = np.linspace(0, 2 * np.pi, n_seg, endpoint=False)
     ring = np.stack([np.cos(angles), np.sin(angles)], 1)
-    vertices: list[list[float]] = []
-    index: list[list[int]] = []
-    for rho, z in profile:
+    vertices: list[np.ndarray] = []
+    index = np.empty((len(profile), n_seg), dtype=np.int64)  # each profile point's ring
+    count = 0
+    for row, (rho, z) in enumerate(profile):
         if rho == 0:
-            index.append([len(vertices)] * n_seg)
-            vertices.append([0.0, 0.0, z])
+            index[row] = count
+            vertices.append(np.array([[0.0, 0.0, z]]))
         else:
-            start = len(vertices)
-            index.append(list(range(start, start + n_seg)))
-            vertices.extend(np.column_stack([rho * ring, np.full(n_seg, z)]).tolist())
-    quads = []
-    for lower, upper in zip(index[:-1], index[1:], strict=True):
-        for k in range(n_seg):
-            a, b = lower[k], lower[(k + 1) % n_seg]
-            c, d = upper[(k + 1) % n_seg], upper[k]
-            quads += [[a, b, c], [a, c, d]]
-    faces = np.asarray(quads)
+            index[row] = np.arange(count, count + n_seg)
+            vertices.append(np.column_stack([rho * ring, np.full(n_seg, z)]))
+        count += len(vertices[-1])
+    # per pair of rings, per segment k: (a, b, c) and (a, c, d), a = lower[k],
+    # b = lower[k + 1], c = upper[k + 1], d = upper[k] (indices mod n_seg)
+    lower, upper = index[:-1], index[1:]
+    a, b = lower, np.roll(lower, -1, axis=1)
+    c, d = np.roll(upper, -1, axis=1), upper
+    faces = np.stack([np.stack([a, b, c], -1), np.stack([a, c, d], -1)], 2).reshape(-1, 3)
     keep = (
         (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     )
-    return np.asarray(vertices, dtype=float), faces[keep]
+    return np.concatenate(vertices).astype(float), faces[keep]
 
 
 def _polyline(a: tuple[float, float], b: tuple[float, float], edge: float) -> np.ndarray:

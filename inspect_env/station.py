@@ -321,7 +321,7 @@ def _cached_samples(layout: Layout, density: float) -> SurfaceSamples:
         free = np.ones(len(p), dtype=bool)
         for j, other in enumerate(layout.components):
             if j != i:
-                free &= other.signed_distance(probe) > 0.0
+                free &= other.clear_of(probe)
         points.append(p[free])
         normals.append(n[free])
         ids.append(np.full(int(free.sum()), i, dtype=np.int32))

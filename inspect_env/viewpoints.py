@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from functools import lru_cache
 
 import numpy as np
 
@@ -23,12 +24,21 @@ def view_axes(normal: np.ndarray, tilts: Sequence[float] = TILTS, n_azimuth: int
     u = np.cross(normal, helper)
     u /= np.linalg.norm(u)
     v = np.cross(normal, u)
-    axes = []
+    cos_t, sin_t, cos_p, sin_p = _view_angles(tuple(float(t) for t in tilts), n_azimuth)
+    return cos_t * normal + sin_t * (cos_p * u + sin_p * v)
+
+
+@lru_cache(maxsize=16)
+def _view_angles(tilts: tuple[float, ...], n_azimuth: int) -> tuple[np.ndarray, ...]:
+    """(A, 1) cosines and sines of each view axis's tilt and azimuth (see :func:`view_axes`)."""
+    rows = []
     for tilt in tilts:
         azimuths = [0.0] if tilt == 0 else np.linspace(0, 2 * np.pi, n_azimuth, endpoint=False)
         for phi in azimuths:
-            axes.append(np.cos(tilt) * normal + np.sin(tilt) * (np.cos(phi) * u + np.sin(phi) * v))
-    return np.array(axes)
+            rows.append((np.cos(tilt), np.sin(tilt), np.cos(phi), np.sin(phi)))
+    table = np.array(rows, dtype=float)
+    table.setflags(write=False)
+    return tuple(table[:, k : k + 1] for k in range(4))
 
 
 def candidate_positions(

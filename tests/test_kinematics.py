@@ -18,6 +18,8 @@ from inspect_env.kinematics import (
     ArmKinematics,
     IKConfig,
 )
+from inspect_env.procedural import random_layout
+from inspect_env.station import build_station
 
 # A tilted mount, so that frame mistakes show up: base +z (mount normal) is not world +z.
 BASE_POS = np.array([1.0, -2.0, 3.0])
@@ -297,6 +299,35 @@ def test_boom_piercing_a_primitive_box_is_detected() -> None:
     for _ in range(300):
         q = rng.uniform(mesh.lower, mesh.upper)
         assert primitive.in_collision(q) == mesh.in_collision(q)
+
+
+def test_batched_collision_check_equals_one_at_a_time() -> None:
+    # in_collision_many (one MuJoCo pass per row, the piercing test batched and limited to the
+    # pairs whose capsule can reach its box) must say what in_collision says, row by row.
+    slab = ArmKinematics(_model_with_box(True, [0.0, 0.0, 2.5], [3.0, 3.0, 0.5]))
+    station = build_station(random_layout(np.random.default_rng(2)))  # has primitive boxes
+    for kin in (slab, station.kinematics):
+        rng = np.random.default_rng(5)
+        far = rng.uniform(kin.lower, kin.upper, (150, 7))
+        near_home = kin.home + rng.uniform(0.0, 0.4, (150, 1)) * (far - kin.home)
+        qs = np.vstack([np.zeros((1, 7)), far, near_home])
+        batched = kin.in_collision_many(qs)
+        assert batched.tolist() == [kin.in_collision(q) for q in qs]
+        assert 0 < batched.sum() < len(qs)
+
+
+def test_wrist_reach_rejects_only_poses_no_configuration_has(cluttered: ArmKinematics) -> None:
+    rng = np.random.default_rng(4)
+    poses = [cluttered.site_pose(rng.uniform(cluttered.lower, cluttered.upper)) for _ in range(300)]
+    positions = np.array([p for p, _ in poses])
+    boresights = np.array([r[:, 2] for _, r in poses])
+    assert cluttered.wrist_reachable(positions, boresights).all()  # every reached pose passes
+    # 7.9 m from the shoulder (in max_reach), looking back at it: the wrist would be 8.45 m out
+    out = cluttered.shoulder_position + 7.9 * boresights
+    assert not cluttered.wrist_reachable(out, -boresights).any()
+    assert all(
+        cluttered.solve_ik(p, -d) is None for p, d in zip(out[:5], boresights[:5], strict=True)
+    )
 
 
 def test_collision_check_matches_a_full_forward_pass(cluttered: ArmKinematics) -> None:

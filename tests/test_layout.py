@@ -1,12 +1,20 @@
 """Layout schema: loading, validation errors that name the field, procedural stations."""
 
 import copy
+import hashlib
 import json
 
 import numpy as np
 import pytest
 
 from inspect_env import layout_from_dict, load_layout, random_layout, shipped_layouts
+from inspect_env.layout import (
+    ARM_REACH,
+    VIEW_STANDOFFS,
+    is_viewable,
+    parse_component,
+    surface_points,
+)
 from inspect_env.shapes import SHAPES, primitive_mesh, signed_distance
 
 
@@ -116,3 +124,57 @@ def test_random_layouts_are_valid_deterministic_and_varied():
     layout_from_dict(a.to_dict())  # passes the same validation as a hand-written layout
     with pytest.raises(ValueError, match="n_components"):
         random_layout(np.random.default_rng(0), n_components=(5, 2))
+
+
+def test_random_layouts_are_those_of_earlier_releases():
+    # the draw is only ever made faster: seeds 0-5 give the layouts they always gave
+    digest = hashlib.sha256()
+    for seed in range(6):
+        layout = random_layout(np.random.default_rng(seed)).to_dict()
+        digest.update(json.dumps(layout, sort_keys=True).encode())
+    assert digest.hexdigest() == "6598ab472c75382c20a9a6f863b6be106c452e38ca716f8610b2a5eea3f8947a"
+
+
+def test_clear_of_is_the_signed_distance_test():
+    layout = random_layout(np.random.default_rng(1))
+    rng = np.random.default_rng(0)
+    for component in layout.components:
+        points = component.pos + rng.normal(0.0, 2.0, (2000, 3))
+        for margin in (0.0, 0.4):
+            want = component.signed_distance(points) > margin
+            assert (component.clear_of(points, margin) == want).all()
+
+
+def _viewable_one_probe_at_a_time(component, components, bases, seed):
+    """is_viewable as first written: each probe against each component in turn."""
+    points, normals = surface_points(component, 300, seed=seed)
+    for standoff in VIEW_STANDOFFS:
+        eye = points + standoff * normals
+        near = np.linalg.norm(eye[:, None] - bases[None], axis=2).min(1) <= ARM_REACH
+        if not near.any():
+            continue
+        eye, target = eye[near], points[near]
+        clear = np.ones(len(eye), dtype=bool)
+        for t in np.linspace(0.1, 0.95, 8):
+            probe = eye + t * (target - eye)
+            for other in components:
+                clear[clear] &= other.signed_distance(probe[clear]) > 0.0
+        if clear.any():
+            return True
+    return False
+
+
+def test_is_viewable_agrees_with_the_probe_by_probe_test():
+    data = random_layout(np.random.default_rng(2)).to_dict()
+    bases = np.array([b["pos"] for b in data["arm_bases"]], dtype=float)
+    answers = []
+    for shift in (0.0, 0.7, -0.7, 7.5, 9.0):  # parts moved about, some out of reach
+        entries = [data["components"][0]] + [
+            dict(entry, pos=[x + shift for x in entry["pos"]]) for entry in data["components"][1:]
+        ]
+        parts = [parse_component(entry) for entry in entries]
+        for i, component in enumerate(parts):
+            want = _viewable_one_probe_at_a_time(component, parts, bases, seed=i + 1)
+            assert is_viewable(component, parts, bases, seed=i + 1) == want
+            answers.append(want)
+    assert any(answers) and not all(answers)

@@ -18,6 +18,10 @@ the list is repeated cyclically (``Viewpoint.duplicate_of`` says which).
 as one pool of descents (:class:`inspect_env.ik_batch.Descents`) over many targets of all
 components at once: every target walks its own (candidate, start) pairs in order while the
 pool computes the next ones ahead, and a target stops at its first candidate that passes.
+The bookkeeping around the pool is kept off the per-step path: the open targets, each
+component's views and counts are updated as targets close, the pairs handed to the pool come
+from one table of every target's candidates, and the clearance test computes distances only
+where a component's bounding sphere leaves the answer open.
 """
 
 from __future__ import annotations
@@ -46,7 +50,9 @@ _AHEAD = 72  # (candidate, start) pairs a target may have in the pool at once
 _OPEN_PER_VIEW = 1  # targets a component keeps open per view it still needs
 # (_POOL, _AHEAD, _OPEN_PER_VIEW) = (768, 72, 1) minimise 0.4 ms a pool step + 1.4 us a descent-
 # iteration over random layouts 0-2: 2,060 steps and 775,000 descent-iterations in all, against
-# 4,262 and 1,063,000 at (768, 18, 2); opening more targets than needed only adds work.
+# 4,262 and 1,063,000 at (768, 18, 2); opening more targets than needed only adds work. With the
+# wrist-reach test (fewer hopeless candidates: 1,644 steps, 486,000 descent-iterations) and the
+# cheaper step (about 0.25 ms + 0.7 us) the optimum is as flat: (768, 90) models 3 % less.
 _CLEARANCE_BLOCK = 16  # targets whose candidates' clearance is computed together
 _PAIRS = 1 << 20  # a descent's tag: target index * _PAIRS + pair index
 
@@ -145,6 +151,8 @@ class _Target:
     """(C,) flat index (stand-off major) of the clear, reachable candidates, in order."""
     positions: np.ndarray
     """(C, 3) their sensor positions."""
+    base: int = 0
+    """Row of its first candidate in the search's candidate table."""
     walk: int = 0
     """Next pair to judge: candidate ``walk // starts``, start ``walk % starts``."""
     issued: int = 0
@@ -175,23 +183,40 @@ class _Search:
             self._samples.append(mine)
         self.targets: list[list[_Target]] = [[] for _ in max_targets]
         self._clearance: dict[tuple[int, int], np.ndarray] = {}
+        self._made: dict[tuple[int, int], tuple] = {}  # candidates of targets not yet made
         self._all: list[_Target] = []  # every target made, in order (its index is its tag)
+        self._open: list[int] = []  # indices of the open targets, in order
+        self._cand_pos = np.empty((1024, 3))  # every target's candidates (rows from its base)
+        self._cand_dir = np.empty((1024, 3))
+        self._n_cand = 0
+        self._found = [0] * len(max_targets)  # per component: targets done with a view
+        self._pending = [0] * len(max_targets)  # per component: open targets
+        self._judged = [0] * len(max_targets)  # per component: its leading done targets
+        self._views: list[list[Viewpoint]] = [[] for _ in max_targets]  # their views
 
     def views(self, c: int) -> list[Viewpoint]:
         """Views of component ``c``'s targets judged so far, up to its first open one."""
-        out = []
-        for t in self.targets[c]:
-            if not t.done:
-                break
-            if t.view is not None:
-                out.append(t.view)
-        return out
+        mine, judged = self.targets[c], self._judged[c]
+        while judged < len(mine) and mine[judged].done:
+            view = mine[judged].view
+            if view is not None:
+                self._views[c].append(view)
+            judged += 1
+        self._judged[c] = judged
+        return list(self._views[c])
 
     def _satisfied(self, c: int, want: int) -> bool:
+        n_views = len(self.views(c))  # also counts the leading done targets
         exhausted = len(self.targets[c]) == len(self._samples[c])
-        if exhausted and all(t.done for t in self.targets[c]):
+        if exhausted and self._judged[c] == len(self.targets[c]):
             return True
-        return len(self.views(c)) >= want
+        return n_views >= want
+
+    def _close(self, t: _Target, view: Viewpoint | None = None) -> None:
+        """Mark target ``t`` done, with its view if it has one."""
+        t.view, t.done = view, True
+        self._pending[t.component] -= 1
+        self._found[t.component] += view is not None
 
     def run(self, want: dict[int, int]) -> None:
         """Judge targets until each component ``c`` has ``want[c]`` views or has none left."""
@@ -213,6 +238,7 @@ class _Search:
                 continue
             tags, converged, qs = self.pool.step()
             n_starts = len(self.starts)
+            self._open = [i for i in self._open if not self._all[i].done]
             touched = set()
             for tag, ok, q in zip(tags.tolist(), converged.tolist(), qs, strict=True):
                 t, pair = self._all[tag // _PAIRS], tag % _PAIRS
@@ -222,17 +248,18 @@ class _Search:
                 self._judge(self._all[i])
             if len(self.pool):  # drop descents their target no longer needs
                 owner = self.pool.tag // _PAIRS
-                first = np.array(
-                    [_PAIRS if t.done else t.walk // n_starts * n_starts for t in self._all]
-                )
+                first = np.full(len(self._all), _PAIRS)
+                for i in self._open:
+                    t = self._all[i]
+                    if not t.done:
+                        first[i] = t.walk // n_starts * n_starts
                 self.pool.keep(self.pool.tag % _PAIRS >= first[owner])
 
     def _add_targets(self, c: int, want: int) -> None:
         """Open more of ``c``'s targets while the open ones (over :data:`_OPEN_PER_VIEW`) and
         the views found fall short of ``want``."""
         mine = self.targets[c]
-        found = sum(t.view is not None for t in mine if t.done)
-        pending = sum(not t.done for t in mine)
+        found, pending = self._found[c], self._pending[c]
         while found + pending // _OPEN_PER_VIEW < want and len(mine) < len(self._samples[c]):
             mine.append(self._new_target(c, len(mine)))
             pending += 1
@@ -255,32 +282,58 @@ class _Search:
         sample = self._samples[c][j]
         look_at = surface.points_world[sample].astype(float)
         normal = surface.normals_world[sample].astype(float)
-        standoffs, flat_positions, axes = self._candidates(c, j)
-        clear = self._clear(c, j, flat_positions)
+        clear = self._clear(c, j)
+        standoffs, flat_positions, axes = self._made.pop((c, j))
         self.tally.candidates += len(flat_positions)
         self.tally.clear += int(clear.sum())
         kin = self.kinematics
         reach = np.linalg.norm(flat_positions - kin.shoulder_position, axis=1)
         ok = clear & (reach <= kin.max_reach + kin.config.position_tolerance)  # else IK fails
+        look = look_at - flat_positions
+        look /= np.linalg.norm(look, axis=1, keepdims=True)
+        ok &= kin.wrist_reachable(flat_positions, look)  # else IK fails too
         flat = np.flatnonzero(ok)
         target = _Target(c, look_at, normal, axes, standoffs, flat, flat_positions[flat])
-        target.done = len(flat) == 0
+        target.base = self._store(target.positions, target.look_at)
         self._all.append(target)
+        self._pending[c] += 1
+        if len(flat):
+            self._open.append(len(self._all) - 1)
+        else:
+            self._close(target)
         return target
 
-    def _clear(self, c: int, j: int, positions: np.ndarray) -> np.ndarray:
+    def _store(self, positions: np.ndarray, look_at: np.ndarray) -> int:
+        """Append a target's candidates to the candidate table (sensor position and unit view
+        direction per row); returns the row of the first."""
+        base, n = self._n_cand, len(positions)
+        if base + n > len(self._cand_pos):
+            size = max(2 * len(self._cand_pos), base + n)
+            for name in ("_cand_pos", "_cand_dir"):
+                grown = np.empty((size, 3))
+                grown[:base] = getattr(self, name)[:base]
+                setattr(self, name, grown)
+        direction = look_at - positions
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        self._cand_pos[base : base + n] = positions
+        self._cand_dir[base : base + n] = direction
+        self._n_cand = base + n
+        return base
+
+    def _clear(self, c: int, j: int) -> np.ndarray:
         """(C,) whether each candidate of target ``j`` of ``c`` clears the station; computed
-        for :data:`_CLEARANCE_BLOCK` targets at once (one distance call per component)."""
-        block = self._clearance.get((c, j))
+        for :data:`_CLEARANCE_BLOCK` targets at once (one distance call per component), whose
+        candidates (:meth:`_candidates`) are kept in ``_made`` until their targets are made."""
+        block = self._clearance.pop((c, j), None)
         if block is None:
-            ahead = [(c, j)]
-            for i in range(j + 1, min(j + _CLEARANCE_BLOCK, len(self._samples[c]))):
-                ahead.append((c, i))
-            points = [positions] + [self._candidates(c, i)[1] for _, i in ahead[1:]]
-            clear = _clearance(self.station, np.concatenate(points)) >= SENSOR_CLEARANCE
-            for key, part in zip(ahead, np.split(clear, len(ahead)), strict=True):
-                self._clearance[key] = part
-            block = self._clearance[(c, j)]
+            ahead = list(range(j, min(j + _CLEARANCE_BLOCK, len(self._samples[c]))))
+            for i in ahead:
+                self._made[(c, i)] = self._candidates(c, i)
+            points = [self._made[(c, i)][1] for i in ahead]
+            clear = _is_clear(self.station, np.concatenate(points))
+            for i, part in zip(ahead, np.split(clear, len(ahead)), strict=True):
+                self._clearance[(c, i)] = part
+            block = self._clearance.pop((c, j))
         return block
 
     def _fill(self) -> None:
@@ -288,34 +341,35 @@ class _Search:
         :data:`_AHEAD` in flight per target and the pool's size."""
         room = _POOL - len(self.pool)
         n_starts = len(self.starts)
-        open_targets = [(i, t) for i, t in enumerate(self._all) if not t.done]
+        self._open = [i for i in self._open if not self._all[i].done]
+        open_targets = [(i, self._all[i]) for i in self._open]
         for _, t in open_targets:
             t.issued = max(t.issued, t.walk)
-        grant = dict.fromkeys(range(len(open_targets)), 0)
-        while room > 0:
-            before = room
-            for n, (_, t) in enumerate(open_targets):
-                issued = t.issued + grant[n]
-                if room > 0 and issued < len(t.flat) * n_starts and issued - t.walk < _AHEAD:
-                    grant[n] += 1
-                    room -= 1
-            if room == before:
-                break
-        q0, goal, look, tags = [], [], [], []
-        for n, (i, t) in enumerate(open_targets):
-            if not grant[n]:
-                continue
-            pairs = np.arange(t.issued, t.issued + grant[n])
-            cand = pairs // n_starts
-            q0.append(self.starts[pairs % n_starts])
-            goal.append(t.positions[cand])
-            look.append(t.look_at - t.positions[cand])
-            tags.append(i * _PAIRS + pairs)
-            t.issued += grant[n]
-        if tags:
-            direction = np.concatenate(look)
-            direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-            self.pool.add(np.concatenate(q0), np.concatenate(goal), direction, np.concatenate(tags))
+        grant = _round_robin(
+            [
+                min(len(t.flat) * n_starts - t.issued, _AHEAD - (t.issued - t.walk))
+                for _, t in open_targets
+            ],
+            room,
+        )
+        given = [(n, g) for n, g in enumerate(grant) if g]
+        if not given:
+            return
+        # each granted target's next pairs, in target order: pair p is candidate p // n_starts
+        # (its row in the candidate table: the target's base + that) from start p % n_starts
+        count = np.array([g for _, g in given])
+        index = [open_targets[n][0] for n, _ in given]
+        first = np.array([open_targets[n][1].issued for n, _ in given])
+        base = np.array([self._all[i].base for i in index])
+        offset = np.cumsum(count) - count
+        pairs = np.repeat(first - offset, count) + np.arange(int(count.sum()))
+        rows = np.repeat(base, count) + pairs // n_starts
+        tags = np.repeat(np.array(index) * _PAIRS, count) + pairs
+        self.pool.add(
+            self.starts[pairs % n_starts], self._cand_pos[rows], self._cand_dir[rows], tags
+        )
+        for n, g in given:
+            open_targets[n][1].issued += g
 
     def _judge(self, t: _Target) -> bool:
         """Walk ``t``'s finished pairs in order; whether it moved."""
@@ -324,7 +378,7 @@ class _Search:
         moved = False
         while not t.done:
             if t.walk >= total:
-                t.done = True
+                self._close(t)
                 return True
             if t.walk not in t.results:
                 return moved
@@ -338,7 +392,7 @@ class _Search:
             t.walk = (cand + 1) * n_starts  # this candidate's IK is settled either way
             view = self._accept(t, cand, q)
             if view is not None:
-                t.view, t.done = view, True
+                self._close(t, view)
         return moved
 
     def _accept(self, t: _Target, cand: int, q: np.ndarray) -> Viewpoint | None:
@@ -358,6 +412,27 @@ class _Search:
         return Viewpoint(-1, np.array(q), position, t.look_at, name, t.component, standoff, tilt)
 
 
+def _round_robin(capacity: Sequence[int], room: int) -> list[int]:
+    """What handing out ``room`` units one at a time, in turn, to those of ``capacity`` (each
+    taking at most its own; negative counts as zero) still able to take one gives each."""
+    cap = np.maximum(np.asarray(capacity, dtype=np.int64), 0)
+    if room <= 0 or not len(cap):
+        return [0] * len(cap)
+    if cap.sum() <= room:
+        return cap.tolist()
+    lo, hi = 0, int(cap.max())  # full rounds: the most L with sum(min(cap, L)) <= room
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if np.minimum(cap, mid).sum() <= room:
+            lo = mid
+        else:
+            hi = mid - 1
+    grant = np.minimum(cap, lo)
+    rest = room - int(grant.sum())  # one more each for the first `rest` that can take it
+    grant[np.flatnonzero(cap > lo)[:rest]] += 1
+    return grant.tolist()
+
+
 def _check_home(station: Station) -> None:
     """Every viewpoint is reached from the home pose, so that pose must be free."""
     pairs = station.kinematics.collision_pairs(station.kinematics.home)
@@ -375,9 +450,18 @@ def _check_home(station: Station) -> None:
     )
 
 
-def _clearance(station: Station, positions: np.ndarray) -> np.ndarray:
-    """(N,) distance from each position (N, 3) to the nearest component, metres."""
-    return np.min([comp.signed_distance(positions) for comp in station.components], axis=0)
+def _is_clear(station: Station, positions: np.ndarray) -> np.ndarray:
+    """(N,) whether each position (N, 3) is at least :data:`SENSOR_CLEARANCE` from every
+    component. A component's distance is computed only where its bounding sphere does not
+    settle it (a point that far from the sphere is that far from the component)."""
+    clear = np.ones(len(positions), dtype=bool)
+    for comp in station.components:
+        offset = positions - comp.pos
+        centre = np.sqrt(np.einsum("ni,ni->n", offset, offset))
+        near = np.flatnonzero(clear & (centre - comp.bounding_radius() < SENSOR_CLEARANCE + 1e-9))
+        if len(near):
+            clear[near] = comp.signed_distance(positions[near]) >= SENSOR_CLEARANCE
+    return clear
 
 
 def _apportion(total: int, weights: np.ndarray) -> np.ndarray:
@@ -402,10 +486,19 @@ def _spread(points: np.ndarray, count: int) -> np.ndarray:
     count = min(count, len(points))
     chosen = np.empty(count, dtype=int)
     dist = np.full(len(points), np.inf)
+    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
+    dx, dy, dz, near = (np.empty(len(points)) for _ in range(4))
     current = 0
     for i in range(count):
         chosen[i] = current
-        dist = np.minimum(dist, np.linalg.norm(points - points[current], axis=1))
+        # the Euclidean norm as np.linalg.norm sums it (x^2 + y^2 + z^2), on contiguous columns
+        np.subtract(x, x[current], out=dx)
+        np.subtract(y, y[current], out=dy)
+        np.subtract(z, z[current], out=dz)
+        np.multiply(dx, dx, out=near)
+        near += np.multiply(dy, dy, out=dy)
+        near += np.multiply(dz, dz, out=dz)
+        np.minimum(dist, np.sqrt(near, out=near), out=dist)
         current = int(np.argmax(dist))
     return chosen
 
