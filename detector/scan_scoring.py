@@ -171,7 +171,7 @@ def score_in_chunks(
         point_scores = np.zeros(len(cloud), np.float32)
         point_depths = np.zeros(len(cloud), np.float32)
         chunk_of = np.zeros(len(cloud), np.int64)
-        chunk_scores = []
+        chunk_scores: list[float] = []
         for (owner, own, _), result in zip(jobs, results, strict=True):
             if owner != k:
                 continue

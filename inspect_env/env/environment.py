@@ -488,7 +488,8 @@ class InspectStationEnv(gym.Env):
                 f"radius={radius} m of {np.round(np.asarray(center_world, float), 3).tolist()}; "
                 f"the detector needs {MIN_DETECTOR_POINTS}: scan there first or widen the radius"
             )
-        config = ScanScoringConfig(sensor=tuple(float(x) for x in cloud.sensor_world))
+        x, y, z = (float(v) for v in cloud.sensor_world)
+        config = ScanScoringConfig(sensor=(x, y, z))
         return score_scan(model, cloud.points_world, config)
 
     def _judge_map(self) -> dict[str, Any]:
