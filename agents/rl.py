@@ -26,6 +26,7 @@ from tqdm import tqdm
 from agents.features import ViewpointFeatures
 from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
 from agents.rl_config import TrainConfig
+from agents.training_curves import plot_curves
 from detector.atomic import atomic_write
 
 
@@ -55,10 +56,11 @@ def train(
 
     Writes under ``config.out``: ``train.json`` (the config), ``tb/`` (TensorBoard logs),
     ``checkpoints/`` (every ``checkpoint_freq`` steps, with the replay buffer for DQN),
-    ``eval/`` (periodic evaluation on validation stations, ``best_model.zip``) and
-    ``final.zip``. With ``resume``, training continues from the newest checkpoint and stops
-    at ``timesteps`` in total. ``after_eval`` runs after each periodic evaluation (its
-    ``parent.last_mean_reward`` is the evaluation's mean return; a sweep reports it to Tune).
+    ``eval/`` (periodic evaluation on validation stations, ``best_model.zip``), ``final.zip``
+    and ``curves.png`` (:mod:`agents.training_curves`). With ``resume``, training continues
+    from the newest checkpoint and stops at ``timesteps`` in total. ``after_eval`` runs after
+    each periodic evaluation (its ``parent.last_mean_reward`` is the evaluation's mean return;
+    a sweep reports it to Tune).
     """
     import torch
     from stable_baselines3 import DQN, PPO
@@ -124,6 +126,7 @@ def train(
     model.save(final)
     venv.close()
     eval_env.close()
+    plot_curves(out)
     return final
 
 

@@ -88,6 +88,11 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path, torch_one_thread):
     assert latest_checkpoint(tmp_path / "ppo" / "checkpoints").name == "model_128_steps.zip"
     assert (tmp_path / "ppo" / "eval" / "evaluations.npz").exists()
     assert any((tmp_path / "ppo" / "tb").rglob("events.out.tfevents*"))
+    from agents.training_curves import read_curves
+
+    curves = read_curves(tmp_path / "ppo")
+    assert curves["eval/mean_reward"][-1, 0] == 128  # the evaluation at the last step
+    assert (tmp_path / "ppo" / "curves.png").stat().st_size > 0
     # A kill while an old, non-atomic writer wrote a newer checkpoint: a 0-byte file.
     (tmp_path / "ppo" / "checkpoints" / "model_192_steps.zip").write_bytes(b"")
     orphan = tmp_path / "ppo" / "checkpoints" / ".model_192_steps.zip.tmp"  # a kill mid-write
