@@ -166,21 +166,19 @@ def score_in_chunks(
     for start in range(0, len(jobs), max(step, 1)):
         inputs = [clouds[k][context] for k, _, context in jobs[start : start + step]]
         results += detector.score_batch(inputs, classify=False)
-    out = []
-    for k, cloud in enumerate(clouds):
-        point_scores = np.zeros(len(cloud), np.float32)
-        point_depths = np.zeros(len(cloud), np.float32)
-        chunk_of = np.zeros(len(cloud), np.int64)
-        chunk_scores: list[float] = []
-        for (owner, own, _), result in zip(jobs, results, strict=True):
-            if owner != k:
-                continue
-            point_scores[own] = result.point_scores[: len(own)]  # the chunk's own points
-            point_depths[own] = result.point_depths[: len(own)]
-            chunk_of[own] = len(chunk_scores)
-            chunk_scores.append(result.score)
-        out.append(ChunkedScore(point_scores, point_depths, chunk_of, np.array(chunk_scores)))
-    return out
+    scores = [np.zeros(len(c), np.float32) for c in clouds]
+    depths = [np.zeros(len(c), np.float32) for c in clouds]
+    chunk_of = [np.zeros(len(c), np.int64) for c in clouds]
+    chunk_scores: list[list[float]] = [[] for _ in clouds]
+    for (k, own, _), result in zip(jobs, results, strict=True):
+        scores[k][own] = result.point_scores[: len(own)]  # the chunk's own points
+        depths[k][own] = result.point_depths[: len(own)]
+        chunk_of[k][own] = len(chunk_scores[k])
+        chunk_scores[k].append(result.score)
+    return [
+        ChunkedScore(scores[k], depths[k], chunk_of[k], np.array(chunk_scores[k]))
+        for k in range(len(clouds))
+    ]
 
 
 def score_scan(
