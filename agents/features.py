@@ -115,9 +115,10 @@ class ViewpointFeatures(gym.ObservationWrapper):
         table[:k, 7] = seen_by / np.maximum(total_by, 1.0)
         utility = np.where(visited, 0.0, GreedyPolicy.utility(self._planner, obs, visited))
         table[:k, 8] = utility / max(float(utility.max()), 1e-9)
-        utility = np.where(visited, 0.0, self._planner.utility(obs, visited))
+        relook = self._planner.relook_gain()
+        utility = np.where(visited, 0.0, self._planner.utility(obs, visited, relook))
         table[:k, 9] = utility / max(float(utility.max()), 1e-9)
-        table[:k, 10] = np.where(visited, 0.0, self._planner.relook_gain())
+        table[:k, 10] = np.where(visited, 0.0, relook)
         table[:k, AVAILABLE] = ~visited
         n_comp = max(int(mask.sum()), 1)
         evidence_map: Any = self.env.unwrapped.evidence_map  # type: ignore[attr-defined]

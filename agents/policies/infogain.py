@@ -146,11 +146,16 @@ class InfoGainPolicy(GreedyPolicy):
             gain += value * quality * seen
         return gain
 
-    def utility(self, obs: Observation, visited: np.ndarray) -> np.ndarray:
-        """(K,) utility of every viewpoint; visited ones get -inf."""
+    def utility(
+        self, obs: Observation, visited: np.ndarray, relook_gain: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(K,) utility of every viewpoint; visited ones get -inf. ``relook_gain``: this
+        step's :meth:`relook_gain`, where the caller has it already."""
         g = self._geom
         q = np.asarray(obs["qpos"], dtype=float)
-        relook = self.relook_weight * self.relook_gain()
+        if relook_gain is None:
+            relook_gain = self.relook_gain()
+        relook = self.relook_weight * relook_gain
         resolved = self.resolved(visited)
         first = self._step_utility(visited, resolved, g.travel_time(q), relook)
         if self.lookahead == 1:

@@ -457,10 +457,9 @@ class InspectStationEnv(gym.Env):
         self.last_point_log_odds = log_odds
         self.last_point_depths = depths
         assert self.evidence_map is not None  # set by reset()
-        self.evidence_map.add_scan(
-            scan.points_reported(), scan.component_id, log_odds, self._independent, depths
-        )
-        self._scan_log.add(scan)
+        points = scan.points_reported()
+        self.evidence_map.add_scan(points, scan.component_id, log_odds, self._independent, depths)
+        self._scan_log.add(scan, points)
 
     def fused_cloud(self, center_world: Any, component_id: int, radius: float = 0.3) -> FusedCloud:
         """The returns of every scan so far on component ``component_id`` within ``radius``

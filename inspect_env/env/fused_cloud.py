@@ -48,8 +48,10 @@ class ScanLog:
     def __len__(self) -> int:
         return len(self.points)
 
-    def add(self, scan: Scan) -> None:
-        self.points.append(scan.points_reported().astype(np.float32))
+    def add(self, scan: Scan, points_world: np.ndarray) -> None:
+        """Keep ``scan``'s returns placed at ``points_world`` (N, 3): its reported (or
+        registered) placement, as the caller fused it."""
+        self.points.append(np.asarray(points_world, np.float32))
         self.components.append(np.asarray(scan.component_id, np.int32))
         self.sensors.append(np.asarray(scan.sensor_position, np.float64))
 
