@@ -8,7 +8,9 @@ The table in docs/detector-notes.md ("Scoring survey segments in chunks") comes 
 (the last 20 % of the survey captures: their validation split). For each ``points:metres``
 setting it scores every segment with :func:`detector.scan_scoring.score_in_chunks` and prints
 the chunks scored, the per-return AUROC, the true-positive rate per return at 1e-2, 1e-3 and
-1e-4 false positives, and the segment AUROC and recall at 5 % false positives.
+1e-4 false positives, the segment AUROC and recall at 5 % false positives, and the 95th
+percentile of the normal segments' scores (what the detector's 5 %-false-positive threshold
+is calibrated to).
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ def report(
             f"{points} returns, {extent:g} m: {n_chunks} chunks in "
             f"{time.perf_counter() - start:.0f} s | per-return AUROC {auroc(p, masks):.4f}, "
             f"TPR at 1e-2 / 1e-3 / 1e-4 FPR {tprs} | segment AUROC {auroc(seg, damaged):.3f}, "
-            f"recall at 5 % FPR {tpr_at_fpr(seg, damaged, 0.05):.3f}"
+            f"recall at 5 % FPR {tpr_at_fpr(seg, damaged, 0.05):.3f}, normal p95 "
+            f"{np.percentile(seg[~damaged], 95):.3f}"
         )
     return lines
 
