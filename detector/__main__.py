@@ -194,6 +194,13 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
         default=m.scoring.top_k,
         help="highest point scores averaged into a cloud's score",
     )
+    parser.add_argument(
+        "--chunk-points",
+        type=int,
+        default=t.chunk_points,
+        help="train on the scoring chunks of at most this many returns (0: whole segments)",
+    )
+    parser.add_argument("--chunk-extent", type=float, default=t.chunk_extent, help="metres")
     parser.add_argument("--seed", type=int, default=t.seed)
     _device_argument(parser)
 
@@ -227,6 +234,8 @@ def _training(
         max_minutes=args.max_minutes,
         seed=args.seed,
         device=args.device,
+        chunk_points=args.chunk_points,
+        chunk_extent=args.chunk_extent,
     )
     return model, config
 

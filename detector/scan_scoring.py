@@ -155,12 +155,11 @@ def score_in_chunks(
     :meth:`~detector.scoring.Detector.score_batch` call). Damage scores only (no classifier)."""
     check_int("score_in_chunks", "chunk_points", chunk_points, 2 * MIN_POINTS)
     check_real("score_in_chunks", "chunk_extent", chunk_extent, positive=True)
-    jobs: list[tuple[int, np.ndarray, np.ndarray]] = []  # (cloud, own points, with context)
-    for k, cloud in enumerate(clouds):
-        chunks = split_chunks(cloud, chunk_points, chunk_extent)
-        boxes = np.array([[cloud[c].min(axis=0), cloud[c].max(axis=0)] for c in chunks])
-        for c, own in enumerate(chunks):
-            jobs.append((k, own, _with_context(cloud, chunks, boxes, c, margin)))
+    jobs = [
+        (k, own, context)
+        for k, cloud in enumerate(clouds)
+        for own, context in chunks_with_context(cloud, chunk_points, chunk_extent, margin)
+    ]
     step = len(jobs) if batch is None else batch
     results = []
     for start in range(0, len(jobs), max(step, 1)):
@@ -203,6 +202,20 @@ def score_scan(
         config=config,
         checkpoint=str(detector.metadata.get("path", "")),
     )
+
+
+def chunks_with_context(
+    points: np.ndarray,
+    max_points: int = CHUNK_POINTS,
+    max_extent: float = CHUNK_EXTENT,
+    margin: float = 0.1,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The chunks of ``points`` (N, 3) as :func:`score_in_chunks` scores them: for each, the
+    indices of its own points and of what is scored with it (its own points first, then the
+    context within ``margin`` x its longest span)."""
+    chunks = split_chunks(points, max_points, max_extent)
+    boxes = np.array([[points[c].min(axis=0), points[c].max(axis=0)] for c in chunks])
+    return [(own, _with_context(points, chunks, boxes, c, margin)) for c, own in enumerate(chunks)]
 
 
 def _with_context(

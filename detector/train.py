@@ -11,6 +11,13 @@ the ``inspect-clouds`` format:
   damage masks (all clouds), on the autoencoder's residuals (no gradient into the autoencoder,
   which learns normal surface only).
 
+With ``chunk_points`` above 0 the networks learn from the spatial chunks the environment scores
+(:func:`detector.scan_scoring.chunks_with_context`: each segment cut into chunks of at most that
+many returns, each with its context) instead of whole segments, so the patches have the
+density they have when scored; a chunk is damaged when any of its returns lies on damage. The
+threshold is then calibrated on the validation segments scored in chunks, and the checkpoint's
+``map_chunk_points`` / ``map_chunk_extent`` tell the environment to score so.
+
 The last ``val_fraction`` of the records (whole stations, since captures are written station by
 station) is held out: it drives early stopping and calibrates the threshold (the
 ``1 - target_fpr`` quantile of its normal clouds' scores). Every epoch writes ``last.pt`` (with
@@ -37,12 +44,14 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from detector.chamfer import chamfer_distance
+from detector.constants import MIN_POINTS
 from detector.dataset import LABELS, Dataset
 from detector.device import DEFAULT_DEVICE, resolve_device
 from detector.metrics import threshold_at_fpr, threshold_mean_std, threshold_percentile
 from detector.model import PointNet
 from detector.patch_model import surface_height
 from detector.patches import Patches, extract_patches
+from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, chunks_with_context, score_in_chunks
 from detector.scoring import (
     Detector,
     DetectorNet,
@@ -73,6 +82,11 @@ class TrainConfig:
     seed: int = 0
     max_minutes: float = 30.0
     """Stop after this much wall time (the epoch in progress finishes)."""
+    chunk_points: int = 0
+    """Train on scoring chunks of at most this many returns (module docstring); 0: whole
+    segments."""
+    chunk_extent: float = SEGMENT_CHUNK_EXTENT
+    """Largest chunk span, metres (with ``chunk_points``)."""
     device: str = DEFAULT_DEVICE
     """``auto`` (CUDA where torch sees a GPU, else CPU), ``cpu`` or ``cuda``."""
 
@@ -91,6 +105,8 @@ class TrainConfig:
             "point_weight": self.point_weight >= 0,
             "damage_pos_weight": self.damage_pos_weight > 0,
             "max_minutes": self.max_minutes > 0,
+            "chunk_points": self.chunk_points == 0 or self.chunk_points >= 2 * MIN_POINTS,
+            "chunk_extent": self.chunk_extent > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -194,6 +210,18 @@ def _load(dataset: Dataset):
     return clouds, masks, np.asarray(dataset.labels, dtype=np.int64), np.asarray(dataset.damaged)
 
 
+def _chunk_samples(clouds, masks, labels, records: np.ndarray, config: TrainConfig):
+    """The scoring chunks (with context) of the ``records``: clouds, masks, labels, damaged."""
+    out_clouds, out_masks, out_labels = [], [], []
+    for i in records:
+        for _, context in chunks_with_context(clouds[i], config.chunk_points, config.chunk_extent):
+            out_clouds.append(clouds[i][context])
+            out_masks.append(masks[i][context])
+            out_labels.append(labels[i])
+    damaged = np.array([m.any() for m in out_masks], dtype=bool)
+    return out_clouds, out_masks, np.asarray(out_labels, dtype=np.int64), damaged
+
+
 def train(
     data: str | Path,
     out: str | Path,
@@ -215,10 +243,19 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     dataset = Dataset(data)
-    clouds, masks, labels, damaged = _load(dataset)
-    n_val = max(2, int(round(len(clouds) * config.val_fraction)))
-    train_idx = np.arange(len(clouds) - n_val)
-    val_idx = np.arange(len(clouds) - n_val, len(clouds))
+    records = _load(dataset)
+    n_records = len(records[0])
+    n_val = max(2, int(round(n_records * config.val_fraction)))
+    train_records = np.arange(n_records - n_val)
+    val_records = np.arange(n_records - n_val, n_records)
+    clouds, masks, labels, damaged = records
+    train_idx, val_idx = train_records, val_records
+    if config.chunk_points:
+        parts = [_chunk_samples(*records[:3], r, config) for r in (train_records, val_records)]
+        clouds, masks = parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
+        labels, damaged = (np.concatenate([parts[0][k], parts[1][k]]) for k in (2, 3))
+        train_idx = np.arange(len(parts[0][0]))
+        val_idx = np.arange(len(parts[0][0]), len(clouds))
     device = resolve_device(config.device, "TrainConfig.device")
     net = DetectorNet(model).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
@@ -291,7 +328,10 @@ def train(
             **{f"val_{k}": v for k, v in val.items()},
             "minutes": minutes_before + (time.monotonic() - started) / 60,
         }
-        detector = calibrate(net, clouds, labels, damaged, train_idx, val_idx, config)
+        record_clouds, _, record_labels, record_damaged = records
+        detector = calibrate(
+            net, record_clouds, record_labels, record_damaged, train_records, val_records, config
+        )
         metadata = {
             "data": str(data),
             "data_meta": dataset.meta,
@@ -300,6 +340,7 @@ def train(
             "train_config": asdict(config),
             "log": row,
             **detector.metadata,
+            **_chunk_metadata(config),
         }
         save_detector(
             out / "last.pt",
@@ -381,9 +422,19 @@ def calibrate(
     detector = Detector(net, threshold=math.inf)
     val_normal = [clouds[i] for i in val_idx if not damaged[i]]
     train_normal_idx = [i for i in train_idx[:: max(1, len(train_idx) // 400)] if not damaged[i]]
-    val_scores = np.array([s.score for s in _score_all(detector, val_normal)])
-    train_out = _score_all(detector, [clouds[i] for i in train_normal_idx])
-    train_scores = np.array([s.score for s in train_out])
+    train_normal = [clouds[i] for i in train_normal_idx]
+    train_out = _score_all(detector, train_normal)
+    if config.chunk_points:  # segment scores as the environment computes them
+        chunks = (config.chunk_points, config.chunk_extent)
+        val_scores = np.array(
+            [s.score for s in score_in_chunks(detector, val_normal, *chunks, batch=64)]
+        )
+        train_scores = np.array(
+            [s.score for s in score_in_chunks(detector, train_normal, *chunks, batch=64)]
+        )
+    else:
+        val_scores = np.array([s.score for s in _score_all(detector, val_normal)])
+        train_scores = np.array([s.score for s in train_out])
     confidence = np.array([s.class_probs.max() for s in train_out])
     train_labels = labels[train_normal_idx]
     stats = {
@@ -401,6 +452,13 @@ def calibrate(
         "thesis_p75": threshold_percentile(train_scores, 75.0),
     }
     return Detector(net, thresholds["default"], thresholds, {"confidence_stats": stats})
+
+
+def _chunk_metadata(config: TrainConfig) -> dict:
+    """What a checkpoint trained on chunks tells the environment (none for whole segments)."""
+    if not config.chunk_points:
+        return {}
+    return {"map_chunk_points": config.chunk_points, "map_chunk_extent": config.chunk_extent}
 
 
 def _score_all(detector: Detector, clouds: list[np.ndarray], batch: int = 64):

@@ -208,6 +208,37 @@ def test_resumed_training_is_bit_identical_to_an_uninterrupted_run(small_data, t
     assert a["thresholds"] == b["thresholds"]
 
 
+def test_training_on_chunks_learns_the_chunks_and_calibrates_as_the_env_scores(
+    small_data, tmp_path
+):
+    from detector.scan_scoring import chunks_with_context, score_in_chunks
+    from detector.train import _chunk_samples, _load
+
+    config = TrainConfig(epochs=1, batch_size=8, chunk_points=200, chunk_extent=4.0)
+    dataset = Dataset(small_data)
+    records = _load(dataset)
+    clouds, masks, labels, damaged = _chunk_samples(*records[:3], np.arange(len(dataset)), config)
+    expected = [
+        (i, context)
+        for i in range(len(dataset))
+        for _, context in chunks_with_context(records[0][i], 200, 4.0)
+    ]
+    assert len(clouds) == len(expected) > 2 * len(dataset)  # 600-point skins, 3-4 chunks each
+    for (i, context), cloud, mask, label in zip(expected, clouds, masks, labels, strict=True):
+        np.testing.assert_array_equal(cloud, records[0][i][context])
+        np.testing.assert_array_equal(mask, records[1][i][context])
+        assert label == records[2][i]
+    assert np.array_equal(damaged, [m.any() for m in masks])
+    assert 0 < damaged.sum() < sum(records[3][i] for i, _ in expected)  # clean chunks of dents
+
+    best = train(small_data, tmp_path / "run", TINY, config, show_progress=False)
+    trained = detector.load(best, "cpu")
+    assert trained.metadata["map_chunk_points"] == 200
+    val = [c for c, bad in zip(records[0][-8:], records[3][-8:], strict=True) if not bad]
+    scores = [s.score for s in score_in_chunks(trained, val, 200, 4.0, batch=64)]
+    assert trained.threshold == pytest.approx(threshold_at_fpr(np.array(scores), 0.05), rel=1e-5)
+
+
 def test_diverged_training_says_so(small_data, tmp_path, monkeypatch):
     from detector import train as train_module
 
