@@ -201,6 +201,11 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
         help="train on the scoring chunks of at most this many returns (0: whole segments)",
     )
     parser.add_argument("--chunk-extent", type=float, default=t.chunk_extent, help="metres")
+    parser.add_argument(
+        "--init",
+        default=t.init,
+        help="fine-tune: start from this checkpoint's damage networks (its model settings)",
+    )
     parser.add_argument("--seed", type=int, default=t.seed)
     _device_argument(parser)
 
@@ -236,6 +241,7 @@ def _training(
         device=args.device,
         chunk_points=args.chunk_points,
         chunk_extent=args.chunk_extent,
+        init=args.init,
     )
     return model, config
 

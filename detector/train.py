@@ -35,7 +35,7 @@ import math
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,9 @@ class TrainConfig:
     segments."""
     chunk_extent: float = SEGMENT_CHUNK_EXTENT
     """Largest chunk span, metres (with ``chunk_points``)."""
+    init: str = ""
+    """Checkpoint whose damage networks the training starts from (fine-tuning; its model
+    configuration replaces ``model``, its shape head is left out); "": from scratch."""
     device: str = DEFAULT_DEVICE
     """``auto`` (CUDA where torch sees a GPU, else CPU), ``cpu`` or ``cuda``."""
 
@@ -257,7 +260,12 @@ def train(
         train_idx = np.arange(len(parts[0][0]))
         val_idx = np.arange(len(parts[0][0]), len(clouds))
     device = resolve_device(config.device, "TrainConfig.device")
-    net = DetectorNet(model).to(device)
+    if config.init:
+        model, initial = _initial_weights(config.init)
+    net = DetectorNet(model)
+    if config.init:
+        net.load_state_dict(initial)
+    net = net.to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     start_epoch, best, stale, minutes_before = 0, math.inf, 0, 0.0
     rng = np.random.default_rng([config.seed, 0])
@@ -452,6 +460,16 @@ def calibrate(
         "thesis_p75": threshold_percentile(train_scores, 75.0),
     }
     return Detector(net, thresholds["default"], thresholds, {"confidence_stats": stats})
+
+
+def _initial_weights(path: str) -> tuple[ModelConfig, dict[str, torch.Tensor]]:
+    """The model configuration and damage-network weights of checkpoint ``path`` (no shape
+    head: it is trained afterwards on the frozen detector, ``detector.train_classifier``)."""
+    from detector.checkpoint import load_detector
+
+    net = load_detector(path).net
+    weights = {k: v for k, v in net.state_dict().items() if not k.startswith("shape_head.")}
+    return replace(net.config, shape_head=None), weights
 
 
 def _chunk_metadata(config: TrainConfig) -> dict:

@@ -7,6 +7,11 @@ pose), their components and the detector's per-return log-odds, plus the sites::
 
     python experiments/map_calibration.py record --detector pointnet --episodes 24
 
+``apply``: write a copy of a checkpoint whose metadata carries map settings (``--offset 0``
+gives the raw log-odds a ``record`` for ``sweep`` wants; the chosen settings are shipped so)::
+
+    python experiments/map_calibration.py apply --detector CKPT --out runs/raw.pt --offset 0
+
 ``sweep``: replay the recorded scans into fresh evidence maps for a grid of settings (point
 log-odds ``scale * (lo - offset)``, cell threshold, detection evidence) and print recall and
 false alarms per episode after the budget, as the env would count them::
@@ -147,6 +152,25 @@ def sweep(
         )
 
 
+METADATA_KEYS = {
+    "offset": "map_log_odds_offset",
+    "cell_threshold": "map_cell_threshold",
+    "evidence": "detection_evidence",
+}
+"""``apply`` option -> the checkpoint metadata key the env reads (inspect_env.env.detectors)."""
+
+
+def apply(detector: str, out: str, settings: dict[str, float | None]) -> Path:
+    """Copy checkpoint ``detector`` to ``out`` with the given map ``settings`` in its metadata."""
+    import detector as detector_package
+    from detector.checkpoint import save_detector
+
+    loaded = detector_package.load(detector, "cpu")
+    chosen = {METADATA_KEYS[k]: v for k, v in settings.items() if v is not None}
+    kept = {k: v for k, v in loaded.metadata.items() if k != "path"}  # set again on loading
+    return save_detector(out, loaded, {**kept, **chosen})
+
+
 def _floats(text: str) -> list[float]:
     return [float(x) for x in text.split(",")]
 
@@ -159,6 +183,11 @@ def main() -> None:
     rec.add_argument("--episodes", type=int, default=24)
     rec.add_argument("--budget", type=int, default=20)
     rec.add_argument("--name", default=None, help="file name (default: the detector's)")
+    ap = sub.add_parser("apply")
+    ap.add_argument("--detector", required=True, help="checkpoint")
+    ap.add_argument("--out", required=True, help="checkpoint written")
+    for option in METADATA_KEYS:
+        ap.add_argument(f"--{option.replace('_', '-')}", type=float, default=None)
     sw = sub.add_parser("sweep")
     sw.add_argument("--detector", default="pointnet")
     sw.add_argument("--scales", type=_floats, default=[1.0])
@@ -174,6 +203,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.command == "record":
         print(record(args.detector, args.episodes, args.budget, args.name))
+    elif args.command == "apply":
+        settings = {k: getattr(args, k) for k in METADATA_KEYS}
+        print(apply(args.detector, args.out, settings))
     else:
         sweep(
             args.detector,

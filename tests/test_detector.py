@@ -1,5 +1,7 @@
 """The damage scorer: patches, point scores, checkpoints, training, calibration, evaluation."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -237,6 +239,19 @@ def test_training_on_chunks_learns_the_chunks_and_calibrates_as_the_env_scores(
     val = [c for c, bad in zip(records[0][-8:], records[3][-8:], strict=True) if not bad]
     scores = [s.score for s in score_in_chunks(trained, val, 200, 4.0, batch=64)]
     assert trained.threshold == pytest.approx(threshold_at_fpr(np.array(scores), 0.05), rel=1e-5)
+
+
+def test_fine_tuning_starts_from_the_checkpoints_damage_networks(small_data, tmp_path):
+    start = train(small_data, tmp_path / "start", TINY, _train_config(1), show_progress=False)
+    config = replace(_train_config(1), learning_rate=1e-12, init=str(start))
+    other_model = replace(TINY, scoring=replace(TINY.scoring, top_k=3))  # ignored: init's config
+    tuned = train(small_data, tmp_path / "tuned", other_model, config, show_progress=False)
+    a, b = detector.load(start, "cpu"), detector.load(tuned, "cpu")
+    assert b.net.config == a.net.config
+    assert b.metadata["train_config"]["init"] == str(start)
+    # the weights (not the batch-norm statistics, which training updates) are not fresh ones
+    for (name, x), (_, y) in zip(a.net.named_parameters(), b.net.named_parameters(), strict=True):
+        torch.testing.assert_close(x, y, atol=1e-8, rtol=0, msg=name)
 
 
 def test_diverged_training_says_so(small_data, tmp_path, monkeypatch):
