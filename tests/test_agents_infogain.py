@@ -7,6 +7,7 @@ import pytest
 import inspect_env  # noqa: F401
 from agents.episode import run_episode
 from agents.policies import GreedyPolicy, InfoGainPolicy
+from agents.policies.base import Geometry
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +88,83 @@ def test_lookahead_runs_full_episodes_deterministically(env):
     assert len(set(views)) == len(views)
 
 
+def _two_views_of_two_samples(resolution: str) -> InfoGainPolicy:
+    """A planner on a hand-made geometry: views 2 m and 4 m above the origin, looking down at a
+    sample there facing them and at one beside it tilted by 60 degrees; the far view sees only
+    the first."""
+    tilt = np.radians(60.0)
+    policy = InfoGainPolicy(resolve_standoff=2.0, power=2.0, resolution=resolution)
+    policy.geometry = Geometry(
+        qpos=np.zeros((2, 7)),
+        standoff=np.array([2.0, 4.0]),
+        component=np.zeros(2, np.int64),
+        visibility=np.array([[True, True], [True, False]]),
+        sample_component=np.zeros(2, np.int64),
+        joint_speeds=np.ones(7),
+        component_names=("panel",),
+        valid=np.ones(2, bool),
+        n_actions=2,
+        positions=np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 4.0]]),
+        sample_positions=np.zeros((2, 3)),
+        sample_normals=np.array([[0.0, 0.0, 1.0], [np.sin(tilt), 0.0, np.cos(tilt)]]),
+    )
+    policy._views = policy.view_resolution()
+    return policy
+
+
+def test_density_resolution_falls_with_range_squared_and_incidence():
+    policy = _two_views_of_two_samples("density")
+    views = policy.view_resolution()
+    np.testing.assert_allclose(views, [[1.0, 0.5], [0.25, 0.0]])  # head on, 60 deg; 2x range
+    standoff = _two_views_of_two_samples("standoff").view_resolution()
+    np.testing.assert_allclose(standoff, [[1.0, 1.0], [0.25, 0.0]])  # greedy: the view's range
+
+
+def test_density_views_add_up_where_standoff_views_keep_the_best():
+    density, standoff = (_two_views_of_two_samples(r) for r in ("density", "standoff"))
+    both = np.array([True, True])
+    np.testing.assert_allclose(density.resolved(both), [1.0, 0.5])  # 1 + 0.25, capped at 1
+    np.testing.assert_allclose(density.add_view(np.array([0.5, 0.25]), 1), [0.75, 0.25])
+    np.testing.assert_allclose(standoff.add_view(np.array([0.5, 0.25]), 1), [0.5, 0.25])
+    # once the near view was taken, the far one adds nothing (the facing sample is resolved);
+    # another near look would still add half of the tilted one
+    after_near = density.resolved(np.array([True, False]))
+    np.testing.assert_allclose(density.explore_gain(after_near), [0.5, 0.0])
+    np.testing.assert_allclose(density.explore_gain(np.zeros(2)), [1.5, 0.25])
+
+
+def test_the_standoff_model_is_greedys(env):
+    obs, _ = env.reset(seed=1)
+    greedy, infogain = GreedyPolicy(), InfoGainPolicy(resolution="standoff")
+    greedy.reset(env, seed=1)
+    infogain.reset(env, seed=1)
+    g = infogain.geometry
+    visited = np.zeros(g.n_viewpoints, bool)
+    visited[np.flatnonzero(g.valid)[:3]] = True
+    resolved = greedy.resolved(visited)
+    np.testing.assert_allclose(infogain.resolved(visited), resolved)
+    expected = (g.visibility * np.maximum(0.0, greedy.quality()[:, None] - resolved)).sum(1)
+    np.testing.assert_allclose(infogain.explore_gain(resolved), expected)
+
+
+@pytest.mark.parametrize("resolution", ["standoff", "density"])
+def test_both_resolution_models_run_full_episodes_deterministically(env, resolution):
+    a = run_episode(env, InfoGainPolicy(resolution=resolution), seed=3)
+    b = run_episode(env, InfoGainPolicy(resolution=resolution), seed=3)
+    assert [s.action for s in a.steps] == [s.action for s in b.steps]
+    views = [s.viewpoint for s in a.steps]
+    assert len(set(views)) == len(views)
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("site_density", 0.0), ("relook_weight", -1.0), ("lookahead", 3), ("beam", 0)],
+    [
+        ("site_density", 0.0),
+        ("relook_weight", -1.0),
+        ("lookahead", 3),
+        ("beam", 0),
+        ("resolution", "area"),
+    ],
 )
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):

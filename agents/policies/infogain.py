@@ -41,7 +41,10 @@ from scipy.spatial import cKDTree
 
 from agents.policies.base import Observation
 from agents.policies.scripted import GreedyPolicy
-from detector.validation import check_int, check_real
+from detector.validation import check_choice, check_int, check_real
+
+RESOLUTIONS = ("standoff", "density")
+"""Resolution models of :class:`InfoGainPolicy` (its ``resolution``)."""
 
 
 class InfoGainPolicy(GreedyPolicy):
@@ -62,6 +65,10 @@ class InfoGainPolicy(GreedyPolicy):
         larger, are the surface a second look must see.
     candidates
         How many of the evidence map's strongest clusters are considered.
+    resolution
+        How a view resolves the surface (module docstring): ``"density"``, per surface sample
+        from its range and incidence, added up over views; ``"standoff"``, greedy's model (the
+        view's stand-off for everything it sees, the best view counting).
     lookahead
         1: one-step; 2: add the best second step for the ``beam`` best first steps.
     beam, discount
@@ -82,6 +89,7 @@ class InfoGainPolicy(GreedyPolicy):
         lookahead: int = 2,
         beam: int = 8,
         discount: float = 0.9,
+        resolution: str = "standoff",
     ) -> None:
         super().__init__(travel_scale, resolve_standoff, power)
         owner = "InfoGainPolicy"
@@ -93,6 +101,8 @@ class InfoGainPolicy(GreedyPolicy):
             raise ValueError(f"{owner}.lookahead is {lookahead!r}; allowed: 1, 2")
         check_int(owner, "beam", beam, 1)
         check_real(owner, "discount", discount)
+        check_choice(owner, "resolution", resolution, RESOLUTIONS)
+        self.resolution = resolution
         self.site_density = site_density
         self.relook_weight = relook_weight
         self.candidate_radius = candidate_radius
@@ -102,6 +112,7 @@ class InfoGainPolicy(GreedyPolicy):
         self.discount = discount
         self._env: Any = None
         self._trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
+        self._views = np.zeros((0, 0))
 
     def reset(self, env: gym.Env, seed: int | None = None) -> None:
         super().reset(env, seed)
@@ -112,13 +123,50 @@ class InfoGainPolicy(GreedyPolicy):
             idx = np.flatnonzero(g.sample_component == c)
             if len(idx):
                 self._trees[c] = (cKDTree(g.sample_positions[idx]), idx)
+        self._views = self.view_resolution()
+
+    # --- resolution -----------------------------------------------------------------------
+    def view_resolution(self) -> np.ndarray:
+        """(K, S) resolution each viewpoint gives each surface sample, in [0, 1] (0: unseen).
+
+        ``"standoff"``: the view's quality (:meth:`quality`) wherever it sees; ``"density"``:
+        ``min(1, (resolve_standoff / r) ** power * cos(incidence))``, the returns per square
+        metre the sample gets relative to a head-on view at ``resolve_standoff``.
+        """
+        g = self._geom
+        seen = g.visibility.astype(float)
+        if self.resolution == "standoff":
+            return seen * self.quality()[:, None]
+        ray = g.sample_positions[None, :, :] - g.positions[:, None, :]  # (K, S, 3)
+        distance = np.maximum(np.linalg.norm(ray, axis=2), 1e-6)
+        cosine = np.clip(-(ray * g.sample_normals[None]).sum(axis=2) / distance, 0.0, 1.0)
+        density = (self.resolve_standoff / distance) ** self.power * cosine
+        return seen * np.minimum(1.0, density)
+
+    def add_view(self, resolved: np.ndarray, k: int | np.ndarray) -> np.ndarray:
+        """The (S,) resolution after adding the views ``k`` (one index, or a (K,) mask) to
+        ``resolved``: the best one counts (``"standoff"``), or they add up to at most 1
+        (``"density"``: the map fuses the returns of every scan)."""
+        views = self._views[k]
+        if views.ndim == 1:
+            views = views[None]
+        if self.resolution == "standoff":
+            return np.maximum(resolved, views.max(axis=0, initial=0.0))
+        return np.minimum(1.0, resolved + views.sum(axis=0))
+
+    def resolved(self, visited: np.ndarray) -> np.ndarray:
+        """(S,) resolution the visited viewpoints reached (:meth:`add_view`)."""
+        g = self._geom
+        return self.add_view(np.zeros(g.visibility.shape[1]), visited & g.valid)
 
     # --- the two terms ------------------------------------------------------------------
     def explore_gain(self, resolved: np.ndarray) -> np.ndarray:
         """(K,) surface samples each viewpoint would newly resolve (greedy's gain), given the
         (S,) resolution the visited viewpoints reached (:meth:`resolved`)."""
-        g = self._geom
-        gain = g.visibility * np.maximum(0.0, self.quality()[:, None] - resolved[None, :])
+        if self.resolution == "standoff":
+            gain = np.maximum(0.0, self._views - resolved[None, :])
+        else:
+            gain = np.minimum(1.0, resolved[None, :] + self._views) - resolved[None, :]
         return gain.sum(axis=1)
 
     def relook_gain(self) -> np.ndarray:
@@ -129,7 +177,6 @@ class InfoGainPolicy(GreedyPolicy):
         if evidence_map is None:
             return gain
         threshold = evidence_map.detection_evidence
-        quality = self.quality()
         for cand in evidence_map.candidates(self.n_candidates):
             if cand.id >= 0 or cand.component_id not in self._trees:
                 continue  # reported already: a second look finds nothing new
@@ -139,12 +186,19 @@ class InfoGainPolicy(GreedyPolicy):
             near = idx[tree.query_ball_point(cand.center_world, radius)]
             if not len(near):
                 continue
-            ray = g.sample_positions[near][None, :, :] - g.positions[:, None, :]  # (K, n, 3)
-            ray /= np.linalg.norm(ray, axis=2, keepdims=True)
-            cosine = np.clip(-(ray * g.sample_normals[near][None]).sum(axis=2), 0.0, 1.0)
-            seen = (g.visibility[:, near] * cosine).mean(axis=1)
-            gain += value * quality * seen
+            gain += value * self._relook_resolution(near)
         return gain
+
+    def _relook_resolution(self, near: np.ndarray) -> np.ndarray:
+        """(K,) how well each viewpoint sees the surface samples ``near``: their mean
+        resolution, with the incidence's cosine for ``"standoff"`` (``"density"`` has it)."""
+        if self.resolution == "density":
+            return self._views[:, near].mean(axis=1)
+        g = self._geom
+        ray = g.sample_positions[near][None, :, :] - g.positions[:, None, :]  # (K, n, 3)
+        ray /= np.linalg.norm(ray, axis=2, keepdims=True)
+        cosine = np.clip(-(ray * g.sample_normals[near][None]).sum(axis=2), 0.0, 1.0)
+        return self.quality() * (g.visibility[:, near] * cosine).mean(axis=1)
 
     def utility(
         self, obs: Observation, visited: np.ndarray, relook_gain: np.ndarray | None = None
@@ -162,7 +216,6 @@ class InfoGainPolicy(GreedyPolicy):
             return first
         total = first.copy()
         order = np.argsort(-first, kind="stable")[: self.beam]
-        quality = self.quality()
         for k in order:
             if not np.isfinite(first[k]):
                 continue
@@ -170,7 +223,7 @@ class InfoGainPolicy(GreedyPolicy):
             after[k] = True
             # the resolution after scanning from k; what a second scan would reveal of a
             # candidate is unknown: explore only
-            resolved_after = np.maximum(resolved, g.visibility[k] * quality[k])
+            resolved_after = self.add_view(resolved, k)
             second = self._step_utility(after, resolved_after, g.travel_time(g.qpos[k]), 0.0)
             best = second[np.isfinite(second)]
             total[k] = first[k] + self.discount * (best.max() if len(best) else 0.0)
