@@ -21,6 +21,14 @@ from agents.policies.infogain import InfoGainPolicy
 from agents.policies.planner import detector_threshold
 from agents.policies.scripted import GreedyPolicy
 
+FEATURE_PLANNER: dict[str, Any] = {
+    "lookahead": 1,
+    "resolution": "standoff",
+    "resolve_standoff": 3.5,
+    "relook_weight": 1.0,
+}
+"""The ``InfoGainPolicy`` settings whose one-step utility is the ``ig_utility`` feature."""
+
 VIEWPOINT_FEATURES: tuple[str, ...] = (
     "gain_rel",  # expected new samples / the largest over viewpoints
     "gain_abs",  # expected new samples / samples of the station, x 10
@@ -73,7 +81,8 @@ class ViewpointFeatures(gym.ObservationWrapper):
                 "global": spaces.Box(0.0, FEATURE_CLIP, (len(GLOBAL_FEATURES),), np.float32),
             }
         )
-        self._planner = InfoGainPolicy(lookahead=1)
+        # the settings the shipped policy was trained with (not infogain's later defaults)
+        self._planner = InfoGainPolicy(**FEATURE_PLANNER)
         self._threshold: float | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -87,8 +87,8 @@ def replay(
     signal: str = "log_odds",
     weight: float = 1.0,
     threshold: float = 0.5,
-) -> tuple[int, int, int]:
-    """(sites, found, false alarms) of episode ``i`` under one setting."""
+) -> tuple[int, set[int], int]:
+    """(sites, the sites found, false alarms) of episode ``i`` under one setting."""
     centers, radii = data[f"e{i}_site_center"], data[f"e{i}_site_radius"]
     evidence_map = EvidenceMap(config, evidence)
     judged: dict[int, int] = {}
@@ -118,7 +118,7 @@ def replay(
             judged.setdefault(d.id, int(m))
             if m >= 0:
                 found.add(int(m))
-    return len(radii), len(found), sum(1 for m in judged.values() if m < 0)
+    return len(radii), found, sum(1 for m in judged.values() if m < 0)
 
 
 def sweep(
@@ -138,12 +138,11 @@ def sweep(
     grid = itertools.product(weights, scales, offsets, cell_thresholds, evidences)
     for weight, scale, offset, cell, ev in grid:
         config = replace(EvidenceConfig(), cell_threshold=cell)
-        rows = np.array(
-            [
-                replay(data, i, config, ev, scale, offset, independent, signal, weight, threshold)
-                for i in range(n)
-            ]
-        )
+        outcomes = [
+            replay(data, i, config, ev, scale, offset, independent, signal, weight, threshold)
+            for i in range(n)
+        ]
+        rows = np.array([(sites, len(found), alarms) for sites, found, alarms in outcomes])
         recall = rows[:, 1].sum() / max(rows[:, 0].sum(), 1)
         alarms = rows[:, 2].mean()
         print(

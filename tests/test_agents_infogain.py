@@ -37,9 +37,10 @@ def _plant_candidate(env, evidence_per_return: float) -> int:
     return centre
 
 
-def test_with_an_empty_map_it_explores_like_greedy(env):
+def test_with_an_empty_map_and_greedys_resolution_it_explores_like_greedy(env):
     obs, _ = env.reset(seed=1)
-    greedy, infogain = GreedyPolicy(), InfoGainPolicy(lookahead=1)
+    greedy = GreedyPolicy()
+    infogain = InfoGainPolicy(lookahead=1, resolution="standoff", resolve_standoff=3.5)
     greedy.reset(env, seed=1)
     infogain.reset(env, seed=1)
     visited = infogain.visited(obs)
@@ -135,7 +136,8 @@ def test_density_views_add_up_where_standoff_views_keep_the_best():
 
 def test_the_standoff_model_is_greedys(env):
     obs, _ = env.reset(seed=1)
-    greedy, infogain = GreedyPolicy(), InfoGainPolicy(resolution="standoff")
+    greedy = GreedyPolicy()
+    infogain = InfoGainPolicy(resolution="standoff", resolve_standoff=greedy.resolve_standoff)
     greedy.reset(env, seed=1)
     infogain.reset(env, seed=1)
     g = infogain.geometry

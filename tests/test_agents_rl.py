@@ -60,11 +60,12 @@ def test_nbv_utility_feature_points_at_the_greedy_choice():
 
 
 def test_map_features_follow_the_infogain_planner_and_the_evidence_map():
-    from agents.features import GLOBAL_FEATURES
+    from agents.features import FEATURE_PLANNER, GLOBAL_FEATURES
     from agents.policies import InfoGainPolicy
 
     env = gym.make("InspectStation-v1", detector="oracle", **ENV)
-    features, planner = ViewpointFeatures(env), InfoGainPolicy(lookahead=1)
+    # the settings the shipped policy was trained on, not infogain's defaults
+    features, planner = ViewpointFeatures(env), InfoGainPolicy(**FEATURE_PLANNER)
     column = VIEWPOINT_FEATURES.index("ig_utility")
     detections = GLOBAL_FEATURES.index("detections")
     obs, _ = env.reset(seed=0)

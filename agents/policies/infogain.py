@@ -3,9 +3,15 @@
 A site is found when the evidence map's fused evidence on it passes the detector's reporting
 threshold (:mod:`inspect_env.env.evidence`). Two kinds of view add to that:
 
-* **Exploration.** Surface not yet seen at the resolution a site needs: the greedy planner's
-  resolution gain (:class:`~agents.policies.scripted.GreedyPolicy`), counted in surface
+* **Exploration.** Surface not yet seen at the resolution a site needs, counted in surface
   samples and scaled by the prior chance that a sample lies on a site, ``site_density``.
+  With ``resolution="density"`` (the default) a view gives each sample it sees
+  ``min(1, (resolve_standoff / r) ** power * cos(incidence))``, the returns per square metre
+  it puts there against a head-on view from ``resolve_standoff``, and the views of a sample
+  add up (to 1 at most), since the map fuses the returns of every scan: a grazing view
+  counts for little, two of them for more. ``"standoff"`` is the greedy planner's model
+  (:class:`~agents.policies.scripted.GreedyPolicy`): the view's stand-off stands for
+  everything it sees, at any incidence, and only the best view of a sample counts.
 * **Looking again.** A *candidate* is a cluster of map cells with positive evidence that is
   not yet reported. Evidence adds up over scans, so a second look at it from close and head
   on can push it over the threshold (a site found) or wash it out. Its value is its progress
@@ -25,10 +31,16 @@ layout's geometry and the evidence map the env exposes (``env.unwrapped.evidence
 ground truth.
 
 The defaults were chosen on the validation stations with the shipped detector
-(``experiments/planner_tuning.py``, seeds 0 and 1, 24 episodes each): the two-step lookahead
-found 0.26 of the sites against one step's 0.16 (greedy's settings otherwise). The second-look
-term was neutral there (one step, 48 episodes: 0.16 with and without it; two steps, 24
-episodes: 0.22 with, 0.23 without) and is kept at its principled weight.
+(``experiments/planner_tuning.py``, episode seeds 0 and 1, 24 episodes each; never the
+held-out stations). The two-step lookahead found 0.26 of the sites against one step's 0.16
+(greedy's settings otherwise, whole-segment scoring). With chunked scoring, the density model
+at ``resolve_standoff=4.5`` and ``relook_weight=4`` found 0.58 of the sites at 20 scans and
+0.40 at 10 (means of the two seeds), against 0.53 and 0.33 for greedy's model at 3.5 m and
+weight 1 (the previous defaults); 2.5-3.0 m was worse under either model (too few views fit
+the budget), 6 m level with 4.5 m (``docs/results.md`` has the grid). With the nominal CAD
+detector second looks find little and these defaults do worse (validation 0.65 against the
+previous defaults' 0.74; held out 0.53 against 0.73): pass the previous settings,
+``resolution="standoff", resolve_standoff=3.5, relook_weight=1``, for it.
 """
 
 from __future__ import annotations
@@ -80,16 +92,16 @@ class InfoGainPolicy(GreedyPolicy):
     def __init__(
         self,
         travel_scale: float = 15.0,
-        resolve_standoff: float = 3.5,
+        resolve_standoff: float = 4.5,
         power: float = 2.0,
         site_density: float = 0.02,
-        relook_weight: float = 1.0,
+        relook_weight: float = 4.0,
         candidate_radius: float = 0.15,
         candidates: int = 16,
         lookahead: int = 2,
         beam: int = 8,
         discount: float = 0.9,
-        resolution: str = "standoff",
+        resolution: str = "density",
     ) -> None:
         super().__init__(travel_scale, resolve_standoff, power)
         owner = "InfoGainPolicy"
