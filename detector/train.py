@@ -246,15 +246,18 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     dataset = Dataset(data)
-    records = _load(dataset)
-    n_records = len(records[0])
+    record_clouds, record_masks, record_labels, record_damaged = _load(dataset)
+    n_records = len(record_clouds)
     n_val = max(2, int(round(n_records * config.val_fraction)))
     train_records = np.arange(n_records - n_val)
     val_records = np.arange(n_records - n_val, n_records)
-    clouds, masks, labels, damaged = records
+    clouds, masks, labels, damaged = record_clouds, record_masks, record_labels, record_damaged
     train_idx, val_idx = train_records, val_records
     if config.chunk_points:
-        parts = [_chunk_samples(*records[:3], r, config) for r in (train_records, val_records)]
+        parts = [
+            _chunk_samples(record_clouds, record_masks, record_labels, r, config)
+            for r in (train_records, val_records)
+        ]
         clouds, masks = parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
         labels, damaged = (np.concatenate([parts[0][k], parts[1][k]]) for k in (2, 3))
         train_idx = np.arange(len(parts[0][0]))
@@ -336,7 +339,6 @@ def train(
             **{f"val_{k}": v for k, v in val.items()},
             "minutes": minutes_before + (time.monotonic() - started) / 60,
         }
-        record_clouds, _, record_labels, record_damaged = records
         detector = calibrate(
             net, record_clouds, record_labels, record_damaged, train_records, val_records, config
         )
