@@ -33,11 +33,12 @@ ground truth.
 The defaults were chosen on the validation stations with the shipped detector
 (``experiments/planner_tuning.py``, episode seeds 0 and 1, 24 episodes each; never the
 held-out stations). The two-step lookahead found 0.26 of the sites against one step's 0.16
-(greedy's settings otherwise, whole-segment scoring). With chunked scoring, the density model
-at ``resolve_standoff=4.5`` and ``relook_weight=4`` found 0.58 of the sites at 20 scans and
-0.40 at 10 (means of the two seeds), against 0.53 and 0.33 for greedy's model at 3.5 m and
-weight 1 (the previous defaults); 2.5-3.0 m was worse under either model (too few views fit
-the budget), 6 m level with 4.5 m (``docs/results.md`` has the grid). With the nominal CAD
+(greedy's settings otherwise, whole-segment scoring). With chunked scoring, over episode
+seeds 0-3 (96 episodes), the density model at ``resolve_standoff=4.5`` and
+``relook_weight=4`` found 0.58 of the sites at 20 scans and 0.40 at 10, against 0.55 and 0.35
+for greedy's model at 3.5 m and weight 1 (the previous defaults); 2.5-3.0 m was worse under
+either model (too few views fit the budget), 6 m level with 4.5 m (``docs/results.md`` has
+the grid). With the nominal CAD
 detector second looks find little and these defaults do worse (validation 0.65 against the
 previous defaults' 0.74; held out 0.53 against 0.73): pass the previous settings,
 ``resolution="standoff", resolve_standoff=3.5, relook_weight=1``, for it.
