@@ -17,16 +17,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from agents.policies.infogain import InfoGainPolicy
+from agents.policies.infogain import STANDOFF_SETTINGS, InfoGainPolicy
 from agents.policies.planner import detector_threshold
 from agents.policies.scripted import GreedyPolicy
 
-FEATURE_PLANNER: dict[str, Any] = {
-    "lookahead": 1,
-    "resolution": "standoff",
-    "resolve_standoff": 3.5,
-    "relook_weight": 1.0,
-}
+FEATURE_PLANNER: dict[str, Any] = {"lookahead": 1, **STANDOFF_SETTINGS}
 """The ``InfoGainPolicy`` settings whose one-step utility is the ``ig_utility`` feature."""
 
 VIEWPOINT_FEATURES: tuple[str, ...] = (

@@ -171,3 +171,14 @@ def test_both_resolution_models_run_full_episodes_deterministically(env, resolut
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         InfoGainPolicy(**{field: value})
+
+
+def test_the_standoff_variant_has_the_earlier_settings_and_takes_overrides():
+    from agents.policies import make_policy
+    from agents.policies.infogain import STANDOFF_SETTINGS
+
+    policy = make_policy("infogain-standoff")
+    assert policy.name == "infogain-standoff"
+    assert {k: getattr(policy, k) for k in STANDOFF_SETTINGS} == STANDOFF_SETTINGS
+    assert make_policy("infogain-standoff", relook_weight=2.0).relook_weight == 2.0
+    assert make_policy("infogain").resolution == "density"

@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 from agents.policies.base import Geometry, Policy
-from agents.policies.infogain import InfoGainPolicy
+from agents.policies.infogain import InfoGainPolicy, InfoGainStandoffPolicy
 from agents.policies.planner import ViewpointPlanner
 from agents.policies.scripted import ConfirmPolicy, GreedyPolicy, RandomPolicy, SweepPolicy
 
@@ -17,6 +17,7 @@ SCRIPTED: dict[str, type[ViewpointPlanner]] = {
     "greedy": GreedyPolicy,
     "confirm": ConfirmPolicy,
     "infogain": InfoGainPolicy,
+    "infogain-standoff": InfoGainStandoffPolicy,
 }
 """The scripted planners by name."""
 
@@ -61,6 +62,7 @@ __all__ = [
     "Geometry",
     "GreedyPolicy",
     "InfoGainPolicy",
+    "InfoGainStandoffPolicy",
     "Policy",
     "RandomPolicy",
     "SweepPolicy",

@@ -40,8 +40,8 @@ for greedy's model at 3.5 m and weight 1 (the previous defaults); 2.5-3.0 m was 
 either model (too few views fit the budget), 6 m level with 4.5 m (``docs/results.md`` has
 the grid). With the nominal CAD
 detector second looks find little and these defaults do worse (validation 0.65 against the
-previous defaults' 0.74; held out 0.53 against 0.73): pass the previous settings,
-``resolution="standoff", resolve_standoff=3.5, relook_weight=1``, for it.
+previous defaults' 0.74; held out 0.53 against 0.73): use ``infogain-standoff``
+(:class:`InfoGainStandoffPolicy`, the previous settings) for it.
 """
 
 from __future__ import annotations
@@ -256,3 +256,23 @@ class InfoGainPolicy(GreedyPolicy):
         utility = gain * np.exp(-travel / self.travel_scale)
         utility[visited] = -np.inf
         return utility
+
+
+STANDOFF_SETTINGS: dict[str, Any] = {
+    "resolution": "standoff",
+    "resolve_standoff": 3.5,
+    "relook_weight": 1.0,
+}
+"""``infogain``'s settings before the density model (greedy's resolution model)."""
+
+
+class InfoGainStandoffPolicy(InfoGainPolicy):
+    """``infogain`` with greedy's resolution model and its earlier defaults
+    (:data:`STANDOFF_SETTINGS`): the reference for the density model, and the better choice
+    with the nominal CAD detector (module docstring). Other settings as for
+    :class:`InfoGainPolicy`."""
+
+    name = "infogain-standoff"
+
+    def __init__(self, **settings: Any) -> None:
+        super().__init__(**{**STANDOFF_SETTINGS, **settings})
