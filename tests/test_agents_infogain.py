@@ -109,7 +109,7 @@ def _two_views_of_two_samples(resolution: str) -> InfoGainPolicy:
         sample_positions=np.zeros((2, 3)),
         sample_normals=np.array([[0.0, 0.0, 1.0], [np.sin(tilt), 0.0, np.cos(tilt)]]),
     )
-    policy._views = policy.view_resolution()
+    policy._prepare_views()
     return policy
 
 

@@ -126,6 +126,8 @@ class InfoGainPolicy(GreedyPolicy):
         self._env: Any = None
         self._trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
         self._views = np.zeros((0, 0))
+        self._distance = np.zeros((0, 0))
+        self._cosine = np.zeros((0, 0))
 
     def reset(self, env: gym.Env, seed: int | None = None) -> None:
         super().reset(env, seed)
@@ -136,6 +138,16 @@ class InfoGainPolicy(GreedyPolicy):
             idx = np.flatnonzero(g.sample_component == c)
             if len(idx):
                 self._trees[c] = (cKDTree(g.sample_positions[idx]), idx)
+        self._prepare_views()
+
+    def _prepare_views(self) -> None:
+        """Range and incidence cosine of every (viewpoint, surface sample), then
+        :meth:`view_resolution`: the layout's geometry, fixed for the episode."""
+        g = self._geom
+        ray = g.sample_positions[None, :, :] - g.positions[:, None, :]  # (K, S, 3)
+        self._distance = np.maximum(np.linalg.norm(ray, axis=2), 1e-6)
+        facing = -(ray * g.sample_normals[None]).sum(axis=2) / self._distance
+        self._cosine = np.clip(facing, 0.0, 1.0)
         self._views = self.view_resolution()
 
     # --- resolution -----------------------------------------------------------------------
@@ -146,14 +158,10 @@ class InfoGainPolicy(GreedyPolicy):
         ``min(1, (resolve_standoff / r) ** power * cos(incidence))``, the returns per square
         metre the sample gets relative to a head-on view at ``resolve_standoff``.
         """
-        g = self._geom
-        seen = g.visibility.astype(float)
+        seen = self._geom.visibility.astype(float)
         if self.resolution == "standoff":
             return seen * self.quality()[:, None]
-        ray = g.sample_positions[None, :, :] - g.positions[:, None, :]  # (K, S, 3)
-        distance = np.maximum(np.linalg.norm(ray, axis=2), 1e-6)
-        cosine = np.clip(-(ray * g.sample_normals[None]).sum(axis=2) / distance, 0.0, 1.0)
-        density = (self.resolve_standoff / distance) ** self.power * cosine
+        density = (self.resolve_standoff / self._distance) ** self.power * self._cosine
         return seen * np.minimum(1.0, density)
 
     def add_view(self, resolved: np.ndarray, k: int | np.ndarray) -> np.ndarray:
@@ -207,11 +215,8 @@ class InfoGainPolicy(GreedyPolicy):
         resolution, with the incidence's cosine for ``"standoff"`` (``"density"`` has it)."""
         if self.resolution == "density":
             return self._views[:, near].mean(axis=1)
-        g = self._geom
-        ray = g.sample_positions[near][None, :, :] - g.positions[:, None, :]  # (K, n, 3)
-        ray /= np.linalg.norm(ray, axis=2, keepdims=True)
-        cosine = np.clip(-(ray * g.sample_normals[near][None]).sum(axis=2), 0.0, 1.0)
-        return self.quality() * (g.visibility[:, near] * cosine).mean(axis=1)
+        seen = self._geom.visibility[:, near] * self._cosine[:, near]
+        return self.quality() * seen.mean(axis=1)
 
     def utility(
         self, obs: Observation, visited: np.ndarray, relook_gain: np.ndarray | None = None
