@@ -213,10 +213,10 @@ def _load(dataset: Dataset):
     return clouds, masks, np.asarray(dataset.labels, dtype=np.int64), np.asarray(dataset.damaged)
 
 
-def _chunk_samples(clouds, masks, labels, records: np.ndarray, config: TrainConfig):
-    """The scoring chunks (with context) of the ``records``: clouds, masks, labels, damaged."""
+def _chunk_samples(clouds, masks, labels, indices: np.ndarray, config: TrainConfig):
+    """The scoring chunks (with context) of records ``indices``: clouds, masks, labels, damaged."""
     out_clouds, out_masks, out_labels = [], [], []
-    for i in records:
+    for i in indices:
         for _, context in chunks_with_context(clouds[i], config.chunk_points, config.chunk_extent):
             out_clouds.append(clouds[i][context])
             out_masks.append(masks[i][context])
@@ -434,17 +434,8 @@ def calibrate(
     train_normal_idx = [i for i in train_idx[:: max(1, len(train_idx) // 400)] if not damaged[i]]
     train_normal = [clouds[i] for i in train_normal_idx]
     train_out = _score_all(detector, train_normal)
-    if config.chunk_points:  # segment scores as the environment computes them
-        chunks = (config.chunk_points, config.chunk_extent)
-        val_scores = np.array(
-            [s.score for s in score_in_chunks(detector, val_normal, *chunks, batch=64)]
-        )
-        train_scores = np.array(
-            [s.score for s in score_in_chunks(detector, train_normal, *chunks, batch=64)]
-        )
-    else:
-        val_scores = np.array([s.score for s in _score_all(detector, val_normal)])
-        train_scores = np.array([s.score for s in train_out])
+    val_scores = _segment_scores(detector, val_normal, config)
+    train_scores = _segment_scores(detector, train_normal, config, whole=train_out)
     confidence = np.array([s.class_probs.max() for s in train_out])
     train_labels = labels[train_normal_idx]
     stats = {
@@ -479,6 +470,15 @@ def _chunk_metadata(config: TrainConfig) -> dict:
     if not config.chunk_points:
         return {}
     return {"map_chunk_points": config.chunk_points, "map_chunk_extent": config.chunk_extent}
+
+
+def _segment_scores(detector: Detector, clouds, config: TrainConfig, whole=None) -> np.ndarray:
+    """The clouds' scores as the environment computes them: in chunks with ``chunk_points``,
+    else whole (``whole``: those results, where the caller has them already)."""
+    if config.chunk_points:
+        chunks = (config.chunk_points, config.chunk_extent)
+        return np.array([s.score for s in score_in_chunks(detector, clouds, *chunks, batch=64)])
+    return np.array([s.score for s in (whole or _score_all(detector, clouds))])
 
 
 def _score_all(detector: Detector, clouds: list[np.ndarray], batch: int = 64):
