@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from detector.constants import MIN_POINTS
+from detector.ordering import canonical_order
 from detector.validation import check_finite_fields, check_int, check_real
 
 QUANTILES = (0.1, 0.5, 0.9)
@@ -111,7 +112,7 @@ def subsample(points: np.ndarray, max_points: int) -> np.ndarray:
     """At most ``max_points`` distinct points of a cloud, independent of the point order."""
     if len(points) <= max_points:
         return points
-    order = np.lexsort(points.T[::-1])
+    order = canonical_order(points)
     pick = np.linspace(0, len(points) - 1, max_points).round().astype(int)
     return points[order[pick]]
 

@@ -318,6 +318,51 @@ def test_fused_shared_max_matches_the_layer_stack():
     torch.testing.assert_close(fused, ae(x).detach(), atol=1e-5, rtol=1e-5)
 
 
+def test_fused_shared_max_over_many_small_sets_is_blocked_and_exact():
+    from detector.model import _FUSED_ROWS, shared_max_fused
+    from detector.patch_model import PatchAE, fused_layers
+
+    torch.manual_seed(1)
+    ae = PatchAE(PatchAEConfig(widths=(16, 32), latent=4, decoder_widths=(8,), grid=3)).eval()
+    x = torch.randn(3 * _FUSED_ROWS // 24 + 5, 24, 3)  # four blocks of whole sets
+    layers = fused_layers(ae.encoder)
+    with torch.no_grad():
+        blocked = shared_max_fused(x, layers, "relu")
+        one_by_one = torch.cat([shared_max_fused(s[None], layers, "relu") for s in x[:40]])
+        reference = ae.encoder(x.reshape(-1, 3)).reshape(len(x), 24, -1).amax(1)
+    assert blocked.shape == (len(x), 32)
+    torch.testing.assert_close(blocked[:40], one_by_one)
+    torch.testing.assert_close(blocked, reference, atol=1e-5, rtol=1e-5)
+
+
+def test_size_groups_pad_little_and_cover_every_cloud_once():
+    from detector.scoring import size_groups
+
+    lengths = [2048, 30, 2000, 1100, 16, 900, 5000, 2048, 40]
+    groups = size_groups(lengths, 4096)
+    assert sorted(i for g in groups for i in g) == list(range(len(lengths)))
+    for g in groups:
+        sizes = [lengths[i] for i in g]
+        assert sizes == sorted(sizes, reverse=True)  # the first is the largest: the padding
+        assert len(g) == 1 or len(g) * sizes[0] <= 4096
+        assert 2 * sizes[-1] >= sizes[0]
+    assert [6] in groups  # larger than the block: alone
+    assert size_groups([], 4096) == []
+
+
+def test_clouds_of_mixed_sizes_score_together_as_alone():
+    det = Detector(DetectorNet(TINY), threshold=0.5)
+    rng = np.random.default_rng(5)
+    clouds = [skin(rng, n=n, dent=0.03 * (i % 2))[0] for i, n in enumerate([300, 40, 290, 600, 17])]
+    together = det.score_batch(clouds, classify=False)
+    for cloud, scored in zip(clouds, together, strict=True):
+        alone = det.score_batch([cloud], classify=False)[0]
+        assert scored.point_scores.shape == (len(cloud),)
+        np.testing.assert_allclose(scored.point_scores, alone.point_scores, atol=1e-6)
+        np.testing.assert_allclose(scored.point_depths, alone.point_depths, atol=1e-7)
+        assert scored.score == pytest.approx(alone.score, abs=1e-6)
+
+
 def test_scoring_without_the_classifier_gives_the_same_damage_scores():
     det = Detector(DetectorNet(TINY), threshold=0.5)
     points, _ = skin(np.random.default_rng(4), n=300, dent=0.03)
@@ -342,3 +387,33 @@ def test_recall_by_damage_points_bins_every_damaged_cloud():
     rows = recall_by_damage_points(s)["medium"]
     assert {k: v["n"] for k, v in rows.items()} == {"10-29": 2, "30-99": 2, "100-299": 1, "300+": 1}
     assert rows["10-29"]["recall"] == 0.5 and rows["100-299"]["recall"] == 0.0
+
+
+def test_canonical_order_is_lexicographic_with_ties_signs_and_zeros():
+    from detector.ordering import canonical_order
+
+    rng = np.random.default_rng(7)
+    clouds = [
+        rng.normal(0, 2, (500, 3)).astype(np.float32),
+        np.array([[0.0, 1, 2], [-0.0, 1, 1], [0.0, -1, 5], [-1e-30, 3, 0]], np.float32),
+        np.repeat(rng.normal(size=(50, 3)).astype(np.float32), 3, axis=0),  # x and y ties
+        rng.normal(size=(40, 3)),  # float64: the plain lexsort
+    ]
+    clouds[2][:, 2] = rng.normal(size=150)
+    for points in clouds:
+        np.testing.assert_array_equal(
+            points[canonical_order(points)], points[np.lexsort(points.T[::-1])]
+        )
+
+
+def test_patch_members_are_the_exact_nearest_neighbours_far_from_the_sensor():
+    rng = np.random.default_rng(8)
+    xy = rng.uniform(-0.15, 0.15, (1024, 2))  # 1 cm between returns, 15 m away
+    points = np.column_stack([xy + 10.0, 8.0 + 0.05 * xy[:, 0] ** 2]).astype(np.float32)
+    cloud = torch.from_numpy(points)[None]
+    patches = extract_patches(cloud, PatchConfig(n_patches=16, patch_points=32))
+    seeds = patches.members[0, :, 0]  # the nearest member of a patch is its seed
+    p64 = points.astype(np.float64)
+    d2 = ((p64[seeds][:, None] - p64[None]) ** 2).sum(-1)
+    expected = np.sort(np.argsort(d2, axis=1, kind="stable")[:, :32], axis=1)
+    np.testing.assert_array_equal(np.sort(patches.members[0].numpy(), axis=1), expected)
