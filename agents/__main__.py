@@ -62,6 +62,14 @@ def main(argv: list[str] | None = None) -> int:
         "--out", default=TrainConfig.out, help="run folder (resumes from its checkpoints)"
     )
     tr.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
+    tr.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
+    tr.add_argument(
+        "--bc-planner",
+        default=TrainConfig.bc_planner,
+        help="PPO warm start: clone this scripted planner first (e.g. infogain-standoff)",
+    )
+    tr.add_argument("--bc-episodes", type=int, default=TrainConfig.bc_episodes)
+    tr.add_argument("--bc-epochs", type=int, default=TrainConfig.bc_epochs)
     _training_arguments(tr, n_envs=TrainConfig.n_envs)
 
     sw = sub.add_parser("sweep", help="PPO seeds x search space on Ray Tune, ASHA (resumes)")
@@ -143,7 +151,15 @@ def main(argv: list[str] | None = None) -> int:
             from agents.rl import train
 
             config = _train_config(
-                args, algo=args.algo, seed=args.seed, out=args.out, resume=not args.fresh
+                args,
+                algo=args.algo,
+                seed=args.seed,
+                out=args.out,
+                resume=not args.fresh,
+                learning_rate=args.learning_rate,
+                bc_planner=args.bc_planner,
+                bc_episodes=args.bc_episodes,
+                bc_epochs=args.bc_epochs,
             )
             print(f"model: {train(config)}")
         elif args.command == "sweep":

@@ -94,6 +94,8 @@ def train(
             model.load_replay_buffer(buffer)
     else:
         model = _new_model(config, algo_cls, venv, out)
+        if config.bc_planner:
+            _warm_start(config, model, pool, out, progress)
     remaining = config.timesteps - model.num_timesteps
     callbacks = [
         AtomicCheckpoint(
@@ -179,6 +181,29 @@ def _env_fn(config: TrainConfig, pool: list[Path] | None):
         return make_env(config.station, config.detector, config.arch, pool, **env_kwargs)
 
     return make
+
+
+def _warm_start(config: TrainConfig, model, pool: list[Path] | None, out: Path, progress: bool):
+    """Clone ``config.bc_planner`` into ``model`` (:mod:`agents.imitation`); the demonstrations
+    (``demonstrations.npz``) are kept, so a restarted run reuses them; writes ``bc.json`` (the
+    cloning curve) and ``bc.zip`` (the cloned policy, before PPO)."""
+    from agents.imitation import Demonstrations, clone, collect
+
+    path = out / "demonstrations.npz"
+    demos = Demonstrations.load(path) if path.exists() else None
+    if demos is None or (demos.planner, demos.episodes) != (config.bc_planner, config.bc_episodes):
+        env_kwargs = dict(config.env_kwargs)
+        if config.station == "random" and not pool:
+            env_kwargs.setdefault("viewpoint_cache", "memory")
+        raw = make_env(config.station, config.detector, "mlp", pool, **env_kwargs)
+        demos = collect(
+            raw, config.bc_planner, config.bc_episodes, config.gamma, config.seed, progress
+        )
+        raw.close()
+        demos.save(path)
+    history = clone(model, demos, epochs=config.bc_epochs, seed=config.seed)
+    (out / "bc.json").write_text(json.dumps(history, indent=1))
+    atomic_write(out / "bc.zip", model.save)
 
 
 def _new_model(config: TrainConfig, algo_cls, venv, out: Path):

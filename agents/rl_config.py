@@ -39,6 +39,12 @@ class TrainConfig:
     batch_size: int = 128
     gamma: float = 0.98
     ent_coef: float = 0.01
+    bc_planner: str = ""
+    """Warm start (PPO, viewpoint features): clone this scripted planner first
+    (:mod:`agents.imitation`); empty for none."""
+    bc_episodes: int = 100
+    """Demonstration episodes of ``bc_planner``."""
+    bc_epochs: int = 30
 
     def __post_init__(self) -> None:
         check_finite_fields(self)
@@ -54,5 +60,16 @@ class TrainConfig:
         ):
             check_int("TrainConfig", name, getattr(self, name), 1)
         check_int("TrainConfig", "pool_size", self.pool_size, 0)
+        if self.bc_planner:
+            from agents.policies import SCRIPTED
+
+            check_choice("TrainConfig", "bc_planner", self.bc_planner, tuple(SCRIPTED))
+            if self.algo != "ppo" or self.arch != "viewpoint":
+                raise ValueError(
+                    "TrainConfig.bc_planner needs algo='ppo' and arch='viewpoint', got "
+                    f"algo={self.algo!r}, arch={self.arch!r}"
+                )
+            check_int("TrainConfig", "bc_episodes", self.bc_episodes, 1)
+            check_int("TrainConfig", "bc_epochs", self.bc_epochs, 1)
         if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
             raise ValueError("batch_size must divide n_envs * n_steps")

@@ -176,3 +176,61 @@ def test_train_cli_passes_env_options(monkeypatch, tmp_path):
     assert main([*argv, '{"reward_motion": 0.0005}']) == 0
     assert seen["config"].env_kwargs == {"reward_motion": 0.0005}
     assert seen["config"].timesteps == 64
+
+
+def test_ppo_warm_start_clones_the_planner(tmp_path, torch_one_thread):
+    from agents.imitation import DEMO_SEED, Demonstrations
+    from agents.policies import make_policy
+
+    config = replace(
+        _config(tmp_path, timesteps=64), bc_planner="greedy", bc_episodes=3, bc_epochs=300
+    )
+    train(config, progress=False)
+    run = tmp_path / "ppo"
+    demos = Demonstrations.load(run / "demonstrations.npz")
+    assert len(demos.actions) == 3 * ENV["scan_budget"] and demos.planner == "greedy"
+    assert demos.viewpoints.shape[0] == demos.returns.shape[0] == len(demos.actions)
+    history = __import__("json").loads((run / "bc.json").read_text())
+    assert history[-1]["cross_entropy"] < history[0]["cross_entropy"]
+    assert history[-1]["agreement"] == pytest.approx(1.0)
+    # the cloned policy (before PPO) makes the planner's choices on a demonstration episode
+    cloned = SB3Policy.load(str(run / "bc.zip"))
+    env = gym.make("InspectStation-v1", detector="oracle", **ENV)
+    a = run_episode(env, cloned, seed=DEMO_SEED)
+    b = run_episode(env, make_policy("greedy"), seed=DEMO_SEED)
+    assert [s.viewpoint for s in a.steps] == [s.viewpoint for s in b.steps]
+    env.close()
+    # a restart reuses the demonstrations instead of collecting again
+    before = (run / "demonstrations.npz").stat().st_mtime_ns
+    train(replace(config, resume=False, out=str(run)), progress=False)
+    assert (run / "demonstrations.npz").stat().st_mtime_ns == before
+
+
+def test_warm_start_options_are_validated():
+    with pytest.raises(ValueError, match="bc_planner.*allowed"):
+        TrainConfig(bc_planner="greedyy")
+    with pytest.raises(ValueError, match="bc_planner needs algo='ppo'"):
+        TrainConfig(bc_planner="greedy", algo="dqn")
+
+
+def test_discounted_returns():
+    from agents.imitation import _discounted
+
+    np.testing.assert_allclose(_discounted(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
+
+
+def test_train_cli_passes_the_warm_start(monkeypatch, tmp_path):
+    import agents.rl
+    from agents.__main__ import main
+
+    seen = {}
+    monkeypatch.setattr(agents.rl, "train", lambda c, progress=True: seen.setdefault("c", c))
+    argv = ["train", "--out", str(tmp_path), "--bc-planner", "infogain-standoff"]
+    assert main([*argv, "--bc-episodes", "7", "--learning-rate", "1e-4"]) == 0
+    config = seen["c"]
+    assert (config.bc_planner, config.bc_episodes, config.learning_rate) == (
+        "infogain-standoff",
+        7,
+        1e-4,
+    )
+    assert main(["train", "--out", str(tmp_path), "--bc-planner", "nope"]) == 2
