@@ -134,61 +134,101 @@ def descriptors(points: np.ndarray, config: DescriptorConfig | None = None) -> n
         Naming ``points`` when it has the wrong shape or dtype, too few points, or NaN/inf.
     """
     config = config or DescriptorConfig()
-    p = subsample(_checked(points), config.max_points).astype(np.float64)
-    centre = p.mean(axis=0)
-    values, axes = np.linalg.eigh(np.cov((p - centre).T))  # ascending
-    axes = axes[:, ::-1]
-    if axes[:, 2] @ -centre < 0:  # z of the principal frame towards the sensor
-        axes[:, 2] *= -1
-    local = (p - centre) @ axes
-    sigma = np.sqrt(np.clip(values[::-1], 0, None))
-    lo, hi = np.percentile(local, [2, 98], axis=0)
-    curvatures, plane_rms, quadric_rms = _quadric(local)
-
-    tree = cKDTree(p)
-    dist, idx = _query(tree, p, min(config.neighbours, len(p) - 1) + 1)
-    normals, variation = _local_pca(p, idx)
-    normals *= np.where(np.einsum("ij,ij->i", normals, -p) < 0, -1.0, 1.0)[:, None]
-    local_curvature = _local_curvature(normals, dist, idx)
-    tensor = np.linalg.eigvalsh(normals.T @ normals / len(normals))[::-1]
-    shares, angles, face = _faces(normals, np.cos(np.radians(config.face_angle_deg)))
-    patch_k, patch_rms = _patch_quadrics(p, tree, config)
-    flat = patch_k < config.flat_curvature
-    out = np.concatenate(
-        [
-            [np.log(len(points))],
-            sigma,
-            hi - lo,
-            curvatures,
-            [plane_rms, quadric_rms],
-            np.quantile(variation, QUANTILES),
-            [(variation < config.planar_variation).mean()],
-            np.quantile(local_curvature, QUANTILES),
-            tensor,
-            shares,
-            angles,
-            [np.log(np.linalg.norm(centre)), np.log(max(float(np.median(dist[:, 1])), 1e-6))],
-            np.quantile(patch_k, QUANTILES, axis=0).T.ravel(),
-            [np.median(patch_rms), flat.all(axis=1).mean(), (flat[:, 1] & ~flat[:, 0]).mean()],
-            [_outline(local[:, :2])[0]],
-            _outline(_plane_coordinates(p[face])),
-            _taper(local),
-        ]
-    )
-    return out.astype(np.float32)
+    p = _prepared(points, config)
+    return _descriptors_of_equal_size(p[None], np.array([len(points)]), config)[0]
 
 
 def descriptors_batch(
     clouds: Sequence[np.ndarray], config: DescriptorConfig | None = None
 ) -> np.ndarray:
-    """``(B, N_DESCRIPTORS)`` float32 descriptors of clouds (see :func:`descriptors`)."""
-    rows = []
+    """``(B, N_DESCRIPTORS)`` float32 descriptors of clouds (see :func:`descriptors`).
+
+    Clouds of the same size after subsampling (all those above ``max_points``) are computed
+    together, a row each: the same values as one at a time, several times faster.
+    """
+    config = config or DescriptorConfig()
+    subsampled = []
     for i, cloud in enumerate(clouds):
         try:
-            rows.append(descriptors(cloud, config))
+            subsampled.append(_prepared(cloud, config))
         except ValueError as e:
             raise ValueError(f"cloud {i}: {e}") from e
-    return np.stack(rows) if rows else np.zeros((0, N_DESCRIPTORS), np.float32)
+    out = np.zeros((len(clouds), N_DESCRIPTORS), np.float32)
+    sizes = np.array([len(p) for p in subsampled])
+    lengths = np.array([len(c) for c in clouds])
+    for size in np.unique(sizes):
+        rows = np.flatnonzero(sizes == size)
+        for start in range(0, len(rows), _GROUP):
+            block = rows[start : start + _GROUP]
+            stacked = np.stack([subsampled[i] for i in block])
+            out[block] = _descriptors_of_equal_size(stacked, lengths[block], config)
+    return out
+
+
+_GROUP = 64
+"""Clouds computed together at most (bounds the (B, N, k, 3) neighbourhood arrays)."""
+
+
+def _descriptors_of_equal_size(
+    p: np.ndarray, lengths: np.ndarray, config: DescriptorConfig
+) -> np.ndarray:
+    """(B, N_DESCRIPTORS) float32 of subsampled clouds ``p`` (B, N, 3; float64) that had
+    ``lengths`` points before subsampling."""
+    b, n, _ = p.shape
+    centre = p.mean(axis=1)
+    centred = p - centre[:, None]
+    values, axes = np.linalg.eigh((centred.transpose(0, 2, 1) @ centred) / (n - 1))
+    axes = axes[:, :, ::-1].copy()  # descending
+    towards = np.einsum("bi,bi->b", axes[:, :, 2], -centre) < 0  # z towards the sensor
+    axes[towards, :, 2] *= -1
+    local = centred @ axes
+    sigma = np.sqrt(np.clip(values[:, ::-1], 0, None))
+    lo, hi = np.percentile(local, [2, 98], axis=1)
+    curvatures, plane_rms, quadric_rms = _quadric(local)
+
+    trees = [cKDTree(cloud) for cloud in p]
+    k = min(config.neighbours, n - 1) + 1
+    dist, idx = _query(trees, p, k)
+    normals, variation = _local_pca(p, idx)
+    normals *= np.where(np.einsum("bni,bni->bn", normals, -p) < 0, -1.0, 1.0)[..., None]
+    local_curvature = _local_curvature(normals, dist, idx)
+    tensor = np.linalg.eigvalsh((normals.transpose(0, 2, 1) @ normals) / n)[:, ::-1]
+    shares, angles, face = _faces(normals, np.cos(np.radians(config.face_angle_deg)))
+    patch_k, patch_rms = _patch_quadrics(p, trees, config)
+    flat = patch_k < config.flat_curvature
+    outlines = [_outline(_plane_coordinates(c[m])) for c, m in zip(p, face, strict=True)]
+    out = np.concatenate(
+        [
+            np.log(lengths)[:, None],
+            sigma,
+            hi - lo,
+            curvatures,
+            plane_rms[:, None],
+            quadric_rms[:, None],
+            np.quantile(variation, QUANTILES, axis=1).T,
+            (variation < config.planar_variation).mean(axis=1, keepdims=True),
+            np.quantile(local_curvature, QUANTILES, axis=1).T,
+            tensor,
+            shares,
+            angles,
+            np.log(np.linalg.norm(centre, axis=1))[:, None],
+            np.log(np.maximum(np.median(dist[:, :, 1], axis=1), 1e-6))[:, None],
+            np.quantile(patch_k, QUANTILES, axis=1).transpose(1, 2, 0).reshape(b, -1),
+            np.median(patch_rms, axis=1)[:, None],
+            flat.all(axis=2).mean(axis=1, keepdims=True),
+            (flat[:, :, 1] & ~flat[:, :, 0]).mean(axis=1, keepdims=True),
+            np.stack([_outline(xy)[:1] for xy in local[:, :, :2]]),
+            np.stack(outlines),
+            _taper(local),
+        ],
+        axis=1,
+    )
+    return out.astype(np.float32)
+
+
+def _prepared(points: np.ndarray, config: DescriptorConfig) -> np.ndarray:
+    """The checked cloud, subsampled to at most ``config.max_points``, in float64."""
+    return subsample(_checked(points), config.max_points).astype(np.float64)
 
 
 def _checked(points: np.ndarray) -> np.ndarray:
@@ -204,72 +244,95 @@ def _checked(points: np.ndarray) -> np.ndarray:
     return array
 
 
-def _quadric(local: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Principal curvatures (max, min; 1/m) of a quadric fitted to principal-frame points,
-    and the RMS residuals (m) of the best plane and of the quadric."""
-    x, y, z = local.T
-    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
-    coef, *_ = np.linalg.lstsq(design, z, rcond=None)
-    hessian = np.array([[2 * coef[0], coef[1]], [coef[1], 2 * coef[2]]])
-    curvatures = np.linalg.eigvalsh(hessian)[::-1]
-    quadric_rms = float(np.sqrt(np.mean((design @ coef - z) ** 2)))
-    return curvatures, float(np.sqrt(np.mean(z * z))), quadric_rms
+def _quadric(local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Principal curvatures (B, 2; max, min; 1/m) of quadrics fitted to principal-frame
+    points (B, N, 3), and the RMS residuals (B,; m) of the best planes and of the quadrics.
+
+    Least squares through the pseudo-inverse with ``lstsq``'s cut-off, so rank-deficient
+    fits (a line of points) get its minimum-norm solution."""
+    x, y, z = np.moveaxis(local, -1, 0)
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)
+    cutoff = np.finfo(np.float64).eps * max(design.shape[-2:])
+    coef = (np.linalg.pinv(design, rcond=cutoff) @ z[..., None])[..., 0]
+    hessian = np.stack([2 * coef[:, 0], coef[:, 1], coef[:, 1], 2 * coef[:, 2]], axis=-1).reshape(
+        -1, 2, 2
+    )
+    curvatures = np.linalg.eigvalsh(hessian)[:, ::-1]
+    fitted = np.einsum("bnj,bj->bn", design, coef)
+    quadric_rms = np.sqrt(np.mean((fitted - z) ** 2, axis=1))
+    return curvatures, np.sqrt(np.mean(z * z, axis=1)), quadric_rms
 
 
 def _patch_quadrics(
-    p: np.ndarray, tree: cKDTree, config: DescriptorConfig
+    p: np.ndarray, trees: Sequence[cKDTree], config: DescriptorConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Absolute principal curvatures (P, 2; larger first, 1/m) and RMS residuals (P,) of
-    quadrics fitted to patches around farthest-point seeds."""
-    seeds = [0]
-    gap = np.linalg.norm(p - p[0], axis=1)
-    for _ in range(min(config.patches, len(p)) - 1):
-        seeds.append(int(gap.argmax()))
-        gap = np.minimum(gap, np.linalg.norm(p - p[seeds[-1]], axis=1))
-    _, idx = _query(tree, p[seeds], min(config.patch_points, len(p)))
-    curvatures, rms = [], []
-    for rows in idx:
-        hood = p[rows] - p[rows].mean(axis=0)
-        _, axes = np.linalg.eigh(hood.T @ hood)
-        k, _, residual = _quadric(hood @ axes[:, ::-1])
-        curvatures.append(np.sort(np.abs(k))[::-1])
-        rms.append(residual)
-    return np.array(curvatures), np.array(rms)
+    """Absolute principal curvatures (B, P, 2; larger first, 1/m) and RMS residuals (B, P) of
+    quadrics fitted to patches around farthest-point seeds of clouds ``p`` (B, N, 3)."""
+    b, n, _ = p.shape
+    rows = np.arange(b)
+    seeds = [np.zeros(b, dtype=int)]
+    gap = np.linalg.norm(p - p[:, :1], axis=2)
+    for _ in range(min(config.patches, n) - 1):
+        seeds.append(gap.argmax(axis=1))
+        gap = np.minimum(gap, np.linalg.norm(p - p[rows, seeds[-1]][:, None], axis=2))
+    centres = p[rows[:, None], np.stack(seeds, axis=1)]  # (B, P, 3)
+    k = min(config.patch_points, n)
+    _, idx = _query(trees, centres, k)  # (B, P, k)
+    hood = p[rows[:, None, None], idx]
+    hood = hood - hood.mean(axis=2, keepdims=True)
+    _, axes = np.linalg.eigh(hood.swapaxes(-1, -2) @ hood)
+    n_patches = idx.shape[1]
+    framed = (hood @ axes[..., ::-1]).reshape(b * n_patches, k, 3)
+    curvatures, _, rms = _quadric(framed)
+    curvatures = -np.sort(-np.abs(curvatures), axis=1)
+    return curvatures.reshape(b, n_patches, 2), rms.reshape(b, n_patches)
 
 
-def _query(tree: cKDTree, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Distances and indices (n, k) of the ``k`` nearest tree points to each of ``points``."""
-    dist, idx = tree.query(points, k=k)
-    return np.asarray(dist).reshape(len(points), k), np.asarray(idx).reshape(len(points), k)
+def _query(trees: Sequence[cKDTree], points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances and indices (B, n, k) of the ``k`` nearest points of each cloud's tree to
+    that cloud's query ``points`` (B, n, 3)."""
+    dist, idx = np.empty(points.shape[:2] + (k,)), np.empty(points.shape[:2] + (k,), int)
+    for j, (tree, queries) in enumerate(zip(trees, points, strict=True)):
+        d, i = tree.query(queries, k=k)
+        dist[j], idx[j] = np.reshape(d, (-1, k)), np.reshape(i, (-1, k))
+    return dist, idx
 
 
 def _local_pca(p: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (N, 3) and surface variation (N,) of each point's neighbourhood ``idx``
-    (N, k + 1), the point itself included."""
-    hood = p[idx] - p[idx].mean(axis=1, keepdims=True)
-    values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", hood, hood) / idx.shape[1])
+    """Unit normals (B, N, 3) and surface variation (B, N) of each point's neighbourhood
+    ``idx`` (B, N, k + 1), the point itself included."""
+    hood = p[np.arange(len(p))[:, None, None], idx]
+    hood = hood - hood.mean(axis=2, keepdims=True)
+    covariance = (hood.swapaxes(-1, -2) @ hood) / idx.shape[2]
+    values, vectors = np.linalg.eigh(covariance)
     values = np.clip(values, 0, None)
-    variation = values[:, 0] / np.maximum(values.sum(axis=1), 1e-30)
-    return vectors[:, :, 0], variation
+    variation = values[..., 0] / np.maximum(values.sum(axis=-1), 1e-30)
+    return vectors[..., 0], variation
 
 
 def _local_curvature(normals: np.ndarray, dist: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Per point, the mean over its neighbours of ``|n_i - n_j| / |p_i - p_j|`` (1/m);
-    ``dist`` and ``idx`` (N, k + 1) from a k-d tree query, the point itself first."""
-    dist, idx = dist[:, 1:], idx[:, 1:]
-    turn = np.linalg.norm(normals[idx] - normals[:, None], axis=-1)
-    return (turn / np.maximum(dist, 1e-9)).mean(axis=1)
+    """Per point (B, N), the mean over its neighbours of ``|n_i - n_j| / |p_i - p_j|`` (1/m);
+    ``dist`` and ``idx`` (B, N, k + 1) from k-d tree queries, the point itself first."""
+    dist, idx = dist[:, :, 1:], idx[:, :, 1:]
+    neighbours = normals[np.arange(len(normals))[:, None, None], idx]
+    turn = np.linalg.norm(neighbours - normals[:, :, None], axis=-1)
+    return (turn / np.maximum(dist, 1e-9)).mean(axis=2)
 
 
 def _taper(local: np.ndarray, bins: int = 4) -> np.ndarray:
     """Widths (2-98 % range along the second principal axis) of ``bins`` equal-count slices
     along the first, over the largest, the wider end first: flat for a rectangle or a
-    cylinder's side, falling for a triangle or a cone."""
-    slices = np.array_split(local[np.argsort(local[:, 0], kind="stable"), 1], bins)
-    widths = np.array([np.ptp(np.percentile(s, [2, 98])) if len(s) else 0.0 for s in slices])
-    widths = widths / max(float(widths.max()), 1e-9)
+    cylinder's side, falling for a triangle or a cone. ``local`` (B, N, 3); returns (B, bins)."""
+    order = np.argsort(local[:, :, 0], axis=1, kind="stable")
+    across = np.take_along_axis(local[:, :, 1], order, axis=1)
+    widths = np.zeros((len(local), bins))
+    for j, part in enumerate(np.array_split(np.arange(local.shape[1]), bins)):
+        if len(part):
+            widths[:, j] = np.ptp(np.percentile(across[:, part], [2, 98], axis=1), axis=0)
+    widths = widths / np.maximum(widths.max(axis=1, keepdims=True), 1e-9)
     half = bins // 2
-    return widths if widths[:half].sum() >= widths[-half:].sum() else widths[::-1]
+    wider_first = widths[:, :half].sum(axis=1) >= widths[:, -half:].sum(axis=1)
+    return np.where(wider_first[:, None], widths, widths[:, ::-1])
 
 
 def _plane_coordinates(points: np.ndarray) -> np.ndarray:
@@ -302,31 +365,32 @@ def _outline(xy: np.ndarray) -> np.ndarray:
 
 
 def _faces(normals: np.ndarray, cos_tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Shares of the three largest groups of parallel normals, the angles (rad) between the
-    groups' mean directions (pi/2 where a group is empty), and the largest group's mask.
+    """Shares (B, 3) of the three largest groups of parallel normals of each cloud (normals
+    B, N, 3), the angles (B, 3; rad) between the groups' mean directions (pi/2 where a group is
+    empty), and the largest group's mask (B, N).
 
     Greedy: the normal with the most others within the tolerance seeds a group, whose
     members are removed before the next one; candidates are evenly spaced normals.
     """
-    n = len(normals)
-    candidates = normals[np.linspace(0, n - 1, min(n, 64)).round().astype(int)]
-    free = np.ones(n, dtype=bool)
-    shares, directions = np.zeros(3), np.zeros((3, 3))
-    largest = np.zeros(n, dtype=bool)
+    b, n, _ = normals.shape
+    rows = np.arange(b)
+    candidates = normals[:, np.linspace(0, n - 1, min(n, 64)).round().astype(int)]
+    similar = candidates @ normals.transpose(0, 2, 1) > cos_tol  # (B, candidates, N)
+    free = np.ones((b, n), dtype=bool)
+    shares, directions = np.zeros((b, 3)), np.zeros((b, 3, 3))
+    largest = free
     for g in range(3):
-        inside = (candidates @ normals.T > cos_tol) & free
-        counts = inside.sum(axis=1)
-        best = int(counts.argmax())
-        if counts[best] == 0:
-            break
-        members = inside[best]
-        mean = normals[members].mean(axis=0)
-        directions[g] = mean / max(np.linalg.norm(mean), 1e-12)
-        shares[g] = members.sum() / n
+        inside = similar & free[:, None, :]
+        members = inside[rows, inside.sum(axis=2).argmax(axis=1)]  # empty once none is free
+        count = members.sum(axis=1)
+        mean = np.einsum("bn,bni->bi", members, normals) / np.maximum(count, 1)[:, None]
+        directions[:, g] = mean / np.maximum(np.linalg.norm(mean, axis=1), 1e-12)[:, None]
+        shares[:, g] = count / n
         free &= ~members
-        largest = largest if g else members
-    angles = np.full(3, np.pi / 2)
+        largest = members if g == 0 else largest
+    angles = np.full((b, 3), np.pi / 2)
     for a, (i, j) in enumerate(((0, 1), (0, 2), (1, 2))):
-        if shares[i] > 0 and shares[j] > 0:
-            angles[a] = float(np.arccos(np.clip(directions[i] @ directions[j], -1, 1)))
+        both = (shares[:, i] > 0) & (shares[:, j] > 0)
+        cos = np.clip(np.einsum("bi,bi->b", directions[:, i], directions[:, j]), -1, 1)
+        angles[both, a] = np.arccos(cos[both])
     return shares, angles, largest

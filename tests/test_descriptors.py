@@ -1,9 +1,20 @@
 """Metric shape descriptors: planes are planar, cylinders curve one way, metres are kept."""
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from detector.descriptors import N_DESCRIPTORS, NAMES, DescriptorConfig, descriptors
+from detector.descriptors import (
+    N_DESCRIPTORS,
+    NAMES,
+    DescriptorConfig,
+    descriptors,
+    descriptors_batch,
+)
+
+GOLDEN = Path(__file__).parent / "data" / "descriptors_golden.json"
 
 NOISE = 0.0015  # the simulated LiDAR's range noise, metres
 
@@ -124,3 +135,36 @@ def test_a_triangle_tapers_and_half_fills_its_rectangle_a_strip_does_not():
     assert triangle["face_fill"] == pytest.approx(0.5, abs=0.05)
     assert triangle["taper_3"] < 0.75 < 0.9 < strip["taper_3"]
     assert min(strip[f"taper_{i}"] for i in range(4)) > 0.9
+
+
+def _golden_clouds() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(json.loads(GOLDEN.read_text())["seed"])
+    return {
+        "cube_face": cube_face(rng, n=900),
+        "cylinder": cylinder(rng, n=3000),
+        "cube_corner": cube_corner(rng, n=1500),
+        "tiny": cube_face(rng, n=24),
+    }
+
+
+def test_descriptors_keep_the_values_the_shipped_shape_head_was_trained_on():
+    expected = json.loads(GOLDEN.read_text())["clouds"]
+    for name, cloud in _golden_clouds().items():
+        got = dict(zip(NAMES, descriptors(cloud).tolist(), strict=True))
+        for key, value in expected[name].items():
+            assert got[key] == pytest.approx(value, rel=1e-5, abs=1e-7), (name, key)
+
+
+def test_a_batch_of_mixed_sizes_gives_each_cloud_its_own_descriptors():
+    rng = np.random.default_rng(4)
+    clouds = [
+        *_golden_clouds().values(),
+        cylinder(rng, radius=0.8, n=700),  # subsampled to 512 with the cylinder and the corner
+        cube_face(rng, n=24),  # the same size as "tiny": computed together
+    ]
+    batch = descriptors_batch(clouds)
+    assert batch.shape == (len(clouds), N_DESCRIPTORS)
+    for row, cloud in zip(batch, clouds, strict=True):
+        np.testing.assert_allclose(row, descriptors(cloud), rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="cloud 1: points contain NaN"):
+        descriptors_batch([clouds[0], np.full((20, 3), np.nan, np.float32)])
