@@ -70,11 +70,13 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument(
         "--chunk-extent", type=float, default=SEGMENT_CHUNK_EXTENT, help="largest chunk span, m"
     )
+    _resamples_argument(ev)
     _device_argument(ev)
 
     bench = sub.add_parser("bench", help="inference throughput and latency")
     bench.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     bench.add_argument("--points", type=int, default=2048)
+    _resamples_argument(bench)
     _device_argument(bench)
 
     sc = sub.add_parser("score", help="score a point cloud file (PLY, NPY): coloured PLY + JSON")
@@ -95,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         default=CHUNK_POINTS,
         help="clouds with more points are scored in spatial chunks of at most this many",
     )
+    _resamples_argument(sc)
     _device_argument(sc)
 
     args = parser.parse_args(argv)
@@ -142,9 +145,8 @@ def main(argv: list[str] | None = None) -> int:
             from detector.evaluate import evaluate, write_report
 
             chunks = (args.chunk_points, args.chunk_extent) if args.chunk_points > 0 else None
-            result = evaluate(
-                detector.load(args.model, args.device), Dataset(args.data), chunks=chunks
-            )
+            model = detector.load(args.model, args.device).with_scoring(resamples=args.resamples)
+            result = evaluate(model, Dataset(args.data), chunks=chunks)
             report = write_report(result, args.out)
             print(report.read_text())
         elif args.command == "score":
@@ -155,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             cloud = read_cloud(args.scan)
             config = ScanScoringConfig(sensor=tuple(args.sensor), chunk_points=args.chunk_points)
             model = detector.load(args.checkpoint, args.device)
-            scored = score_scan(model, cloud, config)
+            scored = score_scan(model.with_scoring(resamples=args.resamples), cloud, config)
             ply, summary = write_scored(scored, args.scan, args.out)
             print(json.dumps(summary, indent=2))
             print(f"wrote {ply}")
@@ -163,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
             import detector
             from detector.bench import run
 
-            for line in run(detector.load(args.model, args.device), args.points):
+            model = detector.load(args.model, args.device).with_scoring(resamples=args.resamples)
+            for line in run(model, args.points):
                 print(line)
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
@@ -208,6 +211,17 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=t.seed)
     _device_argument(parser)
+
+
+def _resamples_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--resamples",
+        type=int,
+        default=1,
+        help="score every cloud from this many shifted resamples (point scores averaged, the "
+        "highest cloud score kept): better localisation at this many times the cost; the "
+        "calibrated threshold is for 1",
+    )
 
 
 def _device_argument(parser: argparse.ArgumentParser) -> None:

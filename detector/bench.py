@@ -53,8 +53,8 @@ def run(detector: Detector, n_points: int = 2048, batch: int = 64, repeats: int 
     threads_before = torch.get_num_threads()
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
-        f"detector inference, {n_points} points per cloud, batches of {batch}; "
-        f"load average {load} on {os.cpu_count()} cores",
+        f"detector inference, {n_points} points per cloud, batches of {batch}, "
+        f"{detector.config.resamples} resample(s); load average {load} on {os.cpu_count()} cores",
         "| threads | output | batched clouds/s | single cloud median ms | p90 ms |",
         "| --- | --- | --- | --- | --- |",
     ]

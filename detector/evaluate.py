@@ -126,7 +126,8 @@ def evaluate(detector: Detector, dataset, chunks: tuple[int, float] | None = Non
             "whole clouds"
             if chunks is None
             else f"chunks of at most {chunks[0]} returns and {chunks[1]:g} m, as the env scores"
-        ),
+        )
+        + (f", {resamples} resamples" if (resamples := detector.config.resamples) > 1 else ""),
         "n_clouds": int(len(damaged)),
         "n_damaged": int(damaged.sum()),
         "classification": {

@@ -93,6 +93,8 @@ class ScanScore:
     config: ScanScoringConfig
     checkpoint: str
     """The detector's checkpoint file ("" where it was not loaded from one)."""
+    resamples: int = 1
+    """Resamples every chunk was scored from (the detector's ``ScoringConfig.resamples``)."""
 
     @property
     def is_damaged(self) -> bool:
@@ -201,6 +203,7 @@ def score_scan(
         threshold=float(detector.threshold),
         config=config,
         checkpoint=str(detector.metadata.get("path", "")),
+        resamples=detector.config.resamples,
     )
 
 
@@ -257,6 +260,7 @@ def summary(result: ScanScore, scan: str | Path) -> dict:
         "flagged": result.is_damaged,
         "fraction_above_0.5": float((result.point_scores > 0.5).mean()),
         "n_chunks": int(len(result.chunk_scores)),
+        "resamples": result.resamples,
         "chunk_scores": [float(s) for s in result.chunk_scores],
         "checkpoint": checkpoint,
         "checkpoint_sha256": checkpoint_sha256(checkpoint) if checkpoint else None,

@@ -25,7 +25,8 @@ resampled to ``n_points``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -63,12 +64,21 @@ class ScoringConfig:
     patches: PatchConfig = field(default_factory=PatchConfig)
     reconstruction_score: bool = True
     """Compute the thesis's Chamfer score too (about half the scoring time at 2,048 points)."""
+    resamples: int = 1
+    """Resamples of a cloud scored together: each starts the canonical picks at another share
+    of the stride, so its patches fall elsewhere. Point scores average the resamples' logits,
+    the cloud's score is the highest of theirs (the damage networks cost this many times as
+    much; the calibrated thresholds are for 1)."""
 
     def __post_init__(self) -> None:
         if self.n_points < MIN_POINTS:
             raise ValueError(f"ScoringConfig.n_points must be >= {MIN_POINTS}, got {self.n_points}")
         if self.top_k < 1:
             raise ValueError(f"ScoringConfig.top_k must be >= 1, got {self.top_k}")
+        if isinstance(self.resamples, bool) or not isinstance(self.resamples, int):
+            raise ValueError(f"ScoringConfig.resamples must be an int >= 1, got {self.resamples!r}")
+        if self.resamples < 1:
+            raise ValueError(f"ScoringConfig.resamples must be >= 1, got {self.resamples}")
 
 
 @dataclass(frozen=True)
@@ -149,14 +159,16 @@ class DetectorNet(nn.Module):
         self.shape_head = ShapeHead(config.shape_head) if config.shape_head else None
 
 
-def canonical_resample(points: np.ndarray, n_points: int) -> np.ndarray:
+def canonical_resample(points: np.ndarray, n_points: int, offset: float = 0.0) -> np.ndarray:
     """Sort a cloud lexicographically, then take ``n_points`` evenly spaced (cycling if short).
 
-    Order-independent and deterministic, so scores are permutation invariant.
+    Order-independent and deterministic, so scores are permutation invariant. ``offset`` in
+    [0, 1) starts the picks that share of the stride later: another resample of the cloud.
     """
     order = canonical_order(points)
-    pick = np.linspace(0, len(points), n_points, endpoint=False).astype(int) % len(points)
-    return points[order[pick]]
+    stride = len(points) / n_points
+    pick = np.linspace(0, len(points), n_points, endpoint=False) + offset * stride
+    return points[order[pick.astype(int) % len(points)]]
 
 
 def classifier_input(sampled: torch.Tensor, n_points: int) -> torch.Tensor:
@@ -294,6 +306,17 @@ class Detector:
         self.thresholds = dict(thresholds or {"default": self.threshold})
         self.metadata = dict(metadata or {})
 
+    def with_scoring(self, **changes: Any) -> Detector:
+        """This detector (the same networks and thresholds) with scoring settings changed,
+        e.g. ``with_scoring(resamples=4)``; unknown or invalid settings raise ValueError."""
+        try:
+            scoring = replace(self.config, **changes)
+        except TypeError as e:
+            raise ValueError(f"ScoringConfig: {e}") from e
+        other = Detector(self.net, self.threshold, self.thresholds, self.metadata)
+        other.config, other.device = scoring, self.device
+        return other
+
     def to(self, device: str | torch.device = "auto") -> Detector:
         """Move the networks to ``device`` (``auto``, ``cpu``, ``cuda``; see
         :func:`detector.device.resolve_device`); returns ``self``."""
@@ -319,9 +342,12 @@ class Detector:
         if len(clouds) == 0:
             return []
         arrays = [_as_cloud(c, i) for i, c in enumerate(clouds)]
-        n = self.config.n_points
-        sampled = torch.from_numpy(np.stack([canonical_resample(a, n) for a in arrays]))
-        sampled = sampled.to(self.device)
+        n, resamples = self.config.n_points, self.config.resamples
+        sets = [
+            torch.from_numpy(np.stack([canonical_resample(a, n, k / resamples) for a in arrays]))
+            for k in range(resamples)
+        ]
+        sampled = sets[0].to(self.device)
         probs = np.full((len(arrays), len(LABELS)), np.nan, dtype=np.float32)
         pointnet_probs, recon = probs, np.full(len(arrays), np.nan)
         if classify:
@@ -332,7 +358,7 @@ class Detector:
                 recon = chamfer_distance(normalized, out.reconstruction).cpu().numpy()
             if self.net.shape_head is not None:
                 probs = self._shape_probs(arrays, out.global_feature)
-        patches, heights = patch_surfaces(self.net, sampled, self.config.patches)
+        surfaces = [patch_surfaces(self.net, s.to(self.device), self.config.patches) for s in sets]
         results: list[DamageScore | None] = [None] * len(arrays)
         # every return of every cloud; clouds of a batch differ in size by 10-100x, so those
         # of similar size go through together, each padded with copies of its last return
@@ -340,19 +366,19 @@ class Detector:
             longest = len(arrays[group[0]])
             padded = np.stack([_pad_edge(arrays[i], longest) for i in group])
             index = torch.tensor(group, device=self.device)
-            residual, logits = point_outputs(
-                self.net,
-                patches.rows(index),
-                heights[index],
-                torch.from_numpy(padded).to(self.device),
-            )
-            group_logits = logits.cpu().numpy()
+            points = torch.from_numpy(padded).to(self.device)
+            outputs = [
+                point_outputs(self.net, patches.rows(index), heights[index], points)
+                for patches, heights in surfaces
+            ]
+            residual = torch.stack([r for r, _ in outputs]).mean(0)
+            group_logits = torch.stack([g for _, g in outputs]).cpu().numpy()  # (K, G, N)
             group_depths = residual.clamp_min(0.0).cpu().numpy()
             for row, i in enumerate(group):
                 n_points = len(arrays[i])
-                point_logits = group_logits[row, :n_points]
-                k = min(self.config.top_k, n_points)
-                score = float(_sigmoid(np.sort(point_logits)[-k:].mean()))
+                own = group_logits[:, row, :n_points]
+                score = _cloud_score(own, self.config.top_k)
+                point_logits = own.mean(axis=0)
                 results[i] = DamageScore(
                     label=int(probs[i].argmax()) if classify else -1,
                     class_probs=probs[i],
@@ -372,6 +398,13 @@ class Detector:
         desc = torch.from_numpy(descriptors_batch(arrays, head.config.descriptors))
         logits = head(head.inputs(desc.to(self.device), global_feature))
         return torch.softmax(logits, dim=-1).cpu().numpy()
+
+
+def _cloud_score(logits: np.ndarray, top_k: int) -> float:
+    """A cloud's score from its point logits (K resamples, N): the sigmoid of the mean of the
+    ``top_k`` highest, the highest over the resamples."""
+    k = min(top_k, logits.shape[1])
+    return float(_sigmoid(np.sort(logits, axis=1)[:, -k:].mean(axis=1)).max())
 
 
 def _sigmoid(x: np.ndarray | float) -> np.ndarray:

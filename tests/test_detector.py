@@ -14,7 +14,16 @@ from detector.metrics import auroc, threshold_at_fpr, tpr_at_fpr
 from detector.model import PointNetConfig
 from detector.patch_model import PatchAEConfig, surface_height
 from detector.patches import PatchConfig, extract_patches
-from detector.scoring import Detector, DetectorNet, ModelConfig, ScoringConfig, grid_height_at
+from detector.scoring import (
+    Detector,
+    DetectorNet,
+    ModelConfig,
+    ScoringConfig,
+    canonical_resample,
+    grid_height_at,
+    patch_surfaces,
+    point_outputs,
+)
 from detector.train import TrainConfig, train
 
 TINY = ModelConfig(
@@ -361,6 +370,39 @@ def test_clouds_of_mixed_sizes_score_together_as_alone():
         np.testing.assert_allclose(scored.point_scores, alone.point_scores, atol=1e-6)
         np.testing.assert_allclose(scored.point_depths, alone.point_depths, atol=1e-7)
         assert scored.score == pytest.approx(alone.score, abs=1e-6)
+
+
+def test_resamples_average_the_point_logits_of_shifted_canonical_resamples():
+    det = Detector(DetectorNet(TINY), threshold=0.5)
+    points, _ = skin(np.random.default_rng(6), n=700, dent=0.03)
+    single = det.score_batch([points], classify=False)[0]
+    same = det.with_scoring(resamples=1).score_batch([points], classify=False)[0]
+    np.testing.assert_array_equal(same.point_scores, single.point_scores)
+    shifted = canonical_resample(points, 256, 0.5)  # half a stride later: other points
+    assert not (shifted[:, None] == canonical_resample(points, 256)[None]).all(-1).any()
+    logits = torch.stack([_point_logits(det, points, 0.0), _point_logits(det, points, 0.5)])
+    double = det.with_scoring(resamples=2).score_batch([points], classify=False)[0]
+    expected = torch.sigmoid(logits.mean(0)).numpy()
+    np.testing.assert_allclose(double.point_scores, expected, rtol=1e-5, atol=1e-7)
+    top = torch.sigmoid(logits.sort(dim=1).values[:, -det.config.top_k :].mean(1))
+    assert double.score == pytest.approx(float(top.max()), rel=1e-5)  # the higher resample
+    assert float(top.min()) < double.score
+    assert not np.allclose(double.point_scores, single.point_scores, atol=1e-4)
+    reversed_order = det.with_scoring(resamples=2).score_batch([points[::-1]], classify=False)
+    np.testing.assert_array_equal(reversed_order[0].point_scores[::-1], double.point_scores)
+    for bad, message in ((0, "resamples must be >= 1"), (1.5, "resamples must be an int")):
+        with pytest.raises(ValueError, match=message):
+            det.with_scoring(resamples=bad)
+    with pytest.raises(ValueError, match="ScoringConfig: .*resample"):
+        det.with_scoring(resample=2)
+
+
+@torch.no_grad()
+def _point_logits(det: Detector, points: np.ndarray, offset: float) -> torch.Tensor:
+    """Damage logits (N,) of every point against the patches of one shifted resample."""
+    sampled = torch.from_numpy(canonical_resample(points, det.config.n_points, offset)[None])
+    patches, heights = patch_surfaces(det.net, sampled, det.config.patches)
+    return point_outputs(det.net, patches, heights, torch.from_numpy(points[None]))[1][0]
 
 
 def test_scoring_without_the_classifier_gives_the_same_damage_scores():

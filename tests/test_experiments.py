@@ -117,3 +117,21 @@ def test_validation_probes_run_an_episode(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "1 episodes of greedy" in out
     assert "greedy: recall" in out and "confirm 0.5: recall" in out
+
+
+def test_resampled_scoring_combines_shifted_resamples_every_way(data):
+    from detector.dataset import Dataset
+    from experiments import resampled_scoring
+
+    lines = resampled_scoring.compare(Dataset(data / "test"))  # the shipped detector
+    headers = [line for line in lines if not line.startswith("  ")]
+    assert [h.split(" resample")[0] for h in headers] == ["1", "2", "4"]
+    assert all(0 <= float(h.rsplit(" ", 1)[1]) <= 1 for h in headers)
+    rows = [line.split("|")[0].strip() for line in lines if line.startswith("  ")]
+    assert rows == 3 * [
+        "top-20 of averaged logits (chunks' own points)",
+        "mean of chunk scores",
+        "highest chunk score",
+    ]
+    one = [line.split("|", 1)[1] for line in lines[1:4]]
+    assert one[1] == one[2]  # one resample: its mean is its highest

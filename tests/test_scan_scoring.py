@@ -70,6 +70,17 @@ def test_score_command_writes_a_coloured_ply_and_a_summary(tmp_path, tiny_detect
     assert len(summary["checkpoint_sha256"]) == 64
 
 
+def test_score_command_resamples_when_asked_and_says_so(tmp_path, tiny_detector, cloud):
+    checkpoint = save_detector(tmp_path / "det.pt", tiny_detector, {})
+    np.save(tmp_path / "scan.npy", cloud)
+    args = ["score", str(tmp_path / "scan.npy"), "--checkpoint", str(checkpoint)]
+    assert main([*args, "--out", str(tmp_path / "a"), "--resamples", "3"]) == 0
+    summary = json.loads((tmp_path / "a" / "scan.json").read_text())
+    expected = tiny_detector.with_scoring(resamples=3).score(cloud.astype(np.float32))
+    assert summary["resamples"] == 3 and summary["score"] == pytest.approx(expected.score)
+    assert main([*args, "--out", str(tmp_path / "b"), "--resamples", "0"]) == 2
+
+
 def test_a_ply_scan_reads_back_its_points(tmp_path, cloud):
     trimesh.PointCloud(cloud).export(tmp_path / "scan.ply")
     np.testing.assert_allclose(read_cloud(tmp_path / "scan.ply"), cloud, atol=1e-6)

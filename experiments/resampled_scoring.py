@@ -1,0 +1,119 @@
+"""How should several resamples of a cloud be combined (``ScoringConfig.resamples``)? Measured
+on validation captures and stations, never the held-out ones::
+
+    python -m inspect_env capture --stations 60 --scans 12 --seed 3 --out data/val3
+    python experiments/resampled_scoring.py --data data/val3            # 3-9 min
+    python experiments/resampled_scoring.py --data data/val3 --env      # + the env, 3 min
+
+Scores every segment of ``--data`` in chunks, as the env does, once per resample offset
+``k / 4`` (the shipped detector, its canonical resample shifted), then combines 1, 2 and 4 of
+them: point logits averaged (per-point AUROC), and the segment score three ways: the top-20
+of the averaged logits (over each chunk's own points, without its context), the mean of the
+resamples' chunk scores, the highest of them (what ``resamples`` does). Prints AUROC and
+recall at 5 % FPR per tier. ``--env`` also runs ``infogain`` for 24 validation episodes with 1
+and 4 resamples in the env's evidence map.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from unittest import mock
+
+import numpy as np
+
+import detector
+from detector import scoring
+from detector.dataset import Dataset
+from detector.metrics import auroc, tpr_at_fpr
+from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS, score_in_chunks
+
+OFFSETS = 4
+TOP_K = 20
+
+
+def resample_scores(
+    data: Dataset, offset: float
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Per segment: point logits (N,), each point's chunk (N,) and the chunk scores (C,) with
+    the resample shifted by ``offset`` of a stride."""
+    model = detector.load(None, "cpu")
+    original = scoring.canonical_resample
+    logits, chunk_of, chunk_scores = [], [], []
+    with mock.patch.object(
+        scoring, "canonical_resample", lambda p, n, _o=0.0: original(p, n, offset)
+    ):
+        for start in range(0, len(data), 64):
+            clouds = [data[i].points for i in range(start, min(start + 64, len(data)))]
+            for s in score_in_chunks(model, clouds, SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT):
+                p = np.clip(s.point_scores.astype(np.float64), 1e-12, 1 - 1e-12)
+                logits.append(np.log(p) - np.log1p(-p))
+                chunk_of.append(s.chunk)
+                chunk_scores.append(s.chunk_scores)
+    return logits, chunk_of, chunk_scores
+
+
+def _chunk_top(logits: np.ndarray, chunk: np.ndarray) -> float:
+    """The highest chunk's mean of its ``TOP_K`` highest logits (its own points only)."""
+    return max(float(np.sort(logits[chunk == c])[-TOP_K:].mean()) for c in np.unique(chunk))
+
+
+def _row(name: str, score: np.ndarray, damaged: np.ndarray, tier: np.ndarray) -> str:
+    cells = [name]
+    for code, label in ((1, "easy"), (2, "medium"), (3, "hard")):
+        keep = ~damaged | (tier == code)
+        cells.append(
+            f"{label} {auroc(score[keep], damaged[keep]):.4f} / "
+            f"{tpr_at_fpr(score[keep], damaged[keep]):.3f}"
+        )
+    return " | ".join(cells)
+
+
+def compare(data: Dataset) -> list[str]:
+    damaged, tier = np.asarray(data.damaged, bool), np.asarray(data.tiers, int)
+    truth = (damaged, tier)
+    mask = np.concatenate([np.asarray(data[i].damage_mask) for i in range(len(data))])
+    runs = [resample_scores(data, k / OFFSETS) for k in range(OFFSETS)]
+    lines = []
+    for use in ([0], [0, 2], [0, 1, 2, 3]):  # offsets 0; 0, 1/2; 0, 1/4, 1/2, 3/4
+        mean_logits = [np.mean([runs[k][0][i] for k in use], axis=0) for i in range(len(data))]
+        points = 1 / (1 + np.exp(-np.concatenate(mean_logits)))
+        chunks: Sequence[np.ndarray] = [
+            np.stack([runs[k][2][i] for k in use]) for i in range(len(data))
+        ]
+        top = np.array([_chunk_top(m, runs[0][1][i]) for i, m in enumerate(mean_logits)])
+        lines += [
+            f"{len(use)} resample(s): per-point AUROC {auroc(points, mask):.4f}",
+            _row("  top-20 of averaged logits (chunks' own points)", top, *truth),
+            _row(
+                "  mean of chunk scores", np.array([c.mean(0).max() for c in chunks]), damaged, tier
+            ),
+            _row("  highest chunk score", np.array([c.max() for c in chunks]), *truth),
+        ]
+    return lines
+
+
+def env_probe() -> list[str]:
+    from agents.evaluate import evaluate, table
+
+    lines = []
+    for resamples in (1, 4):
+        model = detector.load(None, "cpu").with_scoring(resamples=resamples)
+        results = evaluate(
+            ["infogain"], 24, "validation", 0, {"detector": model}, show_progress=False
+        )
+        lines += [f"env, {resamples} resample(s):", table(results)]
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", required=True, help="validation captures")
+    parser.add_argument("--env", action="store_true", help="also the env probe")
+    args = parser.parse_args()
+    for line in compare(Dataset(args.data)) + (env_probe() if args.env else []):
+        print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
