@@ -123,7 +123,9 @@ def test_resampled_scoring_combines_shifted_resamples_every_way(data):
     from detector.dataset import Dataset
     from experiments import resampled_scoring
 
-    lines = resampled_scoring.compare(Dataset(data / "test"))  # the shipped detector
+    test = Dataset(data / "test")
+    runs = resampled_scoring.all_offsets(test)  # the shipped detector
+    lines = resampled_scoring.compare(test, runs)
     headers = [line for line in lines if not line.startswith("  ")]
     assert [h.split(" resample")[0] for h in headers] == ["1", "2", "4"]
     assert all(0 <= float(h.rsplit(" ", 1)[1]) <= 1 for h in headers)
@@ -135,3 +137,5 @@ def test_resampled_scoring_combines_shifted_resamples_every_way(data):
     ]
     one = [line.split("|", 1)[1] for line in lines[1:4]]
     assert one[1] == one[2]  # one resample: its mean is its highest
+    a, b = resampled_scoring.platt(test, runs)
+    assert np.isfinite([a, b]).all() and a > 0  # higher logits, more damage
