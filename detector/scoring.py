@@ -165,10 +165,15 @@ def canonical_resample(points: np.ndarray, n_points: int, offset: float = 0.0) -
     Order-independent and deterministic, so scores are permutation invariant. ``offset`` in
     [0, 1) starts the picks that share of the stride later: another resample of the cloud.
     """
+    return canonical_resamples(points, n_points, (offset,))[0]
+
+
+def canonical_resamples(points: np.ndarray, n_points: int, offsets: Sequence[float]) -> np.ndarray:
+    """(len(offsets), n_points, 3): :func:`canonical_resample` at each offset, sorting once."""
     order = canonical_order(points)
-    stride = len(points) / n_points
-    pick = np.linspace(0, len(points), n_points, endpoint=False) + offset * stride
-    return points[order[pick.astype(int) % len(points)]]
+    start = np.linspace(0, len(points), n_points, endpoint=False)
+    picks = start + np.asarray(offsets, np.float64)[:, None] * (len(points) / n_points)
+    return points[order[picks.astype(int) % len(points)]]
 
 
 def classifier_input(sampled: torch.Tensor, n_points: int) -> torch.Tensor:
@@ -342,12 +347,15 @@ class Detector:
         if len(clouds) == 0:
             return []
         arrays = [_as_cloud(c, i) for i, c in enumerate(clouds)]
-        n, resamples = self.config.n_points, self.config.resamples
+        offsets = [k / self.config.resamples for k in range(self.config.resamples)]
+        resampled = np.stack(
+            [canonical_resamples(a, self.config.n_points, offsets) for a in arrays]
+        )
         sets = [
-            torch.from_numpy(np.stack([canonical_resample(a, n, k / resamples) for a in arrays]))
-            for k in range(resamples)
+            torch.from_numpy(np.ascontiguousarray(resampled[:, k])).to(self.device)
+            for k in range(len(offsets))
         ]
-        sampled = sets[0].to(self.device)
+        sampled = sets[0]
         probs = np.full((len(arrays), len(LABELS)), np.nan, dtype=np.float32)
         pointnet_probs, recon = probs, np.full(len(arrays), np.nan)
         if classify:
@@ -358,7 +366,7 @@ class Detector:
                 recon = chamfer_distance(normalized, out.reconstruction).cpu().numpy()
             if self.net.shape_head is not None:
                 probs = self._shape_probs(arrays, out.global_feature)
-        surfaces = [patch_surfaces(self.net, s.to(self.device), self.config.patches) for s in sets]
+        surfaces = [patch_surfaces(self.net, s, self.config.patches) for s in sets]
         results: list[DamageScore | None] = [None] * len(arrays)
         # every return of every cloud; clouds of a batch differ in size by 10-100x, so those
         # of similar size go through together, each padded with copies of its last return

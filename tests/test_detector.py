@@ -359,8 +359,9 @@ def test_size_groups_pad_little_and_cover_every_cloud_once():
     assert size_groups([], 4096) == []
 
 
-def test_clouds_of_mixed_sizes_score_together_as_alone():
-    det = Detector(DetectorNet(TINY), threshold=0.5)
+@pytest.mark.parametrize("resamples", [1, 3])
+def test_clouds_of_mixed_sizes_score_together_as_alone(resamples):
+    det = Detector(DetectorNet(TINY), threshold=0.5).with_scoring(resamples=resamples)
     rng = np.random.default_rng(5)
     clouds = [skin(rng, n=n, dent=0.03 * (i % 2))[0] for i, n in enumerate([300, 40, 290, 600, 17])]
     together = det.score_batch(clouds, classify=False)
