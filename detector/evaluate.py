@@ -312,7 +312,8 @@ def _plots(s: dict, result: dict, out: Path) -> None:
     ax.plot([0, 1], [0, 1], "k:", lw=0.8)
     ax.axvline(0.05, color="grey", lw=0.8, ls="--")
     ax.set(xlabel="false-positive rate", ylabel="recall", title="ROC by damage tier")
-    ax.legend(loc="lower right", fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # no curve without both classes
+        ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "roc.png", dpi=120)
     plt.close(fig)

@@ -3,6 +3,7 @@ first use, a disk cache that survives damage and concurrent writers, and a clear
 failure for a station the arm cannot view."""
 
 import dataclasses
+import re
 import threading
 
 import numpy as np
@@ -118,11 +119,14 @@ def test_a_damaged_cache_file_is_rebuilt_not_trusted(gateway, cache, damage):
             name = "qpos" if file == path else "dist"
             arrays[name] = arrays[name][..., :2]
             np.savez(file, **arrays)
-    with pytest.warns(RuntimeWarning, match="unreadable.*rebuilding"):
+    with pytest.warns(RuntimeWarning) as caught:
         rebuilt = _reload(gateway)
-    assert rebuilt.scans == {}, "the damaged scans were not trusted"
-    assert _same(good, rebuilt)
-    rebuilt.save_paths()
+        assert rebuilt.scans == {}, "the damaged scans were not trusted"
+        assert _same(good, rebuilt)
+        rebuilt.save_paths()
+    said = [str(w.message) for w in caught]
+    assert any(re.search("unreadable.*rebuilding", m) for m in said), said  # the library
+    assert any(re.search("unreadable.*scans are made again", m) for m in said), said
     assert _same(good, _reload(gateway)), "the damaged files are replaced"
 
 
