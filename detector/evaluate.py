@@ -44,7 +44,7 @@ def score_dataset(
     for start in range(0, len(dataset), batch):
         records = [dataset[i] for i in range(start, min(start + batch, len(dataset)))]
         clouds = [r.points for r in records]
-        outs = detector.score_batch(clouds)
+        outs = detector.score_batch(clouds, damage=chunks is None)
         damage: list = outs
         if chunks is not None:
             damage = score_in_chunks(detector, clouds, *chunks)

@@ -24,6 +24,7 @@ resampled to ``n_points``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -336,18 +337,24 @@ class Detector:
         return self.score_batch([points])[0]
 
     @torch.inference_mode()
-    def score_batch(self, clouds: Sequence[np.ndarray], classify: bool = True) -> list[DamageScore]:
+    def score_batch(
+        self, clouds: Sequence[np.ndarray], classify: bool = True, damage: bool = True
+    ) -> list[DamageScore]:
         """Score clouds of any sizes together: the resampled clouds go through the networks as
         one batch, then every return of each cloud is scored against its own patches.
 
         ``classify=False`` skips the classifier, the shape head and the thesis's Chamfer score
         (about a third of the time), for callers that need only the damage scores: ``label`` is
         then -1 and ``class_probs``, ``pointnet_probs`` and ``reconstruction_score`` are NaN.
+        ``damage=False`` skips the damage networks, for callers that score damage otherwise
+        (in chunks): ``score``, ``point_scores`` and ``point_depths`` are then NaN.
         """
+        if not (classify or damage):
+            raise ValueError("score_batch: classify and damage are both False: nothing to score")
         if len(clouds) == 0:
             return []
         arrays = [_as_cloud(c, i) for i, c in enumerate(clouds)]
-        offsets = [k / self.config.resamples for k in range(self.config.resamples)]
+        offsets = [k / self.config.resamples for k in range(self.config.resamples if damage else 1)]
         resampled = np.stack(
             [canonical_resamples(a, self.config.n_points, offsets) for a in arrays]
         )
@@ -355,19 +362,43 @@ class Detector:
             torch.from_numpy(np.ascontiguousarray(resampled[:, k])).to(self.device)
             for k in range(len(offsets))
         ]
-        sampled = sets[0]
         probs = np.full((len(arrays), len(LABELS)), np.nan, dtype=np.float32)
         pointnet_probs, recon = probs, np.full(len(arrays), np.nan)
         if classify:
-            normalized = classifier_input(sampled, self.net.config.classifier.n_points)
+            normalized = classifier_input(sets[0], self.net.config.classifier.n_points)
             out = self.net.classifier(normalized)
             probs = pointnet_probs = torch.softmax(out.logits, dim=-1).cpu().numpy()
             if out.reconstruction is not None and self.config.reconstruction_score:
                 recon = chamfer_distance(normalized, out.reconstruction).cpu().numpy()
             if self.net.shape_head is not None:
                 probs = self._shape_probs(arrays, out.global_feature)
+        if damage:
+            damage_outputs = self._damage(arrays, sets)
+        else:
+            damage_outputs = [
+                (math.nan, np.full(len(a), np.nan, np.float32), np.full(len(a), np.nan, np.float32))
+                for a in arrays
+            ]
+        return [
+            DamageScore(
+                label=int(probs[i].argmax()) if classify else -1,
+                class_probs=probs[i],
+                pointnet_probs=pointnet_probs[i],
+                score=score,
+                is_damaged=score > self.threshold,
+                point_scores=point_scores,
+                point_depths=point_depths,
+                reconstruction_score=float(recon[i]),
+            )
+            for i, (score, point_scores, point_depths) in enumerate(damage_outputs)
+        ]
+
+    def _damage(
+        self, arrays: list[np.ndarray], sets: list[torch.Tensor]
+    ) -> list[tuple[float, np.ndarray, np.ndarray]]:
+        """(score, point scores, point depths) of every cloud from its resamples ``sets``."""
         surfaces = [patch_surfaces(self.net, s, self.config.patches) for s in sets]
-        results: list[DamageScore | None] = [None] * len(arrays)
+        results: list[tuple[float, np.ndarray, np.ndarray] | None] = [None] * len(arrays)
         # every return of every cloud; clouds of a batch differ in size by 10-100x, so those
         # of similar size go through together, each padded with copies of its last return
         for group in size_groups([len(a) for a in arrays], POINT_BLOCK):
@@ -385,17 +416,10 @@ class Detector:
             for row, i in enumerate(group):
                 n_points = len(arrays[i])
                 own = group_logits[:, row, :n_points]
-                score = _cloud_score(own, self.config.top_k)
-                point_logits = own.mean(axis=0)
-                results[i] = DamageScore(
-                    label=int(probs[i].argmax()) if classify else -1,
-                    class_probs=probs[i],
-                    pointnet_probs=pointnet_probs[i],
-                    score=score,
-                    is_damaged=score > self.threshold,
-                    point_scores=_sigmoid(point_logits).astype(np.float32),
-                    point_depths=group_depths[row, :n_points].astype(np.float32),
-                    reconstruction_score=float(recon[i]),
+                results[i] = (
+                    _cloud_score(own, self.config.top_k),
+                    _sigmoid(own.mean(axis=0)).astype(np.float32),
+                    group_depths[row, :n_points].astype(np.float32),
                 )
         return [r for r in results if r is not None]
 

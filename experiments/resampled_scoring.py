@@ -127,10 +127,10 @@ class _Recalibrated(Detector):
 
     calibration = (1.0, 0.0)
 
-    def score_batch(self, clouds, classify=True):
+    def score_batch(self, clouds, classify=True, damage=True):
         a, b = self.calibration
         out = []
-        for s in super().score_batch(clouds, classify):
+        for s in super().score_batch(clouds, classify, damage):
             p = np.clip(s.point_scores.astype(np.float64), 1e-12, 1 - 1e-12)
             z = a * (np.log(p) - np.log1p(-p)) + b
             out.append(replace(s, point_scores=(1 / (1 + np.exp(-z))).astype(np.float32)))

@@ -107,7 +107,7 @@ def score_segments(detector, config: BaselineConfig, show_progress: bool = True)
             if not parts:
                 continue
             clouds = [scan.points_sensor[mine] for _, mine in parts]
-            results = detector.score_batch(clouds)
+            results = detector.score_batch(clouds, damage=False)  # classes; damage in chunks
             chunked = score_in_chunks(detector, clouds, SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT)
             for (cid, mine), result, damage in zip(parts, results, chunked, strict=True):
                 on_damage = scan.site_id[mine] >= 0

@@ -406,6 +406,19 @@ def _point_logits(det: Detector, points: np.ndarray, offset: float) -> torch.Ten
     return point_outputs(det.net, patches, heights, torch.from_numpy(points[None]))[1][0]
 
 
+def test_classes_without_the_damage_networks_are_the_same_classes():
+    det = Detector(DetectorNet(TINY), threshold=0.5).with_scoring(resamples=2)
+    points, _ = skin(np.random.default_rng(4), n=300, dent=0.03)
+    full, classes = det.score(points), det.score_batch([points], damage=False)[0]
+    assert classes.label == full.label
+    np.testing.assert_array_equal(classes.class_probs, full.class_probs)
+    assert classes.reconstruction_score == full.reconstruction_score
+    assert np.isnan(classes.score) and not classes.is_damaged
+    assert classes.point_scores.shape == (300,) and np.isnan(classes.point_scores).all()
+    with pytest.raises(ValueError, match="nothing to score"):
+        det.score_batch([points], classify=False, damage=False)
+
+
 def test_scoring_without_the_classifier_gives_the_same_damage_scores():
     det = Detector(DetectorNet(TINY), threshold=0.5)
     points, _ = skin(np.random.default_rng(4), n=300, dent=0.03)
