@@ -2,8 +2,9 @@
 
 Every figure is measured in the same run for 1 and 2 torch threads, with the full output
 (classifier, thesis Chamfer score, damage scores) and with damage scores only
-(``classify=False``, what the environment asks for). The load average is printed first: on a
-machine shared with other jobs two threads can be several times slower than one.
+(``classify=False``, what the environment asks for), then the CPU time of the shape head's
+descriptors alone. The load average is printed first: on a machine shared with other jobs two
+threads can be several times slower than one.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import time
 import numpy as np
 import torch
 
+from detector.descriptors import descriptors_batch
 from detector.scoring import Detector
 
 
@@ -66,4 +68,11 @@ def run(detector: Detector, n_points: int = 2048, batch: int = 64, repeats: int 
                 lines.append(f"| {threads} | {label} | {rate:,.0f} | {median:.1f} | {p90:.1f} |")
     finally:
         torch.set_num_threads(threads_before)
+    head = detector.net.shape_head
+    if head is not None:
+        descriptors_batch(clouds, head.config.descriptors)  # warm-up
+        start = time.process_time()
+        descriptors_batch(clouds, head.config.descriptors)
+        per_cloud = 1000 * (time.process_time() - start) / len(clouds)
+        lines.append(f"shape-head descriptors (numpy, one core): {per_cloud:.1f} ms of CPU a cloud")
     return lines

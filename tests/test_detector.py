@@ -473,3 +473,20 @@ def test_patch_members_are_the_exact_nearest_neighbours_far_from_the_sensor():
     d2 = ((p64[seeds][:, None] - p64[None]) ** 2).sum(-1)
     expected = np.sort(np.argsort(d2, axis=1, kind="stable")[:, :32], axis=1)
     np.testing.assert_array_equal(np.sort(patches.members[0].numpy(), axis=1), expected)
+
+
+def test_bench_prints_every_row_and_the_descriptor_cost():
+    from detector.bench import run
+    from detector.shape_head import ShapeHeadConfig
+
+    det = Detector(DetectorNet(replace(TINY, shape_head=ShapeHeadConfig())), threshold=0.5)
+    lines = run(det.with_scoring(resamples=2), n_points=300, batch=4, repeats=1)
+    assert "2 resample(s)" in lines[0]
+    rows = [line.split("|")[1:3] for line in lines[3:7]]
+    assert [(t.strip(), o.strip()) for t, o in rows] == [
+        ("1", "full"),
+        ("1", "damage only"),
+        ("2", "full"),
+        ("2", "damage only"),
+    ]
+    assert lines[-1].startswith("shape-head descriptors") and lines[-1].endswith("a cloud")
