@@ -172,10 +172,16 @@ class AtomicCheckpoint(CheckpointCallback):
         return True
 
 
-def _env_fn(config: TrainConfig, pool: list[Path] | None):
+def _env_kwargs(config: TrainConfig, pool: list[Path] | None) -> dict[str, Any]:
+    """The env options of training runs."""
     env_kwargs = dict(config.env_kwargs)
     if config.station == "random" and not pool:
         env_kwargs.setdefault("viewpoint_cache", "memory")  # a new library every episode
+    return env_kwargs
+
+
+def _env_fn(config: TrainConfig, pool: list[Path] | None):
+    env_kwargs = _env_kwargs(config, pool)
 
     def make() -> gym.Env:
         return make_env(config.station, config.detector, config.arch, pool, **env_kwargs)
@@ -192,10 +198,7 @@ def _warm_start(config: TrainConfig, model, pool: list[Path] | None, out: Path, 
     path = out / "demonstrations.npz"
     demos = Demonstrations.load(path) if path.exists() else None
     if demos is None or (demos.planner, demos.episodes) != (config.bc_planner, config.bc_episodes):
-        env_kwargs = dict(config.env_kwargs)
-        if config.station == "random" and not pool:
-            env_kwargs.setdefault("viewpoint_cache", "memory")
-        raw = make_env(config.station, config.detector, "mlp", pool, **env_kwargs)
+        raw = make_env(config.station, config.detector, "mlp", pool, **_env_kwargs(config, pool))
         demos = collect(
             raw, config.bc_planner, config.bc_episodes, config.gamma, config.seed, progress
         )

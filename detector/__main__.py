@@ -10,7 +10,7 @@ from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.model import PointNetConfig
 from detector.parallel import add_ray_arguments
 from detector.scan_scoring import CHUNK_POINTS, SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
-from detector.scoring import ModelConfig
+from detector.scoring import Detector, ModelConfig
 from detector.train import TrainConfig
 from detector.train_classifier import ClassifierTrainConfig
 
@@ -140,33 +140,29 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(json.dumps(summary, indent=2))
         elif args.command == "eval":
-            import detector
             from detector.dataset import Dataset
             from detector.evaluate import evaluate, write_report
 
             chunks = (args.chunk_points, args.chunk_extent) if args.chunk_points > 0 else None
-            model = detector.load(args.model, args.device).with_scoring(resamples=args.resamples)
-            result = evaluate(model, Dataset(args.data), chunks=chunks)
+            result = evaluate(
+                _scoring_detector(args.model, args), Dataset(args.data), chunks=chunks
+            )
             report = write_report(result, args.out)
             print(report.read_text())
         elif args.command == "score":
-            import detector
             from detector.scan_io import read_cloud
             from detector.scan_scoring import ScanScoringConfig, score_scan, write_scored
 
             cloud = read_cloud(args.scan)
             config = ScanScoringConfig(sensor=tuple(args.sensor), chunk_points=args.chunk_points)
-            model = detector.load(args.checkpoint, args.device)
-            scored = score_scan(model.with_scoring(resamples=args.resamples), cloud, config)
+            scored = score_scan(_scoring_detector(args.checkpoint, args), cloud, config)
             ply, summary = write_scored(scored, args.scan, args.out)
             print(json.dumps(summary, indent=2))
             print(f"wrote {ply}")
         else:
-            import detector
             from detector.bench import run
 
-            model = detector.load(args.model, args.device).with_scoring(resamples=args.resamples)
-            for line in run(model, args.points):
+            for line in run(_scoring_detector(args.model, args), args.points):
                 print(line)
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
@@ -211,6 +207,13 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=t.seed)
     _device_argument(parser)
+
+
+def _scoring_detector(path: str | None, args: argparse.Namespace) -> Detector:
+    """The detector at ``path`` (None: the shipped one) on ``--device`` with ``--resamples``."""
+    import detector
+
+    return detector.load(path, args.device).with_scoring(resamples=args.resamples)
 
 
 def _resamples_argument(parser: argparse.ArgumentParser) -> None:
