@@ -2,8 +2,8 @@
 on validation captures and stations, never the held-out ones::
 
     python -m inspect_env capture --stations 60 --scans 12 --seed 3 --out data/val3
-    python experiments/resampled_scoring.py --data data/val3            # 3 min
-    python experiments/resampled_scoring.py --data data/val3 --env      # + the env, 5 min
+    python -m experiments.resampled_scoring --data data/val3            # 3 min
+    python -m experiments.resampled_scoring --data data/val3 --env      # + the env, 5 min
 
 Scores every segment of ``--data`` in chunks, as the env does, once per resample offset
 ``k / 4`` (the shipped detector, its canonical resample shifted), then combines 1, 2 and 4 of
@@ -30,6 +30,7 @@ from detector.dataset import Dataset
 from detector.metrics import auroc, tpr_at_fpr
 from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS, score_in_chunks
 from detector.scoring import Detector
+from experiments.probes.aggregation import top_mean
 
 OFFSETS = 4
 TOP_K = 20
@@ -41,24 +42,29 @@ def resample_scores(
     """Per segment: point logits (N,), each point's chunk (N,) and the chunk scores (C,) with
     the resample shifted by ``offset`` of a stride."""
     model = detector.load(None, "cpu")
-    original = scoring.canonical_resample
+    original = scoring.canonical_resamples  # what score_batch resamples with
     logits, chunk_of, chunk_scores = [], [], []
     with mock.patch.object(
-        scoring, "canonical_resample", lambda p, n, _o=0.0: original(p, n, offset)
+        scoring, "canonical_resamples", lambda p, n, offsets: original(p, n, [offset])
     ):
         for start in range(0, len(data), 64):
             clouds = [data[i].points for i in range(start, min(start + 64, len(data)))]
             for s in score_in_chunks(model, clouds, SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT):
-                p = np.clip(s.point_scores.astype(np.float64), 1e-12, 1 - 1e-12)
-                logits.append(np.log(p) - np.log1p(-p))
+                logits.append(_logits(s.point_scores))
                 chunk_of.append(s.chunk)
                 chunk_scores.append(s.chunk_scores)
     return logits, chunk_of, chunk_scores
 
 
+def _logits(probabilities: np.ndarray) -> np.ndarray:
+    """Float64 logits of point probabilities (clipped away from 0 and 1)."""
+    p = np.clip(probabilities.astype(np.float64), 1e-12, 1 - 1e-12)
+    return np.log(p) - np.log1p(-p)
+
+
 def _chunk_top(logits: np.ndarray, chunk: np.ndarray) -> float:
     """The highest chunk's mean of its ``TOP_K`` highest logits (its own points only)."""
-    return max(float(np.sort(logits[chunk == c])[-TOP_K:].mean()) for c in np.unique(chunk))
+    return max(top_mean(logits[chunk == c], TOP_K) for c in np.unique(chunk))
 
 
 def _row(name: str, score: np.ndarray, damaged: np.ndarray, tier: np.ndarray) -> str:
@@ -131,8 +137,7 @@ class _Recalibrated(Detector):
         a, b = self.calibration
         out = []
         for s in super().score_batch(clouds, classify, damage):
-            p = np.clip(s.point_scores.astype(np.float64), 1e-12, 1 - 1e-12)
-            z = a * (np.log(p) - np.log1p(-p)) + b
+            z = a * _logits(s.point_scores) + b
             out.append(replace(s, point_scores=(1 / (1 + np.exp(-z))).astype(np.float32)))
         return out
 

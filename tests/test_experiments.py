@@ -125,6 +125,8 @@ def test_resampled_scoring_combines_shifted_resamples_every_way(data):
 
     test = Dataset(data / "test")
     runs = resampled_scoring.all_offsets(test)  # the shipped detector
+    shifted = [not np.array_equal(a, b) for a, b in zip(runs[0][0], runs[2][0], strict=True)]
+    assert any(shifted), "the offsets must resample the clouds differently"
     lines = resampled_scoring.compare(test, runs)
     headers = [line for line in lines if not line.startswith("  ")]
     assert [h.split(" resample")[0] for h in headers] == ["1", "2", "4"]
