@@ -3,9 +3,11 @@
 ``record``: run ``greedy`` (which ignores detections, so the scans do not depend on the
 thresholds) with a detector on the validation stations (procedural seeds 2,000,000-2,000,003,
 reset seeds from 2,000,100) and keep every scan's map input: returns in the world (reported
-pose), their components and the detector's per-return log-odds, plus the sites::
+pose), their components and the detector's per-return log-odds, plus the sites
+(``--resamples K`` scores every chunk from K canonical resamples, the env's
+``detector_resamples``; the file is then ``NAME-resamplesK.npz``)::
 
-    python experiments/map_calibration.py record --detector pointnet --episodes 24
+    python experiments/map_calibration.py record --detector runs/raw.pt --episodes 24 --resamples 4
 
 ``apply``: write a copy of a checkpoint whose metadata carries map settings (``--offset 0``
 gives the raw log-odds a ``record`` for ``sweep`` wants; the chosen settings are shipped so)::
@@ -14,7 +16,8 @@ gives the raw log-odds a ``record`` for ``sweep`` wants; the chosen settings are
 
 ``sweep``: replay the recorded scans into fresh evidence maps for a grid of settings (point
 log-odds ``scale * (lo - offset)``, cell threshold, detection evidence) and print recall and
-false alarms per episode after the budget, as the env would count them::
+false alarms per episode after the budget, as the env would count them (``--peaks`` also
+reports a blob from one cell's evidence, ``EvidenceConfig.peak_evidence``)::
 
     python experiments/map_calibration.py sweep --detector pointnet
 """
@@ -39,9 +42,15 @@ FIRST_SEED = VALIDATION_SEED + 100
 OUT = Path("runs/map_calibration")
 
 
-def record(detector: str, episodes: int, budget: int, name: str | None = None) -> Path:
+def record(
+    detector: str,
+    episodes: int,
+    budget: int,
+    name: str | None = None,
+    resamples: int | None = None,
+) -> Path:
     paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
-    env = StationPool(paths, detector=detector, scan_budget=budget)
+    env = StationPool(paths, detector=detector, scan_budget=budget, detector_resamples=resamples)
     policy = GreedyPolicy()
     arrays: dict[str, Any] = {}  # Any: np.savez's **kwds would also match allow_pickle
     for i in range(episodes):
@@ -71,7 +80,8 @@ def record(detector: str, episodes: int, budget: int, name: str | None = None) -
         print(f"episode {i}: {len(sites)} sites, found {info['by_rule']}")
     env.close()
     OUT.mkdir(parents=True, exist_ok=True)
-    path = OUT / f"{name or Path(detector).stem}.npz"
+    suffix = "" if resamples is None else f"-resamples{resamples}"
+    path = OUT / f"{name or Path(detector).stem + suffix}.npz"
     np.savez_compressed(path, episodes=np.array(episodes), **arrays)
     return path
 
@@ -87,10 +97,11 @@ def replay(
     signal: str = "log_odds",
     weight: float = 1.0,
     threshold: float = 0.5,
+    peak: float | None = None,
 ) -> tuple[int, set[int], int]:
     """(sites, the sites found, false alarms) of episode ``i`` under one setting."""
     centers, radii = data[f"e{i}_site_center"], data[f"e{i}_site_radius"]
-    evidence_map = EvidenceMap(config, evidence)
+    evidence_map = EvidenceMap(config, evidence, peak_evidence=peak)
     judged: dict[int, int] = {}
     found: set[int] = set()
     for k in range(int(data[f"e{i}_scans"])):
@@ -131,22 +142,24 @@ def sweep(
     signal: str = "log_odds",
     weights=(1.0,),
     threshold: float = 0.5,
+    peaks=(None,),
 ) -> None:
     data = np.load(OUT / f"{detector}.npz")
     n = int(data["episodes"])
-    print("weight scale offset cell_thr det_evidence | recall  false_alarms/ep")
-    grid = itertools.product(weights, scales, offsets, cell_thresholds, evidences)
-    for weight, scale, offset, cell, ev in grid:
+    print("weight scale offset cell_thr det_evidence peak | recall  false_alarms/ep")
+    grid = itertools.product(weights, scales, offsets, cell_thresholds, evidences, peaks)
+    for weight, scale, offset, cell, ev, peak in grid:
         config = replace(EvidenceConfig(), cell_threshold=cell)
         outcomes = [
-            replay(data, i, config, ev, scale, offset, independent, signal, weight, threshold)
+            replay(data, i, config, ev, scale, offset, independent, signal, weight, threshold, peak)
             for i in range(n)
         ]
         rows = np.array([(sites, len(found), alarms) for sites, found, alarms in outcomes])
         recall = rows[:, 1].sum() / max(rows[:, 0].sum(), 1)
         alarms = rows[:, 2].mean()
         print(
-            f"{weight:6.2f} {scale:5.2f} {offset:6.2f} {cell:8.2f} {ev:12.1f} | "
+            f"{weight:6.2f} {scale:5.2f} {offset:6.2f} {cell:8.2f} {ev:12.1f} "
+            f"{'off' if peak is None else f'{peak:4.1f}':>4} | "
             f"{recall:6.3f}  {alarms:6.2f}"
         )
 
@@ -155,6 +168,8 @@ METADATA_KEYS = {
     "offset": "map_log_odds_offset",
     "cell_threshold": "map_cell_threshold",
     "evidence": "detection_evidence",
+    "peak": "map_peak_evidence",
+    "resamples": "map_resamples",
 }
 """``apply`` option -> the checkpoint metadata key the env reads (inspect_env.env.detectors)."""
 
@@ -174,6 +189,10 @@ def _floats(text: str) -> list[float]:
     return [float(x) for x in text.split(",")]
 
 
+def _peaks(text: str) -> list[float | None]:
+    return [None if x == "off" else float(x) for x in text.split(",")]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -182,11 +201,15 @@ def main() -> None:
     rec.add_argument("--episodes", type=int, default=24)
     rec.add_argument("--budget", type=int, default=20)
     rec.add_argument("--name", default=None, help="file name (default: the detector's)")
+    rec.add_argument(
+        "--resamples", type=int, default=None, help="detector_resamples (default: the checkpoint's)"
+    )
     ap = sub.add_parser("apply")
     ap.add_argument("--detector", required=True, help="checkpoint")
     ap.add_argument("--out", required=True, help="checkpoint written")
     for option in METADATA_KEYS:
-        ap.add_argument(f"--{option.replace('_', '-')}", type=float, default=None)
+        kind = int if option == "resamples" else float
+        ap.add_argument(f"--{option.replace('_', '-')}", type=kind, default=None)
     sw = sub.add_parser("sweep")
     sw.add_argument("--detector", default="pointnet")
     sw.add_argument("--scales", type=_floats, default=[1.0])
@@ -199,9 +222,12 @@ def main() -> None:
     )
     sw.add_argument("--weights", type=_floats, default=[1.0], help="combined: segment weight")
     sw.add_argument("--threshold", type=float, default=0.5, help="combined: segment threshold")
+    sw.add_argument(
+        "--peaks", type=_peaks, default=[None], help="peak evidence values, 'off' for none"
+    )
     args = parser.parse_args()
     if args.command == "record":
-        print(record(args.detector, args.episodes, args.budget, args.name))
+        print(record(args.detector, args.episodes, args.budget, args.name, args.resamples))
     elif args.command == "apply":
         settings = {k: getattr(args, k) for k in METADATA_KEYS}
         print(apply(args.detector, args.out, settings))
@@ -216,6 +242,7 @@ def main() -> None:
             args.signal,
             args.weights,
             args.threshold,
+            args.peaks,
         )
 
 

@@ -25,7 +25,12 @@ from inspect_env.station import DamageSite, Station, SurfaceSamples, build_stati
 
 ENV_ID = "InspectStation-v1"
 DEPRECATED_ENV_IDS = {
-    "InspectStation-v0": {"finding": "segment", "reward_motion": 0.005, "detector_chunk_points": 0}
+    "InspectStation-v0": {
+        "finding": "segment",
+        "reward_motion": 0.005,
+        "detector_chunk_points": 0,
+        "detector_resamples": 1,
+    }
 }
 """Older versions still registered, with the defaults that reproduce them."""
 

@@ -252,6 +252,8 @@ def test_map_observation_space_is_fixed_across_random_resets_and_steps():
         ("damage_sites", -1, ">= 0"),
         ("scan_budget", 0, ">= 1"),
         ("detector_threads", 0, ">= 1"),
+        ("detector_resamples", 0, ">= 1"),
+        ("evidence", {"peak_evidence": 0.0}, "> 0"),
         ("viewpoint_standoffs", (), "0.5, 8"),
         ("viewpoint_standoffs", 3.5, "sequence"),
     ],

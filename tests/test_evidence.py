@@ -1,5 +1,7 @@
 """The evidence map, the finding rule and scan registration, on hand-built cases."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -19,9 +21,9 @@ def _patch(center, half=0.05, step=0.005, z=0.0):
     return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], axis=1)
 
 
-def _map(**overrides) -> EvidenceMap:
+def _map(evidence: float = 4.0, **overrides) -> EvidenceMap:
     config = EvidenceConfig(**{"resolution": RES, **overrides})
-    return EvidenceMap(config, detection_evidence=overrides.pop("evidence", 4.0))
+    return EvidenceMap(config, detection_evidence=evidence)
 
 
 def _add(evidence_map, points, log_odds, independent=False, component=0):
@@ -96,6 +98,22 @@ def test_scattered_noise_never_adds_up_to_a_detection():
     assert not evidence_map.detections
 
 
+def test_a_sharp_spot_is_reported_only_with_a_peak_threshold():
+    spot = np.array([[0.011, 0.011, 0.0]])  # one cell, strong but below the total evidence
+    plain, peaked = _map(evidence=8.0), _map(evidence=8.0, peak_evidence=3.0)
+    for evidence_map in (plain, peaked):
+        _add(evidence_map, spot, 3.5)
+    assert not plain.detections
+    (found,) = peaked.detections
+    assert found.cells == 1 and found.evidence == pytest.approx(3.5)
+    weak = _map(evidence=8.0, peak_evidence=3.0)
+    _add(weak, spot, 2.5)  # hot, below the peak: nothing
+    assert weak.log_odds[0] > weak.cell_threshold and not weak.detections
+    # the detector's default applies unless the config sets one
+    default = EvidenceMap(EvidenceConfig(resolution=RES), 8.0, peak_evidence=3.0)
+    assert default.peak_evidence == 3.0 and math.isinf(_map().peak_evidence)
+
+
 def test_components_never_share_a_detection():
     evidence_map = _map()
     points = _patch((0.0, 0.0), half=0.02)
@@ -126,7 +144,12 @@ def test_segment_rule_and_average_precision():
 
 
 def test_bad_evidence_config_names_the_field():
-    for field, value in (("resolution", 0.0), ("clamp", float("nan")), ("candidates", 0)):
+    for field, value in (
+        ("resolution", 0.0),
+        ("clamp", float("nan")),
+        ("candidates", 0),
+        ("peak_evidence", -1.0),
+    ):
         with pytest.raises(ValueError, match=f"EvidenceConfig.{field}"):
             EvidenceConfig(**{field: value})
     with pytest.raises(ValueError, match="cell_threshold"):

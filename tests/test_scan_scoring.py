@@ -159,6 +159,27 @@ def test_the_env_scores_the_shipped_kind_of_detector_in_chunks(tiny_detector, cl
     np.testing.assert_allclose(segment.point_scores, plain.point_scores)
 
 
+def test_the_env_scores_with_the_checkpoints_resamples_and_peak_unless_told(tiny_detector, cloud):
+    from inspect_env.env.detectors import LEARNED_PEAK_EVIDENCE, BatchDetector, Segment
+
+    plain = BatchDetector(tiny_detector.with_scoring(resamples=2))  # no map settings stored
+    assert plain.model.config.resamples == 2  # the detector's own
+    assert plain.peak_evidence == LEARNED_PEAK_EVIDENCE
+    tuned = tiny_detector.with_scoring()  # a copy
+    tuned.metadata = {"map_resamples": 3, "map_peak_evidence": 2.5}
+    adapter = BatchDetector(tuned)
+    assert adapter.model.config.resamples == 3 and adapter.peak_evidence == 2.5
+    assert tuned.config.resamples == 1  # the caller's detector is left as it was
+    scan = type("Scan", (), {"points_sensor": cloud.astype(np.float32)})()
+    (segment,) = adapter.score_segments(None, scan, [Segment(0, np.arange(len(cloud)))])
+    (expected,) = score_in_chunks(
+        tuned.with_scoring(resamples=3), [scan.points_sensor], adapter.chunk_points
+    )
+    np.testing.assert_allclose(segment.point_scores, expected.point_scores)
+    told = BatchDetector(tuned, resamples=1)  # InspectStationConfig.detector_resamples=1
+    assert told.model.config.resamples == 1
+
+
 def test_the_sensor_position_moves_the_cloud_into_the_sensor_frame(tiny_detector, cloud):
     sensor = (5.0, -2.0, 1.0)
     moved = score_scan(tiny_detector, cloud + sensor, ScanScoringConfig(sensor=sensor))
@@ -208,3 +229,16 @@ def test_the_command_reports_a_bad_scan_without_a_traceback(tmp_path, capsys):
 def test_scan_scoring_config_names_a_bad_field(field, value):
     with pytest.raises(ValueError, match=f"ScanScoringConfig.{field}"):
         ScanScoringConfig(**{field: value})
+
+
+def test_the_shipped_detector_brings_the_map_settings_chosen_for_it():
+    from inspect_env import DEPRECATED_ENV_IDS
+    from inspect_env.env.detectors import resolve_detector
+
+    shipped = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu")
+    assert shipped.model.config.resamples == 4  # docs/detector-notes.md, the peak rule
+    assert (shipped.cell_threshold, shipped.detection_evidence) == (1.0, 16.0)
+    assert shipped.peak_evidence == 3.4 and shipped.log_odds_offset == -2.0
+    one = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu", resamples=1)
+    assert one.model.config.resamples == 1
+    assert DEPRECATED_ENV_IDS["InspectStation-v0"]["detector_resamples"] == 1

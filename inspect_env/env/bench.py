@@ -3,7 +3,8 @@
 On ``gateway-mock`` with the default LiDAR (128 x 128 rays), uniformly random actions in
 episodes of the default budget (20 scans; resets are timed apart, the evidence map starts
 empty at each):
-steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists), the oracle and
+steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists; on 1 and 2
+threads, and with one resample a chunk instead of its four), the oracle and
 the nominal-model detector, in viewpoint mode (moves between viewpoints already checked, see
 below) and joint mode; reset time on the fixed layout with new damage, and with
 ``station="random"``; rgb_array frames/s; and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm)
@@ -57,7 +58,9 @@ def _map_cost(env: InspectStationEnv, scans: int) -> str:
         if terminated or truncated:
             env.reset()
     det = env.detector
-    fused = EvidenceMap(env.config.evidence, det.detection_evidence, det.cell_threshold)
+    fused = EvidenceMap(
+        env.config.evidence, det.detection_evidence, det.cell_threshold, det.peak_evidence
+    )
     times = []
     for points, component, log_odds in inputs:
         start = time.perf_counter()
@@ -120,14 +123,21 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     yield f"steps/s, nominal detector, viewpoint mode: {nominal:.0f}"
     joint = _steps_per_second(InspectStationEnv(detector="oracle", action_mode="joint"), steps // 4)
     yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
-    for threads in (1, 2):
+    # The shipped settings on 1 and 2 threads, then one resample a chunk (the cost of four).
+    for threads, resamples in ((1, None), (2, None), (1, 1)):
         try:
-            shipped = InspectStationEnv(detector="pointnet", detector_threads=threads)
+            shipped = InspectStationEnv(
+                detector="pointnet", detector_threads=threads, detector_resamples=resamples
+            )
         except FileNotFoundError:
             yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"
             break
         rate = _steps_per_second(shipped, max(50, steps // 4))
-        yield f"steps/s, shipped detector, viewpoint mode, detector_threads={threads}: {rate:.0f}"
+        chosen = f", detector_resamples={resamples}" if resamples is not None else ""
+        yield (
+            f"steps/s, shipped detector, viewpoint mode, detector_threads={threads}{chosen}: "
+            f"{rate:.0f}"
+        )
 
     times = time_calls(lambda: env.reset(), resets, warmup=0)
     yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"

@@ -87,6 +87,10 @@ class InspectStationConfig:
     most this many returns (:func:`detector.scan_scoring.score_in_chunks`): None, its
     checkpoint's ``map_chunk_points`` or ``detector.scan_scoring.SEGMENT_CHUNK_POINTS``
     (2,048); 0, whole segments (2.2x faster, blunter point scores)."""
+    detector_resamples: int | None = None
+    """A learned detector of the shipped kind scores each chunk from this many canonical
+    resamples (``detector.scoring.ScoringConfig.resamples``; the cost grows with it): None,
+    its checkpoint's ``map_resamples``, else the detector's own setting."""
     detector_device: str = DEFAULT_DEVICE
     """Where a learned detector named by ``detector`` runs: ``auto`` (CUDA where torch sees a
     GPU, else CPU), ``cpu`` or ``cuda``."""
@@ -139,6 +143,8 @@ class InspectStationConfig:
                     f"{_OWNER}.detector_chunk_points must be None (the detector's own), 0 "
                     f"(whole segments) or an integer >= 32, got {chunk!r}"
                 ) from None
+        if self.detector_resamples is not None:
+            check_int(_OWNER, "detector_resamples", self.detector_resamples, 1)
         check_choice(_OWNER, "finding", self.finding, FINDING_RULES)
         for name, minimum in (
             ("scan_budget", 1),

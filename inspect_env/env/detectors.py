@@ -68,10 +68,14 @@ NOMINAL_DETECTION_EVIDENCE = 10.0
 LEARNED_LOG_ODDS_OFFSET = -2.0
 LEARNED_CELL_THRESHOLD = 1.5
 LEARNED_DETECTION_EVIDENCE = 16.0
+LEARNED_PEAK_EVIDENCE: float | None = None
 """A learned detector's map settings where its checkpoint's metadata stores none
-(``map_log_odds_offset``, ``map_cell_threshold``, ``detection_evidence``): its point log-odds
-minus the offset are fused (the offset corrects the point head's prior), chosen on the
-validation stations (``experiments/map_calibration.py``)."""
+(``map_log_odds_offset``, ``map_cell_threshold``, ``detection_evidence``,
+``map_peak_evidence``): its point log-odds minus the offset are fused (the offset corrects
+the point head's prior). A checkpoint's ``map_resamples`` sets how many canonical resamples
+of each chunk are scored (``detector.scoring.ScoringConfig.resamples``; without it, the
+detector's own setting). The shipped checkpoint stores its own settings, chosen on the
+validation stations (``experiments/map_calibration.py``, ``docs/detector-notes.md``)."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,9 @@ class SegmentDetector(Protocol):
     """Default fused log-odds above which a map cell is hot."""
     detection_evidence: float
     """Default total log-odds at which a blob of hot cells is reported as a detection."""
+    peak_evidence: float | None
+    """Default log-odds of one cell at which its blob is reported whatever its total (None:
+    off)."""
 
     @property
     def threshold(self) -> float | None:
@@ -148,6 +155,7 @@ class OracleDetector:
     cell_threshold = 1.0
     detection_evidence = ORACLE_LOG_ODDS
     """One cell seen on damage in one look is a detection."""
+    peak_evidence: float | None = None
 
     def __init__(self, min_site_returns: int, min_points: int = 1) -> None:
         self.min_site_returns = min_site_returns
@@ -187,6 +195,7 @@ class NominalDetector:
     independent_returns = True
     cell_threshold = NOMINAL_CELL_THRESHOLD
     detection_evidence = NOMINAL_DETECTION_EVIDENCE
+    peak_evidence: float | None = None
 
     def __init__(self, range_noise: float, sigmas: float, min_points: int = 1) -> None:
         self.threshold = sigmas * range_noise + SAGITTA
@@ -227,13 +236,28 @@ class NominalDetector:
 
 
 class BatchDetector:
-    """Adapter for any object with the detector protocol's ``score_batch`` (sensor frame)."""
+    """Adapter for any object with the detector protocol's ``score_batch`` (sensor frame).
+
+    A :class:`detector.scoring.Detector` scores each chunk from ``resamples`` canonical
+    resamples (``InspectStationConfig.detector_resamples``; None: its checkpoint's
+    ``map_resamples``, else its own setting); the caller's object is not changed.
+    """
 
     def __init__(
-        self, model: Any, name: str = "pointnet", threads: int = 1, chunk_points: int | None = None
+        self,
+        model: Any,
+        name: str = "pointnet",
+        threads: int = 1,
+        chunk_points: int | None = None,
+        resamples: int | None = None,
     ) -> None:
         from detector.scoring import Detector
 
+        metadata = getattr(model, "metadata", None) or {}
+        if resamples is None:
+            resamples = metadata.get("map_resamples")
+        if isinstance(model, Detector) and resamples not in (None, model.config.resamples):
+            model = model.with_scoring(resamples=int(resamples))
         self.model = model
         self.name = name
         self.threads = threads
@@ -245,12 +269,13 @@ class BatchDetector:
         self.threshold = threshold if threshold > 0 else None
         self.point_scale = threshold if threshold > 0 else 1.0
         self.independent_returns = False
-        metadata = getattr(model, "metadata", None) or {}
         self.log_odds_offset = float(metadata.get("map_log_odds_offset", LEARNED_LOG_ODDS_OFFSET))
         self.cell_threshold = float(metadata.get("map_cell_threshold", LEARNED_CELL_THRESHOLD))
         self.detection_evidence = float(
             metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)
         )
+        peak = metadata.get("map_peak_evidence", LEARNED_PEAK_EVIDENCE)
+        self.peak_evidence = None if peak is None else float(peak)
         # The shipped kind is scored chunk by chunk (detector.scan_scoring.SEGMENT_CHUNK_*,
         # overridden by the checkpoint's map_chunk_points / map_chunk_extent, then by
         # chunk_points: InspectStationConfig.detector_chunk_points, 0 for whole segments).
@@ -326,15 +351,18 @@ def resolve_detector(
     threads: int = 1,
     device: str = "auto",
     chunk_points: int | None = None,
+    resamples: int | None = None,
 ) -> SegmentDetector:
     """The detector a config's ``detector`` field names (see the module docstring).
 
     ``device`` (``auto``, ``cpu``, ``cuda``) is where a learned detector loaded here runs; a
-    detector object is used where it already is. ``chunk_points``: see
-    :class:`BatchDetector` (None: the checkpoint's or the default chunking; 0: whole segments).
+    detector object is used where it already is. ``chunk_points`` and ``resamples``: see
+    :class:`BatchDetector` (None: the checkpoint's or the default; chunk_points 0: whole
+    segments).
     """
+    options = {"chunk_points": chunk_points, "resamples": resamples}
     if hasattr(value, "score_batch"):
-        return _learned(value, type(value).__name__, threads, min_site_returns, chunk_points)
+        return _learned(value, type(value).__name__, threads, min_site_returns, **options)
     if value == "oracle":
         return OracleDetector(min_site_returns)
     if value == "nominal":
@@ -349,9 +377,9 @@ def resolve_detector(
                 f"{error}. Until the shipped detector exists, pass detector='oracle' or "
                 "detector='nominal' (or a checkpoint path) to InspectStation-v1"
             ) from None
-        return _learned(model, "pointnet", threads, min_site_returns, chunk_points)
+        return _learned(model, "pointnet", threads, min_site_returns, **options)
     model = detector.load(Path(value), device)
-    return _learned(model, str(value), threads, min_site_returns, chunk_points)
+    return _learned(model, str(value), threads, min_site_returns, **options)
 
 
 def labelling_min_damage_points(metadata: dict[str, Any] | None) -> int | None:
@@ -380,7 +408,12 @@ def check_labelling(metadata: dict[str, Any] | None, min_site_returns: int, name
 
 
 def _learned(
-    model: Any, name: str, threads: int, min_site_returns: int, chunk_points: int | None
+    model: Any,
+    name: str,
+    threads: int,
+    min_site_returns: int,
+    chunk_points: int | None,
+    resamples: int | None,
 ) -> BatchDetector:
     check_labelling(getattr(model, "metadata", None), min_site_returns, name)
-    return BatchDetector(model, name=name, threads=threads, chunk_points=chunk_points)
+    return BatchDetector(model, name, threads, chunk_points, resamples)

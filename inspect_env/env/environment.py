@@ -159,6 +159,7 @@ class InspectStationEnv(gym.Env):
             cfg.detector_threads,
             cfg.detector_device,
             cfg.detector_chunk_points,
+            cfg.detector_resamples,
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._independent = bool(self._detector.independent_returns)
@@ -291,7 +292,10 @@ class InspectStationEnv(gym.Env):
             self.station.sites, cfg.evidence.match_tolerance, cfg.min_site_returns
         )
         self.evidence_map = EvidenceMap(
-            cfg.evidence, self._detector.detection_evidence, self._detector.cell_threshold
+            cfg.evidence,
+            self._detector.detection_evidence,
+            self._detector.cell_threshold,
+            self._detector.peak_evidence,
         )
         self._base_position, self._base_rotation = self._arm_base_pose()
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)

@@ -21,9 +21,11 @@ Fused evidence is the sum of a cell's observations, kept within ``±clamp`` (as 
 do) so a cell can change its mind after many looks. A cell is *hot* when its evidence exceeds
 the cell threshold. **Detections** are made of hot cells of one component: a blob of touching
 hot cells counts when its total evidence reaches the detection threshold (so scattered noise
-never adds up), and blobs within ``link_distance`` of each other are one detection (a crater
-field's pits, separated by undamaged ground, are one site). Detections keep their id while
-they grow or merge (the oldest id survives), so one site seen ten times is one detection.
+never adds up) or, where a peak threshold is set, when one of its cells reaches it (a small,
+sharp spot: hysteresis thresholding, hot cells grown from a strong one), and blobs within
+``link_distance`` of each other are one detection (a crater field's pits, separated by
+undamaged ground, are one site). Detections keep their id while they grow or merge (the
+oldest id survives), so one site seen ten times is one detection.
 """
 
 from __future__ import annotations
@@ -62,6 +64,11 @@ class EvidenceConfig:
     detection_evidence: float | None = None
     """Total log-odds of a cluster's cells at which it is reported as a detection; None: the
     detector's own calibrated value (``SegmentDetector.detection_evidence``)."""
+    peak_evidence: float | None = None
+    """A blob of hot cells is also reported when one of its cells reaches this fused log-odds
+    (nats), whatever its total: a small, sharp spot (hysteresis thresholding); None: the
+    detector's own value (``SegmentDetector.peak_evidence``; off where it has none). A value
+    above ``clamp`` turns it off."""
     clamp: float = 10.0
     """Fused log-odds of a cell are kept within ``[-clamp, clamp]``."""
     match_tolerance: float = 0.05
@@ -77,7 +84,7 @@ class EvidenceConfig:
         owner = "EvidenceConfig"
         for name in ("resolution", "link_distance", "clamp", "match_tolerance"):
             check_real(owner, name, getattr(self, name), positive=True)
-        for name in ("cell_threshold", "detection_evidence"):
+        for name in ("cell_threshold", "detection_evidence", "peak_evidence"):
             if getattr(self, name) is not None:
                 check_real(owner, name, getattr(self, name), positive=True)
         check_bool(owner, "registration", self.registration)
@@ -137,7 +144,11 @@ class EvidenceMap:
     """One episode's evidence map (see the module docstring)."""
 
     def __init__(
-        self, config: EvidenceConfig, detection_evidence: float, cell_threshold: float = 1.0
+        self,
+        config: EvidenceConfig,
+        detection_evidence: float,
+        cell_threshold: float = 1.0,
+        peak_evidence: float | None = None,
     ) -> None:
         self.config = config
         self.detection_evidence = float(
@@ -148,6 +159,9 @@ class EvidenceMap:
             cell_threshold if config.cell_threshold is None else config.cell_threshold
         )
         """Log-odds above which a cell is hot (the config's or the default)."""
+        peak = peak_evidence if config.peak_evidence is None else config.peak_evidence
+        self.peak_evidence = math.inf if peak is None else float(peak)
+        """Log-odds of one cell at which its blob counts whatever its total (inf: off)."""
         self._size = 0
         cap = INITIAL_CELLS
         self._keys = np.zeros(cap, np.int64)  # per cell, in creation order
@@ -404,7 +418,12 @@ class EvidenceMap:
         assigned: list[tuple[np.ndarray, int]] = []
         count, labels = self._clusters(hot, None)
         mass = np.bincount(labels, weights=self._log_odds[hot], minlength=count)
-        strong = hot[mass[labels] >= self.detection_evidence]
+        keep = mass >= self.detection_evidence
+        if math.isfinite(self.peak_evidence):
+            peak = np.full(count, -np.inf)
+            np.maximum.at(peak, labels, self._log_odds[hot])
+            keep |= peak >= self.peak_evidence
+        strong = hot[keep[labels]]
         count, labels = self._clusters(strong, self.config.link_distance)
         reported: list[Detection] = []
         claimed: set[int] = set()
