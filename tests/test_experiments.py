@@ -141,3 +141,23 @@ def test_resampled_scoring_combines_shifted_resamples_every_way(data):
     assert one[1] == one[2]  # one resample: its mean is its highest
     a, b = resampled_scoring.platt(test, runs)
     assert np.isfinite([a, b]).all() and a > 0  # higher logits, more damage
+
+
+def test_map_calibration_replays_a_sharp_spot_with_and_without_the_peak_rule():
+    from experiments import map_calibration
+    from inspect_env.env.evidence import EvidenceConfig
+
+    spot = np.array([[1.011, 0.011, 0.0]], np.float32)  # one return on the site, one cell
+    data = {
+        "e0_site_center": np.array([[1.0, 0.0, 0.0]]),
+        "e0_site_radius": np.array([0.05]),
+        "e0_scans": np.array(1),
+        "e0_s0_points": spot,
+        "e0_s0_component": np.array([0]),
+        "e0_s0_log_odds": np.array([1.5], np.float32),  # raw: offset -2 gives 3.5 nats
+    }
+    config = EvidenceConfig(cell_threshold=1.0)
+    replay = map_calibration.replay
+    assert replay(data, 0, config, 16.0, 1.0, -2.0, False) == (1, set(), 0)
+    assert replay(data, 0, config, 16.0, 1.0, -2.0, False, peak=3.4) == (1, {0}, 0)
+    assert map_calibration._peaks("off,3.4") == [None, 3.4]
