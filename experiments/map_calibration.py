@@ -151,7 +151,19 @@ def sweep(
     for weight, scale, offset, cell, ev, peak in grid:
         config = replace(EvidenceConfig(), cell_threshold=cell)
         outcomes = [
-            replay(data, i, config, ev, scale, offset, independent, signal, weight, threshold, peak)
+            replay(
+                data,
+                i,
+                config,
+                ev,
+                scale,
+                offset,
+                independent,
+                signal,
+                weight,
+                threshold,
+                peak=peak,
+            )
             for i in range(n)
         ]
         rows = np.array([(sites, len(found), alarms) for sites, found, alarms in outcomes])

@@ -58,9 +58,7 @@ def _map_cost(env: InspectStationEnv, scans: int) -> str:
         if terminated or truncated:
             env.reset()
     det = env.detector
-    fused = EvidenceMap(
-        env.config.evidence, det.detection_evidence, det.cell_threshold, det.peak_evidence
-    )
+    fused = EvidenceMap.for_detector(env.config.evidence, det)
     times = []
     for points, component, log_odds in inputs:
         start = time.perf_counter()

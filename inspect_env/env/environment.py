@@ -291,12 +291,7 @@ class InspectStationEnv(gym.Env):
         self._tally = FindingTally(
             self.station.sites, cfg.evidence.match_tolerance, cfg.min_site_returns
         )
-        self.evidence_map = EvidenceMap(
-            cfg.evidence,
-            self._detector.detection_evidence,
-            self._detector.cell_threshold,
-            self._detector.peak_evidence,
-        )
+        self.evidence_map = EvidenceMap.for_detector(cfg.evidence, self._detector)
         self._base_position, self._base_rotation = self._arm_base_pose()
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
         self._done = False

@@ -184,6 +184,15 @@ class EvidenceMap:
         self.detections: list[Detection] = []
         """The detections reported after the latest scan, strongest first."""
 
+    @classmethod
+    def for_detector(cls, config: EvidenceConfig, detector: Any) -> EvidenceMap:
+        """An empty map with ``detector``'s calibrated thresholds where ``config`` sets none
+        (its ``detection_evidence``, ``cell_threshold`` and ``peak_evidence``, as
+        :class:`~inspect_env.env.detectors.SegmentDetector` has them)."""
+        return cls(
+            config, detector.detection_evidence, detector.cell_threshold, detector.peak_evidence
+        )
+
     # ------------------------------------------------------------------ cells
     def __len__(self) -> int:
         return self._size

@@ -59,7 +59,7 @@ def scan_every_viewpoint(
     if not n_sites:
         return SiteFindability(most, np.zeros(0, bool))
     oracle = OracleDetector(min_site_returns)
-    fused = EvidenceMap(evidence, oracle.detection_evidence, oracle.cell_threshold)
+    fused = EvidenceMap.for_detector(evidence, oracle)
     q_now = station.arm_q
     for k, viewpoint in enumerate(library.viewpoints):
         if viewpoint.duplicate_of >= 0:
