@@ -161,3 +161,21 @@ def test_map_calibration_replays_a_sharp_spot_with_and_without_the_peak_rule():
     assert replay(data, 0, config, 16.0, 1.0, -2.0, False) == (1, set(), 0)
     assert replay(data, 0, config, 16.0, 1.0, -2.0, False, peak=3.4) == (1, {0}, 0)
     assert map_calibration._peaks("off,3.4") == [None, 3.4]
+
+
+def test_resample_gate_counts_what_a_gate_would_leave_out():
+    from experiments import resample_gate
+
+    def record(log_odds):  # one episode, one scan, two components of two returns each
+        return {
+            "episodes": np.array(1),
+            "e0_scans": np.array(1),
+            "e0_s0_component": np.array([0, 0, 1, 1]),
+            "e0_s0_log_odds": np.array(log_odds, np.float32),
+        }
+
+    one = record([-3.0, -2.5, 0.5, -1.0])  # component 0 stays below a gate of -2
+    many = record([1.5, -2.5, 2.0, -1.0])  # ... where several resamples make one return strong
+    lines = resample_gate.report(one, many, [-2.0], -2.0, 1.0, 3.4)
+    assert lines[0] == "2 segments, 4 returns, 2 hot with several resamples"
+    assert lines[2].split(" | ")[1:] == [" 50.0%", " 50.0%", "1 (1 segments)", "1"]
