@@ -18,7 +18,7 @@ import argparse
 
 import numpy as np
 
-from experiments.map_calibration import OUT, _floats
+from experiments.map_calibration import OUT
 
 
 def segment_maxima(one, many) -> np.ndarray:
@@ -61,7 +61,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--one", default="raw-resamples1", help="one-resample record's name")
     parser.add_argument("--many", default="raw-resamples4", help="several-resample record")
-    parser.add_argument("--gates", type=_floats, default=[-3.0, -2.0, -1.5, -1.0, 0.0])
+    parser.add_argument(
+        "--gates", type=float, nargs="+", default=[-3.0, -2.0, -1.5, -1.0, 0.0], help="raw logits"
+    )
     parser.add_argument("--offset", type=float, default=-2.0, help="map_log_odds_offset")
     parser.add_argument("--cell-threshold", type=float, default=1.0)
     parser.add_argument("--peak", type=float, default=3.4, help="map_peak_evidence")
