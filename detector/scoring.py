@@ -48,6 +48,7 @@ from detector.patches import (
 )
 from detector.point_head import PointHead, PointHeadConfig, point_features
 from detector.shape_head import ShapeHead, ShapeHeadConfig
+from detector.validation import is_real
 
 MAX_COORDINATE = 1e6
 """Largest accepted coordinate magnitude, metres: far beyond any scan, and small enough that
@@ -70,6 +71,10 @@ class ScoringConfig:
     of the stride, so its patches fall elsewhere. Point scores average the resamples' logits,
     the cloud's score is the highest of theirs (the damage networks cost this many times as
     much; the calibrated thresholds are for 1)."""
+    resample_gate: float | None = None
+    """With several resamples, score the others only for clouds whose first resample gives a
+    point a raw logit of at least this; the rest keep the first resample's scores (the cost
+    falls with the share of clouds that reach it). None: every cloud, every resample."""
 
     def __post_init__(self) -> None:
         if self.n_points < MIN_POINTS:
@@ -80,6 +85,11 @@ class ScoringConfig:
             raise ValueError(f"ScoringConfig.resamples must be an int >= 1, got {self.resamples!r}")
         if self.resamples < 1:
             raise ValueError(f"ScoringConfig.resamples must be >= 1, got {self.resamples}")
+        if self.resample_gate is not None and not is_real(self.resample_gate):
+            raise ValueError(
+                f"ScoringConfig.resample_gate must be a finite number or None, "
+                f"got {self.resample_gate!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -396,9 +406,38 @@ class Detector:
     def _damage(
         self, arrays: list[np.ndarray], sets: list[torch.Tensor]
     ) -> list[tuple[float, np.ndarray, np.ndarray]]:
-        """(score, point scores, point depths) of every cloud from its resamples ``sets``."""
+        """(score, point scores, point depths) of every cloud from its resamples ``sets``
+        (the resamples after the first only for the clouds that reach the resample gate)."""
+        outputs = self._point_outputs(arrays, sets[:1])
+        gate = self.config.resample_gate
+        chosen = [
+            i for i, (logits, _) in enumerate(outputs) if gate is None or logits.max() >= gate
+        ]
+        if len(sets) > 1 and chosen:
+            index = torch.tensor(chosen, device=self.device)
+            more = self._point_outputs([arrays[i] for i in chosen], [s[index] for s in sets[1:]])
+            for i, (logits, residuals) in zip(chosen, more, strict=True):
+                first_logits, first_residuals = outputs[i]
+                outputs[i] = (
+                    np.concatenate([first_logits, logits]),
+                    np.concatenate([first_residuals, residuals]),
+                )
+        return [
+            (
+                _cloud_score(logits, self.config.top_k),
+                _sigmoid(logits.mean(axis=0)).astype(np.float32),
+                residuals.mean(axis=0).clip(min=0.0).astype(np.float32),
+            )
+            for logits, residuals in outputs
+        ]
+
+    def _point_outputs(
+        self, arrays: list[np.ndarray], sets: list[torch.Tensor]
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(logits, residuals), each (K, N), of every return of every cloud against the
+        patches of each of its K resamples ``sets``."""
         surfaces = [patch_surfaces(self.net, s, self.config.patches) for s in sets]
-        results: list[tuple[float, np.ndarray, np.ndarray] | None] = [None] * len(arrays)
+        results: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(arrays)
         # every return of every cloud; clouds of a batch differ in size by 10-100x, so those
         # of similar size go through together, each padded with copies of its last return
         for group in size_groups([len(a) for a in arrays], POINT_BLOCK):
@@ -410,16 +449,13 @@ class Detector:
                 point_outputs(self.net, patches.rows(index), heights[index], points)
                 for patches, heights in surfaces
             ]
-            residual = torch.stack([r for r, _ in outputs]).mean(0)
-            group_logits = torch.stack([g for _, g in outputs]).cpu().numpy()  # (K, G, N)
-            group_depths = residual.clamp_min(0.0).cpu().numpy()
+            group_residuals = torch.stack([r for r, _ in outputs]).cpu().numpy()  # (K, G, N)
+            group_logits = torch.stack([g for _, g in outputs]).cpu().numpy()
             for row, i in enumerate(group):
                 n_points = len(arrays[i])
-                own = group_logits[:, row, :n_points]
                 results[i] = (
-                    _cloud_score(own, self.config.top_k),
-                    _sigmoid(own.mean(axis=0)).astype(np.float32),
-                    group_depths[row, :n_points].astype(np.float32),
+                    group_logits[:, row, :n_points],
+                    group_residuals[:, row, :n_points],
                 )
         return [r for r in results if r is not None]
 

@@ -182,6 +182,7 @@ METADATA_KEYS = {
     "evidence": "detection_evidence",
     "peak": "map_peak_evidence",
     "resamples": "map_resamples",
+    "resample_gate": "map_resample_gate",
 }
 """``apply`` option -> the checkpoint metadata key the env reads (inspect_env.env.detectors)."""
 

@@ -1,76 +1,101 @@
-"""Could the env rescore with several resamples only where one resample looks suspicious?
-Measured on the validation records of ``experiments/map_calibration.py`` (never held out)::
+"""What the resample gate (``ScoringConfig.resample_gate``, the checkpoint's
+``map_resample_gate``) changes in the map's input, from the validation records of
+``experiments/map_calibration.py`` (never held out)::
 
     python experiments/map_calibration.py record --detector runs/raw.pt --episodes 24 --resamples 1
     python experiments/map_calibration.py record --detector runs/raw.pt --episodes 24 --resamples 4
-    python -m experiments.resample_gate --one raw-resamples1 --many raw-resamples4
+    python experiments/map_calibration.py apply --detector runs/raw.pt --out runs/raw-gate-2.pt \\
+        --resample-gate=-2
+    python experiments/map_calibration.py record --detector runs/raw-gate-2.pt --episodes 24 \\
+        --resamples 4
+    python -m experiments.resample_gate --gated raw-gate-2-resamples4
 
-Both records hold the same scans (``greedy`` ignores the detector), with raw point log-odds
-(offset 0). Per gate, on the one-resample raw logit of a segment's highest return: the share
-of segments (and of their returns) that would be rescored, and how many returns of the
-segments left out the several-resample scoring makes hot (above ``cell_threshold`` after
-``offset``) or strong enough for the peak rule: what gating would lose.
+Every record holds the same scans (``greedy`` ignores the detector) with raw point log-odds
+(offset 0). Per gated record: the share of the scored returns whose chunk got the other
+resamples, and the returns the ungated scoring makes hot (above ``cell_threshold`` after
+``offset``) or strong enough for the peak rule that the gated one does not (lost), or the
+other way round (added).
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
 
 import numpy as np
 
 from experiments.map_calibration import OUT
 
-
-def segment_maxima(one, many) -> np.ndarray:
-    """Per recorded segment: (highest one-resample logit, the several-resample logits of its
-    returns) as rows of an object array."""
-    rows = []
-    for i in range(int(one["episodes"])):
-        for k in range(int(one[f"e{i}_scans"])):
-            lo1, lo_k = one[f"e{i}_s{k}_log_odds"], many[f"e{i}_s{k}_log_odds"]
-            if len(lo1) != len(lo_k):
-                raise ValueError(f"episode {i} scan {k}: the records hold different scans")
-            component = one[f"e{i}_s{k}_component"]
-            for c in np.unique(component):
-                scored = (component == c) & (lo1 != 0)
-                if scored.any():
-                    rows.append((float(lo1[scored].max()), lo_k[scored]))
-    return np.array(rows, dtype=object)
+RESCORED_TOLERANCE = 1e-4
+"""A return whose gated log-odds differ from one resample's by more than this was rescored."""
 
 
-def report(one, many, gates, offset: float, cell_threshold: float, peak: float) -> list[str]:
-    rows = segment_maxima(one, many)
-    top = rows[:, 0].astype(float)
-    returns = np.array([len(r) for r in rows[:, 1]])
-    hot = np.array([int((r - offset > cell_threshold).sum()) for r in rows[:, 1]])
-    strong = np.array([int((r - offset >= peak).sum()) for r in rows[:, 1]])
+def returns_log_odds(record: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Every recorded return's log-odds, scans in order."""
+    return np.concatenate(
+        [
+            record[f"e{i}_s{k}_log_odds"]
+            for i in range(int(record["episodes"]))
+            for k in range(int(record[f"e{i}_scans"]))
+        ]
+    )
+
+
+def report(
+    one: Mapping[str, np.ndarray],
+    many: Mapping[str, np.ndarray],
+    gated: Mapping[str, Mapping[str, np.ndarray]],
+    offset: float,
+    cell_threshold: float,
+    peak: float,
+) -> list[str]:
+    """Lines comparing each gated record with the one-resample and the ungated record."""
+    lo1, lo_many = returns_log_odds(one), returns_log_odds(many)
+    if len(lo1) != len(lo_many):
+        raise ValueError("the one-resample and the ungated records hold different scans")
+    scored = lo1 != 0  # returns of segments too small to score are recorded as 0
+    hot, strong = lo_many - offset > cell_threshold, lo_many - offset >= peak
     lines = [
-        f"{len(rows)} segments, {returns.sum()} returns, {hot.sum()} hot with several resamples",
-        "gate | segments rescored | returns rescored | hot returns left out | peak ones left out",
+        f"{int(scored.sum())} scored returns, {int((hot & scored).sum())} hot and "
+        f"{int((strong & scored).sum())} at the peak with every resample",
+        "record | returns rescored | hot lost | hot added | peak lost | peak added",
     ]
-    for gate in gates:
-        keep = top > gate
+    for name, record in gated.items():
+        lo = returns_log_odds(record)
+        if len(lo) != len(lo1):
+            raise ValueError(f"{name}: the record holds other scans")
+        rescored = np.abs(lo - lo1) > RESCORED_TOLERANCE
+        gated_hot, gated_strong = lo - offset > cell_threshold, lo - offset >= peak
+        counts = [
+            int((a & ~b & scored).sum())
+            for a, b in ((hot, gated_hot), (gated_hot, hot), (strong, gated_strong))
+        ]
+        counts.append(int((gated_strong & ~strong & scored).sum()))
         lines.append(
-            f"{gate:5.2f} | {keep.mean():6.1%} | {returns[keep].sum() / returns.sum():6.1%} | "
-            f"{hot[~keep].sum()} ({int((hot[~keep] > 0).sum())} segments) | {strong[~keep].sum()}"
+            f"{name} | {rescored[scored].mean():6.1%} | " + " | ".join(str(c) for c in counts)
         )
     return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--one", default="raw-resamples1", help="one-resample record's name")
-    parser.add_argument("--many", default="raw-resamples4", help="several-resample record")
-    parser.add_argument(
-        "--gates", type=float, nargs="+", default=[-3.0, -2.0, -1.5, -1.0, 0.0], help="raw logits"
-    )
+    parser.add_argument("--one", default="raw", help="one-resample record's name")
+    parser.add_argument("--many", default="raw-resamples4", help="ungated several-resample record")
+    parser.add_argument("--gated", nargs="+", required=True, help="gated records' names")
     parser.add_argument("--offset", type=float, default=-2.0, help="map_log_odds_offset")
     parser.add_argument("--cell-threshold", type=float, default=1.0)
     parser.add_argument("--peak", type=float, default=3.4, help="map_peak_evidence")
     args = parser.parse_args()
-    one, many = np.load(OUT / f"{args.one}.npz"), np.load(OUT / f"{args.many}.npz")
-    for line in report(one, many, args.gates, args.offset, args.cell_threshold, args.peak):
+    gated = {name: _load(name) for name in args.gated}
+    one, many = _load(args.one), _load(args.many)
+    for line in report(one, many, gated, args.offset, args.cell_threshold, args.peak):
         print(line)
+
+
+def _load(name: str) -> dict[str, np.ndarray]:
+    """A record's arrays, each decompressed once (``np.load``'s lazy file would do it at
+    every access)."""
+    return dict(np.load(OUT / f"{name}.npz"))
 
 
 if __name__ == "__main__":

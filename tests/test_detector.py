@@ -1,5 +1,6 @@
 """The damage scorer: patches, point scores, checkpoints, training, calibration, evaluation."""
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -396,6 +397,34 @@ def test_resamples_average_the_point_logits_of_shifted_canonical_resamples():
             det.with_scoring(resamples=bad)
     with pytest.raises(ValueError, match="ScoringConfig: .*resample"):
         det.with_scoring(resample=2)
+
+
+def test_the_resample_gate_rescores_only_the_clouds_whose_first_resample_reaches_it():
+    det = Detector(DetectorNet(TINY), threshold=0.5)
+    rng = np.random.default_rng(8)
+    clouds = [skin(rng, n=n, dent=0.03 * (i % 2))[0] for i, n in enumerate([400, 260, 500, 90])]
+    one = det.score_batch(clouds, classify=False)
+    three = det.with_scoring(resamples=3).score_batch(clouds, classify=False)
+    tops = [float(_logit(s.point_scores).max()) for s in one]
+    gate = float(np.median(tops))  # half the clouds reach it
+    gated = det.with_scoring(resamples=3, resample_gate=gate).score_batch(clouds, classify=False)
+    for top, first, every, scored in zip(tops, one, three, gated, strict=True):
+        expected = every if top >= gate else first
+        np.testing.assert_allclose(scored.point_scores, expected.point_scores, atol=1e-6)
+        np.testing.assert_allclose(scored.point_depths, expected.point_depths, atol=1e-7)
+        assert scored.score == pytest.approx(expected.score, abs=1e-6)
+    assert sum(top >= gate for top in tops) == 2
+    no_gate = det.with_scoring(resamples=3, resample_gate=-1e9)
+    for every, scored in zip(three, no_gate.score_batch(clouds, classify=False), strict=True):
+        np.testing.assert_array_equal(scored.point_scores, every.point_scores)
+    for bad in (math.nan, math.inf, True, "high"):
+        with pytest.raises(ValueError, match="ScoringConfig.resample_gate must be a finite"):
+            det.with_scoring(resample_gate=bad)
+
+
+def _logit(p: np.ndarray) -> np.ndarray:
+    p = np.asarray(p, np.float64)
+    return np.log(p) - np.log1p(-p)
 
 
 @torch.no_grad()

@@ -253,6 +253,7 @@ def test_map_observation_space_is_fixed_across_random_resets_and_steps():
         ("scan_budget", 0, ">= 1"),
         ("detector_threads", 0, ">= 1"),
         ("detector_resamples", 0, ">= 1"),
+        ("detector_resample_gate", float("nan"), "finite number"),
         ("evidence", {"peak_evidence": 0.0}, "> 0"),
         ("viewpoint_standoffs", (), "0.5, 8"),
         ("viewpoint_standoffs", 3.5, "sequence"),

@@ -163,19 +163,21 @@ def test_map_calibration_replays_a_sharp_spot_with_and_without_the_peak_rule():
     assert map_calibration._peaks("off,3.4") == [None, 3.4]
 
 
-def test_resample_gate_counts_what_a_gate_would_leave_out():
+def test_resample_gate_counts_what_the_gate_changed_in_the_maps_input():
     from experiments import resample_gate
 
-    def record(log_odds):  # one episode, one scan, two components of two returns each
+    def record(log_odds):  # one episode, one scan of five returns
         return {
             "episodes": np.array(1),
             "e0_scans": np.array(1),
-            "e0_s0_component": np.array([0, 0, 1, 1]),
             "e0_s0_log_odds": np.array(log_odds, np.float32),
         }
 
-    one = record([-3.0, -2.5, 0.5, -1.0])  # component 0 stays below a gate of -2
-    many = record([1.5, -2.5, 2.0, -1.0])  # ... where several resamples make one return strong
-    lines = resample_gate.report(one, many, [-2.0], -2.0, 1.0, 3.4)
-    assert lines[0] == "2 segments, 4 returns, 2 hot with several resamples"
-    assert lines[2].split(" | ")[1:] == [" 50.0%", " 50.0%", "1 (1 segments)", "1"]
+    one = record([-3.0, -2.5, 0.5, -1.0, 0.0])  # the last return was too few to score
+    many = record([1.5, -2.5, 2.0, 1.5, 0.0])  # every resample: three hot, all at the peak
+    gated = record([-3.0, -2.5, 2.0, 1.5, 0.0])  # the first two returns' chunk was not rescored
+    lines = resample_gate.report(one, many, {"g": gated}, -2.0, 1.0, 3.4)
+    assert lines[0] == "4 scored returns, 3 hot and 3 at the peak with every resample"
+    assert lines[2] == "g |  50.0% | 1 | 0 | 1 | 0"
+    with pytest.raises(ValueError, match="other scans"):
+        resample_gate.report(one, many, {"g": record([1.0])}, -2.0, 1.0, 3.4)

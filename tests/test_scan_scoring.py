@@ -180,6 +180,20 @@ def test_the_env_scores_with_the_checkpoints_resamples_and_peak_unless_told(tiny
     assert told.model.config.resamples == 1
 
 
+def test_the_env_gates_the_resamples_as_the_checkpoint_says_unless_told(tiny_detector):
+    from inspect_env.env.detectors import BatchDetector
+
+    tuned = tiny_detector.with_scoring()  # a copy
+    tuned.metadata = {"map_resamples": 4, "map_resample_gate": -2.0}
+    assert BatchDetector(tuned).model.config.resample_gate == -2.0
+    assert tuned.config.resample_gate is None  # the caller's detector is left as it was
+    told = BatchDetector(tuned, resample_gate=-1.0)  # InspectStationConfig.detector_resample_gate
+    assert told.model.config.resample_gate == -1.0
+    every = BatchDetector(tuned, resample_gate=-1e9)  # every chunk, every resample
+    assert every.model.config.resample_gate == -1e9
+    assert BatchDetector(tiny_detector).model.config.resample_gate is None  # none stored
+
+
 def test_the_sensor_position_moves_the_cloud_into_the_sensor_frame(tiny_detector, cloud):
     sensor = (5.0, -2.0, 1.0)
     moved = score_scan(tiny_detector, cloud + sensor, ScanScoringConfig(sensor=sensor))
@@ -237,6 +251,7 @@ def test_the_shipped_detector_brings_the_map_settings_chosen_for_it():
 
     shipped = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu")
     assert shipped.model.config.resamples == 4  # docs/detector-notes.md, the peak rule
+    assert shipped.model.config.resample_gate == -2.0  # detector-notes.md, the resample gate
     assert (shipped.cell_threshold, shipped.detection_evidence) == (1.0, 16.0)
     assert shipped.peak_evidence == 3.4 and shipped.log_odds_offset == -2.0
     one = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu", resamples=1)

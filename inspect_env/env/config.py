@@ -91,6 +91,11 @@ class InspectStationConfig:
     """A learned detector of the shipped kind scores each chunk from this many canonical
     resamples (``detector.scoring.ScoringConfig.resamples``; the cost grows with it): None,
     its checkpoint's ``map_resamples``, else the detector's own setting."""
+    detector_resample_gate: float | None = None
+    """Only chunks whose first resample gives a return at least this raw point logit get the
+    other resamples (``detector.scoring.ScoringConfig.resample_gate``): None, its
+    checkpoint's ``map_resample_gate``, else the detector's own setting (a gate far below any
+    logit, such as -1e9, gives every chunk every resample)."""
     detector_device: str = DEFAULT_DEVICE
     """Where a learned detector named by ``detector`` runs: ``auto`` (CUDA where torch sees a
     GPU, else CPU), ``cpu`` or ``cuda``."""
@@ -145,6 +150,12 @@ class InspectStationConfig:
                 ) from None
         if self.detector_resamples is not None:
             check_int(_OWNER, "detector_resamples", self.detector_resamples, 1)
+        gate = self.detector_resample_gate
+        if gate is not None and not is_real(gate):
+            raise ValueError(
+                f"{_OWNER}.detector_resample_gate must be None (the checkpoint's) or a finite "
+                f"number, a raw point logit, got {gate!r}"
+            )
         check_choice(_OWNER, "finding", self.finding, FINDING_RULES)
         for name, minimum in (
             ("scan_budget", 1),

@@ -240,7 +240,9 @@ class BatchDetector:
 
     A :class:`detector.scoring.Detector` scores each chunk from ``resamples`` canonical
     resamples (``InspectStationConfig.detector_resamples``; None: its checkpoint's
-    ``map_resamples``, else its own setting); the caller's object is not changed.
+    ``map_resamples``, else its own setting), the resamples after the first only where the
+    first reaches ``resample_gate`` (``detector_resample_gate``; None: its checkpoint's
+    ``map_resample_gate``, else its own); the caller's object is not changed.
     """
 
     def __init__(
@@ -250,14 +252,13 @@ class BatchDetector:
         threads: int = 1,
         chunk_points: int | None = None,
         resamples: int | None = None,
+        resample_gate: float | None = None,
     ) -> None:
         from detector.scoring import Detector
 
         metadata = getattr(model, "metadata", None) or {}
-        if resamples is None:
-            resamples = metadata.get("map_resamples")
-        if isinstance(model, Detector) and resamples not in (None, model.config.resamples):
-            model = model.with_scoring(resamples=int(resamples))
+        if isinstance(model, Detector):
+            model = _with_map_scoring(model, resamples, resample_gate)
         self.model = model
         self.name = name
         self.threads = threads
@@ -343,6 +344,23 @@ class BatchDetector:
         )
 
 
+def _with_map_scoring(model: Any, resamples: int | None, resample_gate: float | None) -> Any:
+    """``model`` (a :class:`detector.scoring.Detector`) with the resamples and gate the env
+    scores with: those given, else its checkpoint's ``map_resamples`` and
+    ``map_resample_gate``, else its own."""
+    metadata = model.metadata
+    changes: dict[str, Any] = {}
+    if resamples is None:
+        resamples = metadata.get("map_resamples")
+    if resamples is not None and resamples != model.config.resamples:
+        changes["resamples"] = int(resamples)
+    if resample_gate is None:
+        resample_gate = metadata.get("map_resample_gate")
+    if resample_gate is not None and resample_gate != model.config.resample_gate:
+        changes["resample_gate"] = float(resample_gate)
+    return model.with_scoring(**changes) if changes else model
+
+
 def resolve_detector(
     value: Any,
     min_site_returns: int,
@@ -352,15 +370,20 @@ def resolve_detector(
     device: str = "auto",
     chunk_points: int | None = None,
     resamples: int | None = None,
+    resample_gate: float | None = None,
 ) -> SegmentDetector:
     """The detector a config's ``detector`` field names (see the module docstring).
 
     ``device`` (``auto``, ``cpu``, ``cuda``) is where a learned detector loaded here runs; a
-    detector object is used where it already is. ``chunk_points`` and ``resamples``: see
-    :class:`BatchDetector` (None: the checkpoint's or the default; chunk_points 0: whole
-    segments).
+    detector object is used where it already is. ``chunk_points``, ``resamples`` and
+    ``resample_gate``: see :class:`BatchDetector` (None: the checkpoint's or the default;
+    chunk_points 0: whole segments).
     """
-    options = {"chunk_points": chunk_points, "resamples": resamples}
+    options: dict[str, Any] = {
+        "chunk_points": chunk_points,
+        "resamples": resamples,
+        "resample_gate": resample_gate,
+    }
     if hasattr(value, "score_batch"):
         return _learned(value, type(value).__name__, threads, min_site_returns, **options)
     if value == "oracle":
@@ -414,6 +437,7 @@ def _learned(
     min_site_returns: int,
     chunk_points: int | None,
     resamples: int | None,
+    resample_gate: float | None,
 ) -> BatchDetector:
     check_labelling(getattr(model, "metadata", None), min_site_returns, name)
-    return BatchDetector(model, name, threads, chunk_points, resamples)
+    return BatchDetector(model, name, threads, chunk_points, resamples, resample_gate)

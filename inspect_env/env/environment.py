@@ -160,6 +160,7 @@ class InspectStationEnv(gym.Env):
             cfg.detector_device,
             cfg.detector_chunk_points,
             cfg.detector_resamples,
+            cfg.detector_resample_gate,
         )
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._independent = bool(self._detector.independent_returns)
