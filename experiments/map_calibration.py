@@ -183,6 +183,7 @@ METADATA_KEYS = {
     "peak": "map_peak_evidence",
     "resamples": "map_resamples",
     "resample_gate": "map_resample_gate",
+    "segment_threshold": "map_segment_threshold",
 }
 """``apply`` option -> the checkpoint metadata key the env reads (inspect_env.env.detectors)."""
 

@@ -153,8 +153,11 @@ def test_env_exposes_its_detector_and_threshold():
     assert oracle.detector.name == "oracle" and oracle.detector.threshold is None
     nominal = InspectStationEnv(**{**FAST, "detector": "nominal"})
     assert nominal.detector.threshold == pytest.approx(4.0 * 0.0015 + 0.0005)
-    learned = InspectStationEnv(**{**FAST, "detector": detector.load()})
-    assert learned.detector.threshold == pytest.approx(detector.load().threshold)
+    shipped = detector.load()  # flags at the threshold stored for its four gated resamples
+    learned = InspectStationEnv(**{**FAST, "detector": shipped})
+    assert learned.detector.threshold == pytest.approx(shipped.metadata["map_segment_threshold"])
+    one = InspectStationEnv(**{**FAST, "detector": shipped, "detector_resamples": 1})
+    assert one.detector.threshold == pytest.approx(shipped.threshold)  # calibrated for one
 
 
 def test_damaged_episode_files_are_refused_naming_the_file(tmp_path):

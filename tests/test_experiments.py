@@ -181,3 +181,24 @@ def test_resample_gate_counts_what_the_gate_changed_in_the_maps_input():
     assert lines[2] == "g |  50.0% | 1 | 0 | 1 | 0"
     with pytest.raises(ValueError, match="other scans"):
         resample_gate.report(one, many, {"g": record([1.0])}, -2.0, 1.0, 3.4)
+
+
+def test_segment_threshold_matches_the_one_resample_share_of_flagged_normals():
+    from experiments import segment_threshold
+
+    def scores(values, damaged, tiers):
+        return {
+            "score": np.array(values),
+            "damaged": np.array(damaged),
+            "tier": np.array(tiers),
+        }
+
+    normal = [False] * 4
+    one = scores([0.1, 0.2, 0.3, 0.5, 0.6], [*normal, True], [0, 0, 0, 0, 2])
+    env = scores([0.2, 0.4, 0.5, 0.7, 0.8], [*normal, True], [0, 0, 0, 0, 2])
+    # one resample flags one normal of four at 0.35: the env scores' 75th percentile, "higher"
+    assert segment_threshold.matched_threshold(one, env, 0.35) == 0.7
+    assert segment_threshold.flag_rates(env, 0.35) == [
+        "normal flagged  75.0% of 4",
+        "medium recall 100.0% of 1",
+    ]

@@ -194,6 +194,27 @@ def test_the_env_gates_the_resamples_as_the_checkpoint_says_unless_told(tiny_det
     assert BatchDetector(tiny_detector).model.config.resample_gate is None  # none stored
 
 
+def test_the_env_flags_segments_above_the_checkpoints_segment_threshold(tiny_detector, cloud):
+    from inspect_env.env.detectors import BatchDetector, Segment
+
+    scan = type("Scan", (), {"points_sensor": cloud.astype(np.float32)})()
+    segment = [Segment(0, np.arange(len(cloud)))]
+    (own,) = BatchDetector(tiny_detector).score_segments(None, scan, segment)
+    assert own.is_damaged == (own.score > tiny_detector.threshold)  # the detector's own
+    for stored in (own.score - 1e-3, own.score + 1e-3):
+        tuned = tiny_detector.with_scoring()  # a copy
+        tuned.metadata = {"map_segment_threshold": stored}
+        for chunk_points in (None, 0):  # chunked (the checkpoint's) and whole segments
+            adapter = BatchDetector(tuned, chunk_points=chunk_points)
+            assert adapter.threshold == adapter.point_scale == stored
+            (scored,) = adapter.score_segments(None, scan, segment)
+            assert scored.is_damaged == (stored < own.score)
+    tuned.metadata = {"map_resamples": 2, "map_segment_threshold": own.score + 1e-3}
+    assert BatchDetector(tuned).threshold == own.score + 1e-3  # scored with its 2 resamples
+    told = BatchDetector(tuned, resamples=1)  # calibrated for 2: the detector's own instead
+    assert told.threshold == told.point_scale == tiny_detector.threshold
+
+
 def test_the_sensor_position_moves_the_cloud_into_the_sensor_frame(tiny_detector, cloud):
     sensor = (5.0, -2.0, 1.0)
     moved = score_scan(tiny_detector, cloud + sensor, ScanScoringConfig(sensor=sensor))
@@ -252,8 +273,10 @@ def test_the_shipped_detector_brings_the_map_settings_chosen_for_it():
     shipped = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu")
     assert shipped.model.config.resamples == 4  # docs/detector-notes.md, the peak rule
     assert shipped.model.config.resample_gate == -2.0  # detector-notes.md, the resample gate
+    assert shipped.threshold == pytest.approx(0.4523, abs=1e-4)  # for 4 gated resamples
+    assert shipped.model.threshold == pytest.approx(0.3224, abs=1e-4)  # for one
     assert (shipped.cell_threshold, shipped.detection_evidence) == (1.0, 16.0)
     assert shipped.peak_evidence == 3.4 and shipped.log_odds_offset == -2.0
     one = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu", resamples=1)
-    assert one.model.config.resamples == 1
+    assert one.model.config.resamples == 1 and one.threshold == one.model.threshold
     assert DEPRECATED_ENV_IDS["InspectStation-v0"]["detector_resamples"] == 1

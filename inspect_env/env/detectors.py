@@ -74,8 +74,11 @@ LEARNED_PEAK_EVIDENCE: float | None = None
 ``map_peak_evidence``): its point log-odds minus the offset are fused (the offset corrects
 the point head's prior). A checkpoint's ``map_resamples`` sets how many canonical resamples
 of each chunk are scored (``detector.scoring.ScoringConfig.resamples``; without it, the
-detector's own setting). The shipped checkpoint stores its own settings, chosen on the
-validation stations (``experiments/map_calibration.py``, ``docs/detector-notes.md``)."""
+detector's own setting), ``map_resample_gate`` which chunks get more than the first, and
+``map_segment_threshold`` the segment score the env flags above when it scores with those
+resamples (otherwise, or without it, the detector's ``threshold``, calibrated on one). The
+shipped checkpoint stores its own settings, chosen on the validation stations
+(``experiments/map_calibration.py``, ``docs/detector-notes.md``)."""
 
 
 @dataclass(frozen=True)
@@ -266,7 +269,14 @@ class BatchDetector:
         # The env needs damage scores only: skip the shipped detector's classifier.
         self._options = {"classify": False} if isinstance(model, Detector) else {}
         self.min_points = MIN_DETECTOR_POINTS
-        threshold = float(getattr(model, "threshold", 0.0) or 0.0)
+        # The flag threshold the checkpoint stores for its map_resamples (and gate), where the
+        # env scores with them; else the detector's own, calibrated on one resample.
+        stored = metadata.get("map_segment_threshold")
+        scored_with = getattr(getattr(model, "config", None), "resamples", None)
+        if scored_with != int(metadata.get("map_resamples", 1)):
+            stored = None
+        self._stored_threshold = stored is not None
+        threshold = float(stored if stored is not None else getattr(model, "threshold", 0) or 0)
         self.threshold = threshold if threshold > 0 else None
         self.point_scale = threshold if threshold > 0 else 1.0
         self.independent_returns = False
@@ -302,10 +312,8 @@ class BatchDetector:
         try:
             if self.chunk_points is None:
                 results = self.model.score_batch(clouds, **self._options)
-                flags = [bool(r.is_damaged) for r in results]
             else:
                 results = score_in_chunks(self.model, clouds, self.chunk_points, self.chunk_extent)
-                flags = [r.score > self.model.threshold for r in results]
         finally:
             torch.set_num_threads(threads)
         if len(results) != len(segments):
@@ -313,9 +321,16 @@ class BatchDetector:
                 f"detector {self.name!r} returned {len(results)} scores for {len(segments)} clouds"
             )
         return [
-            self._segment_score(r, flag, len(s))
-            for r, flag, s in zip(results, flags, segments, strict=True)
+            self._segment_score(r, self._is_damaged(r), len(s))
+            for r, s in zip(results, segments, strict=True)
         ]
+
+    def _is_damaged(self, result: Any) -> bool:
+        """A segment's flag: its score above the env's threshold where the checkpoint stores
+        one or the segment was scored in chunks, else the detector's own verdict."""
+        if self.threshold is not None and (self._stored_threshold or self.chunk_points):
+            return float(result.score) > self.threshold
+        return bool(result.is_damaged)
 
     def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
         points = np.asarray(result.point_scores, dtype=np.float64).ravel()
