@@ -411,9 +411,11 @@ class Detector:
         outputs = self._point_outputs(arrays, sets[:1])
         gate = self.config.resample_gate
         chosen = [
-            i for i, (logits, _) in enumerate(outputs) if gate is None or logits.max() >= gate
+            i
+            for i, (logits, _) in enumerate(outputs)
+            if len(sets) > 1 and (gate is None or logits.max() >= gate)
         ]
-        if len(sets) > 1 and chosen:
+        if chosen:
             index = torch.tensor(chosen, device=self.device)
             more = self._point_outputs([arrays[i] for i in chosen], [s[index] for s in sets[1:]])
             for i, (logits, residuals) in zip(chosen, more, strict=True):

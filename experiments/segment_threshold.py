@@ -24,17 +24,9 @@ from detector.dataset import TIERS, Dataset
 from detector.evaluate import score_dataset
 from detector.metrics import threshold_at_fpr
 from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
-from detector.scoring import Detector
+from inspect_env.env.detectors import BatchDetector
 
 CHUNKS = (SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT)
-
-
-def env_scoring(model: Detector) -> Detector:
-    """``model`` with the resamples and the gate its checkpoint gives the env."""
-    meta = model.metadata
-    return model.with_scoring(
-        resamples=int(meta.get("map_resamples", 1)), resample_gate=meta.get("map_resample_gate")
-    )
 
 
 def flag_rates(scores: dict[str, np.ndarray], threshold: float) -> list[str]:
@@ -64,7 +56,7 @@ def main() -> None:
     model = detector.load(args.model, "cpu")
     data = Dataset(args.data)
     one = score_dataset(model.with_scoring(resamples=1, resample_gate=None), data, chunks=CHUNKS)
-    env = score_dataset(env_scoring(model), data, chunks=CHUNKS)
+    env = score_dataset(BatchDetector(model).model, data, chunks=CHUNKS)  # as the env scores
     for name, scores in (("one resample", one), ("the env's scoring", env)):
         rates = flag_rates(scores, model.threshold)
         print(f"{name}, threshold {model.threshold:.4f}: " + "; ".join(rates))

@@ -275,7 +275,6 @@ class BatchDetector:
         scored_with = getattr(getattr(model, "config", None), "resamples", None)
         if scored_with != int(metadata.get("map_resamples", 1)):
             stored = None
-        self._stored_threshold = stored is not None
         threshold = float(stored if stored is not None else getattr(model, "threshold", 0) or 0)
         self.threshold = threshold if threshold > 0 else None
         self.point_scale = threshold if threshold > 0 else 1.0
@@ -298,6 +297,10 @@ class BatchDetector:
         """Most returns of a chunk a segment is scored in (None: whole segments)."""
         self.chunk_extent = float(metadata.get("map_chunk_extent", SEGMENT_CHUNK_EXTENT))
         """Largest span of a chunk, metres."""
+        # chunked scores carry no verdict of their own, and a stored threshold overrides it
+        self._flags_from_score = self.threshold is not None and (
+            stored is not None or self.chunk_points is not None
+        )
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
@@ -328,8 +331,8 @@ class BatchDetector:
     def _is_damaged(self, result: Any) -> bool:
         """A segment's flag: its score above the env's threshold where the checkpoint stores
         one or the segment was scored in chunks, else the detector's own verdict."""
-        if self.threshold is not None and (self._stored_threshold or self.chunk_points):
-            return float(result.score) > self.threshold
+        if self._flags_from_score:
+            return float(result.score) > float(self.threshold or 0.0)
         return bool(result.is_damaged)
 
     def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
