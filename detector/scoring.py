@@ -410,11 +410,9 @@ class Detector:
         (the resamples after the first only for the clouds that reach the resample gate)."""
         outputs = self._point_outputs(arrays, sets[:1])
         gate = self.config.resample_gate
-        chosen = [
-            i
-            for i, (logits, _) in enumerate(outputs)
-            if len(sets) > 1 and (gate is None or logits.max() >= gate)
-        ]
+        chosen: list[int] = []
+        if len(sets) > 1:
+            chosen = [i for i, (lo, _) in enumerate(outputs) if gate is None or lo.max() >= gate]
         if chosen:
             index = torch.tensor(chosen, device=self.device)
             more = self._point_outputs([arrays[i] for i in chosen], [s[index] for s in sets[1:]])

@@ -97,11 +97,11 @@ def replay(
     signal: str = "log_odds",
     weight: float = 1.0,
     threshold: float = 0.5,
-    peak: float | None = None,
 ) -> tuple[int, set[int], int]:
-    """(sites, the sites found, false alarms) of episode ``i`` under one setting."""
+    """(sites, the sites found, false alarms) of episode ``i`` under one setting (the peak
+    rule as ``config.peak_evidence`` sets it)."""
     centers, radii = data[f"e{i}_site_center"], data[f"e{i}_site_radius"]
-    evidence_map = EvidenceMap(config, evidence, peak_evidence=peak)
+    evidence_map = EvidenceMap(config, evidence)
     judged: dict[int, int] = {}
     found: set[int] = set()
     for k in range(int(data[f"e{i}_scans"])):
@@ -149,21 +149,9 @@ def sweep(
     print("weight scale offset cell_thr det_evidence peak | recall  false_alarms/ep")
     grid = itertools.product(weights, scales, offsets, cell_thresholds, evidences, peaks)
     for weight, scale, offset, cell, ev, peak in grid:
-        config = replace(EvidenceConfig(), cell_threshold=cell)
+        config = replace(EvidenceConfig(), cell_threshold=cell, peak_evidence=peak)
         outcomes = [
-            replay(
-                data,
-                i,
-                config,
-                ev,
-                scale,
-                offset,
-                independent,
-                signal,
-                weight,
-                threshold,
-                peak=peak,
-            )
+            replay(data, i, config, ev, scale, offset, independent, signal, weight, threshold)
             for i in range(n)
         ]
         rows = np.array([(sites, len(found), alarms) for sites, found, alarms in outcomes])

@@ -1,6 +1,7 @@
 """Smoke tests of the research probes (experiments.probes): each runs end to end at toy sizes."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -159,7 +160,8 @@ def test_map_calibration_replays_a_sharp_spot_with_and_without_the_peak_rule():
     config = EvidenceConfig(cell_threshold=1.0)
     replay = map_calibration.replay
     assert replay(data, 0, config, 16.0, 1.0, -2.0, False) == (1, set(), 0)
-    assert replay(data, 0, config, 16.0, 1.0, -2.0, False, peak=3.4) == (1, {0}, 0)
+    peaked = replace(config, peak_evidence=3.4)
+    assert replay(data, 0, peaked, 16.0, 1.0, -2.0, False) == (1, {0}, 0)
     assert map_calibration._peaks("off,3.4") == [None, 3.4]
 
 
