@@ -64,6 +64,12 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
     tr.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
     tr.add_argument(
+        "--gamma",
+        type=float,
+        default=TrainConfig.gamma,
+        help="discount: below the default, finds early in the budget weigh more",
+    )
+    tr.add_argument(
         "--bc-planner",
         default=TrainConfig.bc_planner,
         help="PPO warm start: clone this scripted planner first (e.g. infogain-standoff)",
@@ -157,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                 out=args.out,
                 resume=not args.fresh,
                 learning_rate=args.learning_rate,
+                gamma=args.gamma,
                 bc_planner=args.bc_planner,
                 bc_episodes=args.bc_episodes,
                 bc_epochs=args.bc_epochs,

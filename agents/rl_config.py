@@ -60,6 +60,8 @@ class TrainConfig:
         ):
             check_int("TrainConfig", name, getattr(self, name), 1)
         check_int("TrainConfig", "pool_size", self.pool_size, 0)
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"TrainConfig.gamma must be in (0, 1], got {self.gamma!r}")
         if self.bc_planner:
             from agents.policies import SCRIPTED
 

@@ -159,6 +159,9 @@ def test_train_config_is_validated():
         TrainConfig(algo="a2c")
     with pytest.raises(ValueError, match="timesteps"):
         TrainConfig(timesteps=0)
+    for bad in (0.0, 1.5, -0.9):
+        with pytest.raises(ValueError, match=r"TrainConfig.gamma must be in \(0, 1\]"):
+            TrainConfig(gamma=bad)
 
 
 def test_train_cli_passes_env_options(monkeypatch, tmp_path):
@@ -226,11 +229,12 @@ def test_train_cli_passes_the_warm_start(monkeypatch, tmp_path):
     seen = {}
     monkeypatch.setattr(agents.rl, "train", lambda c, progress=True: seen.setdefault("c", c))
     argv = ["train", "--out", str(tmp_path), "--bc-planner", "infogain-standoff"]
-    assert main([*argv, "--bc-episodes", "7", "--learning-rate", "1e-4"]) == 0
+    assert main([*argv, "--bc-episodes", "7", "--learning-rate", "1e-4", "--gamma", "0.9"]) == 0
     config = seen["c"]
-    assert (config.bc_planner, config.bc_episodes, config.learning_rate) == (
+    assert (config.bc_planner, config.bc_episodes, config.learning_rate, config.gamma) == (
         "infogain-standoff",
         7,
         1e-4,
+        0.9,
     )
     assert main(["train", "--out", str(tmp_path), "--bc-planner", "nope"]) == 2
