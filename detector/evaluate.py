@@ -32,13 +32,18 @@ from detector.scoring import Detector
 
 
 def score_dataset(
-    detector: Detector, dataset, batch: int = 64, chunks: tuple[int, float] | None = None
+    detector: Detector,
+    dataset,
+    batch: int = 64,
+    chunks: tuple[int, float] | None = None,
+    context_scores: bool = True,
 ) -> dict[str, np.ndarray]:
     """Scores, predictions and ground truth of every record of ``dataset``.
 
     ``chunks`` (most returns, largest span in metres): damage scores come from scoring each
     cloud in spatial chunks (:func:`detector.scan_scoring.score_in_chunks`, as the environment
-    does), classes from the whole cloud; None: everything from the whole cloud.
+    does; ``context_scores`` as there), classes from the whole cloud; None: everything from
+    the whole cloud.
     """
     scores, preds, pointnet_preds, confidence, point_scores, masks = [], [], [], [], [], []
     for start in range(0, len(dataset), batch):
@@ -47,7 +52,7 @@ def score_dataset(
         outs = detector.score_batch(clouds, damage=chunks is None)
         damage: list = outs
         if chunks is not None:
-            damage = score_in_chunks(detector, clouds, *chunks)
+            damage = score_in_chunks(detector, clouds, *chunks, context_scores=context_scores)
         for record, out, scored in zip(records, outs, damage, strict=True):
             scores.append(scored.score)
             preds.append(out.label)

@@ -9,8 +9,10 @@ spanning 0.6-3.7 m, points in the sensor frame. A user's cloud may be far larger
    chunk holds at most ``chunk_points`` points and spans at most ``chunk_extent`` metres.
 3. Each chunk is scored together with its surroundings: the points within ``margin`` x the
    chunk's span of its bounding box join it as context (so no crater is cut in half at a
-   chunk border), and only the chunk's own points take their probabilities from that run.
-   Every point of the cloud thus gets exactly one probability.
+   chunk border), and only the chunk's own points take their probabilities from that run, so
+   every point of the cloud gets exactly one probability. The context's own scores there
+   count towards the chunk's score (``context_scores=False`` leaves them unscored: each return
+   scored once, what the environment does).
 4. The cloud's score is the highest chunk score (a cloud is flagged when any chunk is).
 
 A cloud within both limits is one chunk and is scored exactly as ``Detector.score`` scores it.
@@ -151,10 +153,18 @@ def score_in_chunks(
     chunk_extent: float = CHUNK_EXTENT,
     margin: float = 0.1,
     batch: int | None = None,
+    context_scores: bool = True,
 ) -> list[ChunkedScore]:
     """Score every point of each cloud (N_i, 3), sensor frame, chunk by chunk (module
     docstring, steps 2-3), the chunks of all clouds ``batch`` at a time (None: all in one
-    :meth:`~detector.scoring.Detector.score_batch` call). Damage scores only (no classifier)."""
+    :meth:`~detector.scoring.Detector.score_batch` call). Damage scores only (no classifier).
+
+    ``context_scores``: the point networks also score each chunk's context, and the chunk's
+    score and resample gate read those scores too (a second look at the returns near its
+    border, which the segment scores gain from); False scores each return once, in its own
+    chunk (a quarter less of the point networks' work: the environment's choice). A point's
+    probability is the same either way (its own chunk's), unless the gate decides otherwise.
+    """
     check_int("score_in_chunks", "chunk_points", chunk_points, 2 * MIN_POINTS)
     check_real("score_in_chunks", "chunk_extent", chunk_extent, positive=True)
     jobs = [
@@ -165,14 +175,18 @@ def score_in_chunks(
     step = len(jobs) if batch is None else batch
     results = []
     for start in range(0, len(jobs), max(step, 1)):
-        inputs = [clouds[k][context] for k, _, context in jobs[start : start + step]]
-        results += detector.score_batch(inputs, classify=False)
+        part = jobs[start : start + step]
+        results += detector.score_batch(
+            [clouds[k][context] for k, _, context in part],
+            classify=False,
+            scored_points=None if context_scores else [len(own) for _, own, _ in part],
+        )
     scores = [np.zeros(len(c), np.float32) for c in clouds]
     depths = [np.zeros(len(c), np.float32) for c in clouds]
     chunk_of = [np.zeros(len(c), np.int64) for c in clouds]
     chunk_scores: list[list[float]] = [[] for _ in clouds]
     for (k, own, _), result in zip(jobs, results, strict=True):
-        scores[k][own] = result.point_scores[: len(own)]  # the chunk's own points
+        scores[k][own] = result.point_scores[: len(own)]  # the chunk's own points come first
         depths[k][own] = result.point_depths[: len(own)]
         chunk_of[k][own] = len(chunk_scores[k])
         chunk_scores[k].append(result.score)

@@ -299,6 +299,22 @@ def size_groups(lengths: Sequence[int], max_points: int) -> list[list[int]]:
     return groups
 
 
+def _scored(arrays: list[np.ndarray], scored_points: Sequence[int] | None) -> list[np.ndarray]:
+    """The returns of each cloud that get damage scores: its first ``scored_points[i]``."""
+    if scored_points is None:
+        return arrays
+    if len(scored_points) != len(arrays):
+        raise ValueError(f"scored_points: {len(scored_points)} counts for {len(arrays)} clouds")
+    out = []
+    for i, (a, n) in enumerate(zip(arrays, scored_points, strict=True)):
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= len(a):
+            raise ValueError(
+                f"scored_points[{i}] must be an int in 1..{len(a)} (the cloud's returns), got {n!r}"
+            )
+        out.append(a[:n])
+    return out
+
+
 def _pad_edge(points: np.ndarray, n: int) -> np.ndarray:
     """``points`` (M, 3) extended to (n, 3) with copies of the last one."""
     return np.pad(points, ((0, n - len(points)), (0, 0)), mode="edge")
@@ -348,7 +364,11 @@ class Detector:
 
     @torch.inference_mode()
     def score_batch(
-        self, clouds: Sequence[np.ndarray], classify: bool = True, damage: bool = True
+        self,
+        clouds: Sequence[np.ndarray],
+        classify: bool = True,
+        damage: bool = True,
+        scored_points: Sequence[int] | None = None,
     ) -> list[DamageScore]:
         """Score clouds of any sizes together: the resampled clouds go through the networks as
         one batch, then every return of each cloud is scored against its own patches.
@@ -358,6 +378,10 @@ class Detector:
         then -1 and ``class_probs``, ``pointnet_probs`` and ``reconstruction_score`` are NaN.
         ``damage=False`` skips the damage networks, for callers that score damage otherwise
         (in chunks): ``score``, ``point_scores`` and ``point_depths`` are then NaN.
+        ``scored_points``: per cloud, how many of its first returns get damage scores; the
+        others are context that shapes the patches only, so ``point_scores`` and
+        ``point_depths`` cover the scored returns, and the cloud's score and the resample
+        gate read only theirs (None: every return).
         """
         if not (classify or damage):
             raise ValueError("score_batch: classify and damage are both False: nothing to score")
@@ -383,11 +407,11 @@ class Detector:
             if self.net.shape_head is not None:
                 probs = self._shape_probs(arrays, out.global_feature)
         if damage:
-            damage_outputs = self._damage(arrays, sets)
+            damage_outputs = self._damage(_scored(arrays, scored_points), sets)
         else:
             damage_outputs = [
                 (math.nan, np.full(len(a), np.nan, np.float32), np.full(len(a), np.nan, np.float32))
-                for a in arrays
+                for a in _scored(arrays, scored_points)
             ]
         return [
             DamageScore(

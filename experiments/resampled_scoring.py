@@ -133,10 +133,10 @@ class _Recalibrated(Detector):
 
     calibration = (1.0, 0.0)
 
-    def score_batch(self, clouds, classify=True, damage=True):
+    def score_batch(self, clouds, classify=True, damage=True, scored_points=None):
         a, b = self.calibration
         out = []
-        for s in super().score_batch(clouds, classify, damage):
+        for s in super().score_batch(clouds, classify, damage, scored_points):
             z = a * _logits(s.point_scores) + b
             out.append(replace(s, point_scores=(1 / (1 + np.exp(-z))).astype(np.float32)))
         return out

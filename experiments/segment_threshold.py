@@ -4,13 +4,13 @@
     python -m experiments.segment_threshold --data data/val3        # about 5 min
 
 The checkpoint's threshold was calibrated on one resample a cloud; the env scores a segment's
-chunks from the checkpoint's ``map_resamples`` resamples, gated by ``map_resample_gate``, and
-a chunk's score is the highest of its resamples', so the same threshold flags more normal
-segments. Scores every segment of ``--data`` in chunks both ways and prints, per way, the
-share of normal segments flagged and the recall per tier at the checkpoint's threshold, then
-the threshold that flags, with the env's scoring, the share of normal segments one resample
-flags (``map_segment_threshold``, written with ``experiments/map_calibration.py apply
---segment-threshold``).
+chunks from the checkpoint's ``map_resamples`` resamples, gated by ``map_resample_gate``, each
+return once (a chunk's context unscored), and a chunk's score is the highest of its
+resamples', so the same threshold flags more normal segments. Scores every segment of
+``--data`` in chunks both ways and prints, per way, the share of normal segments flagged and
+the recall per tier at the checkpoint's threshold, then the threshold that flags, with the
+env's scoring, the share of normal segments one resample flags (``map_segment_threshold``,
+written with ``experiments/map_calibration.py apply --segment-threshold``).
 """
 
 from __future__ import annotations
@@ -56,7 +56,8 @@ def main() -> None:
     model = detector.load(args.model, "cpu")
     data = Dataset(args.data)
     one = score_dataset(model.with_scoring(resamples=1, resample_gate=None), data, chunks=CHUNKS)
-    env = score_dataset(BatchDetector(model).model, data, chunks=CHUNKS)  # as the env scores
+    adapter = BatchDetector(model)  # scores as the env does
+    env = score_dataset(adapter.model, data, chunks=CHUNKS, context_scores=adapter.context_scores)
     for name, scores in (("one resample", one), ("the env's scoring", env)):
         rates = flag_rates(scores, model.threshold)
         print(f"{name}, threshold {model.threshold:.4f}: " + "; ".join(rates))

@@ -422,6 +422,41 @@ def test_the_resample_gate_rescores_only_the_clouds_whose_first_resample_reaches
             det.with_scoring(resample_gate=bad)
 
 
+def test_only_the_scored_returns_get_scores_and_decide_the_cloud_score_and_the_gate():
+    det = Detector(DetectorNet(TINY), threshold=0.5)
+    rng = np.random.default_rng(9)
+    clouds = [skin(rng, n=n, dent=0.03 * (i % 2))[0] for i, n in enumerate([400, 260, 500, 90])]
+    counts = [300, 100, 260, 60]  # the rest of each cloud is context
+    one = det.score_batch(clouds, classify=False)
+    scored = det.score_batch(clouds, classify=False, scored_points=counts)
+    for n, every, part in zip(counts, one, scored, strict=True):
+        assert part.point_scores.shape == part.point_depths.shape == (n,)
+        # the context still shapes the patches: the scored returns keep their scores
+        np.testing.assert_allclose(part.point_scores, every.point_scores[:n], atol=1e-6)
+        np.testing.assert_allclose(part.point_depths, every.point_depths[:n], atol=1e-7)
+        top = np.sort(_logit(every.point_scores[:n]))[-det.config.top_k :].mean()
+        assert part.score == pytest.approx(float(torch.sigmoid(torch.tensor(top))), abs=1e-4)
+    assert any(
+        p.score != pytest.approx(e.score, abs=1e-4) for p, e in zip(scored, one, strict=True)
+    )
+    three = det.with_scoring(resamples=3).score_batch(clouds, classify=False, scored_points=counts)
+    tops = [float(_logit(s.point_scores).max()) for s in scored]
+    gate = float(np.median(tops))
+    gated = det.with_scoring(resamples=3, resample_gate=gate)
+    results = gated.score_batch(clouds, classify=False, scored_points=counts)
+    for top, first, every, result in zip(tops, scored, three, results, strict=True):
+        expected = every if top >= gate else first  # the scored returns' top decides
+        np.testing.assert_allclose(result.point_scores, expected.point_scores, atol=1e-6)
+    for bad, message in (
+        ([300, 100], "2 counts for 4 clouds"),
+        ([300, 100, 260, 91], r"scored_points\[3\] must be an int in 1..90"),
+        ([0, 100, 260, 60], r"scored_points\[0\] must be an int in 1..400"),
+        ([300, 100.0, 260, 60], r"scored_points\[1\] must be an int"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            det.score_batch(clouds, classify=False, scored_points=bad)
+
+
 def _logit(p: np.ndarray) -> np.ndarray:
     p = np.asarray(p, np.float64)
     return np.log(p) - np.log1p(-p)

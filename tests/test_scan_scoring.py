@@ -121,6 +121,16 @@ def test_each_chunk_is_scored_with_the_points_around_it(tiny_detector, cloud):
         expected = tiny_detector.score_batch([local[context]], classify=False)[0]
         np.testing.assert_allclose(result.point_scores[own], expected.point_scores[: len(own)])
         assert result.chunk_scores[i] == pytest.approx(expected.score)
+        # scored once: the context shapes the patches, the chunk's score is its own returns'
+        (once,) = score_in_chunks(
+            tiny_detector, [local], 128, config.chunk_extent, 0.2, context_scores=False
+        )
+        own_only = tiny_detector.score_batch(
+            [local[context]], classify=False, scored_points=[len(own)]
+        )[0]
+        np.testing.assert_allclose(once.point_scores[own], own_only.point_scores)
+        np.testing.assert_allclose(own_only.point_scores, expected.point_scores[: len(own)])
+        assert once.chunk_scores[i] == pytest.approx(own_only.score)
 
 
 def test_clouds_chunked_together_score_as_each_alone(tiny_detector, cloud):
@@ -147,7 +157,9 @@ def test_the_env_scores_the_shipped_kind_of_detector_in_chunks(tiny_detector, cl
     adapter.chunk_points = 128
     scan = type("Scan", (), {"points_sensor": cloud.astype(np.float32)})()
     (segment,) = adapter.score_segments(None, scan, [Segment(0, np.arange(len(cloud)))])
-    (expected,) = score_in_chunks(tiny_detector, [scan.points_sensor], 128, adapter.chunk_extent)
+    (expected,) = score_in_chunks(
+        tiny_detector, [scan.points_sensor], 128, adapter.chunk_extent, context_scores=False
+    )
     np.testing.assert_allclose(segment.point_scores, expected.point_scores)
     np.testing.assert_allclose(segment.point_depths, expected.point_depths)
     assert segment.score == pytest.approx(expected.score)
@@ -273,7 +285,7 @@ def test_the_shipped_detector_brings_the_map_settings_chosen_for_it():
     shipped = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu")
     assert shipped.model.config.resamples == 4  # docs/detector-notes.md, the peak rule
     assert shipped.model.config.resample_gate == -2.0  # detector-notes.md, the resample gate
-    assert shipped.threshold == pytest.approx(0.4523, abs=1e-4)  # for 4 gated resamples
+    assert shipped.threshold == pytest.approx(0.4519, abs=1e-4)  # for 4 gated resamples
     assert shipped.model.threshold == pytest.approx(0.3224, abs=1e-4)  # for one
     assert (shipped.cell_threshold, shipped.detection_evidence) == (1.0, 16.0)
     assert shipped.peak_evidence == 3.4 and shipped.log_odds_offset == -2.0

@@ -297,6 +297,9 @@ class BatchDetector:
         """Most returns of a chunk a segment is scored in (None: whole segments)."""
         self.chunk_extent = float(metadata.get("map_chunk_extent", SEGMENT_CHUNK_EXTENT))
         """Largest span of a chunk, metres."""
+        self.context_scores = False
+        """Each return is scored once, in its own chunk; a chunk's context only shapes its
+        patches (``context_scores`` of :func:`~detector.scan_scoring.score_in_chunks`)."""
         # chunked scores carry no verdict of their own, and a stored threshold overrides it
         self._flags_from_score = self.threshold is not None and (
             stored is not None or self.chunk_points is not None
@@ -316,7 +319,13 @@ class BatchDetector:
             if self.chunk_points is None:
                 results = self.model.score_batch(clouds, **self._options)
             else:
-                results = score_in_chunks(self.model, clouds, self.chunk_points, self.chunk_extent)
+                results = score_in_chunks(
+                    self.model,
+                    clouds,
+                    self.chunk_points,
+                    self.chunk_extent,
+                    context_scores=self.context_scores,
+                )
         finally:
             torch.set_num_threads(threads)
         if len(results) != len(segments):
