@@ -23,10 +23,7 @@ import detector
 from detector.dataset import TIERS, Dataset
 from detector.evaluate import score_dataset
 from detector.metrics import threshold_at_fpr
-from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
 from inspect_env.env.detectors import BatchDetector
-
-CHUNKS = (SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT)
 
 
 def flag_rates(scores: dict[str, np.ndarray], threshold: float) -> list[str]:
@@ -55,9 +52,10 @@ def main() -> None:
     args = parser.parse_args()
     model = detector.load(args.model, "cpu")
     data = Dataset(args.data)
-    one = score_dataset(model.with_scoring(resamples=1, resample_gate=None), data, chunks=CHUNKS)
-    adapter = BatchDetector(model)  # scores as the env does
-    env = score_dataset(adapter.model, data, chunks=CHUNKS, context_scores=adapter.context_scores)
+    adapter = BatchDetector(model)  # scores and cuts chunks as the env does
+    chunks = None if adapter.chunk_points is None else (adapter.chunk_points, adapter.chunk_extent)
+    one = score_dataset(model.with_scoring(resamples=1, resample_gate=None), data, chunks=chunks)
+    env = score_dataset(adapter.model, data, chunks=chunks, context_scores=adapter.context_scores)
     for name, scores in (("one resample", one), ("the env's scoring", env)):
         rates = flag_rates(scores, model.threshold)
         print(f"{name}, threshold {model.threshold:.4f}: " + "; ".join(rates))

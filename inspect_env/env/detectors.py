@@ -248,6 +248,10 @@ class BatchDetector:
     ``map_resample_gate``, else its own); the caller's object is not changed.
     """
 
+    context_scores = False
+    """Each return is scored once, in its own chunk; a chunk's context only shapes its
+    patches (``context_scores`` of :func:`~detector.scan_scoring.score_in_chunks`)."""
+
     def __init__(
         self,
         model: Any,
@@ -297,9 +301,6 @@ class BatchDetector:
         """Most returns of a chunk a segment is scored in (None: whole segments)."""
         self.chunk_extent = float(metadata.get("map_chunk_extent", SEGMENT_CHUNK_EXTENT))
         """Largest span of a chunk, metres."""
-        self.context_scores = False
-        """Each return is scored once, in its own chunk; a chunk's context only shapes its
-        patches (``context_scores`` of :func:`~detector.scan_scoring.score_in_chunks`)."""
         # chunked scores carry no verdict of their own, and a stored threshold overrides it
         self._flags_from_score = self.threshold is not None and (
             stored is not None or self.chunk_points is not None
