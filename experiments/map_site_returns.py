@@ -37,14 +37,19 @@ def site_table(data, config: EvidenceConfig, evidence: float, offset: float) -> 
         total += list(per_scan.sum(axis=0))
         best += list(per_scan.max(axis=0))
         found += [s in hits for s in range(n_sites)]
-    total_a, best_a, found_a = np.array(total), np.array(best), np.array(found)
-    lines = [f"{len(found_a)} sites, {int(found_a.sum())} found"]
+    return band_lines(np.array(total), np.array(best), np.array(found))
+
+
+def band_lines(total: np.ndarray, best: np.ndarray, found: np.ndarray) -> list[str]:
+    """Sites by band of :data:`BANDS`: ``total`` returns on each site over its episode, the
+    ``best`` single scan's and whether it was ``found``."""
+    lines = [f"{len(found)} sites, {int(found.sum())} found"]
     for lo, hi in BANDS:
-        band = (total_a >= lo) & (total_a < (np.inf if hi is None else hi))
+        band = (total >= lo) & (total < (np.inf if hi is None else hi))
         label = f"{lo}+" if hi is None else f"{lo}-{hi - 1}"
-        median = f"{np.median(best_a[band]):.0f}" if band.any() else "-"
+        median = f"{np.median(best[band]):.0f}" if band.any() else "-"
         lines.append(
-            f"returns {label:>8}: {int(band.sum()):3d} sites, {int(found_a[band].sum()):3d} found, "
+            f"returns {label:>8}: {int(band.sum()):3d} sites, {int(found[band].sum()):3d} found, "
             f"median best scan {median}"
         )
     return lines

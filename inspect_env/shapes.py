@@ -82,9 +82,9 @@ def primitive_mesh(
 def _cached_mesh(shape: str, size: tuple[float, ...], edge: float) -> trimesh.Trimesh:
     builders = {"cube": _box, "cylinder": _cylinder, "cone": _cone, "pyramid": _pyramid}
     vertices, faces = builders[shape](size, edge)
-    mesh = trimesh.Trimesh(vertices, faces, process=True)  # merges the seams between patches
-    mesh.fix_normals()
-    return mesh
+    # process merges the seams between patches; the builders wind every face outward, so no
+    # fix_normals (tests/test_layout.py checks the winding over sizes and edges)
+    return trimesh.Trimesh(vertices, faces, process=True)
 
 
 def _segments(radius: float, edge: float) -> int:

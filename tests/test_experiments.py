@@ -204,3 +204,25 @@ def test_segment_threshold_matches_the_one_resample_share_of_flagged_normals():
         "normal flagged  75.0% of 4",
         "medium recall 100.0% of 1",
     ]
+
+
+def test_missed_sites_traces_every_site_and_says_what_stopped_the_missed_ones():
+    from experiments import missed_sites
+
+    traces = missed_sites.trace_sites(
+        "greedy", "gateway-mock", 1, env_kwargs={"detector": "oracle", "scan_budget": 3}
+    )
+    assert traces and len({t.site for t in traces}) == len(traces)
+    for t in traces:
+        assert (t.returns > 0) == (t.first_seen > 0) == (t.scans > 0)
+        assert t.best_scan <= t.returns
+        if t.found:
+            assert t.returns > 0 and t.stopped_by == ""
+        elif t.returns == 0:
+            assert t.stopped_by == "never seen"
+    seen = replace(traces[0], found=False, first_seen=2, first_candidate=0)
+    assert seen.stopped_by == "seen, no positive evidence"
+    assert replace(seen, first_candidate=3).stopped_by == "candidate, not reported"
+    lines = missed_sites.report(traces)
+    assert lines[0] == f"{len(traces)} sites, {sum(t.found for t in traces)} found"
+    assert lines[-4] == f"{sum(not t.found for t in traces)} missed:"

@@ -15,7 +15,7 @@ from inspect_env.layout import (
     parse_component,
     surface_points,
 )
-from inspect_env.shapes import SHAPES, primitive_mesh, signed_distance
+from inspect_env.shapes import EDGE, SHAPES, primitive_mesh, signed_distance
 
 
 def gateway_dict():
@@ -103,6 +103,17 @@ def test_meshes_are_closed_and_match_the_exact_distance(shape):
     assert np.abs(signed_distance(shape, size, samples)).max() < 1e-3  # facets within sagitta
     assert signed_distance(shape, size, np.zeros((1, 3)))[0] < 0
     assert signed_distance(shape, size, np.array([[0.0, 0.0, 5.0]]))[0] > 3.0
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_meshes_are_wound_outward_at_any_size(shape):
+    rng = np.random.default_rng(0)
+    for edge in (0.1, EDGE, 1.0):
+        for _ in range(8):
+            size = rng.uniform(0.05, 6.0, 3 if shape == "cube" else 2)
+            mesh = primitive_mesh(shape, size, edge)
+            assert mesh.is_watertight and mesh.is_winding_consistent, (size, edge)
+            assert mesh.volume > 0, (size, edge)  # outward, not inward
 
 
 def test_pyramid_distance_matches_trimesh():
