@@ -76,6 +76,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     tr.add_argument("--bc-episodes", type=int, default=TrainConfig.bc_episodes)
     tr.add_argument("--bc-epochs", type=int, default=TrainConfig.bc_epochs)
+    tr.add_argument(
+        "--prior-scale",
+        type=float,
+        default=TrainConfig.prior_scale,
+        help="PPO residual on the infogain planner: its utility x this added to the logits",
+    )
     _training_arguments(tr, n_envs=TrainConfig.n_envs)
 
     sw = sub.add_parser("sweep", help="PPO seeds x search space on Ray Tune, ASHA (resumes)")
@@ -167,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                 bc_planner=args.bc_planner,
                 bc_episodes=args.bc_episodes,
                 bc_epochs=args.bc_epochs,
+                prior_scale=args.prior_scale,
             )
             print(f"model: {train(config)}")
         elif args.command == "sweep":

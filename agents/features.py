@@ -6,7 +6,10 @@ turns the observation, the station's geometry and the evidence map (never ground
 a table with one row per library viewpoint, so a network can score viewpoints with shared
 weights and transfer across stations. Two columns are the scripted planners' own rankings
 (``greedy``'s resolution gain and ``infogain``'s one-step utility on the map), so a learned
-policy can start from them and learn when to leave them.
+policy can start from them and learn when to leave them. With ``prior=True`` a last column,
+:data:`PRIOR_FEATURE`, holds the shipped ``infogain`` planner's own utility (its defaults,
+two-step lookahead): a residual policy (:class:`agents.networks.ViewpointPolicy` with
+``prior_scale``) adds it to its logits, so it starts as the planner and learns corrections.
 """
 
 from __future__ import annotations
@@ -40,6 +43,10 @@ VIEWPOINT_FEATURES: tuple[str, ...] = (
 )
 AVAILABLE = VIEWPOINT_FEATURES.index("available")
 
+PRIOR_FEATURE = "prior"
+"""The last column with ``prior=True``: the shipped ``infogain``'s utility / its largest
+(0 where visited or beyond its lookahead's beam), whose argmax is the planner's choice."""
+
 GLOBAL_FEATURES: tuple[str, ...] = (
     "scans_left",
     "coverage",
@@ -58,7 +65,7 @@ class ViewpointFeatures(gym.ObservationWrapper):
     scaled to about [0, 1] and clipped to [0, 5].
     """
 
-    def __init__(self, env: gym.Env) -> None:
+    def __init__(self, env: gym.Env, prior: bool = False) -> None:
         super().__init__(env)
         base: Any = env.unwrapped
         config = base.config
@@ -68,16 +75,19 @@ class ViewpointFeatures(gym.ObservationWrapper):
             )
         self.n_actions = int(cast(spaces.Discrete, env.action_space).n)
         self.budget = float(config.scan_budget)
+        self.prior = bool(prior)
+        self.n_features = len(VIEWPOINT_FEATURES) + self.prior
         self.observation_space = spaces.Dict(
             {
                 "viewpoints": spaces.Box(
-                    0.0, FEATURE_CLIP, (self.n_actions, len(VIEWPOINT_FEATURES)), np.float32
+                    0.0, FEATURE_CLIP, (self.n_actions, self.n_features), np.float32
                 ),
                 "global": spaces.Box(0.0, FEATURE_CLIP, (len(GLOBAL_FEATURES),), np.float32),
             }
         )
         # the settings the shipped policy was trained with (not infogain's later defaults)
         self._planner = InfoGainPolicy(**FEATURE_PLANNER)
+        self._prior_planner = InfoGainPolicy() if self.prior else None
         self._threshold: float | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -88,6 +98,8 @@ class ViewpointFeatures(gym.ObservationWrapper):
     def refresh(self) -> None:
         """Read the geometry of the station the env holds now (after every reset)."""
         self._planner.reset(self.env)
+        if self._prior_planner is not None:
+            self._prior_planner.reset(self.env)
         self._threshold = detector_threshold(self.env)
 
     def observation(self, obs: dict) -> dict[str, np.ndarray]:
@@ -107,7 +119,7 @@ class ViewpointFeatures(gym.ObservationWrapper):
         if self._threshold:
             scores = scores / self._threshold
         flagged = np.asarray(obs["flagged"], dtype=float)
-        table = np.zeros((self.n_actions, len(VIEWPOINT_FEATURES)), dtype=np.float32)
+        table = np.zeros((self.n_actions, self.n_features), dtype=np.float32)
         c = g.component
         table[:k, 0] = gain / max(gain.max(), 1.0)
         table[:k, 1] = 10.0 * gain / n_samples
@@ -117,13 +129,13 @@ class ViewpointFeatures(gym.ObservationWrapper):
         table[:k, 5] = scores[c]
         table[:k, 6] = flagged[c]
         table[:k, 7] = seen_by / np.maximum(total_by, 1.0)
-        utility = np.where(visited, 0.0, GreedyPolicy.utility(self._planner, obs, visited))
-        table[:k, 8] = utility / max(float(utility.max()), 1e-9)
+        table[:k, 8] = _normalised(GreedyPolicy.utility(self._planner, obs, visited))
         relook = self._planner.relook_gain()
-        utility = np.where(visited, 0.0, self._planner.utility(obs, visited, relook))
-        table[:k, 9] = utility / max(float(utility.max()), 1e-9)
+        table[:k, 9] = _normalised(self._planner.utility(obs, visited, relook))
         table[:k, 10] = np.where(visited, 0.0, relook)
         table[:k, AVAILABLE] = ~visited
+        if self._prior_planner is not None:
+            table[:k, -1] = _normalised(self._prior_planner.utility(obs, visited))
         n_comp = max(int(mask.sum()), 1)
         evidence_map: Any = self.env.unwrapped.evidence_map  # type: ignore[attr-defined]
         detections = candidates = 0
@@ -145,3 +157,10 @@ class ViewpointFeatures(gym.ObservationWrapper):
             "viewpoints": np.clip(table, 0.0, FEATURE_CLIP),
             "global": np.clip(glob, 0.0, FEATURE_CLIP),
         }
+
+
+def _normalised(utility: np.ndarray) -> np.ndarray:
+    """A planner's (K,) utility over its largest, 0 where it is -inf (visited, or not
+    expanded by the lookahead) or where every viewpoint has none."""
+    finite = np.where(np.isfinite(utility), utility, 0.0)
+    return finite / max(float(finite.max()), 1e-9)

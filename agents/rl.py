@@ -35,9 +35,11 @@ def make_env(
     detector: str,
     arch: str = "viewpoint",
     pool: list[Path] | None = None,
+    prior: bool = False,
     **env_kwargs: Any,
 ) -> gym.Env:
-    """One training env: ``InspectStation-v1`` (or a pool of stations) + features + statistics."""
+    """One training env: ``InspectStation-v1`` (or a pool of stations) + features (with the
+    planner's prior column if ``prior``) + statistics."""
     import inspect_env  # noqa: F401  (registers the env)
 
     if pool:
@@ -45,7 +47,7 @@ def make_env(
     else:
         env = gym.make("InspectStation-v1", station=station, detector=detector, **env_kwargs)
     if arch == "viewpoint":
-        env = ViewpointFeatures(env)
+        env = ViewpointFeatures(env, prior=prior)
     return Monitor(env)
 
 
@@ -184,7 +186,9 @@ def _env_fn(config: TrainConfig, pool: list[Path] | None):
     env_kwargs = _env_kwargs(config, pool)
 
     def make() -> gym.Env:
-        return make_env(config.station, config.detector, config.arch, pool, **env_kwargs)
+        return make_env(
+            config.station, config.detector, config.arch, pool, config.prior_scale > 0, **env_kwargs
+        )
 
     return make
 
@@ -214,7 +218,9 @@ def _new_model(config: TrainConfig, algo_cls, venv, out: Path):
 
     use_viewpoint = config.arch == "viewpoint" and config.algo == "ppo"
     policy = ViewpointPolicy if use_viewpoint else "MultiInputPolicy"
+    policy_kwargs = {"prior_scale": config.prior_scale} if config.prior_scale else None
     common = dict(
+        policy_kwargs=policy_kwargs,
         learning_rate=config.learning_rate,
         gamma=config.gamma,
         seed=config.seed,

@@ -45,6 +45,10 @@ class TrainConfig:
     bc_episodes: int = 100
     """Demonstration episodes of ``bc_planner``."""
     bc_epochs: int = 30
+    prior_scale: float = 0.0
+    """Residual on the ``infogain`` planner (PPO, viewpoint features): the actor's logits are
+    the network's plus this times the planner's normalised utility (``agents.networks``); 0
+    for none. About 10 starts the policy near the planner's choices."""
 
     def __post_init__(self) -> None:
         check_finite_fields(self)
@@ -73,5 +77,12 @@ class TrainConfig:
                 )
             check_int("TrainConfig", "bc_episodes", self.bc_episodes, 1)
             check_int("TrainConfig", "bc_epochs", self.bc_epochs, 1)
+        if self.prior_scale < 0:
+            raise ValueError(f"TrainConfig.prior_scale must be >= 0, got {self.prior_scale!r}")
+        if self.prior_scale and (self.algo != "ppo" or self.arch != "viewpoint"):
+            raise ValueError(
+                "TrainConfig.prior_scale needs algo='ppo' and arch='viewpoint', got "
+                f"algo={self.algo!r}, arch={self.arch!r}"
+            )
         if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
             raise ValueError("batch_size must divide n_envs * n_steps")

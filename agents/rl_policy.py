@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 import assets
-from agents.features import ViewpointFeatures
+from agents.features import VIEWPOINT_FEATURES, ViewpointFeatures
 from agents.policies.base import Action, Observation
 
 SHIPPED = assets.path("agents", "ppo.zip")
@@ -19,13 +19,18 @@ class SB3Policy:
     """Acts with a saved PPO or DQN model, deterministically, in either action mode.
 
     Models trained on :class:`agents.features.ViewpointFeatures` (observation key
-    ``"viewpoints"``) get the features computed here; others act on the raw observation.
+    ``"viewpoints"``) get the features computed here, with the planner's prior column when
+    their table has it; others act on the raw observation.
     """
 
     def __init__(self, model, name: str) -> None:
         self.model = model
         self.name = name
-        self.uses_features = "viewpoints" in model.observation_space.spaces
+        spaces = model.observation_space.spaces
+        self.uses_features = "viewpoints" in spaces
+        self.uses_prior = (
+            self.uses_features and spaces["viewpoints"].shape[-1] == len(VIEWPOINT_FEATURES) + 1
+        )
         self._features: ViewpointFeatures | None = None
 
     @classmethod
@@ -47,7 +52,7 @@ class SB3Policy:
         was trained for other observation or action spaces."""
         observation = None
         if self.uses_features:
-            self._features = ViewpointFeatures(env)
+            self._features = ViewpointFeatures(env, prior=self.uses_prior)
             self._features.refresh()
             observation = self._features.observation_space
         check_spaces(

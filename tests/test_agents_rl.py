@@ -238,3 +238,47 @@ def test_train_cli_passes_the_warm_start(monkeypatch, tmp_path):
         0.9,
     )
     assert main(["train", "--out", str(tmp_path), "--bc-planner", "nope"]) == 2
+    seen.clear()
+    assert main(["train", "--out", str(tmp_path), "--prior-scale", "10"]) == 0
+    assert seen["c"].prior_scale == 10.0
+
+
+def test_prior_column_points_at_the_infogain_choice():
+    from agents.policies import make_policy
+
+    env = gym.make("InspectStation-v1", detector="oracle", **ENV)
+    features, planner = ViewpointFeatures(env, prior=True), make_policy("infogain")
+    assert features.observation_space["viewpoints"].shape[1] == len(VIEWPOINT_FEATURES) + 1
+    obs, _ = env.reset(seed=0)
+    features.refresh()
+    planner.reset(env, seed=0)
+    for _ in range(3):
+        prior = features.observation(obs)["viewpoints"][:, -1]
+        choice = planner.act(obs)
+        assert int(np.argmax(prior)) == choice and prior[choice] == pytest.approx(1.0)
+        obs, *_ = env.step(choice)
+        assert features.observation(obs)["viewpoints"][choice, -1] == 0.0  # visited
+    env.close()
+
+
+def test_residual_ppo_starts_as_the_planner_and_reloads_with_its_prior(tmp_path, torch_one_thread):
+    from agents.policies import make_policy
+
+    config = replace(_config(tmp_path, timesteps=64), prior_scale=10.0)
+    final = train(config, progress=False)
+    policy = SB3Policy.load(str(final))
+    assert policy.uses_prior and policy.model.policy.mlp_extractor.prior_scale == 10.0
+    env = gym.make("InspectStation-v1", detector="oracle", **ENV)
+    a = run_episode(env, policy, seed=5)
+    b = run_episode(env, make_policy("infogain"), seed=5)
+    # 64 steps barely move the read-out: deterministic, it still makes the planner's choices
+    assert [s.viewpoint for s in a.steps] == [s.viewpoint for s in b.steps]
+    env.close()
+    assert not SB3Policy.load("ppo").uses_prior  # the shipped policy has no prior column
+
+
+def test_prior_scale_is_validated():
+    with pytest.raises(ValueError, match="prior_scale must be >= 0"):
+        TrainConfig(prior_scale=-1.0)
+    with pytest.raises(ValueError, match="prior_scale needs algo='ppo'"):
+        TrainConfig(prior_scale=5.0, algo="dqn")
