@@ -84,5 +84,11 @@ class TrainConfig:
                 "TrainConfig.prior_scale needs algo='ppo' and arch='viewpoint', got "
                 f"algo={self.algo!r}, arch={self.arch!r}"
             )
+        if self.prior_scale and self.bc_planner:
+            raise ValueError(
+                "TrainConfig.prior_scale and bc_planner exclude each other: a residual policy "
+                f"starts at its planner already (got prior_scale={self.prior_scale!r}, "
+                f"bc_planner={self.bc_planner!r})"
+            )
         if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
             raise ValueError("batch_size must divide n_envs * n_steps")

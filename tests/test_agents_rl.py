@@ -282,3 +282,5 @@ def test_prior_scale_is_validated():
         TrainConfig(prior_scale=-1.0)
     with pytest.raises(ValueError, match="prior_scale needs algo='ppo'"):
         TrainConfig(prior_scale=5.0, algo="dqn")
+    with pytest.raises(ValueError, match="prior_scale and bc_planner exclude each other"):
+        TrainConfig(prior_scale=5.0, bc_planner="greedy")
