@@ -274,7 +274,8 @@ def test_residual_ppo_starts_as_the_planner_and_reloads_with_its_prior(tmp_path,
     # 64 steps barely move the read-out: deterministic, it still makes the planner's choices
     assert [s.viewpoint for s in a.steps] == [s.viewpoint for s in b.steps]
     env.close()
-    assert not SB3Policy.load("ppo").uses_prior  # the shipped policy has no prior column
+    shipped = SB3Policy.load("ppo")  # residual on infogain too, at a scale of 3
+    assert shipped.uses_prior and shipped.model.policy.mlp_extractor.prior_scale == 3.0
 
 
 def test_prior_scale_is_validated():
