@@ -7,9 +7,10 @@ a table with one row per library viewpoint, so a network can score viewpoints wi
 weights and transfer across stations. Two columns are the scripted planners' own rankings
 (``greedy``'s resolution gain and ``infogain``'s one-step utility on the map), so a learned
 policy can start from them and learn when to leave them. With ``prior=True`` a last column,
-:data:`PRIOR_FEATURE`, holds the shipped ``infogain`` planner's own utility (its defaults,
-two-step lookahead): a residual policy (:class:`agents.networks.ViewpointPolicy` with
-``prior_scale``) adds it to its logits, so it starts as the planner and learns corrections.
+:data:`PRIOR_FEATURE`, holds the ``infogain`` planner's own utility (:data:`PRIOR_PLANNER`:
+its defaults when the shipped residual policy was trained, two-step lookahead): a residual
+policy (:class:`agents.networks.ViewpointPolicy` with ``prior_scale``) adds it to its
+logits, so it starts as the planner and learns corrections.
 """
 
 from __future__ import annotations
@@ -42,6 +43,22 @@ VIEWPOINT_FEATURES: tuple[str, ...] = (
     "available",  # a real, unvisited viewpoint (1) or not (0): the action mask
 )
 AVAILABLE = VIEWPOINT_FEATURES.index("available")
+
+PRIOR_PLANNER: dict[str, Any] = {
+    "travel_scale": 15.0,
+    "resolve_standoff": 4.5,
+    "power": 2.0,
+    "site_density": 0.02,
+    "relook_weight": 4.0,
+    "candidate_radius": 0.15,
+    "candidates": 16,
+    "lookahead": 2,
+    "beam": 8,
+    "discount": 0.9,
+    "resolution": "density",
+}
+"""The ``InfoGainPolicy`` settings of the prior column: ``infogain``'s defaults when the
+shipped residual policy was trained, pinned so that retuning the planner leaves its input."""
 
 PRIOR_FEATURE = "prior"
 """The last column with ``prior=True``: the shipped ``infogain``'s utility / its largest
@@ -87,7 +104,7 @@ class ViewpointFeatures(gym.ObservationWrapper):
         )
         # the settings the shipped policy was trained with (not infogain's later defaults)
         self._planner = InfoGainPolicy(**FEATURE_PLANNER)
-        self._prior_planner = InfoGainPolicy() if self.prior else None
+        self._prior_planner = InfoGainPolicy(**PRIOR_PLANNER) if self.prior else None
         self._threshold: float | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

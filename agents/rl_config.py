@@ -48,7 +48,7 @@ class TrainConfig:
     prior_scale: float = 0.0
     """Residual on the ``infogain`` planner (PPO, viewpoint features): the actor's logits are
     the network's plus this times the planner's normalised utility (``agents.networks``); 0
-    for none. About 10 starts the policy near the planner's choices."""
+    for none. The shipped policy was trained at 3; at 10, 8,192 steps left it the planner."""
 
     def __post_init__(self) -> None:
         check_finite_fields(self)

@@ -244,10 +244,11 @@ def test_train_cli_passes_the_warm_start(monkeypatch, tmp_path):
 
 
 def test_prior_column_points_at_the_infogain_choice():
-    from agents.policies import make_policy
+    from agents.features import PRIOR_PLANNER
+    from agents.policies.infogain import InfoGainPolicy
 
     env = gym.make("InspectStation-v1", detector="oracle", **ENV)
-    features, planner = ViewpointFeatures(env, prior=True), make_policy("infogain")
+    features, planner = ViewpointFeatures(env, prior=True), InfoGainPolicy(**PRIOR_PLANNER)
     assert features.observation_space["viewpoints"].shape[1] == len(VIEWPOINT_FEATURES) + 1
     obs, _ = env.reset(seed=0)
     features.refresh()
