@@ -116,7 +116,7 @@ class ViewpointFeatures(gym.ObservationWrapper):
         """Read the geometry of the station the env holds now (after every reset)."""
         self._planner.reset(self.env)
         if self._prior_planner is not None:
-            self._prior_planner.reset(self.env)
+            self._prior_planner.reset(self.env, geometry=self._planner.geometry)
         self._threshold = detector_threshold(self.env)
 
     def observation(self, obs: dict) -> dict[str, np.ndarray]:

@@ -253,6 +253,8 @@ def test_prior_column_points_at_the_infogain_choice():
     obs, _ = env.reset(seed=0)
     features.refresh()
     planner.reset(env, seed=0)
+    # both of the table's planners read one geometry: its ranges are computed once a reset
+    assert features._prior_planner.geometry is features._planner.geometry
     for _ in range(3):
         prior = features.observation(obs)["viewpoints"][:, -1]
         choice = planner.act(obs)

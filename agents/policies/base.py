@@ -8,6 +8,7 @@ reads damage sites, scan labels or anything else that is ground truth.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
@@ -85,6 +86,16 @@ class Geometry:
     @property
     def n_viewpoints(self) -> int:
         return len(self.qpos)
+
+    @cached_property
+    def view_rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K, S) range from each viewpoint to each surface sample (metres, at least 1e-6)
+        and (K, S) cosine of the incidence there (0 where the sample faces away); computed
+        once per geometry, so planners handed the same one share it."""
+        ray = self.sample_positions[None, :, :] - self.positions[:, None, :]  # (K, S, 3)
+        distance = np.maximum(np.linalg.norm(ray, axis=2), 1e-6)
+        facing = -(ray * self.sample_normals[None]).sum(axis=2) / distance
+        return distance, np.clip(facing, 0.0, 1.0)
 
     @classmethod
     def from_env(cls, env: gym.Env) -> Geometry:

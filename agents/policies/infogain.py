@@ -52,7 +52,7 @@ import gymnasium as gym
 import numpy as np
 from scipy.spatial import cKDTree
 
-from agents.policies.base import Observation
+from agents.policies.base import Geometry, Observation
 from agents.policies.scripted import GreedyPolicy
 from detector.validation import check_choice, check_int, check_real
 
@@ -129,8 +129,10 @@ class InfoGainPolicy(GreedyPolicy):
         self._distance = np.zeros((0, 0))
         self._cosine = np.zeros((0, 0))
 
-    def reset(self, env: gym.Env, seed: int | None = None) -> None:
-        super().reset(env, seed)
+    def reset(
+        self, env: gym.Env, seed: int | None = None, geometry: Geometry | None = None
+    ) -> None:
+        super().reset(env, seed, geometry)
         self._env = env.unwrapped
         g = self._geom
         self._trees = {}
@@ -141,13 +143,9 @@ class InfoGainPolicy(GreedyPolicy):
         self._prepare_views()
 
     def _prepare_views(self) -> None:
-        """Range and incidence cosine of every (viewpoint, surface sample), then
-        :meth:`view_resolution`: the layout's geometry, fixed for the episode."""
-        g = self._geom
-        ray = g.sample_positions[None, :, :] - g.positions[:, None, :]  # (K, S, 3)
-        self._distance = np.maximum(np.linalg.norm(ray, axis=2), 1e-6)
-        facing = -(ray * g.sample_normals[None]).sum(axis=2) / self._distance
-        self._cosine = np.clip(facing, 0.0, 1.0)
+        """Range and incidence cosine of every (viewpoint, surface sample)
+        (:attr:`Geometry.view_rays`), then :meth:`view_resolution`: fixed for the episode."""
+        self._distance, self._cosine = self._geom.view_rays
         self._views = self.view_resolution()
 
     # --- resolution -----------------------------------------------------------------------

@@ -32,9 +32,12 @@ class ViewpointPlanner:
         self._visited_joint: np.ndarray | None = None
         self._joint_scale: np.ndarray | None = None
 
-    def reset(self, env: gym.Env, seed: int | None = None) -> None:
-        """Read the station's geometry and clear the episode's state."""
-        self.geometry = Geometry.from_env(env)
+    def reset(
+        self, env: gym.Env, seed: int | None = None, geometry: Geometry | None = None
+    ) -> None:
+        """Read the station's geometry (or take ``geometry``, one read from ``env`` since its
+        last reset, whose cached arrays are then shared) and clear the episode's state."""
+        self.geometry = geometry if geometry is not None else Geometry.from_env(env)
         self.mode = action_mode(env)
         self.rng = np.random.default_rng(seed)
         self._target = None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.policies.base import Observation, segment_flagged
+from agents.policies.base import Geometry, Observation, segment_flagged
 from agents.policies.planner import ViewpointPlanner, detector_threshold
 
 
@@ -147,8 +147,8 @@ class ConfirmPolicy(GreedyPolicy):
             raise ValueError(f"suspect_fraction must be in (0, 1], got {suspect_fraction}")
         self.suspect_fraction = suspect_fraction
 
-    def reset(self, env, seed: int | None = None) -> None:
-        super().reset(env, seed)
+    def reset(self, env, seed: int | None = None, geometry: Geometry | None = None) -> None:
+        super().reset(env, seed, geometry)
         n = len(self._geom.component_names)
         self.threshold = detector_threshold(env)
         self.status = np.zeros(n, dtype=np.int8)
