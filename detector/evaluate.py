@@ -6,8 +6,11 @@ recall at 5 % false positives, threshold-free) overall, per damage tier (that ti
 clouds against every normal cloud) and per class; per-point AUROC of the point scores against
 the per-point damage masks (localisation) and their reliability (calibration) table: bins of
 predicted point probability against the observed share of points on damage, with the
-expected calibration error; and the thesis's Ch. 5.1 baseline, the Z-score of the
-classifier's confidence, as a second scorer.
+expected calibration error; the thesis's Ch. 5.1 baseline, the Z-score of the
+classifier's confidence, as a second scorer; and segment size as a third: the AUROC of the
+point count alone, and every scorer's AUROC over only the (damaged, normal) pairs alike in
+size (a capture aimed at damage makes its damaged segments larger, which a score that grows
+with size would be credited for).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from detector.metrics import (
     auroc,
     binary_report,
     classification_report,
+    matched_auroc,
     reliability,
     roc_curve,
     threshold_at_fpr,
@@ -46,6 +50,7 @@ def score_dataset(
     the whole cloud.
     """
     scores, preds, pointnet_preds, confidence, point_scores, masks = [], [], [], [], [], []
+    sizes = []
     for start in range(0, len(dataset), batch):
         records = [dataset[i] for i in range(start, min(start + batch, len(dataset)))]
         clouds = [r.points for r in records]
@@ -60,6 +65,7 @@ def score_dataset(
             confidence.append(float(out.pointnet_probs.max()))
             point_scores.append(scored.point_scores)
             masks.append(np.asarray(record.damage_mask))
+            sizes.append(len(record.points))
     return {
         "score": np.array(scores),
         "pred": np.array(preds),
@@ -71,6 +77,7 @@ def score_dataset(
         "point_scores": np.concatenate(point_scores),
         "point_mask": np.concatenate(masks),
         "damage_points": np.array([int(m.sum()) for m in masks]),
+        "n_points": np.array(sizes, dtype=np.int64),
     }
 
 
@@ -121,6 +128,31 @@ def zscore_confidence(confidence: np.ndarray, pred: np.ndarray, stats: dict) -> 
     return (mean - confidence) / std
 
 
+SIZE_TOLERANCE = 0.05
+"""Pairs of segments count as alike in size within this difference of log point count (5 %)."""
+
+
+def segment_size_report(
+    n_points: np.ndarray, damaged: np.ndarray, score: np.ndarray, zscore: np.ndarray | None
+) -> dict:
+    """Median point counts of normal and damaged clouds, the AUROC of the point count alone,
+    and the AUROCs of ``score`` (and of the thesis's ``zscore``) over the pairs alike in size
+    (:data:`SIZE_TOLERANCE`, :func:`detector.metrics.matched_auroc`)."""
+    log_points = np.log(np.asarray(n_points, dtype=np.float64))
+    report = {
+        "median_points_normal": float(np.median(n_points[~damaged])),
+        "median_points_damaged": float(np.median(n_points[damaged])),
+        "points_auroc": auroc(log_points, damaged),
+        "tolerance_log_points": SIZE_TOLERANCE,
+        "size_matched_auroc": matched_auroc(score, damaged, log_points, SIZE_TOLERANCE),
+    }
+    if zscore is not None:
+        report["zscore_size_matched_auroc"] = matched_auroc(
+            zscore, damaged, log_points, SIZE_TOLERANCE
+        )
+    return report
+
+
 def evaluate(detector: Detector, dataset, chunks: tuple[int, float] | None = None) -> dict:
     """All metrics of ``detector`` on ``dataset`` (see the module docstring) as plain data;
     ``chunks`` as in :func:`score_dataset`."""
@@ -163,9 +195,11 @@ def evaluate(detector: Detector, dataset, chunks: tuple[int, float] | None = Non
                 result["per_class_auroc"][name] = auroc(s["score"][keep], damaged[keep])
         result["recall_by_damage_points"] = recall_by_damage_points(s)
         stats = detector.metadata.get("confidence_stats")
+        z = None
         if stats:
             z = zscore_confidence(s["confidence"], s["pointnet_pred"], stats)
             result["zscore_baseline"] = binary_report(z, damaged, 1.0).to_dict()
+        result["segment_size"] = segment_size_report(s["n_points"], damaged, s["score"], z)
     if s["point_mask"].any() and not s["point_mask"].all():
         result["per_point_auroc"] = auroc(s["point_scores"], s["point_mask"])
     if len(s["point_mask"]):
@@ -217,6 +251,7 @@ def _markdown(result: dict, title: str) -> str:
                 f"{r['specificity']:.2%} | {r['precision']:.2%} | {r['auroc']:.4f} | "
                 f"{r['aupr']:.4f} | {r['tpr_at_5_fpr']:.2%} |"
             )
+        lines += _size_markdown(result["detection"]["default"], result)
         lines += [
             "",
             "| tier | damaged | AUROC | recall at 5% FPR | recall at threshold |",
@@ -263,6 +298,26 @@ def _markdown(result: dict, title: str) -> str:
         lines += ["", "![reliability](reliability.png)"]
     lines.append("")
     return "\n".join(lines)
+
+
+def _size_markdown(default: dict, result: dict) -> list[str]:
+    """The segment-size paragraph (empty for results written before it)."""
+    size = result.get("segment_size")
+    if size is None:
+        return []
+    line = (
+        f"Segment size: damaged clouds have a median of {size['median_points_damaged']:,.0f} "
+        f"points, normal ones {size['median_points_normal']:,.0f}; the point count alone ranks "
+        f"them with AUROC {size['points_auroc']:.4f}. Over only the (damaged, normal) pairs "
+        f"within {size['tolerance_log_points']:g} in log point count: this detector "
+        f"{size['size_matched_auroc']:.4f} (all pairs {default['auroc']:.4f})"
+    )
+    if "zscore_size_matched_auroc" in size:
+        line += (
+            f", the Z-score {size['zscore_size_matched_auroc']:.4f} "
+            f"(all pairs {result['zscore_baseline']['auroc']:.4f})"
+        )
+    return ["", line + "."]
 
 
 def _classification_markdown(c: dict) -> list[str]:

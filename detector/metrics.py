@@ -43,6 +43,28 @@ def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(np.trapezoid(tpr, fpr))
 
 
+def matched_auroc(
+    scores: np.ndarray, labels: np.ndarray, covariate: np.ndarray, tolerance: float
+) -> float:
+    """AUROC over the (positive, negative) pairs whose ``covariate`` differs by at most
+    ``tolerance`` (ties count one half): how well ``scores`` rank positives above negatives
+    that are alike in the covariate (a segment's log point count, say), which a plain AUROC
+    mixes with any difference between the two sets in it. NaN when no pair is that close."""
+    scores, labels = _check(scores, labels)
+    covariate = np.asarray(covariate, dtype=np.float64)
+    if covariate.shape != scores.shape:
+        raise ValueError(f"covariate: shape {covariate.shape}, expected {scores.shape}")
+    if not tolerance >= 0:
+        raise ValueError(f"tolerance must be >= 0, got {tolerance!r}")
+    negatives, near = scores[~labels], covariate[~labels]
+    wins = pairs = 0.0
+    for score, value in zip(scores[labels], covariate[labels], strict=True):
+        close = np.abs(near - value) <= tolerance
+        wins += float((negatives[close] < score).sum() + 0.5 * (negatives[close] == score).sum())
+        pairs += float(close.sum())
+    return wins / pairs if pairs else float("nan")
+
+
 def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
     """Area under the precision-recall curve, as the mean precision at each positive (AUPR)."""
     scores, labels = _check(scores, labels)

@@ -10,8 +10,8 @@ import torch
 import detector
 from detector.checkpoint import CheckpointError, load_checkpoint, save_detector
 from detector.dataset import CloudRecord, Dataset, write_dataset
-from detector.evaluate import evaluate, write_report
-from detector.metrics import auroc, threshold_at_fpr, tpr_at_fpr
+from detector.evaluate import evaluate, segment_size_report, write_report
+from detector.metrics import auroc, matched_auroc, threshold_at_fpr, tpr_at_fpr
 from detector.model import PointNetConfig
 from detector.patch_model import PatchAEConfig, surface_height
 from detector.patches import PatchConfig, extract_patches
@@ -138,6 +138,24 @@ def test_tiny_trained_detector_separates_dents_from_clean_skin(trained):
     for name in ("metrics.json", "report.md", "confusion.png", "roc.png", "scores.png"):
         assert (report.parent / name).stat().st_size > 0
     assert "medium" in report.read_text()
+    size = result["segment_size"]
+    sizes = np.array([len(r.points) for r in test])
+    assert size["median_points_damaged"] == np.median(sizes[test.damaged])
+    assert size["points_auroc"] == pytest.approx(auroc(sizes, test.damaged))
+    assert 0.0 <= size["size_matched_auroc"] <= 1.0 or np.isnan(size["size_matched_auroc"])
+    assert "the point count alone ranks them with AUROC" in report.read_text()
+
+
+def test_segment_size_report_discounts_a_score_that_reads_the_size():
+    rng = np.random.default_rng(8)
+    damaged = rng.random(600) < 0.3
+    n_points = np.round(np.exp(rng.normal(7, 1, 600) + 1.2 * damaged)).astype(int)
+    score = np.log(n_points) + rng.normal(scale=0.05, size=600)  # grows with size only
+    report = segment_size_report(n_points, damaged, score, zscore=-score)
+    assert report["points_auroc"] > 0.75 and auroc(score, damaged) > 0.75
+    assert report["size_matched_auroc"] == pytest.approx(0.5, abs=0.1)
+    assert report["zscore_size_matched_auroc"] == pytest.approx(0.5, abs=0.1)
+    assert "zscore_size_matched_auroc" not in segment_size_report(n_points, damaged, score, None)
 
 
 def test_save_load_round_trip_and_clear_errors(trained, tmp_path):
@@ -290,6 +308,23 @@ def test_auroc_matches_pairwise_counting():
     pos, neg = scores[labels], scores[~labels]
     pairs = (pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean()
     assert auroc(scores, labels) == pytest.approx(pairs)
+
+
+def test_matched_auroc_compares_only_alike_pairs():
+    """A score that follows a covariate the positives have more of looks like a detector to
+    the plain AUROC and like chance once only alike pairs are compared."""
+    rng = np.random.default_rng(7)
+    labels = rng.random(2000) < 0.3
+    size = rng.normal(size=2000) + 1.5 * labels  # the positives are larger
+    scores = size + rng.normal(scale=0.1, size=2000)  # the score reads only the size
+    assert auroc(scores, labels) > 0.8
+    assert matched_auroc(scores, labels, size, 0.05) == pytest.approx(0.5, abs=0.05)
+    assert matched_auroc(scores, labels, size, 1e9) == pytest.approx(auroc(scores, labels))
+    assert np.isnan(matched_auroc([0.0, 1.0], [False, True], [0.0, 5.0], 1.0))
+    with pytest.raises(ValueError, match="covariate: shape"):
+        matched_auroc(scores, labels, size[:10], 0.1)
+    with pytest.raises(ValueError, match="tolerance"):
+        matched_auroc(scores, labels, size, -1.0)
 
 
 def test_missing_shipped_model_says_how_to_train(monkeypatch, tmp_path):

@@ -9,7 +9,9 @@ import torch
 import experiments.thesis.simple_objects as so
 from detector.dataset import LABELS, Dataset
 from detector.model import PointNet
+from experiments.thesis import zscore_probes
 from experiments.thesis.__main__ import main
+from experiments.thesis.probes import paired_slice
 from experiments.thesis.reproduce import NOTES_HEADING, ThesisConfig, reproduce
 from experiments.thesis.simple_objects import (
     STYLES,
@@ -127,13 +129,18 @@ def test_reproduction_writes_every_table(tmp_path):
     assert set(results["ch4"]) == {"full", "targeted", "random", "mixed"}
     assert all(0.0 <= v <= 1.0 for v in results["ch4"].values())
     for chapter in ("ch5.1", "ch5.2", "ch6"):
-        assert 0.0 <= results[chapter]["auroc"] <= 1.0
-        assert results[chapter]["n_damaged"] == 12 and results[chapter]["n_normal"] == 16
+        r = results[chapter]
+        assert 0.0 <= r["auroc"] <= 1.0
+        assert r["n_damaged"] == 12 and r["n_normal"] == 16
+        # accuracy over all 28 test clouds is the count-weighted mean of the two parts
+        parts = 16 * r["classification_accuracy_normal"] + 12 * r["classification_accuracy_damaged"]
+        assert r["classification_accuracy"] == pytest.approx(parts / 28)
     assert results["ch6"]["parameters"] < results["ch5.2"]["parameters"]  # tuned is smaller
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["ch4"] == results["ch4"]
     text = (tmp_path / "README.md").read_text()
     assert "| mixed |" in text and "97.8%" in text and "Ch. 6 tuned" in text
+    assert "classification (normal / damaged)" in text
     assert (tmp_path / "results.png").stat().st_size > 0 and "results.png" in text
     notes = f"{NOTES_HEADING}\n\nhand-written, with its own commands\n"
     (tmp_path / "README.md").write_text(text + notes)
@@ -178,3 +185,52 @@ def test_models_see_the_thesis_coordinates():
     assert not np.isclose(raw[0], raw[1])
     assert np.isclose(scaled[0], scaled[1], rtol=1e-4)
     assert not ThesisConfig().normalize
+
+
+def test_paired_slices_differ_only_by_the_displacement():
+    """Every paired mode places the same samples: the nominal clouds are identical, the inward
+    pits lie inside the object, the raised surface outside with pits back to nominal, and the
+    inflated surface outside everywhere."""
+    shape, size = "cube", so.SIMPLE_SIZES["cube"]
+    pairs = {
+        d: paired_slice(shape, np.random.default_rng(3), 256, damage=d)
+        for d in ("inward", "raised", "inflated")
+    }
+    nominal = pairs["inward"][0]
+    assert all(np.array_equal(p[0], nominal) for p in pairs.values())
+    assert np.abs(signed_distance(shape, size, nominal)).max() < 2e-3
+    inward = signed_distance(shape, size, pairs["inward"][1])
+    raised = signed_distance(shape, size, pairs["raised"][1])
+    inflated = signed_distance(shape, size, pairs["inflated"][1])
+    assert inward.max() < 2e-3 and inward.min() < -0.01
+    assert raised.min() > -2e-3 and raised.max() > 0.01
+    assert inflated.min() > 0.01 and np.all(inflated >= raised - 2e-3)
+    with pytest.raises(ValueError, match="damage 'outward'.*allowed"):
+        paired_slice(shape, np.random.default_rng(3), 256, damage="outward")
+
+
+def test_zscore_probes_print_every_set(capsys):
+    assert zscore_probes.main(["--per-object", "2", "--test-per-object", "1", "--epochs", "1"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")][2:]
+    names = [row.split(" | ")[0][2:] for row in rows]
+    assert names == [
+        "normal",
+        "damaged",
+        "paired-nominal",
+        "paired-inward",
+        "paired-raised",
+        "paired-inflated",
+        "paired-raised-rescaled",
+        *(f"normal-x{s}" for s in zscore_probes.SCALES),
+    ]
+    for row in rows:
+        auroc = row.split(" | ")[2]
+        assert auroc == "-" or 0.0 <= float(auroc) <= 1.0
+
+
+def test_rescaled_raised_clouds_keep_the_nominal_size():
+    sets = zscore_probes.test_sets(1, so.THESIS_DAMAGE_DEPTH_FRACTION)
+    nominal, rescaled = sets["paired-nominal"][0], sets["paired-raised-rescaled"][0]
+    for a, b in zip(nominal, rescaled, strict=True):
+        assert zscore_probes.rms_radius(b) == pytest.approx(zscore_probes.rms_radius(a), rel=1e-5)
+    assert sets["paired-raised-rescaled"][1] == "paired-nominal" and sets["damaged"][1] == "normal"

@@ -51,26 +51,41 @@ def make_clouds(style: str, per_object: int, seed: int, n_points: int) -> list[n
     ]
 
 
+PAIRED_DAMAGE: tuple[str, ...] = ("inward", "raised", "inflated")
+"""How :func:`paired_slice` displaces the nominal surface."""
+
+
 def paired_slice(
     shape: str,
     rng: np.random.Generator,
     n_points: int,
     depth: float = THESIS_DAMAGE_DEPTH_FRACTION,
-    raised: bool = False,
+    damage: str = "inward",
 ) -> tuple[np.ndarray, np.ndarray]:
     """One random slice showing damage, as (nominal, damaged) clouds of the same samples.
 
     The surface samples are drawn once (face and barycentric coordinates on the subdivided
-    mesh) and placed on the nominal and on the damaged vertices. ``raised`` reads the thesis's
-    node group literally: the offset ``ramp x normal`` is outward, zero at the Voronoi feature
-    points and the full depth between them (the surface raised, with pits back to nominal),
-    where :mod:`inspect_env.damage` digs the pits inward from the nominal surface.
+    mesh) and placed on the nominal and on the displaced vertices. ``damage``:
+
+    * ``"inward"``: :mod:`inspect_env.damage`'s pits, dug inward from the nominal surface;
+    * ``"raised"``: the thesis's node group read literally: the offset ``ramp x normal`` is
+      outward, zero at the Voronoi feature points and the full depth between them (the
+      surface raised, with pits back to nominal; :func:`thesis_raised_vertices`);
+    * ``"inflated"``: the raised surface without its pits (every vertex moved out by the
+      crater's depth scale), which isolates the size change.
     """
+    if damage not in PAIRED_DAMAGE:
+        raise ValueError(f"paired_slice: damage {damage!r}; allowed: {PAIRED_DAMAGE}")
     mesh = primitive_mesh(shape, SIMPLE_SIZES[shape], edge=0.5)
     damaged, crater = damage_whole_object(mesh, rng, DamageConfig(), max_depth_fraction=depth)
     assert damaged.nominal_vertices is not None  # damage_mesh always records them
+    assert damaged.vertex_normals is not None
     faces = damaged.mesh.faces
-    vertices = thesis_raised_vertices(damaged, crater) if raised else damaged.mesh.vertices
+    vertices = {
+        "inward": damaged.mesh.vertices,
+        "raised": thesis_raised_vertices(damaged, crater),
+        "inflated": damaged.nominal_vertices + crater.depth_scale * damaged.vertex_normals,
+    }[damage]
     nominal_mesh = trimesh.Trimesh(damaged.nominal_vertices, faces, process=False)
     nominal, face, bary = sample_surface(nominal_mesh, DENSE_POINTS, rng)
     moved = np.einsum("nk,nkd->nd", bary, vertices[faces[face]])
@@ -126,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     nominal, displaced = [p[0] for p in pairs], [p[1] for p in pairs]
     raised = [
-        paired_slice(LABELS[i % 4], np.random.default_rng([7, i]), 2048, args.depth, True)[1]
+        paired_slice(LABELS[i % 4], np.random.default_rng([7, i]), 2048, args.depth, "raised")[1]
         for i in range(4 * k)
     ]
 

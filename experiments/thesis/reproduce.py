@@ -141,6 +141,7 @@ def reproduce(
     probs, _ = predict_pointnet(model, eval_clouds, normalize=config.normalize)
     z = zscore_confidence(probs.max(1), probs.argmax(1), stats)
     results["ch5.1"] = binary_report(z, is_damaged, 1.0).to_dict()
+    results["ch5.1"].update(_accuracies(probs, eval_labels, is_damaged))
 
     ae_points = config.autoencoder_points
     random_train = classifiers["random"]
@@ -165,12 +166,37 @@ def reproduce(
         )
         probs, cd = predict_pointnet(model, eval_clouds, normalize=config.normalize)
         report = binary_report(cd, is_damaged, threshold).to_dict()
-        report["classification_accuracy"] = float((probs.argmax(1) == eval_labels).mean())
+        report.update(_accuracies(probs, eval_labels, is_damaged))
         report["threshold_rule"] = rule
         report["parameters"] = model.count_parameters()
         results[chapter] = report
     _write(out, results)
     return results
+
+
+def _accuracies(probs: np.ndarray, labels: np.ndarray, is_damaged: np.ndarray) -> dict:
+    """Classification accuracy on all the test clouds, on the normal and on the damaged ones
+    (the thesis's damage inflates the objects, which the classifiers take for other shapes)."""
+    right = probs.argmax(1) == labels
+    return {
+        "classification_accuracy": float(right.mean()),
+        "classification_accuracy_normal": float(right[~is_damaged].mean()),
+        "classification_accuracy_damaged": float(right[is_damaged].mean()),
+    }
+
+
+def _classification(report: dict) -> str:
+    """The table's classification cell: all (normal / damaged); '-' in older results."""
+    if "classification_accuracy_normal" not in report:
+        return (
+            f"{report['classification_accuracy']:.1%}"
+            if "classification_accuracy" in report
+            else "-"
+        )
+    return (
+        f"{report['classification_accuracy']:.1%} ({report['classification_accuracy_normal']:.1%}"
+        f" / {report['classification_accuracy_damaged']:.1%})"
+    )
 
 
 def _command(config: dict) -> str:
@@ -234,13 +260,13 @@ def _write(out: Path, results: dict) -> None:
         "",
         "## Ch. 5-6: damage detection on random partial scans (normal + damaged)",
         "",
-        "| model and rule | classification | recall | specificity | AUROC | AUPR | "
-        "recall at 5% FPR | thesis |",
+        "| model and rule | classification (normal / damaged) | recall | specificity | AUROC | "
+        "AUPR | recall at 5% FPR | thesis |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     z = results["ch5.1"]
     lines.append(
-        f"| Ch. 5.1 classifier Z-score > 1 | - | {z['recall']:.1%} | "
+        f"| Ch. 5.1 classifier Z-score > 1 | {_classification(z)} | {z['recall']:.1%} | "
         f"{z['specificity']:.1%} | {z['auroc']:.3f} | {z['aupr']:.3f} | "
         f"{z['tpr_at_5_fpr']:.1%} | recall 6.15% |"
     )
@@ -258,7 +284,7 @@ def _write(out: Path, results: dict) -> None:
     ):
         r = results[chapter]
         lines.append(
-            f"| {label} | {r['classification_accuracy']:.1%} | {r['recall']:.1%} | "
+            f"| {label} | {_classification(r)} | {r['recall']:.1%} | "
             f"{r['specificity']:.1%} | {r['auroc']:.3f} | {r['aupr']:.3f} | "
             f"{r['tpr_at_5_fpr']:.1%} | {thesis} |"
         )
