@@ -70,11 +70,34 @@ def _read(path: Path, suffix: str) -> np.ndarray:
             return data["points"]
     import trimesh
 
-    loaded = trimesh.load(path, file_type="ply", process=False)
+    declared = _declared_vertices(path)
+    try:
+        loaded = trimesh.load(path, file_type="ply", process=False)
+    except Exception as error:  # trimesh's parser raises many kinds on a malformed file
+        raise ValueError(f"{type(error).__name__} in trimesh's PLY parser: {error}") from None
     vertices = getattr(loaded, "vertices", None)
     if vertices is None:
         raise ValueError(f"trimesh read a {type(loaded).__name__}, not a point cloud or mesh")
+    if len(vertices) != declared:
+        raise ValueError(
+            f"its header declares {declared} vertices but it holds {len(vertices)} "
+            "(a truncated file?)"
+        )
     return np.asarray(vertices)
+
+
+def _declared_vertices(path: Path) -> int:
+    """The vertex count a PLY file's header declares (ValueError when the header is not one)."""
+    with open(path, "rb") as file:
+        head = file.read(1 << 16)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        raise ValueError("not a PLY file (it must start with 'ply' and have an 'end_header')")
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        parts = line.split()
+        if parts[:2] == ["element", "vertex"] and len(parts) == 3 and parts[2].isdigit():
+            return int(parts[2])
+    raise ValueError("its header declares no 'element vertex <count>'")
 
 
 def check_cloud(points: np.ndarray, where: str = "cloud") -> np.ndarray:

@@ -264,6 +264,41 @@ def test_bad_files_are_refused_naming_the_problem(tmp_path):
         read_cloud(tmp_path / "missing.ply")
 
 
+ASCII_HEADER = (
+    b"ply\nformat ascii 1.0\nelement vertex 20\n"
+    b"property float x\nproperty float y\nproperty float z\nend_header\n"
+)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"not a ply file\n", "not a PLY file"),
+        (b"", "not a PLY file"),
+        (ASCII_HEADER + b"1 2 3\n" * 17, "declares 20 vertices but it holds 17"),
+        (ASCII_HEADER + b"1 2 x\n" * 20, "in trimesh's PLY parser"),
+        (ASCII_HEADER.replace(b"vertex 20", b"vertex many"), "declares no 'element vertex"),
+    ],
+)
+def test_broken_ply_files_are_refused_never_read_in_part(tmp_path, content, message):
+    (tmp_path / "scan.ply").write_bytes(content)
+    with pytest.raises(ValueError, match=f"scan.ply: cannot read it as PLY: .*{message}"):
+        read_cloud(tmp_path / "scan.ply")
+
+
+def test_a_truncated_binary_ply_is_refused(tmp_path):
+    import trimesh
+
+    data = trimesh.PointCloud(np.random.default_rng(0).normal(size=(100, 3))).export(
+        file_type="ply"
+    )
+    (tmp_path / "whole.ply").write_bytes(data)
+    assert read_cloud(tmp_path / "whole.ply").shape == (100, 3)
+    (tmp_path / "cut.ply").write_bytes(data[: len(data) - 12])  # the last point
+    with pytest.raises(ValueError, match="cut.ply: cannot read it as PLY"):
+        read_cloud(tmp_path / "cut.ply")
+
+
 def test_the_command_reports_a_bad_scan_without_a_traceback(tmp_path, capsys):
     np.save(tmp_path / "bad.npy", np.zeros((5, 3)))
     assert main(["score", str(tmp_path / "bad.npy"), "--out", str(tmp_path / "o")]) == 2
