@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -42,9 +43,16 @@ class SB3Policy:
         path = SHIPPED if name_or_path == "ppo" else Path(name_or_path)
         if not path.exists():
             raise ValueError(f"policy model file {str(path)!r} does not exist")
-        _, params, _ = load_from_zip_file(path, device=device, load_data=False)
-        is_dqn = any(k.startswith("q_net") for k in (params or {}).get("policy", {}))
-        model = (DQN if is_dqn else PPO).load(path, device=device)
+        try:
+            _, params, _ = load_from_zip_file(path, device=device, load_data=False)
+            is_dqn = any(k.startswith("q_net") for k in (params or {}).get("policy", {}))
+            model = (DQN if is_dqn else PPO).load(path, device=device)
+        except (AssertionError, ValueError, KeyError, OSError, zipfile.BadZipFile) as error:
+            reason = str(error).removeprefix("Error: ")
+            raise ValueError(
+                f"policy model file {str(path)!r} is not a model saved by 'python -m agents "
+                f"train' (a PPO or DQN .zip): {reason}"
+            ) from None
         return cls(model, "ppo" if name_or_path == "ppo" else path.stem)
 
     def reset(self, env: gym.Env, seed: int | None = None) -> None:

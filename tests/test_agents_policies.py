@@ -116,6 +116,17 @@ def test_an_unknown_policy_name_lists_the_known_ones():
         make_policy("missing.zip")  # a path is taken as a model file
 
 
+def test_a_file_that_is_no_saved_model_is_refused_by_name(tmp_path):
+    import zipfile
+
+    (tmp_path / "notes.zip").write_text("not a zip")
+    with zipfile.ZipFile(tmp_path / "other.zip", "w") as archive:
+        archive.writestr("hello.txt", "a zip, but not a model")
+    for name in ("notes.zip", "other.zip"):
+        with pytest.raises(ValueError, match=f"'{tmp_path / name}' is not a model saved by"):
+            make_policy(str(tmp_path / name))
+
+
 def test_a_policy_for_other_spaces_says_which_space_differs():
     from agents.rl_policy import check_spaces
 
