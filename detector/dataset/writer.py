@@ -151,7 +151,8 @@ class DatasetWriter:
             )
             raise ValueError(
                 f"cannot resume {self.root}: meta field(s) {differing} differ ({details}); "
-                "pass overwrite=True to replace the dataset, or use another root"
+                "write to another folder (--out), or delete this one (overwrite=True from Python) "
+                "to replace it"
             )
         self._resume(validate_meta(existing, self.root))
 
@@ -196,7 +197,8 @@ class DatasetWriter:
         if meta.get("complete", False) and meta.get("n_records") != n_done:
             raise ValueError(
                 f"{self.root}: meta field 'n_records' is {meta.get('n_records')} but the "
-                f"chunks hold {n_done} records; pass overwrite=True to start again"
+                f"chunks hold {n_done} records; delete the folder (overwrite=True from Python) "
+                "to start again"
             )
         self.n_done = n_done
 
