@@ -38,7 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     sv = sub.add_parser("survey", help="survey a station with one policy; write a report")
     s = SurveyConfig
     sv.add_argument(
-        "--policy", default=s.policy, help="random, sweep, greedy, confirm, ppo, or a .zip"
+        "--policy",
+        default=s.policy,
+        help="random, sweep, greedy, confirm, infogain, infogain-standoff, ppo, a .zip, or "
+        "module:Class (your own planner)",
     )
     sv.add_argument("--station", default=s.station, help="shipped name, JSON path or 'random'")
     sv.add_argument("--seed", type=int, default=s.seed)

@@ -141,3 +141,47 @@ def test_a_policy_for_other_spaces_says_which_space_differs():
     fewer = gym.spaces.Dict({"a": box})
     with pytest.raises(ValueError, match=r"observation keys \['a', 'b'\].*missing \['b'\]"):
         check_spaces("p", obs, gym.spaces.Discrete(8), fewer, gym.spaces.Discrete(8))
+
+
+PLANNER_MODULE = '''
+import numpy as np
+from agents.policies import ViewpointPlanner
+
+
+class Nearest(ViewpointPlanner):
+    """The unvisited viewpoint nearest in joint space to the arm."""
+
+    name = "nearest"
+
+    def __init__(self, weight=1.0):
+        super().__init__()
+        self.weight = weight
+
+    def choose(self, obs, visited):
+        distance = np.abs(self.geometry.qpos - np.asarray(obs["qpos"])).max(axis=1)
+        return int(np.argmin(np.where(visited, np.inf, distance)))
+
+
+class NotAPolicy:
+    def act(self, obs):
+        return 0
+'''
+
+
+def test_your_own_planner_by_entry_point(default_env, tmp_path, monkeypatch):
+    (tmp_path / "my_planners.py").write_text(PLANNER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    policy = make_policy("my_planners:Nearest", weight=2.0)
+    assert policy.weight == 2.0
+    record = run_episode(default_env, policy, seed=3)
+    assert record.policy == "nearest" and 1 <= record.scans <= BUDGET
+    views = [s.viewpoint for s in record.steps]
+    assert len(set(views)) == len(views)
+    with pytest.raises(ValueError, match="cannot import module 'no_such_module'.*PYTHONPATH"):
+        make_policy("no_such_module:Planner")
+    with pytest.raises(ValueError, match="module 'my_planners' has no class 'Farthest'"):
+        make_policy("my_planners:Farthest")
+    with pytest.raises(ValueError, match="a NotAPolicy has no reset, observe"):
+        make_policy("my_planners:NotAPolicy")
+    with pytest.raises(ValueError, match="or 'module:Class' for your own"):
+        make_policy("nearest")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import importlib
 import os
 from pathlib import Path
 
@@ -28,26 +29,61 @@ LEARNED = ("ppo",)
 
 def make_policy(name: str, **kwargs) -> Policy:
     """A policy by name: a scripted planner (:data:`SCRIPTED`), ``"ppo"`` (the shipped
-    policy) or a path to an SB3 model ``.zip`` saved by ``python -m agents train``.
+    policy), a path to an SB3 model ``.zip`` saved by ``python -m agents train``, or your own
+    planner as ``"module:attribute"`` (an importable module and a class or factory in it,
+    called with ``kwargs``; Gymnasium's entry-point spelling).
 
     Raises
     ------
     ValueError
-        For a name that is none of these (the message lists the known names).
+        For a name that is none of these (the message lists the known names), and for an
+        entry point that cannot be imported or does not give a :class:`Policy`.
     """
     if name in SCRIPTED:
         return SCRIPTED[name](**kwargs)
+    if ":" in name and not _is_path(name):
+        return _from_entry_point(name, **kwargs)
     if name not in LEARNED and not _is_path(name):
         known = [*SCRIPTED, *LEARNED]
         close = difflib.get_close_matches(name, known, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ValueError(
-            f"unknown policy {name!r}{hint}: known policies are {', '.join(known)}, or the path "
-            "of a model .zip saved by 'python -m agents train'"
+            f"unknown policy {name!r}{hint}: known policies are {', '.join(known)}, the path "
+            "of a model .zip saved by 'python -m agents train', or 'module:Class' for your own"
         )
     from agents.rl_policy import SB3Policy  # torch is imported only when needed
 
     return SB3Policy.load(name, **kwargs)
+
+
+_POLICY_METHODS = ("reset", "act", "observe")
+"""What an entry point's object must have (:class:`agents.policies.base.Policy`)."""
+
+
+def _from_entry_point(spec: str, **kwargs) -> Policy:
+    """The policy ``module:attribute`` makes (``attribute(**kwargs)``), checked."""
+    module_name, _, attribute = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise ValueError(
+            f"policy {spec!r}: cannot import module {module_name!r} ({error}); is its folder on "
+            "PYTHONPATH?"
+        ) from None
+    factory = getattr(module, attribute, None)
+    if not callable(factory):
+        raise ValueError(f"policy {spec!r}: module {module_name!r} has no class {attribute!r}")
+    policy = factory(**kwargs)
+    missing = [m for m in _POLICY_METHODS if not callable(getattr(policy, m, None))]
+    if missing:
+        raise ValueError(
+            f"policy {spec!r}: a {type(policy).__name__} has no {', '.join(missing)}; a policy "
+            "needs reset(env, seed), act(obs) and observe(obs, info) (agents.policies.Policy; "
+            "agents.policies.ViewpointPlanner gives them, subclasses write choose)"
+        )
+    if not isinstance(getattr(policy, "name", None), str):
+        policy.name = spec  # what surveys and reports call it
+    return policy
 
 
 def _is_path(name: str) -> bool:
