@@ -26,9 +26,10 @@ import torch
 from detector.dataset import Dataset
 from detector.evaluate import zscore_confidence
 from detector.metrics import binary_report, threshold_mean_std, threshold_percentile
-from detector.model import LABELS, PointNetConfig
+from detector.model import PointNetConfig
 from experiments.thesis.simple_objects import SimpleObjectsConfig, generate_simple_objects
 from experiments.thesis.training import (
+    confidence_stats,
     fit_pointnet,
     original_config,
     predict_pointnet,
@@ -129,15 +130,7 @@ def reproduce(
     is_damaged = np.concatenate([np.zeros(len(test_clouds), bool), np.ones(len(damaged), bool)])
 
     model, clouds, labels = classifiers["random"]
-    train_probs, _ = predict_pointnet(model, clouds, normalize=config.normalize)
-    confidence = train_probs.max(1)
-    stats = {
-        name: {
-            "mean": float(confidence[labels == k].mean()),
-            "std": float(confidence[labels == k].std()),
-        }
-        for k, name in enumerate(LABELS)
-    }
+    stats = confidence_stats(model, clouds, labels, normalize=config.normalize)
     probs, _ = predict_pointnet(model, eval_clouds, normalize=config.normalize)
     z = zscore_confidence(probs.max(1), probs.argmax(1), stats)
     results["ch5.1"] = binary_report(z, is_damaged, 1.0).to_dict()

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from detector.chamfer import chamfer_distance
+from detector.dataset import LABELS
 from detector.model import PointNet, PointNetConfig, normalize_clouds
 from detector.scoring import canonical_resample
 from detector.train import resample_batch
@@ -111,3 +112,18 @@ def predict_pointnet(
         else:
             chamfer.append(chamfer_distance(normalized, out.reconstruction).numpy())
     return np.concatenate(probs), np.concatenate(chamfer)
+
+
+def confidence_stats(
+    model: PointNet, clouds: list[np.ndarray], labels: np.ndarray, normalize: bool = False
+) -> dict:
+    """Per class name, the mean and std of the top confidence on ``clouds`` of ``labels``: the
+    statistics the Ch. 5.1 Z-score reads (``detector.evaluate.zscore_confidence``)."""
+    confidence = predict_pointnet(model, clouds, normalize=normalize)[0].max(1)
+    return {
+        name: {
+            "mean": float(confidence[labels == k].mean()),
+            "std": float(confidence[labels == k].std()),
+        }
+        for k, name in enumerate(LABELS)
+    }

@@ -36,7 +36,7 @@ from detector.metrics import auroc
 from detector.model import PointNet, PointNetConfig
 from experiments.thesis.probes import make_clouds, paired_slice
 from experiments.thesis.simple_objects import THESIS_DAMAGE_DEPTH_FRACTION
-from experiments.thesis.training import fit_pointnet, predict_pointnet
+from experiments.thesis.training import confidence_stats, fit_pointnet, predict_pointnet
 
 SCALES = (1.1, 1.25, 1.5)
 """Factors of the ``normal-x{s}`` rows."""
@@ -45,18 +45,6 @@ SCALES = (1.1, 1.25, 1.5)
 def rms_radius(cloud: np.ndarray) -> float:
     """RMS distance (m) of a cloud's points from the object's centre (the origin)."""
     return float(np.sqrt(np.mean(np.sum(np.square(cloud, dtype=np.float64), axis=1))))
-
-
-def confidence_stats(model: PointNet, clouds: list[np.ndarray], labels: np.ndarray) -> dict:
-    """Per class, the mean and std of the top confidence on ``clouds`` (the Ch. 5.1 stats)."""
-    confidence = predict_pointnet(model, clouds)[0].max(1)
-    return {
-        name: {
-            "mean": float(confidence[labels == k].mean()),
-            "std": float(confidence[labels == k].std()),
-        }
-        for k, name in enumerate(LABELS)
-    }
 
 
 def zscores(model: PointNet, clouds: list[np.ndarray], stats: dict) -> tuple[np.ndarray, dict]:
