@@ -301,10 +301,8 @@ def _markdown(result: dict, title: str) -> str:
 
 
 def _size_markdown(default: dict, result: dict) -> list[str]:
-    """The segment-size paragraph (empty for results written before it)."""
-    size = result.get("segment_size")
-    if size is None:
-        return []
+    """The segment-size paragraph."""
+    size = result["segment_size"]
     line = (
         f"Segment size: damaged clouds have a median of {size['median_points_damaged']:,.0f} "
         f"points, normal ones {size['median_points_normal']:,.0f}; the point count alone ranks "

@@ -179,13 +179,7 @@ def _accuracies(probs: np.ndarray, labels: np.ndarray, is_damaged: np.ndarray) -
 
 
 def _classification(report: dict) -> str:
-    """The table's classification cell: all (normal / damaged); '-' in older results."""
-    if "classification_accuracy_normal" not in report:
-        return (
-            f"{report['classification_accuracy']:.1%}"
-            if "classification_accuracy" in report
-            else "-"
-        )
+    """The table's classification cell: all (normal / damaged)."""
     return (
         f"{report['classification_accuracy']:.1%} ({report['classification_accuracy_normal']:.1%}"
         f" / {report['classification_accuracy_damaged']:.1%})"
