@@ -11,7 +11,7 @@ from detector.dataset import LABELS, Dataset
 from detector.model import PointNet
 from experiments.thesis import zscore_probes
 from experiments.thesis.__main__ import main
-from experiments.thesis.probes import paired_slice
+from experiments.thesis.probes import PAIRED_DAMAGE, paired_slices
 from experiments.thesis.reproduce import NOTES_HEADING, ThesisConfig, reproduce
 from experiments.thesis.simple_objects import (
     STYLES,
@@ -188,25 +188,21 @@ def test_models_see_the_thesis_coordinates():
 
 
 def test_paired_slices_differ_only_by_the_displacement():
-    """Every paired mode places the same samples: the nominal clouds are identical, the inward
-    pits lie inside the object, the raised surface outside with pits back to nominal, and the
-    inflated surface outside everywhere."""
+    """Every displacement places the same samples: the inward pits lie inside the object, the
+    raised surface outside with pits back to nominal, the inflated surface outside everywhere;
+    and the pair is the same whichever displacement is read."""
     shape, size = "cube", so.SIMPLE_SIZES["cube"]
-    pairs = {
-        d: paired_slice(shape, np.random.default_rng(3), 256, damage=d)
-        for d in ("inward", "raised", "inflated")
-    }
-    nominal = pairs["inward"][0]
-    assert all(np.array_equal(p[0], nominal) for p in pairs.values())
+    nominal, moved = paired_slices(shape, np.random.default_rng(3), 256)
+    assert set(moved) == set(PAIRED_DAMAGE)
     assert np.abs(signed_distance(shape, size, nominal)).max() < 2e-3
-    inward = signed_distance(shape, size, pairs["inward"][1])
-    raised = signed_distance(shape, size, pairs["raised"][1])
-    inflated = signed_distance(shape, size, pairs["inflated"][1])
+    inward = signed_distance(shape, size, moved["inward"])
+    raised = signed_distance(shape, size, moved["raised"])
+    inflated = signed_distance(shape, size, moved["inflated"])
     assert inward.max() < 2e-3 and inward.min() < -0.01
     assert raised.min() > -2e-3 and raised.max() > 0.01
     assert inflated.min() > 0.01 and np.all(inflated >= raised - 2e-3)
-    with pytest.raises(ValueError, match="damage 'outward'.*allowed"):
-        paired_slice(shape, np.random.default_rng(3), 256, damage="outward")
+    again, moved_again = paired_slices(shape, np.random.default_rng(3), 256)
+    assert np.array_equal(again, nominal) and np.array_equal(moved_again["raised"], moved["raised"])
 
 
 def test_zscore_probes_print_every_set(capsys):

@@ -9,7 +9,7 @@ normal (above 0.5: damaged clouds reconstruct worse, the thesis's direction):
 * ``paired``: the same slice of the same sampled points, nominal vs displaced by the damage, so
   only the damage differs (no slice size, point count or sampling difference is left);
 * ``paired-raised``: as ``paired`` with the thesis's node group read literally (offset
-  outward, see :func:`paired_slice`);
+  outward, see :func:`paired_slices`);
 * ``bn-train``: the reproduction's sets scored with batch norm in training mode.
 
 It also prints the two directions of the Chamfer score on the normal test set
@@ -52,20 +52,20 @@ def make_clouds(style: str, per_object: int, seed: int, n_points: int) -> list[n
 
 
 PAIRED_DAMAGE: tuple[str, ...] = ("inward", "raised", "inflated")
-"""How :func:`paired_slice` displaces the nominal surface."""
+"""How :func:`paired_slices` displaces the nominal surface."""
 
 
-def paired_slice(
+def paired_slices(
     shape: str,
     rng: np.random.Generator,
     n_points: int,
     depth: float = THESIS_DAMAGE_DEPTH_FRACTION,
-    damage: str = "inward",
-) -> tuple[np.ndarray, np.ndarray]:
-    """One random slice showing damage, as (nominal, damaged) clouds of the same samples.
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One random slice showing damage: its nominal cloud and, by :data:`PAIRED_DAMAGE`
+    name, the same samples on each displaced surface.
 
     The surface samples are drawn once (face and barycentric coordinates on the subdivided
-    mesh) and placed on the nominal and on the displaced vertices. ``damage``:
+    mesh) and placed on the nominal and on the displaced vertices:
 
     * ``"inward"``: :mod:`inspect_env.damage`'s pits, dug inward from the nominal surface;
     * ``"raised"``: the thesis's node group read literally: the offset ``ramp x normal`` is
@@ -74,26 +74,28 @@ def paired_slice(
     * ``"inflated"``: the raised surface without its pits (every vertex moved out by the
       crater's depth scale), which isolates the size change.
     """
-    if damage not in PAIRED_DAMAGE:
-        raise ValueError(f"paired_slice: damage {damage!r}; allowed: {PAIRED_DAMAGE}")
     mesh = primitive_mesh(shape, SIMPLE_SIZES[shape], edge=0.5)
     damaged, crater = damage_whole_object(mesh, rng, DamageConfig(), max_depth_fraction=depth)
     assert damaged.nominal_vertices is not None  # damage_mesh always records them
     assert damaged.vertex_normals is not None
     faces = damaged.mesh.faces
-    vertices = {
+    displaced = {
         "inward": damaged.mesh.vertices,
         "raised": thesis_raised_vertices(damaged, crater),
         "inflated": damaged.nominal_vertices + crater.depth_scale * damaged.vertex_normals,
-    }[damage]
+    }
     nominal_mesh = trimesh.Trimesh(damaged.nominal_vertices, faces, process=False)
     nominal, face, bary = sample_surface(nominal_mesh, DENSE_POINTS, rng)
-    moved = np.einsum("nk,nkd->nd", bary, vertices[faces[face]])
     displacement = np.einsum("nk,nk->n", bary, damaged.vertex_displacement[faces[face]])
     on_damage = displacement > DAMAGE_POINT_FRACTION * displacement.max()
     keep = random_slice(nominal, rng, n_points, on_damage)
     chosen = keep[rng.choice(len(keep), n_points, replace=len(keep) < n_points)]
-    return nominal[chosen].astype(np.float32), moved[chosen].astype(np.float32)
+    corners = faces[face[chosen]]
+    moved = {
+        name: np.einsum("nk,nkd->nd", bary[chosen], vertices[corners]).astype(np.float32)
+        for name, vertices in displaced.items()
+    }
+    return nominal[chosen].astype(np.float32), moved
 
 
 def direction(
@@ -136,14 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     k, norm = args.test_per_object, args.normalize
     normal, damaged = make_clouds("random", k, 1, 2048), make_clouds("damaged", k, 2, 2048)
     pairs = [
-        paired_slice(LABELS[i % 4], np.random.default_rng([7, i]), 2048, args.depth)
+        paired_slices(LABELS[i % 4], np.random.default_rng([7, i]), 2048, args.depth)
         for i in range(4 * k)
     ]
-    nominal, displaced = [p[0] for p in pairs], [p[1] for p in pairs]
-    raised = [
-        paired_slice(LABELS[i % 4], np.random.default_rng([7, i]), 2048, args.depth, "raised")[1]
-        for i in range(4 * k)
-    ]
+    nominal = [p[0] for p in pairs]
+    displaced, raised = [p[1]["inward"] for p in pairs], [p[1]["raised"] for p in pairs]
 
     def report(epoch: int, model: PointNet) -> None:
         if epoch not in args.report:

@@ -34,7 +34,7 @@ from detector.dataset import LABELS
 from detector.evaluate import zscore_confidence
 from detector.metrics import auroc
 from detector.model import PointNet, PointNetConfig
-from experiments.thesis.probes import make_clouds, paired_slice
+from experiments.thesis.probes import PAIRED_DAMAGE, make_clouds, paired_slices
 from experiments.thesis.simple_objects import THESIS_DAMAGE_DEPTH_FRACTION
 from experiments.thesis.training import confidence_stats, fit_pointnet, predict_pointnet
 
@@ -69,22 +69,15 @@ def test_sets(per_object: int, depth: float) -> dict[str, tuple[list[np.ndarray]
         "normal": (normal, "normal"),
         "damaged": (make_clouds("damaged", per_object, 2, 2048), "normal"),
     }
-    pairs = {
-        damage: [
-            paired_slice(LABELS[i % 4], np.random.default_rng([7, i]), 2048, depth, damage)
-            for i in range(n)
-        ]
-        for damage in ("inward", "raised", "inflated")
-    }
-    nominal = [p[0] for p in pairs["inward"]]
+    pairs = [
+        paired_slices(LABELS[i % 4], np.random.default_rng([7, i]), 2048, depth) for i in range(n)
+    ]
+    nominal = [p[0] for p in pairs]
     sets["paired-nominal"] = (nominal, "paired-nominal")
-    for damage, clouds in pairs.items():
-        sets[f"paired-{damage}"] = ([p[1] for p in clouds], "paired-nominal")
+    for damage in PAIRED_DAMAGE:
+        sets[f"paired-{damage}"] = ([p[1][damage] for p in pairs], "paired-nominal")
     sets["paired-raised-rescaled"] = (
-        [
-            raised * (rms_radius(ref) / rms_radius(raised))
-            for ref, (_, raised) in zip(nominal, pairs["raised"], strict=True)
-        ],
+        [moved["raised"] * (rms_radius(ref) / rms_radius(moved["raised"])) for ref, moved in pairs],
         "paired-nominal",
     )
     for s in SCALES:
