@@ -225,7 +225,7 @@ def test_zscore_probes_print_every_set(capsys):
 
 
 def test_rescaled_raised_clouds_keep_the_nominal_size():
-    sets = zscore_probes.test_sets(1, so.THESIS_DAMAGE_DEPTH_FRACTION)
+    sets = zscore_probes.probe_sets(1, so.THESIS_DAMAGE_DEPTH_FRACTION)
     nominal, rescaled = sets["paired-nominal"][0], sets["paired-raised-rescaled"][0]
     for a, b in zip(nominal, rescaled, strict=True):
         assert zscore_probes.rms_radius(b) == pytest.approx(zscore_probes.rms_radius(a), rel=1e-5)

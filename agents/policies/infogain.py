@@ -126,8 +126,6 @@ class InfoGainPolicy(GreedyPolicy):
         self._env: Any = None
         self._trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
         self._views = np.zeros((0, 0))
-        self._distance = np.zeros((0, 0))
-        self._cosine = np.zeros((0, 0))
 
     def reset(
         self, env: gym.Env, seed: int | None = None, geometry: Geometry | None = None
@@ -143,9 +141,7 @@ class InfoGainPolicy(GreedyPolicy):
         self._prepare_views()
 
     def _prepare_views(self) -> None:
-        """Range and incidence cosine of every (viewpoint, surface sample)
-        (:attr:`Geometry.view_rays`), then :meth:`view_resolution`: fixed for the episode."""
-        self._distance, self._cosine = self._geom.view_rays
+        """:meth:`view_resolution` of the layout's geometry, fixed for the episode."""
         self._views = self.view_resolution()
 
     # --- resolution -----------------------------------------------------------------------
@@ -159,7 +155,8 @@ class InfoGainPolicy(GreedyPolicy):
         seen = self._geom.visibility.astype(float)
         if self.resolution == "standoff":
             return seen * self.quality()[:, None]
-        density = (self.resolve_standoff / self._distance) ** self.power * self._cosine
+        distance, cosine = self._geom.view_rays  # computed once per geometry
+        density = (self.resolve_standoff / distance) ** self.power * cosine
         return seen * np.minimum(1.0, density)
 
     def add_view(self, resolved: np.ndarray, k: int | np.ndarray) -> np.ndarray:
@@ -213,7 +210,7 @@ class InfoGainPolicy(GreedyPolicy):
         resolution, with the incidence's cosine for ``"standoff"`` (``"density"`` has it)."""
         if self.resolution == "density":
             return self._views[:, near].mean(axis=1)
-        seen = self._geom.visibility[:, near] * self._cosine[:, near]
+        seen = self._geom.visibility[:, near] * self._geom.view_rays[1][:, near]
         return self.quality() * seen.mean(axis=1)
 
     def utility(

@@ -60,7 +60,7 @@ def zscores(model: PointNet, clouds: list[np.ndarray], stats: dict) -> tuple[np.
     return z, figures
 
 
-def test_sets(per_object: int, depth: float) -> dict[str, tuple[list[np.ndarray], str]]:
+def probe_sets(per_object: int, depth: float) -> dict[str, tuple[list[np.ndarray], str]]:
     """The probe's sets (module docstring), each with the name of the set it is compared with;
     cloud ``i`` of every set is shape ``i % 4``."""
     n = 4 * per_object
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         "| set | compared with | Z-score AUROC | accuracy | mean confidence | median radius (m) |"
     )
     print("| --- | --- | --- | --- | --- | --- |")
-    for line in report(model, stats, test_sets(args.test_per_object, args.depth)):
+    for line in report(model, stats, probe_sets(args.test_per_object, args.depth)):
         print(line)
     return 0
 
