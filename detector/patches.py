@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 
 DISC_SCALE = math.sqrt(2.0)
@@ -70,22 +71,39 @@ def farthest_point_sample(points: torch.Tensor, count: int, valid: torch.Tensor)
     """Indices (B, count) of farthest-point samples, starting from the first valid point.
 
     ``valid`` (B, N) masks padding; a cloud with fewer valid points than ``count`` repeats.
+    The loop runs in numpy on the host (any device's points): its 48 steps are a few small
+    operations each, 2-4x faster there than as torch operations.
     """
-    b, n, _ = points.shape
-    chosen = torch.zeros(b, count, dtype=torch.long, device=points.device)
-    distance = torch.where(valid, torch.inf, -torch.inf).to(points.dtype)
-    current = valid.to(torch.int8).argmax(dim=1)
-    rows = torch.arange(b, device=points.device)
-    x, y, z = points.permute(2, 0, 1).contiguous()  # coordinate planes: 3x faster than (B, N, 3)
+    xyz = points.detach().cpu().numpy()
+    b = len(xyz)
+    chosen = np.zeros((b, count), dtype=np.int64)
+    distance = np.where(valid.cpu().numpy(), np.inf, -np.inf).astype(xyz.dtype)
+    current = distance.argmax(axis=1)  # the first valid point
+    rows = np.arange(b)
+    x, y, z = np.ascontiguousarray(xyz.transpose(2, 0, 1))  # coordinate planes
+    step, term = np.empty_like(x), np.empty_like(x)
     for i in range(count):  # padding stays at -inf: min(-inf, d) = -inf
         chosen[:, i] = current
-        seed = points[rows, current]
-        step = (x - seed[:, 0:1]).square_()
-        step += (y - seed[:, 1:2]).square_()
-        step += (z - seed[:, 2:3]).square_()
-        torch.minimum(distance, step, out=distance)
-        current = distance.argmax(dim=1)
-    return chosen
+        seed = xyz[rows, current]
+        np.square(np.subtract(x, seed[:, 0:1], out=step), out=step)
+        step += np.square(np.subtract(y, seed[:, 1:2], out=term), out=term)
+        step += np.square(np.subtract(z, seed[:, 2:3], out=term), out=term)
+        np.minimum(distance, step, out=distance)
+        current = distance.argmax(axis=1)
+    return torch.from_numpy(chosen).to(points.device)
+
+
+def nearest_members(distance: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (..., k) of the ``k`` smallest of ``distance`` (..., N) along its last axis,
+    nearest first, equal distances in index order (``torch.topk`` leaves their order open).
+
+    ``np.argpartition`` on the host, then a sort of the ``k``: twice ``torch.topk``'s speed
+    for 48 patches of 64 among 1,024 points.
+    """
+    values = distance.detach().cpu().numpy()
+    picked = np.sort(np.argpartition(values, k - 1, axis=-1)[..., :k], axis=-1)
+    order = np.argsort(np.take_along_axis(values, picked, axis=-1), axis=-1, kind="stable")
+    return torch.from_numpy(np.take_along_axis(picked, order, axis=-1)).to(distance.device)
 
 
 def extract_patches(
@@ -100,7 +118,7 @@ def extract_patches(
     rows = torch.arange(b, device=points.device)[:, None]
     seeds = points[rows, centers_idx]  # (B, P, 3)
     distance = exact_distances(seeds, points).masked_fill_(~valid[:, None, :], torch.inf)
-    members = distance.topk(k, dim=-1, largest=False).indices  # (B, P, K)
+    members = nearest_members(distance, k)  # (B, P, K)
     neighbours = points[rows[..., None], members]  # (B, P, K, 3)
     center = neighbours.mean(dim=2)
     offsets = neighbours - center[:, :, None]

@@ -14,7 +14,12 @@ from detector.evaluate import evaluate, segment_size_report, write_report
 from detector.metrics import auroc, matched_auroc, threshold_at_fpr, tpr_at_fpr
 from detector.model import PointNetConfig
 from detector.patch_model import PatchAEConfig, surface_height
-from detector.patches import PatchConfig, extract_patches
+from detector.patches import (
+    PatchConfig,
+    extract_patches,
+    farthest_point_sample,
+    nearest_members,
+)
 from detector.scoring import (
     Detector,
     DetectorNet,
@@ -572,6 +577,31 @@ def test_patch_members_are_the_exact_nearest_neighbours_far_from_the_sensor():
     d2 = ((p64[seeds][:, None] - p64[None]) ** 2).sum(-1)
     expected = np.sort(np.argsort(d2, axis=1, kind="stable")[:, :32], axis=1)
     np.testing.assert_array_equal(np.sort(patches.members[0].numpy(), axis=1), expected)
+
+
+def test_farthest_point_sample_takes_the_farthest_point_each_time_and_skips_padding():
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(2, 200, 3)).astype(np.float32)
+    valid = np.ones((2, 200), dtype=bool)
+    valid[1, :5] = valid[1, 150:] = False  # padding before and after the second cloud
+    chosen = farthest_point_sample(torch.from_numpy(points), 12, torch.from_numpy(valid))
+    for cloud, mask, picks in zip(points.astype(np.float64), valid, chosen.numpy(), strict=True):
+        expected = [int(np.flatnonzero(mask)[0])]
+        gap = np.where(mask, np.inf, -np.inf)
+        for _ in range(11):
+            gap = np.minimum(gap, ((cloud - cloud[expected[-1]]) ** 2).sum(axis=1))
+            expected.append(int(gap.argmax()))
+        assert picks.tolist() == expected
+        assert mask[picks].all()
+
+
+def test_nearest_members_are_the_k_smallest_nearest_first_ties_in_index_order():
+    distance = torch.tensor([[[5.0, 1.0, 3.0, 1.0, 0.5, 9.0, 3.0]]])
+    assert nearest_members(distance, 4).tolist() == [[[4, 1, 3, 2]]]
+    rng = np.random.default_rng(4)
+    values = torch.from_numpy(rng.random((3, 5, 300), dtype=np.float32))
+    expected = values.topk(20, dim=-1, largest=False).indices  # no ties among random floats
+    assert torch.equal(nearest_members(values, 20), expected)
 
 
 def test_bench_prints_every_row_and_the_descriptor_cost():
