@@ -14,6 +14,9 @@ looks like a flat panel. These descriptors keep the metres:
   ``l0 / (l0 + l1 + l2)`` (0 on a plane) in quantiles, the share of points on planar patches,
   and the metric curvature ``|n_i - n_j| / |p_i - p_j|`` (1/m) between neighbouring normals in
   quantiles;
+* **field-of-view cuts**: how much of each of the cloud's four angular sides is the edge of
+  the sensor's raster rather than of the surface (:func:`field_of_view_cuts`): a face that
+  fills the view has no outline of its own to tell a square from a disc;
 * **normals**: the eigenvalues of the normals' orientation tensor ``mean(n n^T)`` (one face:
   ``(1, 0, 0)``; a cylinder's normals span a plane: ``(a, b, 0)``), and the shares of the
   three largest groups of parallel normals with the angles between their directions (a
@@ -25,6 +28,7 @@ sorting it lexicographically and taking evenly spaced points.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -65,6 +69,7 @@ NAMES: tuple[str, ...] = (
     "face_long",
     "face_short",
     *(f"taper_{i}" for i in range(4)),
+    *(f"fov_cut_{i}" for i in range(4)),
 )
 """Names of the descriptor vector's entries, in order."""
 
@@ -134,8 +139,10 @@ def descriptors(points: np.ndarray, config: DescriptorConfig | None = None) -> n
         Naming ``points`` when it has the wrong shape or dtype, too few points, or NaN/inf.
     """
     config = config or DescriptorConfig()
-    p = _prepared(points, config)
-    return _descriptors_of_equal_size(p[None], np.array([len(points)]), config)[0]
+    cloud = _checked(points)
+    p = _subsampled(cloud, config)
+    cuts = field_of_view_cuts(cloud)[None]
+    return _descriptors_of_equal_size(p[None], np.array([len(cloud)]), cuts, config)[0]
 
 
 _GROUP = 64
@@ -151,12 +158,14 @@ def descriptors_batch(
     together, a row each: the same values as one at a time, with 1.7x less CPU time.
     """
     config = config or DescriptorConfig()
-    subsampled = []
+    checked = []
     for i, cloud in enumerate(clouds):
         try:
-            subsampled.append(_prepared(cloud, config))
+            checked.append(_checked(cloud))
         except ValueError as e:
             raise ValueError(f"cloud {i}: {e}") from e
+    subsampled = [_subsampled(cloud, config) for cloud in checked]
+    cuts = np.stack([field_of_view_cuts(cloud) for cloud in checked])
     out = np.zeros((len(clouds), N_DESCRIPTORS), np.float32)
     sizes = np.array([len(p) for p in subsampled])
     lengths = np.array([len(c) for c in clouds])
@@ -165,15 +174,15 @@ def descriptors_batch(
         for start in range(0, len(rows), _GROUP):
             block = rows[start : start + _GROUP]
             stacked = np.stack([subsampled[i] for i in block])
-            out[block] = _descriptors_of_equal_size(stacked, lengths[block], config)
+            out[block] = _descriptors_of_equal_size(stacked, lengths[block], cuts[block], config)
     return out
 
 
 def _descriptors_of_equal_size(
-    p: np.ndarray, lengths: np.ndarray, config: DescriptorConfig
+    p: np.ndarray, lengths: np.ndarray, cuts: np.ndarray, config: DescriptorConfig
 ) -> np.ndarray:
     """(B, N_DESCRIPTORS) float32 of subsampled clouds ``p`` (B, N, 3; float64) that had
-    ``lengths`` points before subsampling."""
+    ``lengths`` points and :func:`field_of_view_cuts` ``cuts`` (B, 4) before subsampling."""
     b, n, _ = p.shape
     centre = p.mean(axis=1)
     centred = p - centre[:, None]
@@ -220,15 +229,48 @@ def _descriptors_of_equal_size(
             np.stack([_outline(xy)[:1] for xy in local[:, :, :2]]),
             np.stack(outlines),
             _taper(local),
+            cuts,
         ],
         axis=1,
     )
     return out.astype(np.float32)
 
 
-def _prepared(points: np.ndarray, config: DescriptorConfig) -> np.ndarray:
-    """The checked cloud, subsampled to at most ``config.max_points``, in float64."""
-    return subsample(_checked(points), config.max_points).astype(np.float64)
+def _subsampled(cloud: np.ndarray, config: DescriptorConfig) -> np.ndarray:
+    """A checked cloud subsampled to at most ``config.max_points``, in float64."""
+    return subsample(cloud, config.max_points).astype(np.float64)
+
+
+FOV_CUT_TOLERANCE = 0.75
+"""Returns within this many mean angular spacings of a side's extreme angle lie on it."""
+
+
+def field_of_view_cuts(points: np.ndarray) -> np.ndarray:
+    """(4,) how much of each angular side of a cloud is cut by the field of view, largest first.
+
+    ``points`` (N, 3) are in the sensor frame, +z the boresight (the LiDAR's frame and the
+    detector's): a return's azimuth is ``atan2(x, z)`` and its elevation
+    ``atan2(y, hypot(x, z))``, and the raster's edges are lines of constant azimuth or
+    elevation. Where the field of view cuts a surface, a whole raster column or row of returns
+    sits at the cloud's extreme angle on that side; where the surface ends by itself, a point
+    or a corner does. For each side (lowest and highest azimuth, lowest and highest elevation)
+    this is the span, across the side, of the returns within :data:`FOV_CUT_TOLERANCE` mean
+    angular spacings of its extreme, over the cloud's whole span that way: 1 when the side is
+    the raster's edge from end to end; a disc within the view gives about 0.18 on every side
+    (its outline's chord within the tolerance), an edge slanted across the raster less.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    angles = np.column_stack(
+        [np.arctan2(p[:, 0], p[:, 2]), np.arctan2(p[:, 1], np.hypot(p[:, 0], p[:, 2]))]
+    )
+    span = np.ptp(angles, axis=0)
+    spacing = math.sqrt(max(float(span.prod()), 1e-18) / len(p))  # as if filling its box
+    cuts = np.zeros(4)
+    for side, (along, across, sign) in enumerate(((0, 1, 1), (0, 1, -1), (1, 0, 1), (1, 0, -1))):
+        angle = sign * angles[:, along]
+        edge = angles[angle >= angle.max() - FOV_CUT_TOLERANCE * spacing, across]
+        cuts[side] = np.ptp(edge) / span[across] if span[across] > 0 else 0.0
+    return -np.sort(-cuts)
 
 
 def _checked(points: np.ndarray) -> np.ndarray:

@@ -19,6 +19,9 @@ from detector.descriptors import N_DESCRIPTORS, DescriptorConfig
 from detector.patch_model import TupleFields, mlp
 from detector.validation import check_bool, check_int
 
+DESCRIPTORS_BEFORE_FOV_CUTS = 46
+"""The descriptors a head read when its config did not say (the set before ``fov_cut_*``)."""
+
 
 @dataclass(frozen=True)
 class ShapeHeadConfig(TupleFields):
@@ -32,6 +35,9 @@ class ShapeHeadConfig(TupleFields):
     """Width of that feature (the classifier's ``feature_dim``); ignored when not used."""
     n_classes: int = 4
     descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
+    n_descriptors: int = N_DESCRIPTORS
+    """How many descriptors the head reads: the first of :data:`detector.descriptors.NAMES`
+    (new descriptors are appended, so a head trained on fewer keeps its inputs)."""
 
     def __post_init__(self) -> None:
         if not self.widths or min(self.widths) < 1:
@@ -39,6 +45,12 @@ class ShapeHeadConfig(TupleFields):
         check_bool("ShapeHeadConfig", "use_global_feature", self.use_global_feature)
         check_int("ShapeHeadConfig", "global_dim", self.global_dim, 1)
         check_int("ShapeHeadConfig", "n_classes", self.n_classes, 2)
+        check_int("ShapeHeadConfig", "n_descriptors", self.n_descriptors, 1)
+        if self.n_descriptors > N_DESCRIPTORS:
+            raise ValueError(
+                f"ShapeHeadConfig.n_descriptors must be at most {N_DESCRIPTORS} (the "
+                f"descriptors there are), got {self.n_descriptors}"
+            )
         if not isinstance(self.descriptors, DescriptorConfig):
             raise ValueError(
                 "ShapeHeadConfig.descriptors must be a DescriptorConfig, "
@@ -47,7 +59,7 @@ class ShapeHeadConfig(TupleFields):
 
     @property
     def n_inputs(self) -> int:
-        return N_DESCRIPTORS + (self.global_dim if self.use_global_feature else 0)
+        return self.n_descriptors + (self.global_dim if self.use_global_feature else 0)
 
     def to_dict(self) -> dict:
         return {**super().to_dict(), "descriptors": asdict(self.descriptors)}
@@ -57,6 +69,7 @@ class ShapeHeadConfig(TupleFields):
         data = dict(data)
         data["descriptors"] = DescriptorConfig(**data.get("descriptors", {}))
         data["widths"] = tuple(data["widths"])
+        data.setdefault("n_descriptors", DESCRIPTORS_BEFORE_FOV_CUTS)  # a config without it
         return cls(**data)
 
 
@@ -89,11 +102,13 @@ class ShapeHead(nn.Module):
     def inputs(
         self, descriptors: torch.Tensor, global_feature: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """The head's input rows (B, n_inputs), before standardisation."""
+        """The head's input rows (B, n_inputs), before standardisation, from every descriptor
+        (B, N_DESCRIPTORS) of :func:`~detector.descriptors.descriptors_batch`."""
         if descriptors.ndim != 2 or descriptors.shape[1] != N_DESCRIPTORS:
             raise ValueError(
                 f"descriptors must have shape (B, {N_DESCRIPTORS}), got {tuple(descriptors.shape)}"
             )
+        descriptors = descriptors[:, : self.config.n_descriptors]
         if not self.config.use_global_feature:
             return descriptors
         if global_feature is None or global_feature.shape != (

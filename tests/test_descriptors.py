@@ -12,6 +12,7 @@ from detector.descriptors import (
     DescriptorConfig,
     descriptors,
     descriptors_batch,
+    field_of_view_cuts,
 )
 
 GOLDEN = Path(__file__).parent / "data" / "descriptors_golden.json"
@@ -168,3 +169,22 @@ def test_a_batch_of_mixed_sizes_gives_each_cloud_its_own_descriptors():
         np.testing.assert_allclose(row, descriptors(cloud), rtol=1e-6, atol=1e-9)
     with pytest.raises(ValueError, match="cloud 1: points contain NaN"):
         descriptors_batch([clouds[0], np.full((20, 3), np.nan, np.float32)])
+
+
+def _raster_on_plane(keep) -> np.ndarray:
+    """Returns of a 128 x 128, 40 degree raster on the plane z = 3 m, those ``keep`` (x, y)."""
+    from inspect_env.lidar import LidarConfig
+
+    rays = LidarConfig(rows=128, cols=128).ray_directions()
+    hits = rays * (3.0 / rays[:, 2:3])
+    return hits[keep(hits[:, 0], hits[:, 1])].astype(np.float32)
+
+
+def test_field_of_view_cuts_tell_the_raster_edge_from_the_surface_outline():
+    filling = field_of_view_cuts(_raster_on_plane(lambda x, y: np.ones_like(x, dtype=bool)))
+    np.testing.assert_allclose(filling, 1.0, atol=0.02)  # all four sides are the raster's edge
+    inside = field_of_view_cuts(_raster_on_plane(lambda x, y: x**2 + y**2 < 0.6**2))
+    assert inside.max() < 0.25  # a disc within the view: its own outline (about 0.18) all round
+    cut = field_of_view_cuts(_raster_on_plane(lambda x, y: (x - 0.8) ** 2 + y**2 < 0.6**2))
+    assert cut[0] > 0.6 and cut[1:].max() < 0.25  # the same disc at the right edge of the view
+    np.testing.assert_array_equal(cut, -np.sort(-cut))  # largest first

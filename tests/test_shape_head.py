@@ -169,3 +169,18 @@ def test_the_shipped_damage_networks_are_unchanged():
     a, b = shipped.score(cloud), stripped.score(cloud)
     np.testing.assert_array_equal(a.point_scores, b.point_scores)
     assert a.score == b.score
+
+
+def test_a_head_reads_the_descriptors_it_was_trained_on():
+    from detector.shape_head import DESCRIPTORS_BEFORE_FOV_CUTS
+
+    old = ShapeHeadConfig().to_dict()
+    del old["n_descriptors"]  # a config written before the field-of-view cuts
+    config = ShapeHeadConfig.from_dict(old)
+    assert config.n_descriptors == DESCRIPTORS_BEFORE_FOV_CUTS and config.n_inputs == 46
+    head = ShapeHead(config)
+    rows = torch.arange(2 * N_DESCRIPTORS, dtype=torch.float32).reshape(2, N_DESCRIPTORS)
+    torch.testing.assert_close(head.inputs(rows), rows[:, :46])
+    assert ShapeHeadConfig.from_dict(ShapeHeadConfig().to_dict()).n_inputs == N_DESCRIPTORS
+    with pytest.raises(ValueError, match="ShapeHeadConfig.n_descriptors must be at most"):
+        ShapeHeadConfig(n_descriptors=N_DESCRIPTORS + 1)
