@@ -16,7 +16,8 @@ looks like a flat panel. These descriptors keep the metres:
   quantiles;
 * **field-of-view cuts**: how much of each of the cloud's four angular sides is the edge of
   the sensor's raster rather than of the surface (:func:`field_of_view_cuts`): a face that
-  fills the view has no outline of its own to tell a square from a disc;
+  fills the view has no outline of its own to tell a square from a disc (they read the
+  LiDAR's sensor frame, +z the boresight; a cloud in another frame gets other sides);
 * **normals**: the eigenvalues of the normals' orientation tensor ``mean(n n^T)`` (one face:
   ``(1, 0, 0)``; a cylinder's normals span a plane: ``(a, b, 0)``), and the shares of the
   three largest groups of parallel normals with the angles between their directions (a

@@ -342,10 +342,12 @@ def _plots(s: dict, result: dict, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     matrix = np.array(result["classification"]["confusion_matrix"])
+    share = matrix / np.maximum(matrix.sum(axis=1, keepdims=True), 1)  # of each true class
     fig, ax = plt.subplots(figsize=(4.5, 4))
-    ax.imshow(matrix, cmap="Blues")
+    ax.imshow(share, cmap="Blues", vmin=0, vmax=1)
     for (i, j), value in np.ndenumerate(matrix):
-        ax.text(j, i, str(value), ha="center", va="center")
+        colour = "white" if share[i, j] > 0.5 else "black"
+        ax.text(j, i, str(value), ha="center", va="center", color=colour)
     ax.set(
         xticks=range(len(LABELS)),
         yticks=range(len(LABELS)),
@@ -353,7 +355,7 @@ def _plots(s: dict, result: dict, out: Path) -> None:
         yticklabels=LABELS,
         xlabel="predicted",
         ylabel="true",
-        title="Confusion matrix",
+        title="Confusion matrix (shade: share of the row)",
     )
     fig.tight_layout()
     fig.savefig(out / "confusion.png", dpi=120)
