@@ -119,13 +119,17 @@ def train(
     if progress:
         callbacks.append(TqdmProgress(config.timesteps, model.num_timesteps))
     if remaining > 0:
-        model.learn(
-            remaining,
-            callback=callbacks,
-            reset_num_timesteps=checkpoint is None,
-            progress_bar=False,
-            tb_log_name=config.algo,
-        )
+        with warnings.catch_warnings():
+            # the validation env is one DummyVecEnv beside SubprocVecEnv workers on purpose
+            # (one episode at a time needs no process); SB3 warns whenever the types differ
+            warnings.filterwarnings("ignore", message="Training and eval env are not of the same")
+            model.learn(
+                remaining,
+                callback=callbacks,
+                reset_num_timesteps=checkpoint is None,
+                progress_bar=False,
+                tb_log_name=config.algo,
+            )
     final = out / "final.zip"
     model.save(final)
     venv.close()

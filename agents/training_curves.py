@@ -42,7 +42,10 @@ def plot_curves(out: str | Path) -> Path:
     ax.set_xlabel("env steps")
     ax.set_ylabel("mean episode return")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if curves:
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, "no episode has finished yet", ha="center", transform=ax.transAxes)
     fig.tight_layout()
     path = Path(out) / "curves.png"
     fig.savefig(path, dpi=120)

@@ -32,7 +32,7 @@ import numpy as np
 from detector.constants import DAMAGE_TIERS, MIN_POINTS
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
 from detector.parallel import RayConfig, ordered_map, preflight
-from detector.validation import check_finite_fields
+from detector.validation import check_finite_fields, check_int
 from inspect_env.damage import DamageConfig
 from inspect_env.env.task import MIN_SITE_RETURNS
 from inspect_env.lidar import Lidar, LidarConfig, Scan
@@ -61,8 +61,8 @@ class CaptureConfig:
 
     def __post_init__(self) -> None:
         check_finite_fields(self)
-        if self.stations < 1 or self.scans_per_station < 1:
-            raise ValueError("CaptureConfig.stations and scans_per_station must be >= 1")
+        check_int("CaptureConfig", "stations", self.stations, 1)
+        check_int("CaptureConfig", "scans_per_station", self.scans_per_station, 1)
         unknown = [t for t in self.tiers if t not in DAMAGE_TIERS]
         if not self.tiers or unknown:
             raise ValueError(
@@ -72,10 +72,13 @@ class CaptureConfig:
             raise ValueError(f"CaptureConfig.n_sites must be 1 <= lo <= hi, got {self.n_sites}")
         for name in ("clean_fraction", "damage_view_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"CaptureConfig.{name} must be in [0, 1]")
+                raise ValueError(
+                    f"CaptureConfig.{name} must be in [0, 1], got {getattr(self, name)!r}"
+                )
         if self.min_points < MIN_POINTS or self.min_damage_points < 1:
             raise ValueError(
-                f"CaptureConfig.min_points must be >= {MIN_POINTS}, min_damage_points >= 1"
+                f"CaptureConfig.min_points must be >= {MIN_POINTS}, min_damage_points >= 1; got "
+                f"{self.min_points!r} and {self.min_damage_points!r}"
             )
 
     def to_json(self) -> dict:

@@ -288,3 +288,14 @@ def test_prior_scale_is_validated():
         TrainConfig(prior_scale=5.0, algo="dqn")
     with pytest.raises(ValueError, match="prior_scale and bc_planner exclude each other"):
         TrainConfig(prior_scale=5.0, bc_planner="greedy")
+
+
+def test_curves_of_a_run_with_no_finished_episode_say_so_without_warnings(tmp_path):
+    import warnings
+
+    from agents.training_curves import plot_curves
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # matplotlib warned of an empty legend
+        path = plot_curves(tmp_path)
+    assert path.stat().st_size > 0

@@ -54,3 +54,9 @@ def test_capture_config_errors_name_the_field():
         CaptureConfig(tiers=("brutal",))
     with pytest.raises(ValueError, match="n_sites"):
         CaptureConfig(n_sites=(3, 1))
+    with pytest.raises(ValueError, match=r"CaptureConfig.scans_per_station must be .* got -1"):
+        CaptureConfig(scans_per_station=-1)
+    with pytest.raises(ValueError, match=r"CaptureConfig.stations must be .* got 0"):
+        CaptureConfig(stations=0)
+    with pytest.raises(ValueError, match=r"clean_fraction must be in \[0, 1\], got 1.5"):
+        CaptureConfig(clean_fraction=1.5)
