@@ -43,6 +43,10 @@ from detector.validation import check_finite_fields, check_int, check_real
 QUANTILES = (0.1, 0.5, 0.9)
 """Quantiles of the per-point statistics."""
 
+FOV_CUT_TOLERANCE = 0.75
+"""Returns within this many mean angular spacings of a side's extreme angle lie on it
+(:func:`field_of_view_cuts`)."""
+
 NAMES: tuple[str, ...] = (
     "log_points",
     *(f"sigma_{i}" for i in range(3)),
@@ -169,7 +173,7 @@ def descriptors_batch(
     cuts = np.stack([field_of_view_cuts(cloud) for cloud in checked])
     out = np.zeros((len(clouds), N_DESCRIPTORS), np.float32)
     sizes = np.array([len(p) for p in subsampled])
-    lengths = np.array([len(c) for c in clouds])
+    lengths = np.array([len(c) for c in checked])
     for size in np.unique(sizes):
         rows = np.flatnonzero(sizes == size)
         for start in range(0, len(rows), _GROUP):
@@ -240,10 +244,6 @@ def _descriptors_of_equal_size(
 def _subsampled(cloud: np.ndarray, config: DescriptorConfig) -> np.ndarray:
     """A checked cloud subsampled to at most ``config.max_points``, in float64."""
     return subsample(cloud, config.max_points).astype(np.float64)
-
-
-FOV_CUT_TOLERANCE = 0.75
-"""Returns within this many mean angular spacings of a side's extreme angle lie on it."""
 
 
 def field_of_view_cuts(points: np.ndarray) -> np.ndarray:
