@@ -75,11 +75,8 @@ class CaptureConfig:
                 raise ValueError(
                     f"CaptureConfig.{name} must be in [0, 1], got {getattr(self, name)!r}"
                 )
-        if self.min_points < MIN_POINTS or self.min_damage_points < 1:
-            raise ValueError(
-                f"CaptureConfig.min_points must be >= {MIN_POINTS}, min_damage_points >= 1; got "
-                f"{self.min_points!r} and {self.min_damage_points!r}"
-            )
+        check_int("CaptureConfig", "min_points", self.min_points, MIN_POINTS)
+        check_int("CaptureConfig", "min_damage_points", self.min_damage_points, 1)
 
     def to_json(self) -> dict:
         data = asdict(self)
