@@ -226,3 +226,33 @@ def test_missed_sites_traces_every_site_and_says_what_stopped_the_missed_ones():
     lines = missed_sites.report(traces)
     assert lines[0] == f"{len(traces)} sites, {sum(t.found for t in traces)} found"
     assert lines[-4] == f"{sum(not t.found for t in traces)} missed:"
+
+
+def test_shape_head_probe_scores_every_row_on_the_same_validation_segments():
+    from detector.descriptors import N_DESCRIPTORS
+    from detector.shape_head import ShapeHeadConfig
+    from detector.train_classifier import ClassifierTrainConfig, Features
+    from experiments.probes import shape_head
+
+    rng = np.random.default_rng(5)
+
+    def features(n):
+        labels = np.arange(n) % 4
+        centres = rng.normal(0, 1, (4, N_DESCRIPTORS))
+        desc = (centres[labels] + rng.normal(0, 2.0, (n, N_DESCRIPTORS))).astype(np.float32)
+        return Features(desc, np.zeros((n, 4), np.float32), labels.astype(np.int64))
+
+    config = ClassifierTrainConfig(epochs=5, head=ShapeHeadConfig(widths=(8,)))
+    lines = shape_head.report(
+        [features(40), features(40)], [[features(80)]], [46, N_DESCRIPTORS], [0, 1], config
+    )
+    cells = [line.strip("| ").split(" | ") for line in lines]
+    assert [(c[0], c[1], c[2]) for c in cells] == [
+        ("46", "0", "64"),
+        ("46", "1", "144"),
+        (str(N_DESCRIPTORS), "0", "64"),
+        (str(N_DESCRIPTORS), "1", "144"),
+    ]
+    for c in cells:
+        accuracies = [float(a) for a in c[3].split(", ")]
+        assert len(accuracies) == 2 and float(c[4]) == pytest.approx(np.mean(accuracies), abs=1e-4)
