@@ -11,6 +11,7 @@ from detector.model import PointNetConfig
 from detector.parallel import add_ray_arguments
 from detector.scan_scoring import CHUNK_POINTS, SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
 from detector.scoring import Detector, ModelConfig
+from detector.shape_head import ShapeHeadConfig
 from detector.train import TrainConfig
 from detector.train_classifier import ClassifierTrainConfig
 
@@ -47,6 +48,12 @@ def main(argv: list[str] | None = None) -> int:
     tc.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     tc.add_argument("--epochs", type=int, default=ClassifierTrainConfig.epochs)
     tc.add_argument("--seed", type=int, default=ClassifierTrainConfig.seed)
+    tc.add_argument(
+        "--members",
+        type=int,
+        default=ShapeHeadConfig.members,
+        help="MLPs of the head's ensemble, each from its own seed",
+    )
     tc.add_argument("--threads", type=int, default=1, help="torch CPU threads")
 
     sw = sub.add_parser("sweep", help="Ray Tune search over training settings (resumes)")
@@ -118,7 +125,9 @@ def main(argv: list[str] | None = None) -> int:
             from detector.train_classifier import train_classifier
 
             torch.set_num_threads(args.threads)
-            config = ClassifierTrainConfig(epochs=args.epochs, seed=args.seed)
+            config = ClassifierTrainConfig(
+                epochs=args.epochs, seed=args.seed, head=ShapeHeadConfig(members=args.members)
+            )
             base = detector.load(args.model, "cpu")
             print(f"wrote {train_classifier(base, args.data, args.out, config)}")
         elif args.command == "sweep":

@@ -9,7 +9,8 @@ data) is part of its state dict, so a checkpoint carries all of it.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -38,6 +39,9 @@ class ShapeHeadConfig(TupleFields):
     n_descriptors: int = N_DESCRIPTORS
     """How many descriptors the head reads: the first of :data:`detector.descriptors.NAMES`
     (new descriptors are appended, so a head trained on fewer keeps its inputs)."""
+    members: int = 5
+    """MLPs whose class probabilities are averaged, each trained from its own seed (1: a
+    single MLP, whose logits are the head's)."""
 
     def __post_init__(self) -> None:
         if not self.widths or min(self.widths) < 1:
@@ -46,6 +50,7 @@ class ShapeHeadConfig(TupleFields):
         check_int("ShapeHeadConfig", "global_dim", self.global_dim, 1)
         check_int("ShapeHeadConfig", "n_classes", self.n_classes, 2)
         check_int("ShapeHeadConfig", "n_descriptors", self.n_descriptors, 1)
+        check_int("ShapeHeadConfig", "members", self.members, 1)
         if self.n_descriptors > N_DESCRIPTORS:
             raise ValueError(
                 f"ShapeHeadConfig.n_descriptors must be at most {N_DESCRIPTORS} (the "
@@ -70,6 +75,7 @@ class ShapeHeadConfig(TupleFields):
         data["descriptors"] = DescriptorConfig(**data.get("descriptors", {}))
         data["widths"] = tuple(data["widths"])
         data.setdefault("n_descriptors", DESCRIPTORS_BEFORE_FOV_CUTS)  # a config without it
+        data.setdefault("members", 1)  # a config written before ensembles
         return cls(**data)
 
 
@@ -84,10 +90,34 @@ class ShapeHead(nn.Module):
         self.config = config = config or ShapeHeadConfig()
         self.register_buffer("input_mean", torch.zeros(config.n_inputs))
         self.register_buffer("input_scale", torch.ones(config.n_inputs))
-        self.net = nn.Sequential(
-            mlp([config.n_inputs, *config.widths], norm=False),
-            nn.Linear(config.widths[-1], config.n_classes),
+        self.members = nn.ModuleList(
+            nn.Sequential(
+                mlp([config.n_inputs, *config.widths], norm=False),
+                nn.Linear(config.widths[-1], config.n_classes),
+            )
+            for _ in range(config.members)
         )
+        self.register_load_state_dict_pre_hook(_single_mlp_keys)
+
+    @classmethod
+    def ensemble(cls, heads: Sequence[ShapeHead]) -> ShapeHead:
+        """One head averaging the class probabilities of single-MLP ``heads`` that share a
+        config and an input standardisation (trained on the same rows)."""
+        first = heads[0].config
+        if any(h.config != first or h.config.members != 1 for h in heads):
+            raise ValueError("ensemble: heads must be single MLPs with one config")
+        for h in heads[1:]:
+            same = torch.equal(h.input_mean, heads[0].input_mean) and torch.equal(
+                h.input_scale, heads[0].input_scale
+            )
+            if not same:
+                raise ValueError("ensemble: heads must share their input standardisation")
+        out = cls(replace(first, members=len(heads)))
+        out.input_mean.copy_(heads[0].input_mean)
+        out.input_scale.copy_(heads[0].input_scale)
+        for member, head in zip(out.members, heads, strict=True):
+            member.load_state_dict(head.members[0].state_dict())
+        return out
 
     def set_standardisation(self, inputs: np.ndarray) -> None:
         """Centre and scale every input by its mean and standard deviation over ``inputs``."""
@@ -123,5 +153,17 @@ class ShapeHead(nn.Module):
         return torch.cat([descriptors, global_feature], dim=1)
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
-        """Logits of input rows (B, n_inputs) from :meth:`inputs`."""
-        return self.net((inputs - self.input_mean) / self.input_scale)
+        """Logits of input rows (B, n_inputs) from :meth:`inputs`: a single MLP's, or the log
+        of the members' mean class probabilities."""
+        x = (inputs - self.input_mean) / self.input_scale
+        if len(self.members) == 1:
+            return self.members[0](x)
+        probs = torch.stack([torch.softmax(m(x), dim=-1) for m in self.members]).mean(dim=0)
+        return probs.log()
+
+
+def _single_mlp_keys(_: nn.Module, state_dict: dict, prefix: str, *__: object) -> None:
+    """Rename a single-MLP head's ``net.*`` entries (written before ensembles) to
+    ``members.0.*`` in place."""
+    for key in [k for k in state_dict if k.startswith(f"{prefix}net.")]:
+        state_dict[f"{prefix}members.0.{key[len(prefix) + 4 :]}"] = state_dict.pop(key)

@@ -128,7 +128,20 @@ def train_shape_head(
     features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig
 ) -> ShapeHead:
     """A head trained on rows ``train_idx`` of ``features`` with Adam and cross-entropy
-    (each class weighted by the inverse of its share); deterministic under ``config.seed``."""
+    (each class weighted by the inverse of its share); each of its ``config.head.members``
+    MLPs is trained alone, member ``j`` from seed ``config.seed + j``; deterministic."""
+    single = replace(config.head, members=1)
+    heads = [
+        _train_single(features, train_idx, replace(config, seed=config.seed + j, head=single))
+        for j in range(config.head.members)
+    ]
+    return heads[0] if len(heads) == 1 else ShapeHead.ensemble(heads)
+
+
+def _train_single(
+    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig
+) -> ShapeHead:
+    """One single-MLP head (``config.head.members`` is 1), as :func:`train_shape_head`."""
     torch.manual_seed(config.seed)
     head = ShapeHead(config.head)
     x = _inputs(features, train_idx, head)

@@ -184,3 +184,35 @@ def test_a_head_reads_the_descriptors_it_was_trained_on():
     assert ShapeHeadConfig.from_dict(ShapeHeadConfig().to_dict()).n_inputs == N_DESCRIPTORS
     with pytest.raises(ValueError, match="ShapeHeadConfig.n_descriptors must be at most"):
         ShapeHeadConfig(n_descriptors=N_DESCRIPTORS + 1)
+
+
+def test_an_ensemble_averages_members_trained_from_consecutive_seeds():
+    f = _features(np.random.default_rng(4), 200)
+    idx = np.arange(200)
+    single = ShapeHeadConfig(widths=(8,), members=1)
+    config = ClassifierTrainConfig(epochs=5, batch_size=32, seed=7, head=single)
+    members = [train_shape_head(f, idx, replace(config, seed=7 + j)) for j in range(3)]
+    head = train_shape_head(f, idx, replace(config, head=replace(single, members=3)))
+    assert head.config.members == 3 and len(head.members) == 3
+    x = torch.from_numpy(f.descriptors[:16])
+    with torch.inference_mode():
+        expected = torch.stack([torch.softmax(m(x), dim=-1) for m in members]).mean(dim=0)
+        torch.testing.assert_close(torch.softmax(head(x), dim=-1), expected)
+        assert not torch.allclose(torch.softmax(members[0](x), -1), expected)  # members differ
+    with pytest.raises(ValueError, match="share their input standardisation"):
+        other = train_shape_head(_features(np.random.default_rng(5), 200), idx, config)
+        ShapeHead.ensemble([members[0], other])
+
+
+def test_a_single_mlp_head_written_before_ensembles_loads():
+    head = ShapeHead(ShapeHeadConfig(widths=(8,), members=1))
+    old_keys = {k.replace("members.0.", "net."): v for k, v in head.state_dict().items()}
+    assert any(k.startswith("net.") for k in old_keys)
+    old = ShapeHeadConfig(widths=(8,)).to_dict()
+    del old["members"]  # a config written before ensembles
+    loaded = ShapeHead(ShapeHeadConfig.from_dict(old))
+    loaded.load_state_dict(old_keys)
+    x = torch.randn(4, N_DESCRIPTORS)
+    torch.testing.assert_close(loaded(x), head(x))
+    with pytest.raises(ValueError, match="ShapeHeadConfig.members"):
+        ShapeHeadConfig(members=0)

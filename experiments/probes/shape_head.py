@@ -6,8 +6,10 @@ table is scored on the same segments. Each row trains heads (``train_shape_head`
 shipped recipe; one per seed) on the base datasets' training rows plus every segment of the
 ``--extra`` groups so far, with the first ``n`` descriptors of ``detector.descriptors.NAMES``
 (46: the set before the field-of-view cuts), and prints the validation accuracy and that of
-the segments showing a single flat face. The model card's and ``docs/detector-notes.md``'s
-validation figures for the field-of-view cuts and the added captures::
+the segments showing a single flat face; ``--members K`` trains each head as an ensemble of
+``K`` MLPs (1 by default, the heads these figures were first measured with). The model
+card's and ``docs/detector-notes.md``'s validation figures for the field-of-view cuts and the
+added captures::
 
     python -m experiments.probes.shape_head --base data/aimed-train,data/survey-train \\
         --extra data/aimed-train2,data/survey-train2 --extra data/aimed-train3,data/survey-train3 \\
@@ -54,8 +56,10 @@ def report(
     n_descriptors: list[int],
     seeds: list[int],
     config: ClassifierTrainConfig | None = None,
+    members: int = 1,
 ) -> list[str]:
-    """Table rows: per descriptor count and extra groups so far, validation accuracy by seed."""
+    """Table rows: per descriptor count and extra groups so far, validation accuracy by seed
+    (a head of ``members`` MLPs per seed, from seeds ``seed`` to ``seed + members - 1``)."""
     config = config or ClassifierTrainConfig()
     train_rows, val_rows = tail_split([len(f.labels) for f in base], config.val_fraction)
     groups = [Features.concat(g) for g in extra]
@@ -68,7 +72,7 @@ def report(
             if k:
                 added = np.arange(offset, offset + len(groups[k - 1].labels))
                 rows, offset = np.concatenate([rows, added]), offset + len(added)
-            head = replace(config.head, n_descriptors=n)
+            head = replace(config.head, n_descriptors=n, members=members)
             accuracy, on_flat = [], []
             for seed in seeds:
                 trained = train_shape_head(features, rows, replace(config, seed=seed, head=head))
@@ -89,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--extra", action="append", default=[], help="a comma-separated group")
     parser.add_argument("--descriptors", default="46,50", help="descriptor counts to compare")
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument(
+        "--members", type=int, default=1, help="MLPs per head (the shipped head has 5)"
+    )
     args = parser.parse_args(argv)
     model = detector.load(device="cpu")
 
@@ -100,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         [features(group) for group in args.extra],
         [int(n) for n in args.descriptors.split(",")],
         [int(s) for s in args.seeds.split(",")],
+        members=args.members,
     )
     print(f"validation: the last 20 % of {args.base}; flat: single flat faces")
     print("| descriptors | extra groups | training rows | accuracy by seed | mean | flat |")
