@@ -3,11 +3,13 @@ trained detector, whose networks stay frozen (its damage scores do not change).
 
 ``python -m detector train-classifier --data D1 --data D2 --out OUT`` computes every
 segment's descriptors and the frozen PointNet's global feature, holds out the last
-``val_fraction`` of each dataset (its last stations) for validation, trains one head on the
-descriptors alone and one on the descriptors with the global feature, keeps the one with the
-higher validation accuracy, refits that choice on all the rows (training and validation),
-and writes the detector with the refitted head to ``OUT/detector.pt`` with
-``OUT/report.json`` (both candidates' validation accuracy and confusion matrix).
+``val_fraction`` of each dataset (its last stations) for validation, trains one MLP on the
+descriptors alone and one on the descriptors with the global feature, keeps the inputs of
+the one with the higher validation accuracy and completes its ensemble
+(``ShapeHeadConfig.members``), refits that ensemble on all the rows (training and
+validation), and writes the detector with the refitted head to ``OUT/detector.pt`` with
+``OUT/report.json`` (both candidates' and the ensemble's validation accuracy and confusion
+matrix).
 """
 
 from __future__ import annotations
@@ -130,12 +132,19 @@ def train_shape_head(
     """A head trained on rows ``train_idx`` of ``features`` with Adam and cross-entropy
     (each class weighted by the inverse of its share); each of its ``config.head.members``
     MLPs is trained alone, member ``j`` from seed ``config.seed + j``; deterministic."""
-    single = replace(config.head, members=1)
-    heads = [
-        _train_single(features, train_idx, replace(config, seed=config.seed + j, head=single))
-        for j in range(config.head.members)
-    ]
+    heads = _train_members(features, train_idx, config, range(config.head.members))
     return heads[0] if len(heads) == 1 else ShapeHead.ensemble(heads)
+
+
+def _train_members(
+    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig, members: range
+) -> list[ShapeHead]:
+    """Single-MLP heads ``j`` in ``members`` of :func:`train_shape_head`'s ensemble."""
+    single = replace(config.head, members=1)
+    return [
+        _train_single(features, train_idx, replace(config, seed=config.seed + j, head=single))
+        for j in members
+    ]
 
 
 def _train_single(
@@ -179,13 +188,18 @@ def head_report(head: ShapeHead, features: Features, rows: np.ndarray) -> dict:
 def choose_head(
     features: Features, sizes: Sequence[int], config: ClassifierTrainConfig
 ) -> tuple[ShapeHead, dict]:
-    """Train a descriptors-only head and one with the global feature; keep the better on the
-    validation split. Returns the head and a report of both candidates."""
+    """Train a descriptors-only MLP and one with the global feature (member 0 of each
+    ensemble), keep the inputs of the better on the validation split, and complete that
+    ensemble to ``config.head.members``. Returns the head and a report of both candidates
+    and of the ensemble."""
     train_idx, val_idx = tail_split(sizes, config.val_fraction)
     candidates, report = {}, {}
     for name, use in (("descriptors", False), ("descriptors+global", True)):
         head_config = replace(
-            config.head, use_global_feature=use, global_dim=features.global_feature.shape[1]
+            config.head,
+            members=1,
+            use_global_feature=use,
+            global_dim=features.global_feature.shape[1],
         )
         head = train_shape_head(features, train_idx, replace(config, head=head_config))
         candidates[name] = head
@@ -194,14 +208,24 @@ def choose_head(
             "validation": head_report(head, features, val_idx),
         }
     chosen = max(report, key=lambda k: report[k]["validation"]["accuracy"])
+    head = candidates[chosen]
+    if config.head.members > 1:
+        rest = _train_members(
+            features, train_idx, replace(config, head=head.config), range(1, config.head.members)
+        )
+        head = ShapeHead.ensemble([head, *rest])
     summary = {
         "chosen": chosen,
         "candidates": report,
+        "ensemble": {
+            "members": config.head.members,
+            "validation": head_report(head, features, val_idx),
+        },
         "n_train": int(len(train_idx)),
         "n_validation": int(len(val_idx)),
-        "config": {**asdict(config), "head": candidates[chosen].config.to_dict()},
+        "config": {**asdict(config), "head": head.config.to_dict()},
     }
-    return candidates[chosen], summary
+    return head, summary
 
 
 def with_head(detector: Detector, head: ShapeHead) -> Detector:

@@ -72,6 +72,8 @@ def test_training_is_deterministic_and_learns_a_separable_descriptor():
     assert summary["candidates"]["descriptors"]["validation"]["accuracy"] > 0.9
     assert summary["n_validation"] == 80  # the last 20 % of each dataset
     assert head.config.use_global_feature == (summary["chosen"] == "descriptors+global")
+    assert len(head.members) == summary["ensemble"]["members"] == 5  # the default ensemble
+    assert summary["ensemble"]["validation"]["accuracy"] > 0.9
 
 
 def test_tail_split_holds_out_the_end_of_every_dataset():
