@@ -103,6 +103,8 @@ class ShapeHead(nn.Module):
     def ensemble(cls, heads: Sequence[ShapeHead]) -> ShapeHead:
         """One head averaging the class probabilities of single-MLP ``heads`` that share a
         config and an input standardisation (trained on the same rows)."""
+        if not heads:
+            raise ValueError("ensemble: needs at least one head")
         first = heads[0].config
         if any(h.config != first or h.config.members != 1 for h in heads):
             raise ValueError("ensemble: heads must be single MLPs with one config")

@@ -201,9 +201,11 @@ def test_an_ensemble_averages_members_trained_from_consecutive_seeds():
         expected = torch.stack([torch.softmax(m(x), dim=-1) for m in members]).mean(dim=0)
         torch.testing.assert_close(torch.softmax(head(x), dim=-1), expected)
         assert not torch.allclose(torch.softmax(members[0](x), -1), expected)  # members differ
+    other = train_shape_head(_features(np.random.default_rng(5), 200), idx, config)
     with pytest.raises(ValueError, match="share their input standardisation"):
-        other = train_shape_head(_features(np.random.default_rng(5), 200), idx, config)
         ShapeHead.ensemble([members[0], other])
+    with pytest.raises(ValueError, match="needs at least one head"):
+        ShapeHead.ensemble([])
 
 
 def test_a_single_mlp_head_written_before_ensembles_loads():
