@@ -145,9 +145,8 @@ def descriptors(points: np.ndarray, config: DescriptorConfig | None = None) -> n
     """
     config = config or DescriptorConfig()
     cloud = _checked(points)
-    p = _subsampled(cloud, config)
-    cuts = field_of_view_cuts(cloud)[None]
-    return _descriptors_of_equal_size(p[None], np.array([len(cloud)]), cuts, config)[0]
+    p, cuts = _prepared(cloud, config)
+    return _descriptors_of_equal_size(p[None], np.array([len(cloud)]), cuts[None], config)[0]
 
 
 _GROUP = 64
@@ -169,8 +168,9 @@ def descriptors_batch(
             checked.append(_checked(cloud))
         except ValueError as e:
             raise ValueError(f"cloud {i}: {e}") from e
-    subsampled = [_subsampled(cloud, config) for cloud in checked]
-    cuts = np.stack([field_of_view_cuts(cloud) for cloud in checked])
+    prepared = [_prepared(cloud, config) for cloud in checked]
+    subsampled = [p for p, _ in prepared]
+    cuts = np.stack([c for _, c in prepared])
     out = np.zeros((len(clouds), N_DESCRIPTORS), np.float32)
     sizes = np.array([len(p) for p in subsampled])
     lengths = np.array([len(c) for c in checked])
@@ -241,9 +241,10 @@ def _descriptors_of_equal_size(
     return out.astype(np.float32)
 
 
-def _subsampled(cloud: np.ndarray, config: DescriptorConfig) -> np.ndarray:
-    """A checked cloud subsampled to at most ``config.max_points``, in float64."""
-    return subsample(cloud, config.max_points).astype(np.float64)
+def _prepared(cloud: np.ndarray, config: DescriptorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A checked cloud subsampled to at most ``config.max_points`` (float64), and its
+    :func:`field_of_view_cuts` (on every return)."""
+    return subsample(cloud, config.max_points).astype(np.float64), field_of_view_cuts(cloud)
 
 
 def field_of_view_cuts(points: np.ndarray) -> np.ndarray:

@@ -56,10 +56,9 @@ def report(
     n_descriptors: list[int],
     seeds: list[int],
     config: ClassifierTrainConfig | None = None,
-    members: int = 1,
 ) -> list[str]:
     """Table rows: per descriptor count and extra groups so far, validation accuracy by seed
-    (a head of ``members`` MLPs per seed, from seeds ``seed`` to ``seed + members - 1``)."""
+    (a head of ``config.head.members`` MLPs per seed, from seeds ``seed`` on)."""
     config = config or ClassifierTrainConfig()
     train_rows, val_rows = tail_split([len(f.labels) for f in base], config.val_fraction)
     groups = [Features.concat(g) for g in extra]
@@ -72,7 +71,7 @@ def report(
             if k:
                 added = np.arange(offset, offset + len(groups[k - 1].labels))
                 rows, offset = np.concatenate([rows, added]), offset + len(added)
-            head = replace(config.head, n_descriptors=n, members=members)
+            head = replace(config.head, n_descriptors=n)
             accuracy, on_flat = [], []
             for seed in seeds:
                 trained = train_shape_head(features, rows, replace(config, seed=seed, head=head))
@@ -107,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         [features(group) for group in args.extra],
         [int(n) for n in args.descriptors.split(",")],
         [int(s) for s in args.seeds.split(",")],
-        members=args.members,
+        ClassifierTrainConfig(head=ShapeHeadConfig(members=args.members)),
     )
     print(f"validation: the last 20 % of {args.base}; flat: single flat faces")
     print("| descriptors | extra groups | training rows | accuracy by seed | mean | flat |")
