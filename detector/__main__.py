@@ -55,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         help="MLPs of the head's ensemble, each from its own seed",
     )
     tc.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    add_ray_arguments(tc)  # --workers / --address: the features on Ray workers
 
     sw = sub.add_parser("sweep", help="Ray Tune search over training settings (resumes)")
     sw.add_argument("--out", default="runs/detector-sweep", help="sweep folder: best.json, tune/")
@@ -122,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             import torch
 
             import detector
+            from detector.parallel import from_args
             from detector.train_classifier import train_classifier
 
             torch.set_num_threads(args.threads)
@@ -129,7 +131,10 @@ def main(argv: list[str] | None = None) -> int:
                 epochs=args.epochs, seed=args.seed, head=ShapeHeadConfig(members=args.members)
             )
             base = detector.load(args.model, "cpu")
-            print(f"wrote {train_classifier(base, args.data, args.out, config)}")
+            path = train_classifier(
+                base, args.data, args.out, config, progress=True, parallel=from_args(args)
+            )
+            print(f"wrote {path}")
         elif args.command == "sweep":
             from detector.parallel import from_args
             from detector.sweep import SweepConfig, sweep

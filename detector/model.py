@@ -21,7 +21,7 @@ monotonic). It matches the training-mode layer stack to float rounding (tests/te
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Literal, cast
 
@@ -213,8 +213,28 @@ Fused = list[tuple[Tensor, Tensor]]
 
 
 def _fused_stack(layers: nn.ModuleList) -> Fused:
-    """:meth:`_Dense.fused` of each layer of a :func:`_stack`."""
-    return [cast(_Dense, m).fused() for m in layers]
+    """:meth:`_Dense.fused` of each layer of a :func:`_stack` (cached, :func:`cached_fused`)."""
+    return cached_fused(layers, lambda: [cast(_Dense, m).fused() for m in layers])
+
+
+def cached_fused(module: nn.Module, compute: Callable[[], Fused]) -> Fused:
+    """``compute()``, the fused layers of ``module``, kept on the module and computed again
+    only once one of its parameters or buffers was replaced, moved or changed in place (a
+    training step, ``load_state_dict``): folding batch norm costs more than a small batch's
+    pass through the fused layers."""
+    tensors = [*module.parameters(), *module.buffers()]
+    cached = module.__dict__.get("_fused_cache")
+    fresh = (
+        cached is not None
+        and len(cached[0]) == len(tensors)
+        and all(a is b and v == b._version for (a, v), b in zip(cached[0], tensors, strict=True))
+    )
+    if not fresh:
+        # the tensors themselves are kept, so that none is freed and its memory reused
+        cached = ([(t, t._version) for t in tensors], compute())
+        module.__dict__["_fused_cache"] = cached
+    assert cached is not None
+    return cached[1]
 
 
 def apply_fused(x: Tensor, layers: Fused, activation: str) -> Tensor:

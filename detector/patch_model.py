@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from detector.model import Fused, shared_max_fused
+from detector.model import Fused, cached_fused, shared_max_fused
 
 
 class TupleFields:
@@ -94,7 +94,7 @@ def shared_max(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     m, k, c = x.shape
     if layers.training or torch.is_grad_enabled():
         return layers(x.reshape(m * k, c)).reshape(m, k, -1).amax(dim=1)
-    return shared_max_fused(x, fused_layers(layers), "relu")
+    return shared_max_fused(x, cached_fused(layers, lambda: fused_layers(layers)), "relu")
 
 
 class PatchAE(nn.Module):

@@ -16,17 +16,23 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import closing, contextmanager
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from detector.descriptors import descriptors_batch
 from detector.metrics import classification_report
+from detector.parallel import RayConfig, ordered_map
 from detector.scoring import Detector, DetectorNet, canonical_resample, classifier_input
 from detector.shape_head import ShapeHead, ShapeHeadConfig
+from detector.stacked_mlp import StackedMLP
 from detector.validation import check_bool, check_finite_fields, check_int
 
 
@@ -96,17 +102,76 @@ def global_features(detector: Detector, clouds: Sequence[np.ndarray]) -> np.ndar
 
 
 def dataset_features(
-    detector: Detector, dataset, config: ShapeHeadConfig, batch: int = 64
+    detector: Detector, dataset, config: ShapeHeadConfig, batch: int = 64, progress: bool = False
 ) -> Features:
-    """:class:`Features` of every record of ``dataset`` (an ``inspect-clouds`` dataset)."""
+    """:class:`Features` of every record of ``dataset`` (an ``inspect-clouds`` dataset);
+    ``progress`` shows a bar."""
+    return _record_features(detector, dataset, range(len(dataset)), config, batch, progress)
+
+
+def _record_features(
+    detector: Detector,
+    dataset,
+    records: range,
+    config: ShapeHeadConfig,
+    batch: int = 64,
+    progress: bool = False,
+) -> Features:
+    """:class:`Features` of ``dataset``'s ``records``, ``batch`` clouds at a time."""
     desc, glob = [], []
-    for start in range(0, len(dataset), batch):
-        clouds = [dataset[i].points for i in range(start, min(start + batch, len(dataset)))]
+    starts = range(records.start, records.stop, batch)
+    for start in tqdm(starts, desc=f"features {dataset.root.name}", disable=not progress):
+        clouds = [dataset[i].points for i in range(start, min(start + batch, records.stop))]
         desc.append(descriptors_batch(clouds, config.descriptors))
         glob.append(global_features(detector, clouds))
     return Features(
-        np.concatenate(desc), np.concatenate(glob), np.asarray(dataset.labels, dtype=np.int64)
+        np.concatenate(desc),
+        np.concatenate(glob),
+        np.asarray(dataset.labels[records.start : records.stop], dtype=np.int64),
     )
+
+
+FEATURE_TASK_RECORDS = 1024
+"""Records per task when the features are computed on Ray workers (a multiple of the batch
+of 64, so that every batch, and so every value, is the serial run's)."""
+
+
+def all_features(
+    detector: Detector,
+    datasets: Sequence,
+    config: ShapeHeadConfig,
+    parallel: RayConfig | None = None,
+    progress: bool = False,
+) -> Features:
+    """:class:`Features` of every record of ``datasets``, in order, on Ray workers where
+    ``parallel`` asks for them (the same values as serially, a task of
+    :data:`FEATURE_TASK_RECORDS` records at a time, one torch thread a worker)."""
+    parallel = parallel or RayConfig()
+    if not parallel.enabled:
+        return Features.concat(
+            [dataset_features(detector, ds, config, progress=progress) for ds in datasets]
+        )
+    tasks = [
+        (str(ds.root), range(start, min(start + FEATURE_TASK_RECORDS, len(ds))), config)
+        for ds in datasets
+        for start in range(0, len(ds), FEATURE_TASK_RECORDS)
+    ]
+    results = ordered_map(_feature_task, tasks, parallel, partial(_worker_detector, detector))
+    with closing(results):
+        parts = list(tqdm(results, "features", len(tasks), disable=not progress))
+    return Features.concat(parts)
+
+
+def _worker_detector(detector: Detector) -> Detector:
+    torch.set_num_threads(1)
+    return detector
+
+
+def _feature_task(detector: Detector, task: tuple[str, range, ShapeHeadConfig]) -> Features:
+    from detector.dataset import Dataset
+
+    root, records, config = task
+    return _record_features(detector, Dataset(root), records, config)
 
 
 def tail_split(sizes: Sequence[int], val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -127,55 +192,99 @@ def _inputs(features: Features, rows: np.ndarray, head: ShapeHead) -> torch.Tens
 
 
 def train_shape_head(
-    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig
+    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig, progress: str = ""
 ) -> ShapeHead:
     """A head trained on rows ``train_idx`` of ``features`` with Adam and cross-entropy
     (each class weighted by the inverse of its share); each of its ``config.head.members``
-    MLPs is trained alone, member ``j`` from seed ``config.seed + j``; deterministic."""
-    heads = _train_members(features, train_idx, config, range(config.head.members))
+    MLPs is trained as if alone, member ``j`` from seed ``config.seed + j``; deterministic.
+    ``progress``: the label of a bar over the epochs (empty: no bar)."""
+    heads = _train_members(features, train_idx, config, range(config.head.members), progress)
     return heads[0] if len(heads) == 1 else ShapeHead.ensemble(heads)
 
 
 def _train_members(
-    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig, members: range
+    features: Features,
+    train_idx: np.ndarray,
+    config: ClassifierTrainConfig,
+    members: range,
+    progress: str = "",
 ) -> list[ShapeHead]:
-    """Single-MLP heads ``j`` in ``members`` of :func:`train_shape_head`'s ensemble."""
+    """Single-MLP heads ``j`` in ``members`` of :func:`train_shape_head`'s ensemble.
+
+    Member ``j`` starts from the weights ``torch.manual_seed(config.seed + j)`` gives and
+    draws its batches from a generator of that seed; the members are trained together, as
+    one :class:`~detector.stacked_mlp.StackedMLP` (each with its own loss, batches and
+    AdamW state, so as if alone), which takes a third of the time of one after the other.
+    """
     single = replace(config.head, members=1)
-    return [
-        _train_single(features, train_idx, replace(config, seed=config.seed + j, head=single))
-        for j in members
-    ]
-
-
-def _train_single(
-    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig
-) -> ShapeHead:
-    """One single-MLP head (``config.head.members`` is 1), as :func:`train_shape_head`."""
-    torch.manual_seed(config.seed)
-    head = ShapeHead(config.head)
-    x = _inputs(features, train_idx, head)
+    heads = []
+    for j in members:
+        torch.manual_seed(config.seed + j)
+        heads.append(ShapeHead(single))
+    x = _inputs(features, train_idx, heads[0])
     y = torch.from_numpy(features.labels[train_idx])
-    head.set_standardisation(x.numpy())
-    counts = torch.bincount(y, minlength=config.head.n_classes).float().clamp_min(1)
-    loss_fn = torch.nn.CrossEntropyLoss(weight=counts.sum() / counts / config.head.n_classes)
+    for head in heads:
+        head.set_standardisation(x.numpy())
+    x = (x - heads[0].input_mean) / heads[0].input_scale  # what ShapeHead.forward does first
+    counts = torch.bincount(y, minlength=single.n_classes).float().clamp_min(1)
+    stacked = StackedMLP([head.members[0] for head in heads])
+    generators = [torch.Generator().manual_seed(config.seed + j) for j in members]
+    with _subnormals_flushed():
+        _fit(stacked, x, y, counts.sum() / counts / single.n_classes, generators, config, progress)
+    stacked.copy_to([head.members[0] for head in heads])
+    return [head.eval() for head in heads]
+
+
+@contextmanager
+def _subnormals_flushed() -> Iterator[None]:
+    """Flush subnormal floats to zero on the CPU inside the block (then back to the default).
+
+    Adam's moments of units that stop learning decay into subnormal floats, which the CPU
+    computes 10-100x slower: flushed, the shipped head's training gives the same weights to
+    the bit in 0.6x the time.
+    """
+    flushing = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if flushing:
+            torch.set_flush_denormal(False)
+
+
+def _fit(
+    stacked: StackedMLP,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    class_weight: torch.Tensor,
+    generators: list[torch.Generator],
+    config: ClassifierTrainConfig,
+    progress: str,
+) -> None:
+    """AdamW on class-weighted cross-entropy, cosine schedule; member ``e`` draws its batches
+    of standardised rows ``x`` from ``generators[e]``."""
     optimizer = torch.optim.AdamW(
-        head.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+        stacked.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.epochs)
-    generator = torch.Generator().manual_seed(config.seed)
-    head.train()
-    for _ in range(config.epochs):
-        order = torch.randperm(len(y), generator=generator)
+    for _ in tqdm(range(config.epochs), desc=progress, disable=not progress):
+        orders = torch.stack([torch.randperm(len(y), generator=g) for g in generators])
         for start in range(0, len(y), config.batch_size):
-            batch = order[start : start + config.batch_size]
-            loss = loss_fn(head(x[batch]), y[batch])
+            batch = orders[:, start : start + config.batch_size]  # (members, rows)
+            target = y[batch]
+            losses = torch.nn.functional.cross_entropy(
+                stacked(x[batch]).flatten(0, 1),
+                target.flatten(),
+                weight=class_weight,
+                reduction="none",
+            ).view(batch.shape)
+            # each member's class-weighted mean, as CrossEntropyLoss(weight=...) takes it
+            loss = (losses.sum(dim=1) / class_weight[target].sum(dim=1)).sum()
             if not math.isfinite(float(loss.detach())):
                 raise ValueError("the classification loss is not finite; check the features")
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
         schedule.step()
-    return head.eval()
 
 
 @torch.inference_mode()
@@ -186,14 +295,15 @@ def head_report(head: ShapeHead, features: Features, rows: np.ndarray) -> dict:
 
 
 def choose_head(
-    features: Features, sizes: Sequence[int], config: ClassifierTrainConfig
+    features: Features, sizes: Sequence[int], config: ClassifierTrainConfig, progress: bool = False
 ) -> tuple[ShapeHead, dict]:
     """Train a descriptors-only MLP and one with the global feature (member 0 of each
     ensemble), keep the inputs of the better on the validation split, and complete that
     ensemble to ``config.head.members``. Returns the head and a report of both candidates
-    and of the ensemble."""
+    and of the ensemble (with the seconds each step took); ``progress`` shows bars."""
     train_idx, val_idx = tail_split(sizes, config.val_fraction)
     candidates, report = {}, {}
+    started = time.monotonic()
     for name, use in (("descriptors", False), ("descriptors+global", True)):
         head_config = replace(
             config.head,
@@ -201,7 +311,8 @@ def choose_head(
             use_global_feature=use,
             global_dim=features.global_feature.shape[1],
         )
-        head = train_shape_head(features, train_idx, replace(config, head=head_config))
+        label = f"candidate {name}" if progress else ""
+        head = train_shape_head(features, train_idx, replace(config, head=head_config), label)
         candidates[name] = head
         report[name] = {
             "train": head_report(head, features, train_idx),
@@ -209,11 +320,15 @@ def choose_head(
         }
     chosen = max(report, key=lambda k: report[k]["validation"]["accuracy"])
     head = candidates[chosen]
+    seconds = {"candidates": time.monotonic() - started}
     if config.head.members > 1:
+        members = range(1, config.head.members)
+        label = f"members {members.start}-{members.stop - 1}" if progress else ""
         rest = _train_members(
-            features, train_idx, replace(config, head=head.config), range(1, config.head.members)
+            features, train_idx, replace(config, head=head.config), members, label
         )
         head = ShapeHead.ensemble([head, *rest])
+    seconds["ensemble"] = time.monotonic() - started - seconds["candidates"]
     summary = {
         "chosen": chosen,
         "candidates": report,
@@ -224,6 +339,7 @@ def choose_head(
         "n_train": int(len(train_idx)),
         "n_validation": int(len(val_idx)),
         "config": {**asdict(config), "head": head.config.to_dict()},
+        "seconds": seconds,
     }
     return head, summary
 
@@ -240,21 +356,35 @@ def with_head(detector: Detector, head: ShapeHead) -> Detector:
 
 
 def train_classifier(
-    detector: Detector, data: Sequence[str | Path], out: str | Path, config: ClassifierTrainConfig
+    detector: Detector,
+    data: Sequence[str | Path],
+    out: str | Path,
+    config: ClassifierTrainConfig,
+    progress: bool = False,
+    parallel: RayConfig | None = None,
 ) -> Path:
     """Train and choose the head on datasets ``data``; write ``out/detector.pt`` and
-    ``out/report.json``. Returns the checkpoint path."""
+    ``out/report.json`` (which also gives the seconds of each step). Returns the checkpoint
+    path; ``progress`` shows a bar for each step; ``parallel``: the features on Ray workers
+    (:func:`all_features`)."""
     from detector.checkpoint import save_detector
     from detector.dataset import Dataset
 
     if not data:
         raise ValueError("data: need at least one dataset folder")
     datasets = [Dataset(d) for d in data]
-    features = Features.concat([dataset_features(detector, ds, config.head) for ds in datasets])
-    head, summary = choose_head(features, [len(ds) for ds in datasets], config)
+    started = time.monotonic()
+    features = all_features(detector, datasets, config.head, parallel, progress)
+    features_seconds = time.monotonic() - started
+    head, summary = choose_head(features, [len(ds) for ds in datasets], config, progress)
+    seconds = {"features": features_seconds, **summary["seconds"]}
     if config.refit:
+        refit_started = time.monotonic()
         rows = np.arange(len(features.labels))
-        head = train_shape_head(features, rows, replace(config, head=head.config))
+        label = "refit on all rows" if progress else ""
+        head = train_shape_head(features, rows, replace(config, head=head.config), label)
+        seconds["refit"] = time.monotonic() - refit_started
+    summary["seconds"] = seconds | {"total": time.monotonic() - started}
     summary |= {"data": [str(d) for d in data], "refit_on_all_rows": config.refit}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

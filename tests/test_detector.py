@@ -368,6 +368,41 @@ def test_fused_shared_max_matches_the_layer_stack():
     torch.testing.assert_close(fused, ae(x).detach(), atol=1e-5, rtol=1e-5)
 
 
+def test_the_fused_layers_are_cached_until_the_weights_change():
+    from detector.patch_model import PatchAE
+
+    torch.manual_seed(2)
+    config = PatchAEConfig(widths=(16, 32), latent=4, decoder_widths=(8,), grid=3)
+    ae, other = PatchAE(config), PatchAE(config)
+    x = torch.randn(20, 24, 3)
+
+    def fused_and_reference():
+        ae.eval()
+        with torch.no_grad():
+            out = (
+                ae(x),
+                ae.decoder(ae.to_latent(ae.encoder(x.reshape(-1, 3)).view(20, 24, -1).amax(1))),
+            )
+        return out[0], out[1].view(20, 3, 3)
+
+    first, reference = fused_and_reference()
+    torch.testing.assert_close(first, reference, atol=1e-5, rtol=1e-5)
+    cache = ae.encoder.__dict__["_fused_cache"]
+    fused_and_reference()
+    assert ae.encoder.__dict__["_fused_cache"] is cache  # unchanged weights: reused
+    ae.train()
+    optimizer = torch.optim.SGD(ae.parameters(), lr=0.1)
+    ae(x).square().mean().backward()  # also moves the batch-norm statistics
+    optimizer.step()
+    stepped, reference = fused_and_reference()
+    torch.testing.assert_close(stepped, reference, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(stepped, first)
+    ae.load_state_dict(other.state_dict())
+    loaded, reference = fused_and_reference()
+    torch.testing.assert_close(loaded, reference, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(loaded, stepped)
+
+
 def test_fused_shared_max_over_many_small_sets_is_blocked_and_exact():
     from detector.model import _FUSED_ROWS, shared_max_fused
     from detector.patch_model import PatchAE, fused_layers

@@ -185,6 +185,45 @@ def test_parallel_comparison_is_identical(local_ray, tmp_path):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
 
 
+def test_parallel_classifier_features_are_the_serial_ones(local_ray, tmp_path, monkeypatch):
+    import numpy as np
+    import torch
+
+    import detector.train_classifier as train_classifier
+    from detector.dataset import CloudRecord, write_dataset
+    from detector.model import PointNetConfig
+    from detector.scoring import Detector, DetectorNet, ModelConfig, ScoringConfig
+    from detector.shape_head import ShapeHeadConfig
+
+    rng = np.random.default_rng(0)
+    datasets = []
+    for name, n in (("a", 150), ("b", 40)):
+        clouds = [rng.normal(0, 0.3, (rng.integers(40, 700), 3)) + (0, 0, 3) for _ in range(n)]
+        records = [
+            CloudRecord(
+                points=cloud.astype(np.float32),
+                damage_mask=np.zeros(len(cloud), bool),
+                label=i % 4,
+                damaged=False,
+                sensor_pose=np.eye(4),
+            )
+            for i, cloud in enumerate(clouds)
+        ]
+        write_dataset(tmp_path / name, records, generator={"name": "t"}, seed=0, sources=["t"])
+        datasets.append(Dataset(tmp_path / name))
+    torch.manual_seed(0)
+    model = ModelConfig(
+        classifier=PointNetConfig(n_points=128, base_width=8), scoring=ScoringConfig(n_points=128)
+    )
+    tiny = Detector(DetectorNet(model), threshold=0.5)
+    monkeypatch.setattr(train_classifier, "FEATURE_TASK_RECORDS", 64)  # several tasks a dataset
+    serial = train_classifier.all_features(tiny, datasets, ShapeHeadConfig())
+    spread = train_classifier.all_features(tiny, datasets, ShapeHeadConfig(), WORKERS)
+    assert len(serial.labels) == 190
+    for name in ("descriptors", "global_feature", "labels"):
+        assert np.array_equal(getattr(serial, name), getattr(spread, name)), name
+
+
 def _boom(_state, item):
     if item == 3:
         raise ValueError("item 3 is bad")

@@ -127,6 +127,9 @@ def test_train_classifier_writes_a_detector_that_classifies_by_size(tmp_path):
     path = train_classifier(_tiny_detector(), [tmp_path / "data"], tmp_path / "run", config)
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["candidates"][report["chosen"]]["validation"]["accuracy"] >= 0.9
+    steps = ("features", "candidates", "ensemble", "refit", "total")
+    assert list(report["seconds"]) == list(steps) and min(report["seconds"].values()) > 0
+    assert report["seconds"]["total"] >= sum(report["seconds"][k] for k in steps[:-1]) * 0.99
     trained = detector.load(path, "cpu")
     assert trained.net.shape_head is not None
     assert trained.metadata["shape_head"]["chosen"] == report["chosen"]
@@ -220,3 +223,13 @@ def test_a_single_mlp_head_written_before_ensembles_loads():
     torch.testing.assert_close(loaded(x), head(x))
     with pytest.raises(ValueError, match="ShapeHeadConfig.members"):
         ShapeHeadConfig(members=0)
+
+
+def test_training_flushes_subnormal_floats_and_restores_the_default():
+    from detector.train_classifier import _subnormals_flushed
+
+    tiny = torch.tensor([1e-40])  # subnormal in float32
+    assert (tiny * 1.0).item() != 0.0
+    with _subnormals_flushed():
+        assert (tiny * 1.0).item() == 0.0
+    assert (tiny * 1.0).item() != 0.0
