@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 
-def _linears(mlp: nn.Sequential) -> list[nn.Linear]:
+def _linears(mlp: nn.Module) -> list[nn.Linear]:
     """The linear layers of an MLP whose leaves are linear layers with one ReLU between
     consecutive ones (and none after the last)."""
     leaves = [m for m in mlp.modules() if not isinstance(m, nn.Sequential)]
@@ -33,7 +33,7 @@ class StackedMLP(nn.Module):
     ``forward`` maps rows (E, B, C_in), member ``e``'s rows at ``[e]``, to (E, B, C_out).
     """
 
-    def __init__(self, mlps: Sequence[nn.Sequential]) -> None:
+    def __init__(self, mlps: Sequence[nn.Module]) -> None:
         super().__init__()
         if not mlps:
             raise ValueError("StackedMLP: needs at least one MLP")
@@ -63,7 +63,7 @@ class StackedMLP(nn.Module):
         return x
 
     @torch.no_grad()
-    def copy_to(self, mlps: Sequence[nn.Sequential]) -> None:
+    def copy_to(self, mlps: Sequence[nn.Module]) -> None:
         """Write member ``e``'s weights into ``mlps[e]`` (MLPs of the stacked shape)."""
         if len(mlps) != len(self):
             raise ValueError(f"StackedMLP.copy_to: needs {len(self)} MLPs, got {len(mlps)}")

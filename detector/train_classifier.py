@@ -101,8 +101,20 @@ def global_features(detector: Detector, clouds: Sequence[np.ndarray]) -> np.ndar
     return detector.net.classifier(normalized).global_feature.cpu().numpy()
 
 
+FEATURE_BATCH = 64
+"""Clouds whose features are computed together."""
+
+FEATURE_TASK_RECORDS = 16 * FEATURE_BATCH
+"""Records per task when the features are computed on Ray workers (whole batches, so that
+every batch, and so every value, is the serial run's)."""
+
+
 def dataset_features(
-    detector: Detector, dataset, config: ShapeHeadConfig, batch: int = 64, progress: bool = False
+    detector: Detector,
+    dataset,
+    config: ShapeHeadConfig,
+    batch: int = FEATURE_BATCH,
+    progress: bool = False,
 ) -> Features:
     """:class:`Features` of every record of ``dataset`` (an ``inspect-clouds`` dataset);
     ``progress`` shows a bar."""
@@ -114,7 +126,7 @@ def _record_features(
     dataset,
     records: range,
     config: ShapeHeadConfig,
-    batch: int = 64,
+    batch: int = FEATURE_BATCH,
     progress: bool = False,
 ) -> Features:
     """:class:`Features` of ``dataset``'s ``records``, ``batch`` clouds at a time."""
@@ -129,11 +141,6 @@ def _record_features(
         np.concatenate(glob),
         np.asarray(dataset.labels[records.start : records.stop], dtype=np.int64),
     )
-
-
-FEATURE_TASK_RECORDS = 1024
-"""Records per task when the features are computed on Ray workers (a multiple of the batch
-of 64, so that every batch, and so every value, is the serial run's)."""
 
 
 def all_features(
@@ -214,7 +221,8 @@ def _train_members(
     Member ``j`` starts from the weights ``torch.manual_seed(config.seed + j)`` gives and
     draws its batches from a generator of that seed; the members are trained together, as
     one :class:`~detector.stacked_mlp.StackedMLP` (each with its own loss, batches and
-    AdamW state, so as if alone), which takes a third of the time of one after the other.
+    AdamW state, so as if alone: the same weights to float rounding), with subnormal floats
+    flushed to zero (:func:`_subnormals_flushed`).
     """
     single = replace(config.head, members=1)
     heads = []

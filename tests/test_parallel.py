@@ -216,7 +216,8 @@ def test_parallel_classifier_features_are_the_serial_ones(local_ray, tmp_path, m
         classifier=PointNetConfig(n_points=128, base_width=8), scoring=ScoringConfig(n_points=128)
     )
     tiny = Detector(DetectorNet(model), threshold=0.5)
-    monkeypatch.setattr(train_classifier, "FEATURE_TASK_RECORDS", 64)  # several tasks a dataset
+    # several tasks a dataset, of whole batches
+    monkeypatch.setattr(train_classifier, "FEATURE_TASK_RECORDS", train_classifier.FEATURE_BATCH)
     serial = train_classifier.all_features(tiny, datasets, ShapeHeadConfig())
     spread = train_classifier.all_features(tiny, datasets, ShapeHeadConfig(), WORKERS)
     assert len(serial.labels) == 190
