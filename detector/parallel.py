@@ -223,17 +223,27 @@ def _cluster_cpus(ray: Any) -> int:
 
 
 class _Worker:
-    """A Ray actor's body: builds ``state`` on its first item, then runs ``work`` on items."""
+    """A Ray actor's body: fetches ``(make_state, work)`` and builds ``state`` on its first
+    item, then runs ``work`` on items.
 
-    def __init__(self, make_state: Callable[[], Any] | None, work: Callable[[Any, Any], Any]):
-        self._make_state, self._work = make_state, work
+    ``job`` holds the object-store reference of ``(make_state, work)``, wrapped in a list so
+    that Ray hands the reference, not the value, to the constructor: a large state (a
+    detector) is stored once for every actor, and a restarted actor fetches it again while
+    the driver keeps the reference.
+    """
+
+    def __init__(self, job: list[Any]) -> None:
+        self._job = job
+        self._work: Callable[[Any, Any], Any] | None = None
         self._state: Any = None
-        self._ready = make_state is None
 
     def run(self, item: Any) -> Any:
-        if not self._ready:
-            assert self._make_state is not None  # _ready starts True without one
-            self._state, self._ready = self._make_state(), True
+        if self._work is None:
+            import ray
+
+            make_state, work = ray.get(self._job[0])
+            self._state = make_state() if make_state is not None else None
+            self._work = work
         return self._work(self._state, item)
 
 
@@ -282,9 +292,8 @@ def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
 
     actor_cls = ray.remote(num_cpus=1, max_restarts=RETRIES, max_task_retries=RETRIES)(_Worker)
     # Any: Ray's ActorHandle types do not give the actor's methods their ``.remote``
-    actors: list[Any] = [
-        actor_cls.remote(make_state, work) for _ in range(min(workers, len(items)))
-    ]
+    job = ray.put((make_state, work))  # kept referenced here while the actors may restart
+    actors: list[Any] = [actor_cls.remote([job]) for _ in range(min(workers, len(items)))]
     window = 4 * len(actors)
     pending: dict[Any, tuple[Any, int]] = {}  # future -> (actor, item index)
     done: dict[int, Any] = {}
