@@ -2,14 +2,15 @@
 trained detector, whose networks stay frozen (its damage scores do not change).
 
 ``python -m detector train-classifier --data D1 --data D2 --out OUT`` computes every
-segment's descriptors and the frozen PointNet's global feature, holds out the last
+segment's descriptors and the frozen PointNet's global feature (on Ray workers with
+``--workers N``: :func:`all_features`), holds out the last
 ``val_fraction`` of each dataset (its last stations) for validation, trains one MLP on the
 descriptors alone and one on the descriptors with the global feature, keeps the inputs of
 the one with the higher validation accuracy and completes its ensemble
 (``ShapeHeadConfig.members``), refits that ensemble on all the rows (training and
 validation), and writes the detector with the refitted head to ``OUT/detector.pt`` with
 ``OUT/report.json`` (both candidates' and the ensemble's validation accuracy and confusion
-matrix).
+matrix, and the seconds of each step).
 """
 
 from __future__ import annotations
