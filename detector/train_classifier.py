@@ -200,13 +200,13 @@ def _inputs(features: Features, rows: np.ndarray, head: ShapeHead) -> torch.Tens
 
 
 def train_shape_head(
-    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig, progress: str = ""
+    features: Features, train_idx: np.ndarray, config: ClassifierTrainConfig, bar: str = ""
 ) -> ShapeHead:
     """A head trained on rows ``train_idx`` of ``features`` with Adam and cross-entropy
     (each class weighted by the inverse of its share); each of its ``config.head.members``
     MLPs is trained as if alone, member ``j`` from seed ``config.seed + j``; deterministic.
-    ``progress``: the label of a bar over the epochs (empty: no bar)."""
-    heads = _train_members(features, train_idx, config, range(config.head.members), progress)
+    ``bar``: the label of a progress bar over the epochs (empty: no bar)."""
+    heads = _train_members(features, train_idx, config, range(config.head.members), bar)
     return heads[0] if len(heads) == 1 else ShapeHead.ensemble(heads)
 
 
@@ -215,7 +215,7 @@ def _train_members(
     train_idx: np.ndarray,
     config: ClassifierTrainConfig,
     members: range,
-    progress: str = "",
+    bar: str = "",
 ) -> list[ShapeHead]:
     """Single-MLP heads ``j`` in ``members`` of :func:`train_shape_head`'s ensemble.
 
@@ -232,14 +232,16 @@ def _train_members(
         heads.append(ShapeHead(single))
     x = _inputs(features, train_idx, heads[0])
     y = torch.from_numpy(features.labels[train_idx])
-    for head in heads:
-        head.set_standardisation(x.numpy())
+    heads[0].set_standardisation(x.numpy())
+    for head in heads[1:]:  # the same rows, the same standardisation
+        head.input_mean.copy_(heads[0].input_mean)
+        head.input_scale.copy_(heads[0].input_scale)
     x = (x - heads[0].input_mean) / heads[0].input_scale  # what ShapeHead.forward does first
     counts = torch.bincount(y, minlength=single.n_classes).float().clamp_min(1)
     stacked = StackedMLP([head.members[0] for head in heads])
     generators = [torch.Generator().manual_seed(config.seed + j) for j in members]
     with _subnormals_flushed():
-        _fit(stacked, x, y, counts.sum() / counts / single.n_classes, generators, config, progress)
+        _fit(stacked, x, y, counts.sum() / counts / single.n_classes, generators, config, bar)
     stacked.copy_to([head.members[0] for head in heads])
     return [head.eval() for head in heads]
 
@@ -267,7 +269,7 @@ def _fit(
     class_weight: torch.Tensor,
     generators: list[torch.Generator],
     config: ClassifierTrainConfig,
-    progress: str,
+    bar: str,
 ) -> None:
     """AdamW on class-weighted cross-entropy, cosine schedule; member ``e`` draws its batches
     of standardised rows ``x`` from ``generators[e]``."""
@@ -275,7 +277,7 @@ def _fit(
         stacked.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.epochs)
-    for _ in tqdm(range(config.epochs), desc=progress, disable=not progress):
+    for _ in tqdm(range(config.epochs), desc=bar, disable=not bar):
         orders = torch.stack([torch.randperm(len(y), generator=g) for g in generators])
         for start in range(0, len(y), config.batch_size):
             batch = orders[:, start : start + config.batch_size]  # (members, rows)
