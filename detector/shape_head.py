@@ -154,10 +154,14 @@ class ShapeHead(nn.Module):
             )
         return torch.cat([descriptors, global_feature], dim=1)
 
+    def standardised(self, inputs: torch.Tensor) -> torch.Tensor:
+        """Input rows (B, n_inputs) centred and scaled as the members see them."""
+        return (inputs - self.input_mean) / self.input_scale
+
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         """Logits of input rows (B, n_inputs) from :meth:`inputs`: a single MLP's, or the log
         of the members' mean class probabilities."""
-        x = (inputs - self.input_mean) / self.input_scale
+        x = self.standardised(inputs)
         if len(self.members) == 1:
             return self.members[0](x)
         probs = torch.stack([torch.softmax(m(x), dim=-1) for m in self.members]).mean(dim=0)

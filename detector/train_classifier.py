@@ -131,17 +131,15 @@ def _record_features(
     progress: bool = False,
 ) -> Features:
     """:class:`Features` of ``dataset``'s ``records``, ``batch`` clouds at a time."""
-    desc, glob = [], []
+    desc, glob, labels = [], [], []
     starts = range(records.start, records.stop, batch)
     for start in tqdm(starts, desc=f"features {dataset.root.name}", disable=not progress):
-        clouds = [dataset[i].points for i in range(start, min(start + batch, records.stop))]
+        part = [dataset[i] for i in range(start, min(start + batch, records.stop))]
+        clouds = [record.points for record in part]
         desc.append(descriptors_batch(clouds, config.descriptors))
         glob.append(global_features(detector, clouds))
-    return Features(
-        np.concatenate(desc),
-        np.concatenate(glob),
-        np.asarray(dataset.labels[records.start : records.stop], dtype=np.int64),
-    )
+        labels += [record.label for record in part]
+    return Features(np.concatenate(desc), np.concatenate(glob), np.asarray(labels, np.int64))
 
 
 def all_features(
@@ -152,8 +150,8 @@ def all_features(
     progress: bool = False,
 ) -> Features:
     """:class:`Features` of every record of ``datasets``, in order, on Ray workers where
-    ``parallel`` asks for them (the same values as serially, a task of
-    :data:`FEATURE_TASK_RECORDS` records at a time, one torch thread a worker)."""
+    ``parallel`` asks for them (a task of :data:`FEATURE_TASK_RECORDS` records at a time, one
+    torch thread a worker: the same values as a serial run on one thread)."""
     parallel = parallel or RayConfig()
     if not parallel.enabled:
         return Features.concat(
@@ -236,7 +234,7 @@ def _train_members(
     for head in heads[1:]:  # the same rows, the same standardisation
         head.input_mean.copy_(heads[0].input_mean)
         head.input_scale.copy_(heads[0].input_scale)
-    x = (x - heads[0].input_mean) / heads[0].input_scale  # what ShapeHead.forward does first
+    x = heads[0].standardised(x)
     counts = torch.bincount(y, minlength=single.n_classes).float().clamp_min(1)
     stacked = StackedMLP([head.members[0] for head in heads])
     generators = [torch.Generator().manual_seed(config.seed + j) for j in members]
