@@ -27,10 +27,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -133,7 +133,9 @@ class BlindDetector:
         return [_BlindResult(0.0, False, np.zeros(len(c), np.float32)) for c in clouds]
 
 
-def _episode_env(config: SurveyCaptureConfig, layout: Path, tier: str, sites: int, pose: bool):
+def _episode_env(
+    config: SurveyCaptureConfig, layout: Path, tier: str, sites: int, pose: bool, detector: Any
+):
     lidar = config.lidar
     if pose:
         lidar = replace(
@@ -147,18 +149,32 @@ def _episode_env(config: SurveyCaptureConfig, layout: Path, tier: str, sites: in
         damage_sites=sites,
         damage_tier=tier,
         lidar=lidar,
-        detector=BlindDetector(),
+        detector=detector,
         scan_budget=config.scans,
         min_segment_points=config.min_points,
     )
 
 
-def station_scans(
-    config: SurveyCaptureConfig, j: int, layouts: Path
-) -> Iterator[tuple[Any, Scan, int]]:
-    """Every scan of station ``j``'s survey episodes: (env, scan, tier code); deterministic.
+class SurveyScan(NamedTuple):
+    """One scan of a survey episode, as :func:`station_scans` walks them."""
 
-    ``env`` (unwrapped) is at the scan's pose while the tuple is current.
+    env: Any
+    """The unwrapped env, at the scan's pose while the tuple is current."""
+    scan: Scan
+    tier: int
+    """Code of the episode's damage tier in :data:`detector.dataset.TIERS` (0: clean)."""
+    episode: int
+    last: bool
+    """The episode's last scan (the env still holds the episode's map and scan log)."""
+
+
+def station_scans(
+    config: SurveyCaptureConfig, j: int, layouts: Path, detector: Any = None
+) -> Iterator[SurveyScan]:
+    """Every scan of station ``j``'s survey episodes, in order; deterministic.
+
+    ``detector`` is the env's (default: :class:`BlindDetector`, so every episode takes its
+    full budget; a learned one fills the evidence map and may end an episode early).
     """
     import inspect_env  # noqa: F401  (registers the env)
 
@@ -171,7 +187,9 @@ def station_scans(
         pose = bool(rng.random() < config.pose_error_fraction)
         seed = int(rng.integers(2**31))
         planner = config.planners[(j * config.episodes_per_station + e) % len(config.planners)]
-        env = _episode_env(config, layout, tier, sites, pose)
+        env = _episode_env(
+            config, layout, tier, sites, pose, BlindDetector() if detector is None else detector
+        )
         try:
             policy = make_policy(planner)
             obs, _ = env.reset(seed=seed)
@@ -181,7 +199,8 @@ def station_scans(
                 obs, _, terminated, truncated, info = env.step(policy.act(obs))
                 policy.observe(obs, info)
                 done = terminated or truncated
-                yield env.unwrapped, env.unwrapped.last_scan, 0 if clean else TIERS.index(tier)
+                code = 0 if clean else TIERS.index(tier)
+                yield SurveyScan(env.unwrapped, env.unwrapped.last_scan, code, e, done)
         finally:
             env.close()
 
@@ -211,8 +230,8 @@ def capture_station(config: SurveyCaptureConfig, j: int, layouts: Path) -> list[
     """The records of station ``j``, in order (deterministic)."""
     return [
         record
-        for env, scan, tier in station_scans(config, j, layouts)
-        for record in scan_records(env, scan, tier, config.min_points)
+        for step in station_scans(config, j, layouts)
+        for record in scan_records(step.env, step.scan, step.tier, config.min_points)
     ]
 
 
@@ -228,21 +247,46 @@ def survey_capture(
     Each station's records are flushed when it is done: an interrupt loses at most the
     station in progress, and a rerun resumes there.
     """
-    root = Path(root)
-    with DatasetWriter(
+    return write_capture(
         root,
-        chunk_size=chunk_size,
+        lambda j: capture_station(config, j, Path(layouts)),
+        config.stations,
         generator={"name": "survey_capture", "labelling": LABELLING, **config.to_json()},
         seed=config.seed,
         sources=["lidar_survey"],
         description="LiDAR segments of planner surveys of random stations (agents.captures)",
+        show_progress=show_progress,
+        chunk_size=chunk_size,
+    )
+
+
+def write_capture(
+    root: str | Path,
+    records_of: Callable[[int], list[CloudRecord]],
+    stations: int,
+    *,
+    generator: dict[str, Any],
+    seed: int,
+    sources: list[str],
+    description: str,
+    show_progress: bool,
+    chunk_size: int,
+) -> Dataset:
+    """Write (or resume) the records of stations ``0 .. stations - 1`` (``records_of(j)``,
+    deterministic) under ``root``, flushed station by station; returns the dataset opened."""
+    root = Path(root)
+    with DatasetWriter(
+        root,
+        chunk_size=chunk_size,
+        generator=generator,
+        seed=seed,
+        sources=sources,
+        description=description,
     ) as writer:
         counts = read_progress(root)
         start, skip = resume_point(counts, writer.n_done)
-        for j in progress(
-            range(start, config.stations), "stations", show_progress, config.stations
-        ):
-            records = capture_station(config, j, Path(layouts))
+        for j in progress(range(start, stations), "stations", show_progress, stations):
+            records = records_of(j)
             for record in records[skip:]:
                 writer.append(record)
             writer.flush()
@@ -252,12 +296,9 @@ def survey_capture(
     return Dataset(root)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m agents.captures --out DIR``: write (or resume) a survey capture."""
+def add_survey_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of a survey capture (``--out``, stations, episodes, planners, seeds...)."""
     d = SurveyCaptureConfig()
-    parser = argparse.ArgumentParser(
-        prog="python -m agents.captures", description=__doc__.split("\n")[0]
-    )
     parser.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
     parser.add_argument("--stations", type=int, default=d.stations)
     parser.add_argument("--episodes", type=int, default=d.episodes_per_station, help="per station")
@@ -268,24 +309,45 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--first-layout-seed", type=int, default=d.first_layout_seed)
     parser.add_argument("--layouts", default="runs/layouts", help="folder for layout JSON files")
-    args = parser.parse_args(argv)
+
+
+def survey_config(args: argparse.Namespace) -> SurveyCaptureConfig:
+    """The config of parsed :func:`add_survey_arguments` options (ValueError names a field)."""
+    return SurveyCaptureConfig(
+        stations=args.stations,
+        episodes_per_station=args.episodes,
+        scans=args.scans,
+        planners=tuple(args.planners.split(",")),
+        tiers=tuple(args.tiers.split(",")),
+        pose_error_fraction=args.pose_error_fraction,
+        seed=args.seed,
+        first_layout_seed=args.first_layout_seed,
+    )
+
+
+def run_capture(
+    capture: Callable[[argparse.Namespace], Dataset], args: argparse.Namespace, kind: str
+) -> int:
+    """Run ``capture(args)``, print what it wrote; exit status 2 with the error on bad input."""
     try:
-        config = SurveyCaptureConfig(
-            stations=args.stations,
-            episodes_per_station=args.episodes,
-            scans=args.scans,
-            planners=tuple(args.planners.split(",")),
-            tiers=tuple(args.tiers.split(",")),
-            pose_error_fraction=args.pose_error_fraction,
-            seed=args.seed,
-            first_layout_seed=args.first_layout_seed,
-        )
-        dataset = survey_capture(args.out, config, args.layouts)
+        dataset = capture(args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(f"{len(dataset)} segments ({int(dataset.damaged.sum())} damaged) in {args.out}")
+    print(f"{len(dataset)} {kind} ({int(dataset.damaged.sum())} damaged) in {args.out}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m agents.captures --out DIR``: write (or resume) a survey capture."""
+    parser = argparse.ArgumentParser(
+        prog="python -m agents.captures", description=__doc__.split("\n")[0]
+    )
+    add_survey_arguments(parser)
+    args = parser.parse_args(argv)
+    return run_capture(
+        lambda a: survey_capture(a.out, survey_config(a), a.layouts), args, "segments"
+    )
 
 
 if __name__ == "__main__":

@@ -32,6 +32,9 @@ from detector.scoring import DamageScore, Detector
 
 SHIPPED_MODEL = assets.path("detector", "detector.pt")
 """Where the shipped detector lives (see its model card, ``assets/detector/README.md``)."""
+SHIPPED_FUSED_MODEL = assets.path("detector", "fused.pt")
+"""The shipped detector's damage networks fine-tuned on clouds fused over several scans (the
+env's second look; model card, "The fused-cloud model")."""
 
 
 def load(path: str | Path | None = None, device: str = "auto") -> Detector:
@@ -51,6 +54,7 @@ def load(path: str | Path | None = None, device: str = "auto") -> Detector:
 
 __all__ = [
     "SHIPPED_MODEL",
+    "SHIPPED_FUSED_MODEL",
     "DamageScore",
     "Detector",
     "load",

@@ -193,6 +193,12 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--patience", type=int, default=t.patience, help="early-stopping patience")
     parser.add_argument("--max-minutes", type=float, default=t.max_minutes)
     parser.add_argument(
+        "--val-fraction",
+        type=float,
+        default=t.val_fraction,
+        help="the last share of the records (whole stations) that validates",
+    )
+    parser.add_argument(
         "--points", type=int, default=m.scoring.n_points, help="points per cloud for patches"
     )
     parser.add_argument(
@@ -268,6 +274,7 @@ def _training(
         learning_rate=learning_rate,
         patience=args.patience,
         max_minutes=args.max_minutes,
+        val_fraction=args.val_fraction,
         seed=args.seed,
         device=args.device,
         chunk_points=args.chunk_points,

@@ -223,25 +223,24 @@ def _cluster_cpus(ray: Any) -> int:
 
 
 class _Worker:
-    """A Ray actor's body: fetches ``(make_state, work)`` and builds ``state`` on its first
-    item, then runs ``work`` on items.
+    """A Ray actor's body: builds ``state`` on its first item, then runs ``work`` on items.
 
-    ``job`` holds the object-store reference of ``(make_state, work)``, wrapped in a list so
-    that Ray hands the reference, not the value, to the constructor: a large state (a
-    detector) is stored once for every actor, and a restarted actor fetches it again while
-    the driver keeps the reference.
+    Every call carries the object-store reference of ``(make_state, work)``, wrapped in a list
+    so that Ray hands over the reference, not the value: a large state (a detector) is stored
+    once for every actor and fetched once per actor (and again by a restarted one, whose
+    retried call carries it too). Not passing it to the constructor keeps Ray from warning
+    that a restarted actor could lose constructor arguments held in the object store.
     """
 
-    def __init__(self, job: list[Any]) -> None:
-        self._job = job
+    def __init__(self) -> None:
         self._work: Callable[[Any, Any], Any] | None = None
         self._state: Any = None
 
-    def run(self, item: Any) -> Any:
+    def run(self, item: Any, job: list[Any]) -> Any:
         if self._work is None:
             import ray
 
-            make_state, work = ray.get(self._job[0])
+            make_state, work = ray.get(job[0])
             self._state = make_state() if make_state is not None else None
             self._work = work
         return self._work(self._state, item)
@@ -293,7 +292,7 @@ def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
     actor_cls = ray.remote(num_cpus=1, max_restarts=RETRIES, max_task_retries=RETRIES)(_Worker)
     # Any: Ray's ActorHandle types do not give the actor's methods their ``.remote``
     job = ray.put((make_state, work))  # kept referenced here while the actors may restart
-    actors: list[Any] = [actor_cls.remote([job]) for _ in range(min(workers, len(items)))]
+    actors: list[Any] = [actor_cls.remote() for _ in range(min(workers, len(items)))]
     window = 4 * len(actors)
     pending: dict[Any, tuple[Any, int]] = {}  # future -> (actor, item index)
     done: dict[int, Any] = {}
@@ -302,7 +301,7 @@ def _ray_map(work, items: list, workers: int, make_state) -> Iterator[Any]:
         while next_out < len(items):
             while idle and next_item < len(items) and next_item < next_out + window:
                 actor = idle.pop()
-                pending[actor.run.remote(items[next_item])] = (actor, next_item)
+                pending[actor.run.remote(items[next_item], [job])] = (actor, next_item)
                 next_item += 1
             ready, _ = ray.wait(list(pending), num_returns=1)
             actor, index = pending.pop(ready[0])

@@ -1,7 +1,8 @@
 """Does a second look at the fused cloud separate true candidates from false ones better than
-the map's own evidence? Measured on the validation stations (never the held-out ones)::
+the map's own evidence? ``--rescorer`` adds checkpoints that rescore the same clouds (the map
+stays the shipped detector's). Measured on the validation stations (never the held-out ones)::
 
-    python experiments/rescoring.py --episodes 12
+    python experiments/rescoring.py --episodes 12 [--rescorer CKPT ...]
 
 Runs ``greedy`` for 20 scans per episode on the validation stations with the shipped detector,
 then takes the evidence map's strongest clusters (reported or not) and scores each one's fused
@@ -26,13 +27,19 @@ LAYOUTS = 4
 FIRST_SEED = VALIDATION_SEED + 100
 
 
-def run(episodes: int, radius: float, candidates: int) -> dict[str, np.ndarray]:
+def run(
+    episodes: int, radius: float, candidates: int, rescorers: tuple[str, ...] = ()
+) -> dict[str, np.ndarray]:
     from pathlib import Path
 
+    import detector
+
+    models = {"shipped": None} | {path: detector.load(path, "cpu") for path in rescorers}
     paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
     env = StationPool(paths, detector="pointnet", scan_budget=20)
     policy = GreedyPolicy()
-    evidence, rescored, truth = [], [], []
+    evidence, truth = [], []
+    rescored: dict[str, list[float]] = {name: [] for name in models}
     for i in range(episodes):
         obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
         policy.reset(env, seed=FIRST_SEED + i)
@@ -50,15 +57,23 @@ def run(episodes: int, radius: float, candidates: int) -> dict[str, np.ndarray]:
         matched = match_detections(centers, site_centers, radii, u.config.evidence.match_tolerance)
         for cluster, site in zip(clusters, matched, strict=True):
             try:
-                score = u.rescore(cluster.center_world, cluster.component_id, radius).score
+                scores = {
+                    name: u.rescore(cluster.center_world, cluster.component_id, radius, model)
+                    for name, model in models.items()
+                }
             except ValueError:  # too few returns around it
                 continue
             evidence.append(cluster.evidence)
-            rescored.append(score)
+            for name, score in scores.items():
+                rescored[name].append(score.score)
             truth.append(site >= 0)
         print(f"episode {i}: {len(clusters)} clusters, {int((matched >= 0).sum())} true")
     env.close()
-    return {"evidence": np.array(evidence), "rescored": np.array(rescored), "true": np.array(truth)}
+    return {
+        "evidence": np.array(evidence),
+        "true": np.array(truth),
+        **{f"rescored {name}": np.array(v) for name, v in rescored.items()},
+    }
 
 
 def main() -> None:
@@ -66,13 +81,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=12)
     parser.add_argument("--radius", type=float, default=0.3)
     parser.add_argument("--candidates", type=int, default=16)
+    parser.add_argument("--rescorer", action="append", default=[], help="checkpoint (repeat)")
     args = parser.parse_args()
-    r = run(args.episodes, args.radius, args.candidates)
+    r = run(args.episodes, args.radius, args.candidates, tuple(args.rescorer))
     true = r["true"]
     print(f"{int(true.sum())} true and {int((~true).sum())} false clusters")
     if true.any() and not true.all():
         print(f"AUROC map evidence {auroc(r['evidence'], true):.3f}")
-        print(f"AUROC rescored fused cloud {auroc(r['rescored'], true):.3f}")
+        for key in (k for k in r if k.startswith("rescored")):
+            print(f"AUROC {key} fused cloud {auroc(r[key], true):.3f}")
 
 
 if __name__ == "__main__":

@@ -87,6 +87,37 @@ def test_a_growing_detection_keeps_its_id_and_merges_keep_the_oldest():
     assert merged.id == first.id
 
 
+def test_a_verifier_holds_a_cluster_back_until_it_accepts_it_and_not_after():
+    evidence_map, asked = _map(), []
+
+    def verifier(detection):
+        asked.append(detection.id)
+        return evidence_map.n_scans >= 3
+
+    evidence_map.verifier = verifier
+    _add(evidence_map, _patch((0.0, 0.0), half=0.02), 3.0)
+    assert not evidence_map.detections and asked == [0]
+    (held,) = evidence_map.candidates(4)
+    assert held.id == -1  # a candidate until accepted
+    _add(evidence_map, _patch((0.0, 0.0), half=0.02), 3.0)
+    _add(evidence_map, _patch((0.0, 0.0), half=0.02), 3.0)
+    (reported,) = evidence_map.detections
+    assert reported.id == 0 and reported.first_scan == 3 and reported.scans == 3
+    _add(evidence_map, _patch((0.5, 0.0), half=0.02), 3.0)  # a new one is asked; the old not
+    assert asked == [0, 0, 0, 1] and {d.id for d in evidence_map.detections} == {0, 1}
+
+
+def test_a_merge_keeps_the_reported_id_over_an_older_unreported_one():
+    evidence_map = _map()
+    evidence_map.verifier = lambda d: d.center_world[0] > 0.25  # only the right-hand one
+    _add(evidence_map, _patch((0.0, 0.0), half=0.02), 3.0)  # id 0, held back
+    _add(evidence_map, _patch((0.5, 0.0), half=0.02), 3.0)  # id 1, reported
+    assert [d.id for d in evidence_map.detections] == [1]
+    _add(evidence_map, _patch((0.25, 0.0), half=0.23), 3.0)  # bridges both
+    (merged,) = evidence_map.detections
+    assert merged.id == 1 and merged.first_scan == 2
+
+
 def test_scattered_noise_never_adds_up_to_a_detection():
     rng = np.random.default_rng(0)
     evidence_map = _map(link_distance=0.12)

@@ -41,6 +41,8 @@ def test_the_fused_cloud_holds_every_scan_s_returns_near_the_point(tiny):
         near = (scan.component_id == c) & (np.linalg.norm(points - center, axis=1) <= 0.5)
         expected.append(points[near])
     np.testing.assert_allclose(cloud.points_world, np.concatenate(expected), atol=1e-5)
+    for point, s, i in zip(cloud.points_world, cloud.scan, cloud.index, strict=True):
+        np.testing.assert_allclose(point, scans[s].points_reported()[i], atol=1e-5)
     assert cloud.n_scans == sum(len(e) > 0 for e in expected)
     weights = [len(e) for e in expected]
     sensors = [s.sensor_position for s in scans]
@@ -70,3 +72,18 @@ def test_rescoring_needs_a_learned_detector():
     env, scans = _surveyed("oracle", scans=(3,))
     with pytest.raises(ValueError, match="rescore needs a learned detector.*'oracle'"):
         env.rescore(scans[0].points_reported()[0], int(scans[0].component_id[0]))
+
+
+def test_rescoring_with_another_model_judges_the_same_cloud(tiny):
+    torch.manual_seed(1)
+    other = Detector(DetectorNet(TINY), threshold=0.5)
+    oracle_env, scans = _surveyed("oracle", scans=(3, 4))
+    c = int(np.bincount(scans[0].component_id).argmax())
+    center = scans[0].points_reported()[scans[0].component_id == c][0]
+    result = oracle_env.rescore(center, c, radius=0.5, model=other)
+    learned_env, _ = _surveyed(tiny, scans=(3, 4))
+    np.testing.assert_allclose(
+        result.point_scores, learned_env.rescore(center, c, radius=0.5, model=other).point_scores
+    )
+    own = learned_env.rescore(center, c, radius=0.5).point_scores
+    assert not np.allclose(result.point_scores, own)  # another model, another verdict

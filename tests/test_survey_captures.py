@@ -34,9 +34,10 @@ def test_records_follow_the_labelling_rule(captured):
         assert record.damaged == bool(record.damage_mask.any())  # no ambiguous skip
 
 
-def test_survey_capture_resumes_to_the_same_records(captured, tmp_path, monkeypatch):
-    root, whole = captured
-    real, calls = survey.capture_station, []
+def assert_resumes_to_the_same_records(module, capture, whole, monkeypatch):
+    """``capture()`` interrupted in its second station, then rerun, gives ``whole``'s records
+    (``module.capture_station`` is what it calls per station)."""
+    real, calls = module.capture_station, []
 
     def flaky(*args, **kwargs):
         calls.append(1)
@@ -44,15 +45,24 @@ def test_survey_capture_resumes_to_the_same_records(captured, tmp_path, monkeypa
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(survey, "capture_station", flaky)
+    monkeypatch.setattr(module, "capture_station", flaky)
     with pytest.raises(KeyboardInterrupt):
-        survey_capture(tmp_path / "d", TINY, root / "layouts", show_progress=False)
-    monkeypatch.setattr(survey, "capture_station", real)
-    resumed = survey_capture(tmp_path / "d", TINY, root / "layouts", show_progress=False)
-    assert len(resumed) == len(whole)
+        capture()
+    monkeypatch.setattr(module, "capture_station", real)
+    resumed = capture()
+    assert len(calls) == 2 and len(resumed) == len(whole)
     for a, b in zip(resumed, whole, strict=True):
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.damage_mask, b.damage_mask)
+
+
+def test_survey_capture_resumes_to_the_same_records(captured, tmp_path, monkeypatch):
+    root, whole = captured
+
+    def capture():
+        return survey_capture(tmp_path / "d", TINY, root / "layouts", show_progress=False)
+
+    assert_resumes_to_the_same_records(survey, capture, whole, monkeypatch)
 
 
 def test_blind_detector_sees_nothing():

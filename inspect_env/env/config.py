@@ -99,6 +99,15 @@ class InspectStationConfig:
     detector_device: str = DEFAULT_DEVICE
     """Where a learned detector named by ``detector`` runs: ``auto`` (CUDA where torch sees a
     GPU, else CPU), ``cpu`` or ``cuda``."""
+    second_look: str | None = None
+    """A detector that judges each cluster again on its fused cloud before the map reports it
+    (:mod:`inspect_env.env.second_look`): ``"fused"`` (the shipped model trained on fused
+    clouds), a checkpoint path, or None (off: the map reports what its evidence says)."""
+    second_look_threshold: float = 0.4
+    """Fused-cloud score at which the second look lets a cluster be reported (chosen on the
+    validation stations for the shipped ``"fused"`` model)."""
+    second_look_radius: float = 0.3
+    """Metres around a cluster's centre that its fused cloud spans."""
     reward_found: float = 1.0
     """Reward per damage site found."""
     reward_false_alarm: float = 0.25
@@ -135,6 +144,14 @@ class InspectStationConfig:
         object.__setattr__(self, "damage_sites", n_sites)
         check_choice(_OWNER, "damage_tier", self.damage_tier, tuple(sorted(TIERS)))
         _check_detector(self.detector)
+        _check_second_look(self.second_look)
+        check_real(_OWNER, "second_look_threshold", self.second_look_threshold)
+        if not 0.0 < self.second_look_threshold < 1.0:
+            raise ValueError(
+                f"{_OWNER}.second_look_threshold must be in (0, 1), a cloud score, got "
+                f"{self.second_look_threshold!r}"
+            )
+        check_real(_OWNER, "second_look_radius", self.second_look_radius, positive=True)
         resolve_device(self.detector_device, f"{_OWNER}.detector_device")
         check_choice(_OWNER, "action_mode", self.action_mode, ACTION_MODES)
         check_choice(_OWNER, "obs_mode", self.obs_mode, OBS_MODES)
@@ -230,6 +247,17 @@ def _check_station(value: object) -> None:
     raise ValueError(
         f"InspectStationConfig.station is {value!r}; allowed: a shipped layout "
         f"({', '.join(shipped_layouts())}), a path to a layout JSON file, or 'random'"
+    )
+
+
+def _check_second_look(value: object) -> None:
+    if value is None or value == "fused":
+        return
+    if isinstance(value, str | Path) and Path(value).is_file():
+        return
+    raise ValueError(
+        f"{_OWNER}.second_look is {value!r}; allowed: None (off), 'fused' (the shipped "
+        "fused-cloud model) or the path of a detector checkpoint that exists"
     )
 
 

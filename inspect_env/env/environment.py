@@ -41,6 +41,7 @@ from inspect_env.env.observation import (
 )
 from inspect_env.env.registration import register_scan
 from inspect_env.env.scanning import Scanner
+from inspect_env.env.second_look import SecondLook
 from inspect_env.env.task import FindingTally
 from inspect_env.env.viewpoint_library import ViewpointLibrary, get_library
 from inspect_env.kinematics import arm_joint_limits
@@ -162,6 +163,7 @@ class InspectStationEnv(gym.Env):
             cfg.detector_resamples,
             cfg.detector_resample_gate,
         )
+        self._second_look_model = _second_look_model(cfg.second_look, cfg.detector_device)
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._independent = bool(self._detector.independent_returns)
         self._findability = FindabilityCache()
@@ -293,6 +295,13 @@ class InspectStationEnv(gym.Env):
             self.station.sites, cfg.evidence.match_tolerance, cfg.min_site_returns
         )
         self.evidence_map = EvidenceMap.for_detector(cfg.evidence, self._detector)
+        if self._second_look_model is not None:
+            self.evidence_map.verifier = SecondLook(
+                self._second_look_model,
+                cfg.second_look_threshold,
+                self._scan_log,
+                cfg.second_look_radius,
+            )
         self._base_position, self._base_rotation = self._arm_base_pose()
         self._at = -1  # library viewpoint the arm is at (-1: home / elsewhere)
         self._done = False
@@ -458,8 +467,8 @@ class InspectStationEnv(gym.Env):
         self.last_point_depths = depths
         assert self.evidence_map is not None  # set by reset()
         points = scan.points_reported()
+        self._scan_log.add(scan, points)  # first: a second look fuses this scan too
         self.evidence_map.add_scan(points, scan.component_id, log_odds, self._independent, depths)
-        self._scan_log.add(scan, points)
 
     def fused_cloud(self, center_world: Any, component_id: int, radius: float = 0.3) -> FusedCloud:
         """The returns of every scan so far on component ``component_id`` within ``radius``
@@ -467,18 +476,22 @@ class InspectStationEnv(gym.Env):
         registered pose); see :mod:`inspect_env.env.fused_cloud`."""
         return self._scan_log.local_cloud(center_world, component_id, radius)
 
-    def rescore(self, center_world: Any, component_id: int, radius: float = 0.3) -> ScanScore:
+    def rescore(
+        self, center_world: Any, component_id: int, radius: float = 0.3, model: Any = None
+    ) -> ScanScore:
         """The learned detector's verdict on :meth:`fused_cloud`: a candidate judged again with
         everything the episode has seen of it (per-point probabilities and a cloud score, as
-        ``python -m detector score`` gives for a user's scan). Needs a learned detector."""
+        ``python -m detector score`` gives for a user's scan). Needs a learned detector: the
+        env's, or ``model`` (a :class:`detector.Detector`, e.g. one trained on fused clouds)."""
         from detector.scan_scoring import ScanScoringConfig, score_scan
         from detector.scoring import Detector
 
-        model = getattr(self._detector, "model", None)
+        if model is None:
+            model = getattr(self._detector, "model", None)
         if not isinstance(model, Detector):
             raise ValueError(
-                f"rescore needs a learned detector (detector='pointnet' or a checkpoint); this "
-                f"env's detector is {self._detector.name!r}"
+                f"rescore needs a learned detector (detector='pointnet' or a checkpoint, or "
+                f"model=detector.load(...)); this env's detector is {self._detector.name!r}"
             )
         cloud = self.fused_cloud(center_world, component_id, radius)
         if len(cloud) < MIN_DETECTOR_POINTS:
@@ -744,3 +757,12 @@ def _has_display() -> bool:
     if not sys.platform.startswith("linux"):
         return True
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _second_look_model(value: str | None, device: str) -> Any:
+    """The detector ``InspectStationConfig.second_look`` names, loaded (None: off)."""
+    if value is None:
+        return None
+    import detector
+
+    return detector.load(detector.SHIPPED_FUSED_MODEL if value == "fused" else value, device)

@@ -26,11 +26,17 @@ sharp spot: hysteresis thresholding, hot cells grown from a strong one), and blo
 ``link_distance`` of each other are one detection (a crater field's pits, separated by
 undamaged ground, are one site). Detections keep their id while they grow or merge (the
 oldest id survives), so one site seen ten times is one detection.
+
+A map may be given a **second look** (:attr:`EvidenceMap.verifier`, e.g.
+:class:`inspect_env.env.second_look.SecondLook`): a strong cluster is then reported only once
+the verifier accepts it (and stays reported after); until then it keeps its id but is only a
+candidate.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -137,7 +143,10 @@ class _Track:
     """What persists of a detection between scans."""
 
     first_scan: int
+    """Scan of the first report (that of creation until a verifier accepts it)."""
     scans: set[int] = field(default_factory=set)
+    accepted: bool = False
+    """Reported at least once (a verifier, where the map has one, accepted it)."""
 
 
 class EvidenceMap:
@@ -183,6 +192,10 @@ class EvidenceMap:
         self.n_scans = 0
         self.detections: list[Detection] = []
         """The detections reported after the latest scan, strongest first."""
+        self.verifier: Callable[[Detection], bool] | None = None
+        """Called on a strong cluster not yet reported (its id as it will be reported); it is
+        reported from the first scan the verifier returns True. None: every strong cluster is
+        reported."""
 
     @classmethod
     def for_detector(cls, config: EvidenceConfig, detector: Any) -> EvidenceMap:
@@ -441,7 +454,9 @@ class EvidenceMap:
             # ids these cells had, oldest first; one that split keeps its id in one part only
             old = [int(i) for i in np.unique(previous[cells]) if i >= 0 and int(i) not in claimed]
             if old:
-                ident = old[0]  # the oldest id survives a merge
+                # the oldest reported id survives a merge (the oldest at all, where none was)
+                old.sort(key=lambda i: (not self._tracks[i].accepted, i))
+                ident = old[0]
                 track = self._tracks[ident]
                 for other in old[1:]:
                     track.scans |= self._tracks.pop(other).scans
@@ -454,15 +469,18 @@ class EvidenceMap:
             if np.any(self._last_scan[cells] == self.n_scans):
                 track.scans.add(self.n_scans)
             assigned.append((cells, ident))
-            reported.append(
-                Detection(
-                    id=ident,
-                    cells=len(cells),
-                    scans=len(track.scans),
-                    first_scan=track.first_scan,
-                    **cluster,
-                )
+            detection = Detection(
+                id=ident,
+                cells=len(cells),
+                scans=len(track.scans),
+                first_scan=track.first_scan if track.accepted else self.n_scans,
+                **cluster,
             )
+            if not track.accepted:
+                if self.verifier is not None and not self.verifier(detection):
+                    continue
+                track.accepted, track.first_scan = True, self.n_scans
+            reported.append(detection)
         self._cell_track[self._tracked] = -1
         for cells, ident in assigned:
             self._cell_track[cells] = ident

@@ -25,6 +25,9 @@ class FusedCloud:
     """(N, 3) float64, metres, placed with each scan's reported pose."""
     scan: np.ndarray
     """(N,) index (0-based, in episode order) of the scan each return came from."""
+    index: np.ndarray
+    """(N,) each return's index within its scan (``Scan.points_sensor[index]``), so ground
+    truth of the scans can be looked up (as survey captures label fused clouds)."""
     sensor_world: np.ndarray
     """(3,) the contributing scans' sensor positions, weighted by their returns here: where
     the fused cloud is seen from."""
@@ -65,18 +68,22 @@ class ScanLog:
         check_int("local_cloud", "component_id", component_id, 0)
         check_real("local_cloud", "radius", radius, positive=True)
         center = np.asarray(center_world, np.float64).reshape(3)
-        parts, scans, weights = [], [], []
+        parts, scans, indices = [], [], []
         for i, (points, components) in enumerate(zip(self.points, self.components, strict=True)):
-            near = (components == component_id) & (
-                np.einsum("ij,ij->i", points - center, points - center) <= radius * radius
+            near = np.flatnonzero(
+                (components == component_id)
+                & (np.einsum("ij,ij->i", points - center, points - center) <= radius * radius)
             )
-            if near.any():
+            if len(near):
                 parts.append(points[near].astype(np.float64))
-                scans.append(np.full(int(near.sum()), i))
-                weights.append(float(near.sum()))
+                scans.append(np.full(len(near), i))
+                indices.append(near)
         if not parts:
-            return FusedCloud(np.zeros((0, 3)), np.zeros(0, int), center.copy())
+            return FusedCloud(np.zeros((0, 3)), np.zeros(0, int), np.zeros(0, int), center.copy())
+        weights = [float(len(near)) for near in indices]
         sensor = np.average(
             np.array([self.sensors[int(s[0])] for s in scans]), axis=0, weights=weights
         )
-        return FusedCloud(np.concatenate(parts), np.concatenate(scans), sensor)
+        return FusedCloud(
+            np.concatenate(parts), np.concatenate(scans), np.concatenate(indices), sensor
+        )
