@@ -163,7 +163,6 @@ class SurveyScan(NamedTuple):
     scan: Scan
     tier: int
     """Code of the episode's damage tier in :data:`detector.dataset.TIERS` (0: clean)."""
-    episode: int
     last: bool
     """The episode's last scan (the env still holds the episode's map and scan log)."""
 
@@ -200,7 +199,7 @@ def station_scans(
                 policy.observe(obs, info)
                 done = terminated or truncated
                 code = 0 if clean else TIERS.index(tier)
-                yield SurveyScan(env.unwrapped, env.unwrapped.last_scan, code, e, done)
+                yield SurveyScan(env.unwrapped, env.unwrapped.last_scan, code, done)
         finally:
             env.close()
 

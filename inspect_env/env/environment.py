@@ -483,7 +483,6 @@ class InspectStationEnv(gym.Env):
         everything the episode has seen of it (per-point probabilities and a cloud score, as
         ``python -m detector score`` gives for a user's scan). Needs a learned detector: the
         env's, or ``model`` (a :class:`detector.Detector`, e.g. one trained on fused clouds)."""
-        from detector.scan_scoring import ScanScoringConfig, score_scan
         from detector.scoring import Detector
 
         if model is None:
@@ -500,9 +499,7 @@ class InspectStationEnv(gym.Env):
                 f"radius={radius} m of {np.round(np.asarray(center_world, float), 3).tolist()}; "
                 f"the detector needs {MIN_DETECTOR_POINTS}: scan there first or widen the radius"
             )
-        x, y, z = (float(v) for v in cloud.sensor_world)
-        config = ScanScoringConfig(sensor=(x, y, z))
-        return score_scan(model, cloud.points_world, config)
+        return cloud.score(model)
 
     def _judge_map(self) -> dict[str, Any]:
         """The map rule: sites found by the detections, detections that match none."""

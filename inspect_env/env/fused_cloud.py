@@ -10,11 +10,16 @@ map places them) and cuts out the returns of one component within a radius of a 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from detector.validation import check_int, check_real
 from inspect_env.lidar import Scan
+
+if TYPE_CHECKING:
+    from detector.scan_scoring import ScanScore
+    from detector.scoring import Detector
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,14 @@ class FusedCloud:
     @property
     def n_scans(self) -> int:
         return int(len(np.unique(self.scan)))
+
+    def score(self, model: Detector) -> ScanScore:
+        """``model``'s verdict on the cloud seen from :attr:`sensor_world` (per-point
+        probabilities and a cloud score, :func:`detector.scan_scoring.score_scan`)."""
+        from detector.scan_scoring import ScanScoringConfig, score_scan
+
+        x, y, z = (float(v) for v in self.sensor_world)
+        return score_scan(model, self.points_world, ScanScoringConfig(sensor=(x, y, z)))
 
 
 @dataclass

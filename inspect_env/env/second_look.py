@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from detector.constants import MIN_POINTS
-from detector.scan_scoring import ScanScoringConfig, score_scan
 from detector.validation import check_real
 from inspect_env.env.evidence import Detection
 from inspect_env.env.fused_cloud import ScanLog
@@ -54,10 +53,8 @@ class SecondLook:
         key = (len(cloud), tuple(round(float(x), 3) for x in detection.center_world))
         if self._rejected.get(detection.id) == key:
             return False
-        x, y, z = (float(v) for v in cloud.sensor_world)
-        score = score_scan(self.model, cloud.points_world, ScanScoringConfig(sensor=(x, y, z)))
         self.looks += 1
-        if score.score >= self.threshold:
+        if cloud.score(self.model).score >= self.threshold:
             return True
         self._rejected[detection.id] = key
         return False
