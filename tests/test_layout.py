@@ -137,13 +137,35 @@ def test_random_layouts_are_valid_deterministic_and_varied():
         random_layout(np.random.default_rng(0), n_components=(5, 2))
 
 
+def _layouts_digest(seeds: range) -> str:
+    """Digest of the layouts of ``seeds``, quaternions to 9 decimals: numpy's trigonometry
+    differs in the last bit between CPUs (AVX-512 or not), and so do the full-precision
+    quaternions; the draw's decisions and every other field do not."""
+    digest = hashlib.sha256()
+    for seed in seeds:
+        layout = random_layout(np.random.default_rng(seed)).to_dict()
+        for component in layout["components"]:
+            component["quat"] = [round(q, 9) for q in component["quat"]]
+        digest.update(json.dumps(layout, sort_keys=True).encode())
+    return digest.hexdigest()
+
+
 def test_random_layouts_are_those_of_earlier_releases():
     # the draw is only ever made faster: seeds 0-5 give the layouts they always gave
-    digest = hashlib.sha256()
-    for seed in range(6):
-        layout = random_layout(np.random.default_rng(seed)).to_dict()
-        digest.update(json.dumps(layout, sort_keys=True).encode())
-    assert digest.hexdigest() == "6598ab472c75382c20a9a6f863b6be106c452e38ca716f8610b2a5eea3f8947a"
+    assert (
+        _layouts_digest(range(6))
+        == "316671b494b833f6eee95e0f73fad7cb0caf29389b3cda95c14b7340f39130e1"
+    )
+
+
+def test_random_layouts_do_not_hinge_on_the_last_bit(monkeypatch):
+    # one ulp more from every sine, cosine and arctan2 (what another CPU may give) draws the
+    # same stations: no accept/reject decision of the draw sits on a rounding boundary
+    expected = _layouts_digest(range(3))
+    for name in ("sin", "cos", "arctan2"):
+        exact = getattr(np, name)
+        monkeypatch.setattr(np, name, lambda *a, _f=exact, **k: np.nextafter(_f(*a, **k), np.inf))
+    assert _layouts_digest(range(3)) == expected
 
 
 def test_clear_of_is_the_signed_distance_test():
