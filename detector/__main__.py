@@ -87,17 +87,20 @@ def main(argv: list[str] | None = None) -> int:
     _resamples_argument(bench)
     _device_argument(bench)
 
-    sc = sub.add_parser("score", help="score a point cloud file (PLY, NPY): coloured PLY + JSON")
-    sc.add_argument("scan", help="the cloud: .ply, .npy ((N, 3) array), .npz (member points)")
+    sc = sub.add_parser(
+        "score", help="score a point cloud file (PLY, PCD, NPY): coloured PLY + JSON"
+    )
+    sc.add_argument("scan", help="the cloud: .ply, .pcd, .npy ((N, 3) array), .npz (member points)")
     sc.add_argument("--out", required=True, help="output folder: <name>-scored.ply, <name>.json")
     sc.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
     sc.add_argument(
         "--sensor",
         type=float,
         nargs=3,
-        default=(0.0, 0.0, 0.0),
+        default=None,
         metavar=("X", "Y", "Z"),
-        help="scanner position in the cloud's frame, metres (default: the origin, a sensor frame)",
+        help="scanner position in the cloud's frame, metres (default: a PCD's VIEWPOINT, else "
+        "the origin, a sensor frame)",
     )
     sc.add_argument(
         "--chunk-points",
@@ -164,11 +167,12 @@ def main(argv: list[str] | None = None) -> int:
             report = write_report(result, args.out)
             print(report.read_text())
         elif args.command == "score":
-            from detector.scan_io import read_cloud
+            from detector.scan_io import read_cloud, scanner_position
             from detector.scan_scoring import ScanScoringConfig, score_scan, write_scored
 
             cloud = read_cloud(args.scan)
-            config = ScanScoringConfig(sensor=tuple(args.sensor), chunk_points=args.chunk_points)
+            sensor = args.sensor or scanner_position(args.scan) or (0.0, 0.0, 0.0)
+            config = ScanScoringConfig(sensor=tuple(sensor), chunk_points=args.chunk_points)
             scored = score_scan(_scoring_detector(args.checkpoint, args), cloud, config)
             ply, summary = write_scored(scored, args.scan, args.out)
             print(json.dumps(summary, indent=2))

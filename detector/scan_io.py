@@ -1,11 +1,11 @@
 """Point-cloud files in and out: a user's scan read and checked, a scored cloud written as PLY.
 
 Read (:func:`read_cloud`): ``.ply`` (any PLY trimesh reads: a point cloud, or a mesh whose
-vertices are taken), ``.npy`` (an ``(N, 3)`` float array) and ``.npz`` (member ``points``).
-PCD is not read: no well-kept reader is a dependency; convert it to PLY first (e.g. with
-Open3D or PCL's ``pcl_pcd2ply``). Every cloud is checked before it is scored; a bad one raises
-a ``ValueError`` that names the file and what is wrong (shape, dtype, NaN or infinite points,
-too few points).
+vertices are taken), ``.pcd`` (PCL's format, ASCII, binary or compressed: :mod:`detector.pcd`),
+``.npy`` (an ``(N, 3)`` float array) and ``.npz`` (member ``points``). Every cloud is checked
+before it is scored; a bad one raises a ``ValueError`` that names the file and what is wrong
+(shape, dtype, NaN or infinite points, too few points). :func:`scanner_position` is the
+scanner's position a file records (a PCD's ``VIEWPOINT``), where it records one.
 
 Write (:func:`write_scored_ply`): a binary PLY with the points, an RGB colour per point from
 its damage probability (grey-blue at 0 through yellow to red at 1) and the probability itself
@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from detector.atomic import atomic_write
+from detector.pcd import pcd_viewpoint, read_pcd
 from detector.scoring import MIN_POINTS
 
-SUFFIXES = (".ply", ".npy", ".npz")
+SUFFIXES = (".ply", ".pcd", ".npy", ".npz")
 """File types :func:`read_cloud` reads."""
 
 PROBABILITY_PROPERTY = "damage_probability"
@@ -51,7 +52,7 @@ def read_cloud(path: str | Path) -> np.ndarray:
     if suffix not in SUFFIXES:
         raise ValueError(
             f"{path}: unsupported file type {suffix!r}; supported: {', '.join(SUFFIXES)} "
-            "(convert PCD or LAS files to PLY first)"
+            "(convert LAS files to PLY first)"
         )
     try:
         points = _read(path, suffix)
@@ -60,7 +61,20 @@ def read_cloud(path: str | Path) -> np.ndarray:
     return check_cloud(points, str(path))
 
 
+def scanner_position(path: str | Path) -> tuple[float, float, float] | None:
+    """The scanner position in the cloud's frame that the file at ``path`` records (a PCD's
+    ``VIEWPOINT``), or None for a file type that records none (PLY, NPY, NPZ)."""
+    if Path(path).suffix.lower() != ".pcd":
+        return None
+    try:
+        return pcd_viewpoint(path)
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: cannot read it as PCD: {error}") from None
+
+
 def _read(path: Path, suffix: str) -> np.ndarray:
+    if suffix == ".pcd":
+        return read_pcd(path)
     if suffix == ".npy":
         return np.load(path, allow_pickle=False)
     if suffix == ".npz":

@@ -251,9 +251,9 @@ def test_bad_clouds_are_refused_naming_the_problem(tmp_path, array, message):
 
 
 def test_bad_files_are_refused_naming_the_problem(tmp_path):
-    (tmp_path / "scan.pcd").write_text("# .PCD v0.7\n")
-    with pytest.raises(ValueError, match="unsupported file type '.pcd'"):
-        read_cloud(tmp_path / "scan.pcd")
+    (tmp_path / "scan.las").write_bytes(b"LASF")
+    with pytest.raises(ValueError, match="unsupported file type '.las'; supported: .ply, .pcd"):
+        read_cloud(tmp_path / "scan.las")
     np.savez(tmp_path / "scan.npz", xyz=np.zeros((20, 3)))
     with pytest.raises(ValueError, match="no member 'points' .*xyz"):
         read_cloud(tmp_path / "scan.npz")
