@@ -103,6 +103,12 @@ def main(argv: list[str] | None = None) -> int:
         "the origin, a sensor frame)",
     )
     sc.add_argument(
+        "--drop-nonfinite",
+        action="store_true",
+        help="remove points with NaN or infinite coordinates (an organised cloud's missing "
+        "returns) instead of refusing the cloud; the summary counts them",
+    )
+    sc.add_argument(
         "--chunk-points",
         type=int,
         default=CHUNK_POINTS,
@@ -167,14 +173,14 @@ def main(argv: list[str] | None = None) -> int:
             report = write_report(result, args.out)
             print(report.read_text())
         elif args.command == "score":
-            from detector.scan_io import read_cloud, scanner_position
+            from detector.scan_io import read_scan, scanner_position
             from detector.scan_scoring import ScanScoringConfig, score_scan, write_scored
 
-            cloud = read_cloud(args.scan)
+            scan = read_scan(args.scan, drop_nonfinite=args.drop_nonfinite)
             sensor = args.sensor or scanner_position(args.scan) or (0.0, 0.0, 0.0)
             config = ScanScoringConfig(sensor=tuple(sensor), chunk_points=args.chunk_points)
-            scored = score_scan(_scoring_detector(args.checkpoint, args), cloud, config)
-            ply, summary = write_scored(scored, args.scan, args.out)
+            scored = score_scan(_scoring_detector(args.checkpoint, args), scan.points, config)
+            ply, summary = write_scored(scored, args.scan, args.out, dropped=scan.dropped)
             print(json.dumps(summary, indent=2))
             print(f"wrote {ply}")
         else:

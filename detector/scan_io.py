@@ -14,6 +14,7 @@ as the float vertex property ``damage_probability``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,33 @@ def read_cloud(path: str | Path) -> np.ndarray:
         An unsupported suffix, a file the reader cannot parse, or a cloud that fails
         :func:`check_cloud`.
     """
+    return read_scan(path).points
+
+
+@dataclass(frozen=True)
+class ScanFile:
+    """A cloud file's points, checked (:func:`read_scan`)."""
+
+    points: np.ndarray
+    """(N, 3) float64."""
+    dropped: int = 0
+    """Points with a NaN or infinite coordinate removed before the check."""
+
+
+def read_scan(path: str | Path, drop_nonfinite: bool = False) -> ScanFile:
+    """:func:`read_cloud`, and with ``drop_nonfinite`` the points with a NaN or infinite
+    coordinate (an organised cloud's missing returns) removed instead of refused."""
     path = Path(path)
+    points = _read_file(path)
+    dropped = 0
+    if drop_nonfinite and points.ndim == 2:
+        finite = np.isfinite(points).all(axis=1)
+        points, dropped = points[finite], int((~finite).sum())
+    return ScanFile(check_cloud(points, str(path)), dropped)
+
+
+def _read_file(path: Path) -> np.ndarray:
+    """The unchecked array of the cloud file at ``path`` (errors as :func:`read_cloud`'s)."""
     if not path.is_file():
         raise FileNotFoundError(f"no point cloud file at {path}")
     suffix = path.suffix.lower()
@@ -55,10 +82,9 @@ def read_cloud(path: str | Path) -> np.ndarray:
             "(convert LAS files to PLY first)"
         )
     try:
-        points = _read(path, suffix)
+        return np.asarray(_read(path, suffix))
     except (OSError, ValueError, KeyError, EOFError) as error:
         raise ValueError(f"{path}: cannot read it as {suffix[1:].upper()}: {error}") from None
-    return check_cloud(points, str(path))
 
 
 def scanner_position(path: str | Path) -> tuple[float, float, float] | None:
@@ -136,7 +162,8 @@ def check_cloud(points: np.ndarray, where: str = "cloud") -> np.ndarray:
         first = int(np.flatnonzero(bad)[0])
         raise ValueError(
             f"{where}: {int(bad.sum())} of {len(points)} points have NaN or infinite "
-            f"coordinates (first: point {first}, {points[first].tolist()}); remove them first"
+            f"coordinates (first: point {first}, {points[first].tolist()}); remove them first "
+            "(python -m detector score --drop-nonfinite does)"
         )
     return points.astype(np.float64)
 

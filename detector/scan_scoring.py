@@ -263,12 +263,14 @@ def checkpoint_sha256(path: str | Path) -> str:
     return digest.hexdigest()
 
 
-def summary(result: ScanScore, scan: str | Path) -> dict:
-    """The JSON summary of a scored scan: score, threshold, flag, counts, checkpoint hash."""
+def summary(result: ScanScore, scan: str | Path, dropped: int = 0) -> dict:
+    """The JSON summary of a scored scan: score, threshold, flag, counts, checkpoint hash;
+    ``dropped``: the file's points removed before scoring (NaN or infinite)."""
     checkpoint = result.checkpoint
     return {
         "scan": str(scan),
         "n_points": int(len(result.points)),
+        "n_points_dropped": dropped,
         "score": result.score,
         "threshold": result.threshold,
         "flagged": result.is_damaged,
@@ -282,8 +284,11 @@ def summary(result: ScanScore, scan: str | Path) -> dict:
     }
 
 
-def write_scored(result: ScanScore, scan: str | Path, out: str | Path) -> tuple[Path, dict]:
-    """Write ``<name>-scored.ply`` and ``<name>.json`` of a scored scan under ``out``.
+def write_scored(
+    result: ScanScore, scan: str | Path, out: str | Path, dropped: int = 0
+) -> tuple[Path, dict]:
+    """Write ``<name>-scored.ply`` and ``<name>.json`` of a scored scan under ``out``
+    (``dropped``: as :func:`summary`'s).
 
     Returns the PLY's path and the summary written to the JSON file.
     """
@@ -293,7 +298,7 @@ def write_scored(result: ScanScore, scan: str | Path, out: str | Path) -> tuple[
     out.mkdir(parents=True, exist_ok=True)
     name = Path(scan).stem
     ply = write_scored_ply(out / f"{name}-scored.ply", result.points, result.point_scores)
-    data = summary(result, scan)
+    data = summary(result, scan, dropped)
     text = json.dumps(data, indent=2) + "\n"
     atomic_write(out / f"{name}.json", lambda f: f.write(text.encode("utf-8")))
     return ply, data

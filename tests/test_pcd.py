@@ -10,11 +10,18 @@ import torch
 from detector.__main__ import main
 from detector.checkpoint import save_detector
 from detector.pcd import lzf_decompress, pcd_viewpoint, read_pcd
-from detector.scan_io import read_cloud, scanner_position
+from detector.scan_io import read_cloud, read_scan, scanner_position
 from detector.scoring import Detector, DetectorNet
 from tests.test_detector import TINY
 
 POINTS = np.random.default_rng(0).uniform(-2, 2, size=(40, 3)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    folder = tmp_path_factory.mktemp("detector")
+    return save_detector(folder / "det.pt", Detector(DetectorNet(TINY), threshold=0.5), {})
 
 
 def _header(fields: str, size: str, type_: str, count: str, n: int, data: str) -> bytes:
@@ -108,9 +115,7 @@ def test_bad_pcd_files_are_refused_naming_the_header_line(tmp_path, header, mess
         read_cloud(path)
 
 
-def test_the_score_command_takes_the_scanner_from_a_pcds_viewpoint(tmp_path):
-    torch.manual_seed(0)
-    checkpoint = save_detector(tmp_path / "det.pt", Detector(DetectorNet(TINY), threshold=0.5), {})
+def test_the_score_command_takes_the_scanner_from_a_pcds_viewpoint(tmp_path, checkpoint):
     records = b"".join(struct.pack("<fff", *p) for p in POINTS.tolist())
     scan = tmp_path / "scan.pcd"
     scan.write_bytes(_header("x y z", "4 4 4", "F F F", "1 1 1", 40, "binary") + records)
@@ -127,3 +132,22 @@ def test_the_score_command_takes_the_scanner_from_a_pcds_viewpoint(tmp_path):
         0.0,
         0.0,
     ]
+
+
+def test_an_organised_pcds_missing_returns_are_refused_or_dropped_when_asked(tmp_path, checkpoint):
+    grid = POINTS.copy()
+    grid[[3, 17, 18]] = np.nan  # returns the sensor missed, as an organised cloud keeps them
+    records = b"".join(struct.pack("<fff", *p) for p in grid.tolist())
+    header = _header("x y z", "4 4 4", "F F F", "1 1 1", 40, "binary")
+    scan = tmp_path / "scan.pcd"
+    scan.write_bytes(header.replace(b"WIDTH 40\nHEIGHT 1", b"WIDTH 20\nHEIGHT 2") + records)
+    with pytest.raises(ValueError, match="3 of 40 points have NaN .* --drop-nonfinite"):
+        read_cloud(scan)
+    kept = read_scan(scan, drop_nonfinite=True)
+    assert kept.dropped == 3
+    np.testing.assert_array_equal(kept.points, np.delete(POINTS, [3, 17, 18], axis=0))
+    args = ["score", str(scan), "--out", str(tmp_path / "o"), "--checkpoint", str(checkpoint)]
+    assert main([*args, "--device", "cpu"]) == 2  # refused, naming the problem
+    assert main([*args, "--device", "cpu", "--drop-nonfinite"]) == 0
+    summary = json.loads((tmp_path / "o" / "scan.json").read_text())
+    assert summary["n_points"] == 37 and summary["n_points_dropped"] == 3
