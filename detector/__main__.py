@@ -88,10 +88,17 @@ def main(argv: list[str] | None = None) -> int:
     _device_argument(bench)
 
     sc = sub.add_parser(
-        "score", help="score a point cloud file (PLY, PCD, NPY): coloured PLY + JSON"
+        "score", help="score point cloud files (PLY, PCD, NPY): coloured PLY + JSON each"
     )
-    sc.add_argument("scan", help="the cloud: .ply, .pcd, .npy ((N, 3) array), .npz (member points)")
-    sc.add_argument("--out", required=True, help="output folder: <name>-scored.ply, <name>.json")
+    sc.add_argument(
+        "scan",
+        nargs="+",
+        help="the clouds: .ply, .pcd, .npy ((N, 3) array), .npz (member points); a file that "
+        "cannot be scored is reported and the others still are",
+    )
+    sc.add_argument(
+        "--out", required=True, help="output folder: <name>-scored.ply, <name>.json per file"
+    )
     sc.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
     sc.add_argument(
         "--sensor",
@@ -173,16 +180,26 @@ def main(argv: list[str] | None = None) -> int:
             report = write_report(result, args.out)
             print(report.read_text())
         elif args.command == "score":
-            from detector.scan_io import read_scan, scanner_position
-            from detector.scan_scoring import ScanScoringConfig, score_scan, write_scored
+            from detector.score_files import score_files
 
-            scan = read_scan(args.scan, drop_nonfinite=args.drop_nonfinite)
-            sensor = args.sensor or scanner_position(args.scan) or (0.0, 0.0, 0.0)
-            config = ScanScoringConfig(sensor=tuple(sensor), chunk_points=args.chunk_points)
-            scored = score_scan(_scoring_detector(args.checkpoint, args), scan.points, config)
-            ply, summary = write_scored(scored, args.scan, args.out, dropped=scan.dropped)
-            print(json.dumps(summary, indent=2))
-            print(f"wrote {ply}")
+            scored = score_files(
+                _scoring_detector(args.checkpoint, args),
+                args.scan,
+                args.out,
+                tuple(args.sensor) if args.sensor else None,
+                args.chunk_points,
+                args.drop_nonfinite,
+            )
+            for summary in scored.summaries:
+                if len(args.scan) == 1:
+                    print(json.dumps(summary, indent=2))
+                flag = "flagged" if summary["flagged"] else "not flagged"
+                print(f"{summary['scan']}: score {summary['score']:.3f}, {flag}")
+            for error in scored.errors:
+                print(f"error: {error}", file=sys.stderr)
+            if scored.errors:
+                return 2
+            print(f"wrote {len(scored.summaries)} scored cloud(s) to {args.out}")
         else:
             from detector.bench import run
 

@@ -18,6 +18,7 @@ from detector.scan_scoring import (
     score_scan,
     split_chunks,
 )
+from detector.score_files import score_files
 from detector.scoring import Detector, DetectorNet
 from tests.test_detector import TINY, skin
 
@@ -303,6 +304,36 @@ def test_the_command_reports_a_bad_scan_without_a_traceback(tmp_path, capsys):
     np.save(tmp_path / "bad.npy", np.zeros((5, 3)))
     assert main(["score", str(tmp_path / "bad.npy"), "--out", str(tmp_path / "o")]) == 2
     assert "at least 16 points" in capsys.readouterr().err
+
+
+def test_several_files_are_scored_in_one_call_and_a_bad_one_skipped(
+    tmp_path, tiny_detector, cloud, capsys
+):
+    checkpoint = save_detector(tmp_path / "det.pt", tiny_detector, {})
+    np.save(tmp_path / "a.npy", cloud)
+    np.save(tmp_path / "b.npy", cloud[::-1] + 0.5)
+    np.save(tmp_path / "bad.npy", np.zeros((5, 3)))
+    files = [str(tmp_path / f) for f in ("a.npy", "bad.npy", "b.npy")]
+    args = ["score", *files, "--out", str(tmp_path / "o"), "--checkpoint", str(checkpoint)]
+    assert main([*args, "--device", "cpu"]) == 2  # one file refused: the status says so
+    assert "bad.npy: needs at least 16 points" in capsys.readouterr().err
+    for name, points in (("a", cloud), ("b", cloud[::-1] + 0.5)):
+        summary = json.loads((tmp_path / "o" / f"{name}.json").read_text())
+        assert summary["score"] == pytest.approx(score_scan(tiny_detector, points).score)
+    assert not (tmp_path / "o" / "bad.json").exists()
+
+
+def test_files_that_would_write_the_same_outputs_are_refused_first(tmp_path, tiny_detector, cloud):
+    for folder in ("x", "y"):
+        (tmp_path / folder).mkdir()
+        np.save(tmp_path / folder / "scan.npy", cloud)
+    with pytest.raises(ValueError, match="x/scan.npy and .*y/scan.npy would both write scan-"):
+        score_files(
+            tiny_detector,
+            [tmp_path / "x/scan.npy", tmp_path / "y/scan.npy"],
+            tmp_path / "o",
+        )
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize(
