@@ -52,7 +52,8 @@ def main() -> None:
     lidar = Lidar(LidarConfig())
     points: dict[str, list[np.ndarray]] = {"viewpoint": [], "origin": []}
     clouds: dict[str, list[float]] = {"viewpoint": [], "origin": []}
-    labels, damaged = [], []
+    labels: list[np.ndarray] = []
+    damaged: list[bool] = []
     with tempfile.TemporaryDirectory() as folder:
         for seed in range(args.seeds):
             station = build_station(load_layout("gateway-mock"), DamageConfig(n_sites=3), seed)
