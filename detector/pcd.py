@@ -9,11 +9,12 @@ No PCD reader is a well-kept dependency of this project's stack (Open3D and pyth
 large or unmaintained), and the format is small enough to read here.
 
 ``VIEWPOINT tx ty tz qw qx qy qz`` is the acquisition pose in the cloud's frame: its
-translation is the scanner position (:func:`pcd_viewpoint`).
+translation is the scanner position (:attr:`PcdCloud.viewpoint`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +30,19 @@ _HEADER_LIMIT = 1 << 16
 """A header longer than this many bytes is not a PCD header."""
 
 
-def read_pcd(path: str | Path) -> np.ndarray:
-    """The ``(N, 3)`` float64 ``x, y, z`` of the PCD file at ``path`` (NaN where it has them).
+@dataclass(frozen=True)
+class PcdCloud:
+    """The ``x, y, z`` of a PCD file and where it was scanned from."""
+
+    points: np.ndarray
+    """(N, 3) float64 in the file's frame (NaN where the file has it)."""
+    viewpoint: tuple[float, float, float]
+    """``VIEWPOINT``'s translation: the scanner position in that frame (the origin, PCL's
+    default, where the header has none)."""
+
+
+def read_pcd(path: str | Path) -> PcdCloud:
+    """The points and scanner position of the PCD file at ``path``.
 
     Raises ``ValueError`` naming the header line or the data that is wrong: a missing or
     inconsistent header field, no ``x``/``y``/``z`` field, an unknown ``DATA`` kind, or data
@@ -65,18 +77,11 @@ def read_pcd(path: str | Path) -> np.ndarray:
         raise ValueError(
             f"header line DATA is {kind!r}; PCD data is one of {', '.join(_DATA_KINDS)}"
         )
-    return np.asarray(points, dtype=np.float64)
-
-
-def pcd_viewpoint(path: str | Path) -> tuple[float, float, float]:
-    """The scanner position in the cloud's frame of the PCD file at ``path``: its
-    ``VIEWPOINT``'s translation, the origin where the header has none (PCL's default)."""
-    with open(path, "rb") as file:
-        header, _ = _split_header(file.read(_HEADER_LIMIT))
-    if "VIEWPOINT" not in header:
-        return (0.0, 0.0, 0.0)
-    tx, ty, tz, *_ = _floats(header, "VIEWPOINT", 7)
-    return (tx, ty, tz)
+    viewpoint = (0.0, 0.0, 0.0)
+    if "VIEWPOINT" in header:
+        tx, ty, tz, *_ = _floats(header, "VIEWPOINT", 7)
+        viewpoint = (tx, ty, tz)
+    return PcdCloud(np.asarray(points, dtype=np.float64), viewpoint)
 
 
 def _record_dtype(header: dict[str, list[str]]) -> np.dtype:

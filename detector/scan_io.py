@@ -4,8 +4,8 @@ Read (:func:`read_cloud`): ``.ply`` (any PLY trimesh reads: a point cloud, or a 
 vertices are taken), ``.pcd`` (PCL's format, ASCII, binary or compressed: :mod:`detector.pcd`),
 ``.npy`` (an ``(N, 3)`` float array) and ``.npz`` (member ``points``). Every cloud is checked
 before it is scored; a bad one raises a ``ValueError`` that names the file and what is wrong
-(shape, dtype, NaN or infinite points, too few points). :func:`scanner_position` is the
-scanner's position a file records (a PCD's ``VIEWPOINT``), where it records one.
+(shape, dtype, NaN or infinite points, too few points). :func:`read_scan` also gives the
+scanner position a file records (a PCD's ``VIEWPOINT``), where it records one.
 
 Write (:func:`write_scored_ply`): a binary PLY with the points, an RGB colour per point from
 its damage probability (grey-blue at 0 through yellow to red at 1) and the probability itself
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from detector.atomic import atomic_write
-from detector.pcd import pcd_viewpoint, read_pcd
+from detector.pcd import read_pcd
 from detector.scoring import MIN_POINTS
 
 SUFFIXES = (".ply", ".pcd", ".npy", ".npz")
@@ -55,6 +55,9 @@ class ScanFile:
 
     points: np.ndarray
     """(N, 3) float64."""
+    scanner: tuple[float, float, float] | None = None
+    """The scanner position in the cloud's frame the file records (a PCD's ``VIEWPOINT``);
+    None for a file type that records none (PLY, NPY, NPZ)."""
     dropped: int = 0
     """Points with a NaN or infinite coordinate removed before the check."""
 
@@ -63,16 +66,17 @@ def read_scan(path: str | Path, drop_nonfinite: bool = False) -> ScanFile:
     """:func:`read_cloud`, and with ``drop_nonfinite`` the points with a NaN or infinite
     coordinate (an organised cloud's missing returns) removed instead of refused."""
     path = Path(path)
-    points = _read_file(path)
+    points, scanner = _read_file(path)
     dropped = 0
     if drop_nonfinite and points.ndim == 2:
         finite = np.isfinite(points).all(axis=1)
         points, dropped = points[finite], int((~finite).sum())
-    return ScanFile(check_cloud(points, str(path)), dropped)
+    return ScanFile(check_cloud(points, str(path)), scanner, dropped)
 
 
-def _read_file(path: Path) -> np.ndarray:
-    """The unchecked array of the cloud file at ``path`` (errors as :func:`read_cloud`'s)."""
+def _read_file(path: Path) -> tuple[np.ndarray, tuple[float, float, float] | None]:
+    """The unchecked array of the cloud file at ``path`` and the scanner position it records
+    (errors as :func:`read_cloud`'s)."""
     if not path.is_file():
         raise FileNotFoundError(f"no point cloud file at {path}")
     suffix = path.suffix.lower()
@@ -82,25 +86,15 @@ def _read_file(path: Path) -> np.ndarray:
             "(convert LAS files to PLY first)"
         )
     try:
-        return np.asarray(_read(path, suffix))
+        if suffix == ".pcd":
+            pcd = read_pcd(path)
+            return pcd.points, pcd.viewpoint
+        return np.asarray(_read(path, suffix)), None
     except (OSError, ValueError, KeyError, EOFError) as error:
         raise ValueError(f"{path}: cannot read it as {suffix[1:].upper()}: {error}") from None
 
 
-def scanner_position(path: str | Path) -> tuple[float, float, float] | None:
-    """The scanner position in the cloud's frame that the file at ``path`` records (a PCD's
-    ``VIEWPOINT``), or None for a file type that records none (PLY, NPY, NPZ)."""
-    if Path(path).suffix.lower() != ".pcd":
-        return None
-    try:
-        return pcd_viewpoint(path)
-    except (OSError, ValueError) as error:
-        raise ValueError(f"{path}: cannot read it as PCD: {error}") from None
-
-
 def _read(path: Path, suffix: str) -> np.ndarray:
-    if suffix == ".pcd":
-        return read_pcd(path)
     if suffix == ".npy":
         return np.load(path, allow_pickle=False)
     if suffix == ".npz":

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from detector.scan_io import read_scan, scanner_position
+from detector.scan_io import read_scan
 from detector.scan_scoring import CHUNK_POINTS, ScanScoringConfig, score_scan, write_scored
 
 if TYPE_CHECKING:
@@ -55,7 +55,7 @@ def score_files(
     for scan in map(Path, scans):
         try:
             cloud = read_scan(scan, drop_nonfinite=drop_nonfinite)
-            at = sensor or scanner_position(scan) or (0.0, 0.0, 0.0)
+            at = sensor or cloud.scanner or (0.0, 0.0, 0.0)
             config = ScanScoringConfig(sensor=at, chunk_points=chunk_points)
             result = score_scan(model, cloud.points, config)
         except (ValueError, FileNotFoundError) as error:

@@ -9,8 +9,8 @@ import torch
 
 from detector.__main__ import main
 from detector.checkpoint import save_detector
-from detector.pcd import lzf_decompress, pcd_viewpoint, read_pcd
-from detector.scan_io import read_cloud, read_scan, scanner_position
+from detector.pcd import lzf_decompress, read_pcd
+from detector.scan_io import read_cloud, read_scan
 from detector.scoring import Detector, DetectorNet
 from tests.test_detector import TINY
 
@@ -44,10 +44,11 @@ def test_an_ascii_pcd_reads_its_xyz_and_viewpoint(tmp_path):
     path.write_bytes(
         _header("x y z rgb", "4 4 4 4", "F F F F", "1 1 1 1", 40, "ascii") + rows.encode()
     )
-    np.testing.assert_array_equal(read_pcd(path), POINTS.astype(np.float64))
-    assert pcd_viewpoint(path) == (1.5, -2.0, 0.25)
-    assert scanner_position(path) == (1.5, -2.0, 0.25)
-    assert scanner_position(tmp_path / "scan.ply") is None  # a PLY records no scanner
+    np.testing.assert_array_equal(read_pcd(path).points, POINTS.astype(np.float64))
+    assert read_pcd(path).viewpoint == (1.5, -2.0, 0.25)
+    assert read_scan(path).scanner == (1.5, -2.0, 0.25)
+    np.save(tmp_path / "scan.npy", POINTS)
+    assert read_scan(tmp_path / "scan.npy").scanner is None  # an array records no scanner
 
 
 def test_a_binary_pcd_with_padding_and_other_fields_reads_its_xyz(tmp_path):

@@ -26,7 +26,7 @@ import numpy as np
 import detector
 from detector.constants import MIN_POINTS
 from detector.metrics import auroc
-from detector.scan_io import read_scan, scanner_position
+from detector.scan_io import read_scan
 from detector.scan_scoring import ScanScoringConfig, score_scan
 from inspect_env import DamageConfig, LidarConfig, build_station, load_layout
 from inspect_env.lidar import Lidar
@@ -70,10 +70,10 @@ def main() -> None:
                         continue  # too small, or damage grazed (neither label is fair)
                     path = Path(folder) / f"scan-{len(damaged)}.pcd"
                     write_binary_pcd(path, scan.points_world[mine], scan.sensor_position)
-                    cloud = read_scan(path).points
-                    for name, sensor in (("viewpoint", scanner_position(path)), ("origin", None)):
+                    cloud = read_scan(path)
+                    for name, sensor in (("viewpoint", cloud.scanner), ("origin", None)):
                         config = ScanScoringConfig(sensor=sensor or (0.0, 0.0, 0.0))
-                        result = score_scan(model, cloud, config)
+                        result = score_scan(model, cloud.points, config)
                         points[name].append(result.point_scores)
                         clouds[name].append(result.score)
                     labels.append(on_damage)
