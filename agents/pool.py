@@ -22,6 +22,11 @@ HELD_OUT_SEED = 1_000_000
 """First seed of the held-out stations the comparison uses."""
 VALIDATION_SEED = 2_000_000
 """First seed of the stations the periodic evaluation during training uses."""
+TUNING_LAYOUTS = 4
+"""Validation layouts (seeds from :data:`VALIDATION_SEED`) the experiments tune settings on."""
+TUNING_SEED = VALIDATION_SEED + 100
+"""Reset seed of the experiments' first tuning episode (apart from training's evaluations):
+episode ``i`` runs on layout ``i % TUNING_LAYOUTS`` from reset seed ``TUNING_SEED + i``."""
 
 
 def pool_layouts(n: int, folder: Path, first_seed: int = 0) -> list[Path]:
@@ -92,3 +97,22 @@ class StationPool(gym.Env):
     def close(self) -> None:
         for env in self._envs.values():
             env.close()
+
+
+def tuning_pool(layouts: str | Path = "runs/layouts", **env_kwargs: Any) -> StationPool:
+    """The experiments' validation stations (:data:`TUNING_LAYOUTS`) as one env; never the
+    held-out ones. ``env_kwargs`` go to every ``InspectStation-v1``."""
+    paths = pool_layouts(TUNING_LAYOUTS, Path(layouts), first_seed=VALIDATION_SEED)
+    return StationPool(paths, **env_kwargs)
+
+
+def tuning_options(i: int) -> dict[str, int]:
+    """The reset options of tuning episode ``i`` (its layout)."""
+    return {"layout_index": i % TUNING_LAYOUTS}
+
+
+def start_tuning_episode(env: StationPool, policy: Any, i: int) -> Any:
+    """Reset ``env`` and ``policy`` for tuning episode ``i``; returns the first observation."""
+    obs, _ = env.reset(seed=TUNING_SEED + i, options=tuning_options(i))
+    policy.reset(env, seed=TUNING_SEED + i)
+    return obs

@@ -33,12 +33,10 @@ from typing import Any
 import numpy as np
 
 from agents.policies import GreedyPolicy
-from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from agents.pool import start_tuning_episode, tuning_pool
 from inspect_env.env.evidence import EvidenceConfig, EvidenceMap
 from inspect_env.env.task import match_detections
 
-LAYOUTS = 4
-FIRST_SEED = VALIDATION_SEED + 100
 OUT = Path("runs/map_calibration")
 
 
@@ -49,13 +47,11 @@ def record(
     name: str | None = None,
     resamples: int | None = None,
 ) -> Path:
-    paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
-    env = StationPool(paths, detector=detector, scan_budget=budget, detector_resamples=resamples)
+    env = tuning_pool(detector=detector, scan_budget=budget, detector_resamples=resamples)
     policy = GreedyPolicy()
     arrays: dict[str, Any] = {}  # Any: np.savez's **kwds would also match allow_pickle
     for i in range(episodes):
-        obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
-        policy.reset(env, seed=FIRST_SEED + i)
+        obs = start_tuning_episode(env, policy, i)
         u: Any = env.unwrapped
         sites = u.station.sites
         arrays[f"e{i}_site_center"] = np.array([s.center_world for s in sites]).reshape(-1, 3)

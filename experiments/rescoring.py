@@ -19,30 +19,24 @@ from typing import Any
 import numpy as np
 
 from agents.policies import GreedyPolicy
-from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from agents.pool import start_tuning_episode, tuning_pool
 from detector.metrics import auroc
 from inspect_env.env.task import match_detections
-
-LAYOUTS = 4
-FIRST_SEED = VALIDATION_SEED + 100
 
 
 def run(
     episodes: int, radius: float, candidates: int, rescorers: tuple[str, ...] = ()
 ) -> dict[str, np.ndarray]:
-    from pathlib import Path
 
     import detector
 
     models = {"shipped": None} | {path: detector.load(path, "cpu") for path in rescorers}
-    paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
-    env = StationPool(paths, detector="pointnet", scan_budget=20)
+    env = tuning_pool(detector="pointnet", scan_budget=20)
     policy = GreedyPolicy()
     evidence, truth = [], []
     rescored: dict[str, list[float]] = {name: [] for name in models}
     for i in range(episodes):
-        obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
-        policy.reset(env, seed=FIRST_SEED + i)
+        obs = start_tuning_episode(env, policy, i)
         u: Any = env.unwrapped
         done = False
         while not done:

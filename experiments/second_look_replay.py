@@ -26,11 +26,9 @@ from typing import Any
 import numpy as np
 
 from agents.policies import make_policy
-from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from agents.pool import start_tuning_episode, tuning_pool
 from inspect_env.env.task import match_detections
 
-LAYOUTS = 4
-FIRST_SEED = VALIDATION_SEED + 100
 FOLDER = Path("runs/second_look")
 FIELDS = ("episode", "scan", "id", "reported", "component", "score", "site")
 
@@ -40,13 +38,11 @@ def record(model_path: str, policy_name: str, episodes: int, name: str, candidat
     import detector
 
     model = detector.load(model_path, "cpu")
-    paths = pool_layouts(LAYOUTS, Path("runs/layouts"), first_seed=VALIDATION_SEED)
-    env = StationPool(paths, detector="pointnet", scan_budget=20)
+    env = tuning_pool(detector="pointnet", scan_budget=20)
     rows, centres, sites = [], [], []
     for i in range(episodes):
-        obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
         policy = make_policy(policy_name)
-        policy.reset(env, seed=FIRST_SEED + i)
+        obs = start_tuning_episode(env, policy, i)
         u: Any = env.unwrapped
         site_centres = np.array([s.center_world for s in u.station.sites]).reshape(-1, 3)
         radii = [s.radius for s in u.station.sites]

@@ -18,7 +18,6 @@ the seeds training evaluates on. Never the held-out stations: these probes choos
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,25 +27,23 @@ from agents.episode import run_episode
 from agents.metrics import episode_metrics
 from agents.policies import ConfirmPolicy, GreedyPolicy
 from agents.policies.base import segment_flagged
-from agents.pool import VALIDATION_SEED, StationPool, pool_layouts
+from agents.pool import (
+    TUNING_SEED,
+    StationPool,
+    start_tuning_episode,
+    tuning_options,
+    tuning_pool,
+)
 from inspect_env.env.detectors import split_segments
 
 BINS = ((1, 10), (10, 30), (30, 100), (100, 300), (300, 10**9))
-LAYOUTS = 4
-FIRST_SEED = VALIDATION_SEED + 100
-
-
-def _pool(detector: str, layouts: Path, budget: int) -> StationPool:
-    paths = pool_layouts(LAYOUTS, layouts, first_seed=VALIDATION_SEED)
-    return StationPool(paths, detector=detector, scan_budget=budget)
 
 
 def segments(env: StationPool, episodes: int) -> None:
     rows = []  # (most returns on one site, flagged)
     policy = GreedyPolicy()
     for i in range(episodes):
-        obs, _ = env.reset(seed=FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
-        policy.reset(env, seed=FIRST_SEED + i)
+        obs = start_tuning_episode(env, policy, i)
         done = False
         while not done:
             obs, _, terminated, truncated, info = env.step(policy.act(obs))
@@ -76,7 +73,7 @@ def confirm(env: StationPool, episodes: int, fractions: list[float]) -> None:
     for name, make in policies:
         metrics = []
         for i in range(episodes):
-            record = run_episode(env, make(), FIRST_SEED + i, options={"layout_index": i % LAYOUTS})
+            record = run_episode(env, make(), TUNING_SEED + i, options=tuning_options(i))
             base: Any = env.unwrapped
             damaged = {s.component for s in base.station.sites}
             metrics.append(episode_metrics(record, damaged))
@@ -96,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--layouts", default="runs/layouts", help="cache of the layouts")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    env = _pool(args.detector, Path(args.layouts), args.budget)
+    env = tuning_pool(args.layouts, detector=args.detector, scan_budget=args.budget)
     if args.probe == "segments":
         segments(env, args.episodes)
     else:
