@@ -1,4 +1,5 @@
-"""Command line: ``python -m detector {train,train-classifier,sweep,eval,bench,score}``."""
+"""Command line: ``python -m detector COMMAND``: train, train-classifier, calibrate, sweep, eval,
+bench, score."""
 
 from __future__ import annotations
 
@@ -56,6 +57,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     tc.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     add_ray_arguments(tc)  # --workers / --address: the features on Ray workers
+
+    cal = sub.add_parser(
+        "calibrate",
+        help="set the default threshold on a validation capture (and move a shape head)",
+    )
+    cal.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
+    cal.add_argument("--data", required=True, help="validation capture (never held out)")
+    cal.add_argument("--out", required=True, help="checkpoint written")
+    cal.add_argument("--fpr", type=float, default=0.05, help="share of the normal segments flagged")
+    cal.add_argument(
+        "--head-from",
+        default=None,
+        help="take the shape head of this checkpoint (it reads only the descriptors)",
+    )
+    _device_argument(cal)
 
     sw = sub.add_parser("sweep", help="Ray Tune search over training settings (resumes)")
     sw.add_argument("--out", default="runs/detector-sweep", help="sweep folder: best.json, tune/")
@@ -151,6 +167,18 @@ def main(argv: list[str] | None = None) -> int:
                 base, args.data, args.out, config, progress=True, parallel=from_args(args)
             )
             print(f"wrote {path}")
+        elif args.command == "calibrate":
+            from detector.calibrate import calibrate_checkpoint
+
+            done = calibrate_checkpoint(
+                args.model, args.data, args.out, args.fpr, args.head_from, args.device
+            )
+            calibration = done.metadata["threshold_calibration"]
+            print(
+                f"default threshold {calibration['previous_default']:.4f} -> {done.threshold:.4f} "
+                f"({args.fpr:.0%} of {calibration['normal_clouds']} normal segments of "
+                f"{args.data}); wrote {args.out}"
+            )
         elif args.command == "sweep":
             from detector.parallel import from_args
             from detector.sweep import SweepConfig, sweep

@@ -1,0 +1,92 @@
+"""A checkpoint's segment threshold set on a validation capture, optionally with another
+checkpoint's shape head (``python -m detector calibrate``).
+
+The default threshold of a trained detector flags ``fpr`` of the normal clouds of its own
+validation split. A checkpoint fine-tuned on other clouds (the fused clouds of
+:mod:`agents.fused_captures`) carries the threshold of those; to score single scans it needs
+one set on single-scan segments: :func:`calibrate` scores every record of a validation
+capture as ``detector eval`` does (spatial chunks, one resample) and puts the default
+threshold where it flags ``fpr`` of the normal segments. The thesis's rules and the Z-score
+statistics (set on training scores) are kept.
+
+The shape head reads only the raw cloud's descriptors, never the damage networks, so the
+head of one checkpoint serves another's damage networks unchanged (``head_from``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from detector.evaluate import score_dataset
+from detector.metrics import threshold_at_fpr
+from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
+from detector.scoring import Detector
+from detector.train_classifier import with_head
+from detector.validation import is_real
+
+
+def with_shape_head_of(detector: Detector, donor: Detector) -> Detector:
+    """``detector`` with ``donor``'s shape head (``donor`` must have one that reads only the
+    descriptors)."""
+    head = donor.net.shape_head
+    if head is None:
+        raise ValueError("head_from: the checkpoint has no shape head")
+    if head.config.use_global_feature:
+        raise ValueError(
+            "head_from: its shape head reads the PointNet's global feature, which belongs to "
+            "its own damage networks; only a descriptors-only head can be moved"
+        )
+    metadata = {**detector.metadata, "shape_head": donor.metadata.get("shape_head", {})}
+    moved = with_head(detector, head)
+    return Detector(moved.net, moved.threshold, moved.thresholds, metadata)
+
+
+def calibrate(
+    detector: Detector,
+    dataset,
+    fpr: float = 0.05,
+    chunks: tuple[int, float] | None = (SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT),
+) -> Detector:
+    """``detector`` whose default threshold flags ``fpr`` of ``dataset``'s normal clouds,
+    scored as ``detector eval`` scores them (one resample; ``chunks`` as there)."""
+    if not (is_real(fpr) and 0.0 < fpr < 1.0):
+        raise ValueError(f"calibrate.fpr must be a number in (0, 1), got {fpr!r}")
+    one = detector.with_scoring(resamples=1, resample_gate=None)
+    scores = score_dataset(one, dataset, chunks=chunks)
+    normal = scores["score"][~scores["damaged"]]
+    if not len(normal):
+        raise ValueError(f"data: {dataset.root} holds no normal clouds to calibrate on")
+    threshold = threshold_at_fpr(normal, fpr)
+    calibration = {
+        "data": str(dataset.root),
+        "fpr": fpr,
+        "normal_clouds": int(len(normal)),
+        "chunk_points": None if chunks is None else chunks[0],
+        "previous_default": detector.threshold,
+    }
+    thresholds = {**detector.thresholds, "default": threshold}
+    metadata = {**detector.metadata, "threshold_calibration": calibration}
+    return Detector(detector.net, threshold, thresholds, metadata)
+
+
+def calibrate_checkpoint(
+    model: str | Path | None,
+    data: str | Path,
+    out: str | Path,
+    fpr: float = 0.05,
+    head_from: str | Path | None = None,
+    device: str = "cpu",
+) -> Detector:
+    """Load ``model`` (None: the shipped one), give it ``head_from``'s shape head if set,
+    calibrate it on ``data`` and write it to ``out`` (atomically); returns what was written."""
+    import detector as detector_package
+    from detector.checkpoint import save_detector
+    from detector.dataset import Dataset
+
+    loaded = detector_package.load(model, device)
+    if head_from is not None:
+        loaded = with_shape_head_of(loaded, detector_package.load(str(head_from), device))
+    result = calibrate(loaded, Dataset(data), fpr)
+    metadata = {k: v for k, v in result.metadata.items() if k != "path"}  # set on loading
+    save_detector(out, result, metadata)
+    return result
