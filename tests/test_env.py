@@ -307,7 +307,9 @@ def test_findable_sites_are_what_scanning_every_viewpoint_finds(finding):
 # (found sites, false alarms, reward) after each scan of viewpoints 0, 8, 16, ... on gateway-mock
 # (3 easy sites, reset seed 5), recorded with InspectStation-v0 before the evidence map existed
 # (commit 0e7382f), when the LiDAR cast on the meshes: the segment rule must keep giving them
-# (with lidar surfaces="mesh"; the shipped detector sees the exact cylinders differently).
+# (with lidar surfaces="mesh"; the shipped detector sees the exact cylinders differently). The
+# "pointnet" row is the shipped detector's since 2026-12-17 (one model for single scans and
+# fused clouds): the same until the 11th scan, then one false alarm later.
 V0_EPISODES = {
     "oracle": [
         [0, 0, -0.144284903],
@@ -334,8 +336,8 @@ V0_EPISODES = {
         [0, 1, -0.070230461],
         [0, 1, -0.2040202],
         [0, 1, -0.211637237],
-        [2, 2, 1.563863708],
-        [2, 3, -0.415702509],
+        [2, 1, 1.813863708],
+        [2, 3, -0.665702509],
     ],
 }
 V0_EPISODES["nominal"] = V0_EPISODES["oracle"]  # the same: neither raised a false alarm

@@ -36,9 +36,10 @@ TINY = ModelConfig(
     scoring=ScoringConfig(n_points=128, patches=PatchConfig(n_patches=8, patch_points=16)),
 )
 
-SHIPPED_DAMAGE_WEIGHTS = "e0c589219cd80a48df9477c0c8669f158dc89f8714de48e9bcade83637218feb"
+SHIPPED_DAMAGE_WEIGHTS = "917dbb3ecf11e7322026068b2a7c57a8c097c773696be0d3102709b9926e6dc4"
 """SHA-256 over the stored per-tensor hashes of the shipped detector's damage networks
-(everything but ``shape_head.*``), taken from the checkpoint before the shape head was added."""
+(everything but ``shape_head.*``): those of ``fused.pt``, taken before the shape head was
+moved onto them (``python -m detector calibrate --head-from``)."""
 
 
 def _tiny_detector(seed=0) -> Detector:
@@ -158,13 +159,17 @@ def test_bad_head_inputs_and_settings_name_the_field():
         train_classifier(_tiny_detector(), [], "unused", ClassifierTrainConfig())
 
 
-def test_the_shipped_damage_networks_are_unchanged():
-    raw = torch.load(detector.SHIPPED_MODEL, weights_only=True)
+def _damage_digest(path) -> str:
+    raw = torch.load(path, weights_only=True)
     digests = sorted(
         (k, v) for k, v in raw["weights_sha256"].items() if not k.startswith("shape_head.")
     )
-    joined = "".join(f"{k}:{v};" for k, v in digests)
-    assert hashlib.sha256(joined.encode()).hexdigest() == SHIPPED_DAMAGE_WEIGHTS
+    return hashlib.sha256("".join(f"{k}:{v};" for k, v in digests).encode()).hexdigest()
+
+
+def test_the_shipped_damage_networks_are_unchanged():
+    assert _damage_digest(detector.SHIPPED_MODEL) == SHIPPED_DAMAGE_WEIGHTS
+    assert _damage_digest(detector.SHIPPED_FUSED_MODEL) == SHIPPED_DAMAGE_WEIGHTS  # one model
     shipped = detector.load(device="cpu")
     stripped_net = DetectorNet(replace(shipped.net.config, shape_head=None))
     state = {k: v for k, v in shipped.net.state_dict().items() if not k.startswith("shape_head.")}
