@@ -33,8 +33,9 @@ from detector.scoring import DamageScore, Detector
 SHIPPED_MODEL = assets.path("detector", "detector.pt")
 """Where the shipped detector lives (see its model card, ``assets/detector/README.md``)."""
 SHIPPED_FUSED_MODEL = assets.path("detector", "fused.pt")
-"""The shipped detector's damage networks fine-tuned on clouds fused over several scans (the
-env's second look; model card, "The fused-cloud model")."""
+"""The previous shipped detector's damage networks fine-tuned on clouds fused over several
+scans (the env's second look; model card, "The fused-cloud model"); since 2026-12-17 the
+shipped detector holds the same networks, with a shape head and single-scan thresholds."""
 
 
 def load(path: str | Path | None = None, device: str = "auto") -> Detector:
