@@ -17,9 +17,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from detector.evaluate import score_dataset
+import numpy as np
+
 from detector.metrics import threshold_at_fpr
-from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
+from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS, score_in_chunks
 from detector.scoring import Detector
 from detector.train_classifier import with_head
 from detector.validation import is_real
@@ -36,9 +37,9 @@ def with_shape_head_of(detector: Detector, donor: Detector) -> Detector:
             "head_from: its shape head reads the PointNet's global feature, which belongs to "
             "its own damage networks; only a descriptors-only head can be moved"
         )
-    metadata = {**detector.metadata, "shape_head": donor.metadata.get("shape_head", {})}
-    moved = with_head(detector, head)
-    return Detector(moved.net, moved.threshold, moved.thresholds, metadata)
+    moved = with_head(detector, head)  # a copy of the metadata: changing it changes no other
+    moved.metadata["shape_head"] = donor.metadata.get("shape_head", {})
+    return moved
 
 
 def calibrate(
@@ -52,8 +53,7 @@ def calibrate(
     if not (is_real(fpr) and 0.0 < fpr < 1.0):
         raise ValueError(f"calibrate.fpr must be a number in (0, 1), got {fpr!r}")
     one = detector.with_scoring(resamples=1, resample_gate=None)
-    scores = score_dataset(one, dataset, chunks=chunks)
-    normal = scores["score"][~scores["damaged"]]
+    normal = _normal_scores(one, dataset, chunks)
     if not len(normal):
         raise ValueError(f"data: {dataset.root} holds no normal clouds to calibrate on")
     threshold = threshold_at_fpr(normal, fpr)
@@ -67,6 +67,22 @@ def calibrate(
     thresholds = {**detector.thresholds, "default": threshold}
     metadata = {**detector.metadata, "threshold_calibration": calibration}
     return Detector(detector.net, threshold, thresholds, metadata)
+
+
+def _normal_scores(
+    detector: Detector, dataset, chunks: tuple[int, float] | None, batch: int = 64
+) -> np.ndarray:
+    """Damage scores of ``dataset``'s normal clouds, ``batch`` at a time, as
+    :func:`detector.evaluate.score_dataset` scores them (damage only: no classes)."""
+    normal = np.flatnonzero(~np.asarray(dataset.damaged, bool))
+    scores: list[float] = []
+    for start in range(0, len(normal), batch):
+        clouds = [dataset[int(i)].points for i in normal[start : start + batch]]
+        if chunks is None:
+            scores += [out.score for out in detector.score_batch(clouds, classify=False)]
+        else:
+            scores += [out.score for out in score_in_chunks(detector, clouds, *chunks)]
+    return np.array(scores)
 
 
 def calibrate_checkpoint(

@@ -27,7 +27,6 @@ from inspect_env.env.task import match_detections
 def run(
     episodes: int, radius: float, candidates: int, rescorers: tuple[str, ...] = ()
 ) -> dict[str, np.ndarray]:
-
     import detector
 
     models = {"shipped": None} | {path: detector.load(path, "cpu") for path in rescorers}
