@@ -4,12 +4,12 @@ On ``gateway-mock`` with the default LiDAR (128 x 128 rays), uniformly random ac
 episodes of the default budget (20 scans; resets are timed apart, the evidence map starts
 empty at each):
 steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists; on 1 and 2
-threads, with every chunk given all four resamples instead of the gated ones, and with one
-resample a chunk), the oracle and
-the nominal-model detector, in viewpoint mode (moves between viewpoints already checked, see
-below) and joint mode; reset time on the fixed layout with new damage, and with
-``station="random"``; rgb_array frames/s; and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm)
-steps/s on the same machine as the reference.
+threads, with the previous resample gate, with every chunk given all four resamples instead
+of the gated ones, and with one resample a chunk), the oracle and the nominal-model
+detector, in viewpoint mode (moves between viewpoints already checked, see below) and joint
+mode; reset time on the fixed layout with new damage, and with ``station="random"``;
+rgb_array frames/s; and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm) steps/s on the same
+machine as the reference.
 """
 
 from __future__ import annotations
@@ -34,12 +34,13 @@ from inspect_env.station import build_station
 SHIPPED_DETECTOR_SETTINGS: tuple[dict[str, Any], ...] = (
     {"detector_threads": 1},
     {"detector_threads": 2},
+    {"detector_threads": 1, "detector_resample_gate": -2.0},
     {"detector_threads": 1, "detector_resample_gate": -1e9},
     {"detector_threads": 1, "detector_resamples": 1},
 )
 """The shipped detector's env settings ``bench-env`` times: its checkpoint's resamples and
-gate on 1 and 2 threads, every chunk with every resample (a gate below any logit), and one
-resample a chunk."""
+gate on 1 and 2 threads, the lower gate shipped before (-2: more chunks rescored), every chunk
+with every resample (a gate below any logit), and one resample a chunk."""
 
 
 def _steps_per_second(env: gym.Env, steps: int, seed: int = 0) -> float:
@@ -133,8 +134,8 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     yield f"steps/s, nominal detector, viewpoint mode: {nominal:.0f}"
     joint = _steps_per_second(InspectStationEnv(detector="oracle", action_mode="joint"), steps // 4)
     yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
-    # The shipped settings on 1 and 2 threads, then every chunk with every resample (no gate),
-    # then one resample a chunk: what the gate and the resamples cost.
+    # The shipped settings on 1 and 2 threads, then the previous gate, every chunk with every
+    # resample (no gate), then one resample a chunk: what the gate and the resamples cost.
     for settings in SHIPPED_DETECTOR_SETTINGS:
         try:
             shipped = InspectStationEnv(detector="pointnet", **settings)
@@ -143,7 +144,8 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
             break
         rate = _steps_per_second(shipped, max(50, steps // 4))
         chosen = ", ".join(f"{k}={v:g}" for k, v in settings.items())
-        yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.0f}"
+        yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.1f} " \
+              f"({1e3 / rate:.0f} ms a step)"  # fmt: skip
 
     times = time_calls(lambda: env.reset(), resets, warmup=0)
     yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"
