@@ -350,7 +350,7 @@ def test_the_shipped_detector_brings_the_map_settings_chosen_for_it():
 
     shipped = resolve_detector("pointnet", 10, 0.0015, 4.0, device="cpu")
     assert shipped.model.config.resamples == 4  # docs/detector-notes.md, the peak rule
-    assert shipped.model.config.resample_gate == -1.0  # detector-notes.md, the resample gate
+    assert shipped.model.config.resample_gate == -1.0  # model card, "A resample gate of -1"
     assert shipped.threshold == pytest.approx(0.4457, abs=1e-4)  # for 4 gated resamples
     assert shipped.model.threshold == pytest.approx(0.3784, abs=1e-4)  # for one (data/val3)
     assert (shipped.cell_threshold, shipped.detection_evidence) == (1.0, 16.0)
