@@ -4,9 +4,9 @@ checkpoint's shape head (``python -m detector calibrate``).
 The default threshold of a trained detector flags ``fpr`` of the normal clouds of its own
 validation split. A checkpoint fine-tuned on other clouds (the fused clouds of
 :mod:`agents.fused_captures`) carries the threshold of those; to score single scans it needs
-one set on single-scan segments: :func:`calibrate` scores every record of a validation
-capture as ``detector eval`` does (spatial chunks, one resample) and puts the default
-threshold where it flags ``fpr`` of the normal segments. The thesis's rules and the Z-score
+one set on single-scan segments: :func:`calibrate` scores the normal records of a validation
+capture as ``detector eval`` does (spatial chunks, one resample, damage only) and puts the
+default threshold where it flags ``fpr`` of them. The thesis's rules and the Z-score
 statistics (set on training scores) are kept.
 
 The shape head reads only the raw cloud's descriptors, never the damage networks, so the
@@ -16,6 +16,7 @@ head of one checkpoint serves another's damage networks unchanged (``head_from``
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS, sc
 from detector.scoring import Detector
 from detector.train_classifier import with_head
 from detector.validation import is_real
+
+if TYPE_CHECKING:
+    from detector.dataset import Dataset
 
 
 def with_shape_head_of(detector: Detector, donor: Detector) -> Detector:
@@ -44,7 +48,7 @@ def with_shape_head_of(detector: Detector, donor: Detector) -> Detector:
 
 def calibrate(
     detector: Detector,
-    dataset,
+    dataset: Dataset,
     fpr: float = 0.05,
     chunks: tuple[int, float] | None = (SEGMENT_CHUNK_POINTS, SEGMENT_CHUNK_EXTENT),
 ) -> Detector:
@@ -70,7 +74,7 @@ def calibrate(
 
 
 def _normal_scores(
-    detector: Detector, dataset, chunks: tuple[int, float] | None, batch: int = 64
+    detector: Detector, dataset: Dataset, chunks: tuple[int, float] | None, batch: int = 64
 ) -> np.ndarray:
     """Damage scores of ``dataset``'s normal clouds, ``batch`` at a time, as
     :func:`detector.evaluate.score_dataset` scores them (damage only: no classes)."""
