@@ -1,4 +1,4 @@
-"""Damped-least-squares IK of the arm on many starts at once, in numpy.
+"""Damped-least-squares IK of the arm on many starts at once, compiled with numba.
 
 :class:`Descents` is a pool of DLS descents (the ones :meth:`ArmKinematics.solve_ik` runs one
 at a time: same task, damping, step cap, joint clamping and stall rule), advanced together one
@@ -6,17 +6,18 @@ iteration per :meth:`Descents.step`. Descents join and leave the pool between st
 caller can keep it full while it walks its own start order (see
 :mod:`inspect_env.env.viewpoint_search`). Forward kinematics and the site Jacobian come from
 the compiled model's serial chain (one hinge per body, ``arm_base`` to the ``lidar`` site),
-computed as ``mj_kinematics`` / ``mj_jacSite`` do, on component-major arrays ((3, B) vectors,
-(3, 7, B) joint anchors and axes) so that every numpy operation runs over contiguous rows of
-the whole pool.
+computed as ``mj_kinematics`` / ``mj_jacSite`` do. One step is one call of a numba kernel
+over the pool's rows: each row's arithmetic is written out in the order the earlier numpy
+version of this module used, so the library's viewpoints are the same bits (a numpy step
+cost about 0.3 ms of dispatch overhead plus 5 us a row on the 2-core development machine).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, cast
 
 import mujoco
+import numba
 import numpy as np
 
 from inspect_env.kinematics import (
@@ -34,11 +35,11 @@ def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
 
 
 class ArmChain:
-    """Forward kinematics of the arm's serial chain for (B, 7) joint vectors at once.
+    """The arm's serial chain as the arrays the descent kernel reads.
 
-    Rotations are kept as their three columns, (B, 3) arrays each, so every product with a
-    constant matrix is a few scaled sums; hinge axes must be coordinate axes of their bodies
-    (as in ``assets/arm/canadarm.xml``).
+    Hinge axes must be coordinate axes of their bodies (as in ``assets/arm/canadarm.xml``);
+    ``body_rot[j]`` and ``site_rot`` are used only where ``body_turns[j]`` / ``site_turns``
+    say the rotation is not the identity.
     """
 
     def __init__(self, kinematics: ArmKinematics) -> None:
@@ -58,143 +59,205 @@ class ArmChain:
             raise ValueError("the arm must be a serial chain with one hinge per body, in order")
         data = mujoco.MjData(m)
         mujoco.mj_kinematics(m, data)  # arm_base is welded: its world pose is fixed
-        self._base_pos = data.xpos[base_id].copy()
-        self._base_rot = data.xmat[base_id].reshape(3, 3).copy()
-        self._body_pos = m.body_pos[chain].astype(np.float64)
-        self._body_rot = [_unless_identity(_quat_to_mat(m.body_quat[b])) for b in chain]
-        self._jnt_pos = m.jnt_pos[joints].astype(np.float64)
-        self._hinges = []  # (axis index a, sign): rotation about +-e_a of the body frame
+        self.base_pos = data.xpos[base_id].copy()
+        self.base_rot = data.xmat[base_id].reshape(3, 3).copy()
+        self.body_pos = m.body_pos[chain].astype(np.float64)
+        self.body_rot = np.array([_quat_to_mat(m.body_quat[b]) for b in chain])
+        self.body_turns = np.array([not np.array_equal(r, np.eye(3)) for r in self.body_rot])
+        self.jnt_pos = m.jnt_pos[joints].astype(np.float64)
+        axes, signs = [], []  # rotation about +-e_a of the body frame
         for j in joints:
             axis = m.jnt_axis[j] / np.linalg.norm(m.jnt_axis[j])
             a = int(np.argmax(np.abs(axis)))
             if abs(abs(axis[a]) - 1.0) > 1e-12:
                 raise ValueError(f"arm hinge {j} has axis {axis}, not a coordinate axis")
-            self._hinges.append((a, float(np.sign(axis[a]))))
-        self._qpos0 = m.qpos0[kinematics.qpos_indices].astype(np.float64)
-        self._site_pos = m.site_pos[site].astype(np.float64)
-        self._site_rot = _unless_identity(_quat_to_mat(m.site_quat[site]))
-        # for forward: each vector's nonzero entries, the hinges' signs
-        self._body_terms = [_terms(v) for v in self._body_pos]
-        self._jnt_terms = [_terms(v) for v in self._jnt_pos]
-        self._site_terms = _terms(self._site_pos)
-        self._signs = np.array([sign for _, sign in self._hinges])[:, None]
+            axes.append(a)
+            signs.append(float(np.sign(axis[a])))
+        self.hinge_axis = np.array(axes, dtype=np.int64)
+        self.hinge_sign = np.array(signs)
+        self.qpos0 = m.qpos0[kinematics.qpos_indices].astype(np.float64)
+        self.site_pos = m.site_pos[site].astype(np.float64)[None]  # (1, 3)
+        self.site_rot = _quat_to_mat(m.site_quat[site])[None]  # (1, 3, 3)
+        self.site_turns = not np.array_equal(self.site_rot[0], np.eye(3))
 
-    def forward(self, q: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
-        """Forward kinematics of joint vectors ``q`` (B, 7), world frame, component-major.
 
-        Returns the site positions (3, B), the site rotation's columns (three (3, B): the
-        scan x, y axes and the boresight), and the joint anchors and axes (3, 7, B).
-        """
-        n = len(q)
-        pos: Any = self._base_pos[:, None]
-        cols: list[Any] = [self._base_rot[:, k, None] for k in range(3)]
-        anchors = np.empty((3, 7, n))
-        axes = np.empty((3, 7, n))
-        angle = np.ascontiguousarray((q - self._qpos0).T)
-        sin, cos = np.sin(angle) * self._signs, np.cos(angle)  # (7, B)
-        for j, (a, sign) in enumerate(self._hinges):
-            pos = _plus(pos, cols, self._body_terms[j])
-            cols = _rotate(cols, self._body_rot[j])
-            anchor = _plus(pos, cols, self._jnt_terms[j])
-            anchors[:, j] = anchor
-            axes[:, j] = cols[a] * sign if sign < 0 else cols[a]
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _plus(pts, dst, src, cols, vecs, row, sign):  # pragma: no cover - compiled
+    """``pts[dst] = pts[src] + sign * R @ vecs[row]``, R's columns ``cols[k]``, the vector's
+    zero entries skipped (rows index the arrays directly: views would cost refcounts)."""
+    for x in range(3):
+        acc = 0.0
+        first = True
+        for i in range(3):
+            if vecs[row, i] != 0.0:
+                term = vecs[row, i] * cols[i, x]
+                acc = term if first else acc + term
+                first = False
+        if first:
+            pts[dst, x] = pts[src, x]
+        elif sign > 0:
+            pts[dst, x] = pts[src, x] + acc
+        else:
+            pts[dst, x] = pts[src, x] - acc
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _rotate(cols, mats, row, scratch):  # pragma: no cover - compiled
+    """``cols`` becomes the columns of ``R @ mats[row]``: column k sums ``mat[i, k] * cols[i]``
+    over the matrix's nonzeros."""
+    for k in range(3):
+        for x in range(3):
+            acc = 0.0
+            for i in range(3):
+                if mats[row, i, k] != 0.0:
+                    acc = acc + mats[row, i, k] * cols[i, x]
+            scratch[k, x] = acc
+    for k in range(3):
+        for x in range(3):
+            cols[k, x] = scratch[k, x]
+
+
+@_jit
+def _step_rows(
+    q,
+    target,
+    direction,
+    it,
+    best,
+    best_it,
+    base_pos,
+    base_rot,
+    body_pos,
+    body_rot,
+    body_turns,
+    jnt_pos,
+    hinge_axis,
+    hinge_sign,
+    qpos0,
+    site_pos,
+    site_rot,
+    site_turns,
+    lower,
+    upper,
+    w,
+    position_tolerance,
+    angle_tolerance,
+    max_iterations,
+    damping2,
+    max_step,
+    q_next,
+    done,
+    converged,
+):  # pragma: no cover - compiled
+    """One DLS iteration of every row (see :meth:`Descents.step`); writes ``q_next``, ``done``
+    and ``converged`` and updates the stall bookkeeping in place."""
+    n = q.shape[1]  # joints
+    pts = np.empty((n + 2, 3))  # the joint anchors, then the body origin, then the site
+    here, site = n, n + 1
+    axes = np.empty((n, 3))
+    cols, scratch = np.empty((3, 3)), np.empty((3, 3))  # cols[k] is the rotation's column k
+    jac = np.empty((5, n))
+    gram = np.empty((5, 5))
+    low = np.zeros((5, 5))
+    rhs, y, sol = np.empty(5), np.empty(5), np.empty(5)
+    dq = np.empty(n)
+    for r in range(q.shape[0]):
+        for x in range(3):
+            pts[here, x] = base_pos[x]
+            for k in range(3):
+                cols[k, x] = base_rot[x, k]
+        for j in range(n):
+            _plus(pts, here, here, cols, body_pos, j, 1.0)
+            if body_turns[j]:
+                _rotate(cols, body_rot, j, scratch)
+            _plus(pts, j, here, cols, jnt_pos, j, 1.0)
+            a, sign = hinge_axis[j], hinge_sign[j]
+            for x in range(3):
+                axes[j, x] = cols[a, x] * sign if sign < 0 else cols[a, x]
             b, c = (a + 1) % 3, (a + 2) % 3
-            s, co = sin[j], cos[j]
-            cols = list(cols)
-            cols[b], cols[c] = co * cols[b] + s * cols[c], co * cols[c] - s * cols[b]
-            pos = _plus(anchor, cols, self._jnt_terms[j], -1.0)
-        site = _plus(pos, cols, self._site_terms)
-        return site, _rotate(cols, self._site_rot), anchors, axes
-
-
-def _terms(v: np.ndarray) -> list[tuple[int, float]]:
-    return [(i, float(v[i])) for i in range(3) if v[i] != 0.0]
-
-
-def _plus(pos: Any, cols: list[Any], terms: list[tuple[int, float]], sign: float = 1.0) -> Any:
-    """``pos + sign * R @ v`` for a rotation given by its columns and a constant vector given
-    by its nonzero ``terms`` (the sums as :func:`_times` forms them)."""
-    if not terms:
-        return pos
-    out = None
-    for i, value in terms:
-        out = value * cols[i] if out is None else out + value * cols[i]
-    return pos + out if sign > 0 else pos - out
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Dot product over the last axis (of length 3)."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _times(cols: list[np.ndarray], v: np.ndarray) -> np.ndarray | float:
-    """``R @ v`` for a rotation given by its columns and a constant vector (zeros skipped)."""
-    out: np.ndarray | float = 0.0
-    for i in range(3):
-        if v[i] != 0.0:
-            out = out + v[i] * cols[i]
-    return out
-
-
-def _rotate(cols: list[np.ndarray], mat: np.ndarray | None) -> list[np.ndarray]:
-    """Columns of ``R @ mat`` for a constant ``mat`` (3, 3); None is the identity."""
-    if mat is None:
-        return cols
-    # a rotation's columns are nonzero, so each is an array
-    return [cast(np.ndarray, _times(cols, mat[:, k])) for k in range(3)]
-
-
-def _unless_identity(mat: np.ndarray) -> np.ndarray | None:
-    return None if np.array_equal(mat, np.eye(3)) else mat
-
-
-def _dot0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Dot product over the first axis (of length 3)."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the first axis (of length 3)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the last axis (``np.cross`` without its per-call overhead)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
-
-
-def _solve_spd5(gram: list[list[np.ndarray]], rhs: list[np.ndarray]) -> list[np.ndarray]:
-    """Solve ``gram x = rhs`` per row by Cholesky; ``gram`` (5 x 5 of (B,)) is symmetric
-    positive definite (damped), ``rhs`` five (B,) arrays."""
-    size = len(rhs)
-    low: list[list[Any]] = [[None] * size for _ in range(size)]
-    for i in range(size):
-        for k in range(i + 1):
-            acc = gram[i][k]
-            for p in range(k):
-                acc = acc - low[i][p] * low[k][p]
-            low[i][k] = np.sqrt(acc) if i == k else acc / low[k][k]
-    y: list[np.ndarray] = []
-    for i in range(size):
-        acc = rhs[i]
-        for p in range(i):
-            acc = acc - low[i][p] * y[p]
-        y.append(acc / low[i][i])
-    x: list[Any] = [None] * size
-    for i in reversed(range(size)):
-        acc = y[i]
-        for p in range(i + 1, size):
-            acc = acc - low[p][i] * x[p]
-        x[i] = acc / low[i][i]
-    return x
+            angle = q[r, j] - qpos0[j]
+            s, co = math.sin(angle) * sign, math.cos(angle)
+            for x in range(3):
+                cb, cc = cols[b, x], cols[c, x]
+                cols[b, x] = co * cb + s * cc
+                cols[c, x] = co * cc - s * cb
+            _plus(pts, here, j, cols, jnt_pos, j, -1.0)
+        _plus(pts, site, here, cols, site_pos, 0, 1.0)
+        if site_turns:
+            _rotate(cols, site_rot, 0, scratch)
+        s0, s1, s2 = pts[site, 0], pts[site, 1], pts[site, 2]
+        e0, e1, e2 = target[r, 0] - s0, target[r, 1] - s1, target[r, 2] - s2
+        dist = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        d0, d1, d2 = direction[r, 0], direction[r, 1], direction[r, 2]
+        z0, z1, z2 = cols[2, 0], cols[2, 1], cols[2, 2]
+        x0, x1, x2 = z1 * d2 - z2 * d1, z2 * d0 - z0 * d2, z0 * d1 - z1 * d0  # boresight x wanted
+        sin_a = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        tilt = math.atan2(sin_a, z0 * d0 + z1 * d1 + z2 * d2)
+        converged[r] = (dist <= position_tolerance) and (tilt <= angle_tolerance)
+        total = dist + w * tilt  # stall detection on the weighted task error
+        better = total < 0.99 * best[r]
+        if better:
+            best[r] = total
+            best_it[r] = it[r]
+        stalled = (not better) and (it[r] - best_it[r] >= STALL_WINDOW)
+        done[r] = converged[r] or stalled or (it[r] >= max_iterations)
+        # the DLS step, as ArmKinematics._descend takes it: dq = J^T (J J^T + lambda^2 I)^-1 e
+        aligned = sin_a <= 1e-9
+        scale = 0.0 if aligned else w * tilt / sin_a
+        if aligned:
+            ox = w * tilt
+        else:
+            ox = scale * (cols[0, 0] * x0 + cols[0, 1] * x1 + cols[0, 2] * x2)
+        oy = scale * (cols[1, 0] * x0 + cols[1, 1] * x1 + cols[1, 2] * x2)
+        shrink = MAX_TASK_STEP / max(dist, 1e-300)
+        shrink = shrink if shrink < 1.0 else 1.0
+        rhs[0], rhs[1], rhs[2], rhs[3], rhs[4] = e0 * shrink, e1 * shrink, e2 * shrink, ox, oy
+        for j in range(n):
+            a0, a1, a2 = axes[j, 0], axes[j, 1], axes[j, 2]
+            v0, v1, v2 = s0 - pts[j, 0], s1 - pts[j, 1], s2 - pts[j, 2]
+            jac[0, j] = a1 * v2 - a2 * v1
+            jac[1, j] = a2 * v0 - a0 * v2
+            jac[2, j] = a0 * v1 - a1 * v0
+            jac[3, j] = w * (a0 * cols[0, 0] + a1 * cols[0, 1] + a2 * cols[0, 2])
+            jac[4, j] = w * (a0 * cols[1, 0] + a1 * cols[1, 1] + a2 * cols[1, 2])
+        for i in range(5):
+            for k in range(i + 1):
+                acc = jac[i, 0] * jac[k, 0]
+                for j in range(1, n):
+                    acc = acc + jac[i, j] * jac[k, j]
+                gram[i, k] = acc + (damping2 if i == k else 0.0)
+        for i in range(5):  # Cholesky, then the two triangular solves
+            for k in range(i + 1):
+                acc = gram[i, k]
+                for p in range(k):
+                    acc = acc - low[i, p] * low[k, p]
+                low[i, k] = math.sqrt(acc) if i == k else acc / low[k, k]
+        for i in range(5):
+            acc = rhs[i]
+            for p in range(i):
+                acc = acc - low[i, p] * y[p]
+            y[i] = acc / low[i, i]
+        for i in range(4, -1, -1):
+            acc = y[i]
+            for p in range(i + 1, 5):
+                acc = acc - low[p, i] * sol[p]
+            sol[i] = acc / low[i, i]
+        biggest = 0.0
+        for j in range(n):
+            acc = jac[0, j] * sol[0]
+            for i in range(1, 5):
+                acc += jac[i, j] * sol[i]
+            dq[j] = acc
+            biggest = max(biggest, abs(acc))
+        factor = max_step / max(biggest, 1e-300)
+        factor = factor if factor < 1.0 else 1.0
+        for j in range(n):
+            moved = q[r, j] + dq[j] * factor
+            q_next[r, j] = min(max(moved, lower[j]), upper[j])
+        it[r] += 1
 
 
 class Descents:
@@ -250,55 +313,22 @@ class Descents:
         q : np.ndarray
             (F, 7) their final configurations (meaningful where ``converged``).
         """
-        cfg = self.config
-        w = cfg.orientation_weight
-        pos, cols, anchors, axes = self.chain.forward(self.q)  # component-major: (3, B), ...
-        direction = self.direction.T
-        err = self.target.T - pos
-        dist = np.sqrt(_dot0(err, err))
-        cross = _cross0(cols[2], direction)  # boresight x wanted direction
-        sin_a = np.sqrt(_dot0(cross, cross))
-        angle = np.arctan2(sin_a, _dot0(cols[2], direction))
-        converged = (dist <= cfg.position_tolerance) & (angle <= cfg.angle_tolerance)
-        total = dist + w * angle  # stall detection on the weighted task error
-        better = total < 0.99 * self._best
-        self._best = np.where(better, total, self._best)
-        self._best_it = np.where(better, self._it, self._best_it)
-        stalled = ~better & (self._it - self._best_it >= STALL_WINDOW)
-        done = converged | stalled | (self._it >= cfg.max_iterations)
+        cfg, chain, n = self.config, self.chain, len(self.q)
+        q_next = np.empty_like(self.q)
+        done = np.empty(n, dtype=np.bool_)
+        converged = np.empty(n, dtype=np.bool_)
+        if n:
+            _step_rows(
+                self.q, self.target, self.direction, self._it, self._best, self._best_it,
+                chain.base_pos, chain.base_rot, chain.body_pos, chain.body_rot,
+                chain.body_turns, chain.jnt_pos, chain.hinge_axis, chain.hinge_sign,
+                chain.qpos0, chain.site_pos, chain.site_rot, chain.site_turns,
+                self.lower, self.upper, cfg.orientation_weight, cfg.position_tolerance,
+                cfg.angle_tolerance, cfg.max_iterations, cfg.damping**2, cfg.max_step,
+                q_next, done, converged,
+            )  # fmt: skip
         finished = (self.tag[done], converged[done], self.q[done].copy())
-        if len(self.q):  # every row steps (the finished ones leave afterwards)
-            self._descend(err, dist, cross, sin_a, angle, pos, cols, anchors, axes)
+        self.q = q_next  # every row stepped; the finished ones leave now
         if done.any():
             self.keep(~done)
         return finished
-
-    def _descend(self, err, dist, cross, sin_a, angle, pos, cols, anchors, axes) -> None:
-        """The DLS step of :meth:`ArmKinematics._descend` for every row (see there), on the
-        component-major arrays of :meth:`ArmChain.forward`."""
-        cfg = self.config
-        w = cfg.orientation_weight
-        aligned = sin_a <= 1e-9
-        scale = np.where(aligned, 0.0, w * angle / np.where(aligned, 1.0, sin_a))
-        ox = np.where(aligned, w * angle, scale * _dot0(cols[0], cross))
-        oy = scale * _dot0(cols[1], cross)
-        shrink = np.minimum(1.0, MAX_TASK_STEP / np.maximum(dist, 1e-300))
-        rhs = [err[0] * shrink, err[1] * shrink, err[2] * shrink, ox, oy]
-        linear = _cross0(axes, pos[:, None, :] - anchors)  # (3, 7, B)
-        jac = [linear[0], linear[1], linear[2]]  # five (7, B) task rows
-        jac.append(w * _dot0(axes, cols[0][:, None, :]))
-        jac.append(w * _dot0(axes, cols[1][:, None, :]))
-        # dq = J^T (J J^T + lambda^2 I)^-1 e
-        damp = cfg.damping**2
-        gram: list[list[Any]] = [[None] * 5 for _ in range(5)]
-        for i in range(5):
-            for k in range(i + 1):
-                gram[i][k] = gram[k][i] = (jac[i] * jac[k]).sum(axis=0) + (damp if i == k else 0.0)
-        sol = _solve_spd5(gram, rhs)
-        dq = jac[0] * sol[0]
-        for row, x in zip(jac[1:], sol[1:], strict=True):
-            dq += row * x
-        step = np.abs(dq).max(axis=0)
-        dq *= np.minimum(1.0, cfg.max_step / np.maximum(step, 1e-300))
-        self.q = np.clip(self.q + dq.T, self.lower, self.upper)
-        self._it = self._it + 1

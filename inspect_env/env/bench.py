@@ -155,7 +155,8 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     )
     yield f"  of which build_station (damage + MjSpec compile), alone: {_median_iqr(times)}"
     if random_resets:
-        layouts = iter(random_layout(np.random.default_rng(s)) for s in range(random_resets))
+        # drawn first: the figure is the library alone (the reset below includes the draw)
+        layouts = iter([random_layout(np.random.default_rng(s)) for s in range(random_resets)])
         times = time_calls(
             lambda: viewpoint_library.build_library(
                 next(layouts),
