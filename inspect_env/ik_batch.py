@@ -17,9 +17,9 @@ from __future__ import annotations
 import math
 
 import mujoco
-import numba
 import numpy as np
 
+from detector.compiled import jit
 from inspect_env.kinematics import (
     ARM_BASE_BODY,
     MAX_TASK_STEP,
@@ -81,10 +81,7 @@ class ArmChain:
         self.site_turns = not np.array_equal(self.site_rot[0], np.eye(3))
 
 
-_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@jit(inline="always")
 def _plus(pts, dst, src, cols, vecs, row, sign):  # pragma: no cover - compiled
     """``pts[dst] = pts[src] + sign * R @ vecs[row]``, R's columns ``cols[k]``, the vector's
     zero entries skipped (rows index the arrays directly: views would cost refcounts)."""
@@ -104,7 +101,7 @@ def _plus(pts, dst, src, cols, vecs, row, sign):  # pragma: no cover - compiled
             pts[dst, x] = pts[src, x] - acc
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@jit(inline="always")
 def _rotate(cols, mats, row, scratch):  # pragma: no cover - compiled
     """``cols`` becomes the columns of ``R @ mats[row]``: column k sums ``mat[i, k] * cols[i]``
     over the matrix's nonzeros."""
@@ -120,7 +117,7 @@ def _rotate(cols, mats, row, scratch):  # pragma: no cover - compiled
             cols[k, x] = scratch[k, x]
 
 
-@_jit
+@jit
 def _step_rows(
     q,
     target,
