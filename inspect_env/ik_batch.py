@@ -145,12 +145,14 @@ def _step_rows(
     max_iterations,
     damping2,
     max_step,
-    q_next,
-    done,
-    converged,
+    tag,
+    finished_tag,
+    finished_converged,
+    finished_q,
 ):  # pragma: no cover - compiled
-    """One DLS iteration of every row (see :meth:`Descents.step`); writes ``q_next``, ``done``
-    and ``converged`` and updates the stall bookkeeping in place."""
+    """One DLS iteration of every row (see :meth:`Descents.step`). The finished rows' tags,
+    outcomes and configurations go to ``finished_*``; the others are stepped and packed to
+    the front of the row arrays, in order. Returns (rows kept, rows finished)."""
     n = q.shape[1]  # joints
     pts = np.empty((n + 2, 3))  # the joint anchors, then the body origin, then the site
     here, site = n, n + 1
@@ -161,6 +163,7 @@ def _step_rows(
     low = np.zeros((5, 5))
     rhs, y, sol = np.empty(5), np.empty(5), np.empty(5)
     dq = np.empty(n)
+    kept = n_done = 0
     for r in range(q.shape[0]):
         for x in range(3):
             pts[here, x] = base_pos[x]
@@ -193,14 +196,20 @@ def _step_rows(
         x0, x1, x2 = z1 * d2 - z2 * d1, z2 * d0 - z0 * d2, z0 * d1 - z1 * d0  # boresight x wanted
         sin_a = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
         tilt = math.atan2(sin_a, z0 * d0 + z1 * d1 + z2 * d2)
-        converged[r] = (dist <= position_tolerance) and (tilt <= angle_tolerance)
+        converged = (dist <= position_tolerance) and (tilt <= angle_tolerance)
         total = dist + w * tilt  # stall detection on the weighted task error
         better = total < 0.99 * best[r]
         if better:
             best[r] = total
             best_it[r] = it[r]
         stalled = (not better) and (it[r] - best_it[r] >= STALL_WINDOW)
-        done[r] = converged[r] or stalled or (it[r] >= max_iterations)
+        if converged or stalled or (it[r] >= max_iterations):
+            finished_tag[n_done] = tag[r]
+            finished_converged[n_done] = converged
+            for j in range(n):
+                finished_q[n_done, j] = q[r, j]
+            n_done += 1
+            continue
         # the DLS step, as ArmKinematics._descend takes it: dq = J^T (J J^T + lambda^2 I)^-1 e
         aligned = sin_a <= 1e-9
         scale = 0.0 if aligned else w * tilt / sin_a
@@ -251,10 +260,15 @@ def _step_rows(
             biggest = max(biggest, abs(acc))
         factor = max_step / max(biggest, 1e-300)
         factor = factor if factor < 1.0 else 1.0
-        for j in range(n):
+        for j in range(n):  # row r steps into row `kept` (kept <= r: read before written)
             moved = q[r, j] + dq[j] * factor
-            q_next[r, j] = min(max(moved, lower[j]), upper[j])
-        it[r] += 1
+            q[kept, j] = min(max(moved, lower[j]), upper[j])
+        for x in range(3):
+            target[kept, x] = target[r, x]
+            direction[kept, x] = direction[r, x]
+        tag[kept], best[kept], best_it[kept], it[kept] = tag[r], best[r], best_it[r], it[r] + 1
+        kept += 1
+    return kept, n_done
 
 
 class Descents:
@@ -311,21 +325,20 @@ class Descents:
             (F, 7) their final configurations (meaningful where ``converged``).
         """
         cfg, chain, n = self.config, self.chain, len(self.q)
-        q_next = np.empty_like(self.q)
-        done = np.empty(n, dtype=np.bool_)
+        tags = np.empty(n, dtype=np.int64)
         converged = np.empty(n, dtype=np.bool_)
+        qs = np.empty((n, 7))
+        kept = done = 0
         if n:
-            _step_rows(
+            kept, done = _step_rows(
                 self.q, self.target, self.direction, self._it, self._best, self._best_it,
                 chain.base_pos, chain.base_rot, chain.body_pos, chain.body_rot,
                 chain.body_turns, chain.jnt_pos, chain.hinge_axis, chain.hinge_sign,
                 chain.qpos0, chain.site_pos, chain.site_rot, chain.site_turns,
                 self.lower, self.upper, cfg.orientation_weight, cfg.position_tolerance,
                 cfg.angle_tolerance, cfg.max_iterations, cfg.damping**2, cfg.max_step,
-                q_next, done, converged,
+                self.tag, tags, converged, qs,
             )  # fmt: skip
-        finished = (self.tag[done], converged[done], self.q[done].copy())
-        self.q = q_next  # every row stepped; the finished ones leave now
-        if done.any():
-            self.keep(~done)
-        return finished
+        for name in ("q", "target", "direction", "tag", "_it", "_best", "_best_it"):
+            setattr(self, name, getattr(self, name)[:kept])  # packed in place by the kernel
+        return tags[:done], converged[:done], qs[:done]

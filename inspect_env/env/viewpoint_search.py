@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import mujoco
 import numpy as np
 
+from detector.compiled import jit
 from inspect_env.env.motion import segment_is_free
 from inspect_env.ik_batch import Descents
 from inspect_env.station import STATION_GROUP, Station
@@ -482,24 +483,31 @@ def _apportion(total: int, weights: np.ndarray) -> np.ndarray:
 
 
 def _spread(points: np.ndarray, count: int) -> np.ndarray:
-    """Indices of up to ``count`` points in farthest-point order (starting at the first)."""
+    """Indices of up to ``count`` points (N, 3) in farthest-point order (starting at the first)."""
     count = min(count, len(points))
-    chosen = np.empty(count, dtype=int)
-    dist = np.full(len(points), np.inf)
-    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
-    dx, dy, dz, near = (np.empty(len(points)) for _ in range(4))
+    return _farthest_order(np.ascontiguousarray(points, dtype=np.float64), count)
+
+
+@jit
+def _farthest_order(points, count):  # pragma: no cover - compiled
+    """:func:`_spread`: the Euclidean norm summed as ``np.linalg.norm`` sums it
+    ((x^2 + y^2) + z^2, then the square root); ties go to the first point."""
+    n = points.shape[0]
+    chosen = np.empty(count, dtype=np.int64)
+    dist = np.full(n, np.inf)
     current = 0
     for i in range(count):
         chosen[i] = current
-        # the Euclidean norm as np.linalg.norm sums it (x^2 + y^2 + z^2), on contiguous columns
-        np.subtract(x, x[current], out=dx)
-        np.subtract(y, y[current], out=dy)
-        np.subtract(z, z[current], out=dz)
-        np.multiply(dx, dx, out=near)
-        near += np.multiply(dy, dy, out=dy)
-        near += np.multiply(dz, dz, out=dz)
-        np.minimum(dist, np.sqrt(near, out=near), out=dist)
-        current = int(np.argmax(dist))
+        cx, cy, cz = points[current, 0], points[current, 1], points[current, 2]
+        best, best_at = -np.inf, 0
+        for p in range(n):
+            dx, dy, dz = points[p, 0] - cx, points[p, 1] - cy, points[p, 2] - cz
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if d < dist[p]:
+                dist[p] = d
+            if dist[p] > best:
+                best, best_at = dist[p], p
+        current = best_at
     return chosen
 
 
