@@ -7,9 +7,9 @@ caller can keep it full while it walks its own start order (see
 :mod:`inspect_env.env.viewpoint_search`). Forward kinematics and the site Jacobian come from
 the compiled model's serial chain (one hinge per body, ``arm_base`` to the ``lidar`` site),
 computed as ``mj_kinematics`` / ``mj_jacSite`` do. One step is one call of a numba kernel
-over the pool's rows: each row's arithmetic is written out in the order the earlier numpy
-version of this module used, so the library's viewpoints are the same bits (a numpy step
-cost about 0.3 ms of dispatch overhead plus 5 us a row on the 2-core development machine).
+over the pool's rows. Each row's arithmetic is written out in a fixed order (sums left to
+right, a constant's zero entries skipped, no fused multiply-adds): reordering it changes the
+last bits of some viewpoints, and so the libraries (``docs/dev/environment-notes.md``).
 """
 
 from __future__ import annotations
