@@ -1,12 +1,12 @@
 """The project's numba settings: :func:`jit` compiles a numeric kernel once and keeps it.
 
-Kernels are compiled without ``fastmath`` (no reassociation, no fused multiply-adds unless a
-kernel asks for one), so they round as the numpy code they replace, and with numpy's error
-model (a division by zero gives inf or nan, as in numpy, instead of raising). The machine
-code is cached on disk where numba finds a writable place (``__pycache__`` beside the source,
-else the user's cache folder, or ``NUMBA_CACHE_DIR``); where it finds none (a read-only
-install and no writable home) the kernel is compiled in every process instead of failing
-the import.
+Kernels are compiled without ``fastmath`` (no reassociation, no fused multiply-adds), so
+they round as the numpy code they replace (``docs/dev/compiled-kernels.md``), and with
+numpy's error model (a division by zero gives inf or nan, as in numpy, instead of raising).
+The machine code is cached on disk where numba finds a writable place (``__pycache__``
+beside the source, else the user's cache folder, or ``NUMBA_CACHE_DIR``); where it finds
+none (a read-only install and no writable home) the kernel is compiled in every process
+instead of failing the import.
 """
 
 from __future__ import annotations
