@@ -85,6 +85,12 @@ def main(argv: list[str] | None = None) -> int:
         default=TrainConfig.prior_scale,
         help="PPO residual on the infogain planner: its utility x this added to the logits",
     )
+    tr.add_argument(
+        "--prior-planner",
+        type=json.loads,
+        default={},
+        help="JSON: the residual's infogain settings (default: infogain's, recorded in the file)",
+    )
     _training_arguments(tr, n_envs=TrainConfig.n_envs)
 
     sw = sub.add_parser("sweep", help="PPO seeds x search space on Ray Tune, ASHA (resumes)")
@@ -109,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument(
         "--stations",
         default="held-out",
-        help="held-out (the reported comparison), validation (for tuning), or an env station",
+        help="held-out (the reported comparison), validation or validation-wide (4 or 20 layouts, "
+        "for tuning), or an env station",
     )
     env = InspectStationConfig
     ev.add_argument("--detector", default=env.detector)
@@ -177,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                 bc_episodes=args.bc_episodes,
                 bc_epochs=args.bc_epochs,
                 prior_scale=args.prior_scale,
+                prior_planner=args.prior_planner,
             )
             print(f"model: {train(config)}")
         elif args.command == "sweep":
@@ -284,7 +292,8 @@ def _describe(args) -> str:
     if args.env:
         command += f" --env '{json.dumps(args.env)}'"
     return (
-        f"{args.episodes} episodes per policy on `{args.stations}` stations, detector "
+        f"{args.episodes} episode{'s' * (args.episodes != 1)} per policy on `{args.stations}` "
+        f"stations, detector "
         f"`{args.detector}`, {args.tier} damage, {sites} sites, budget {args.budget} scans, "
         f"seed {args.seed}: `{command}`"
     )

@@ -43,9 +43,15 @@ VALIDATION_STATIONS = 4
 """Procedural layouts (seeds ``VALIDATION_SEED ..``) for tuning: planners and thresholds are
 chosen on these, never on the held-out ones."""
 
+WIDE_VALIDATION_STATIONS = 20
+"""Layouts of ``validation-wide`` (seeds ``VALIDATION_SEED ..``, the four of ``validation``
+first): a planner setting chosen on four layouts can fit them (with the oracle, ``infogain``
+found 0.97 of the findable sites there against 0.91 on these twenty)."""
+
 STATION_POOLS: dict[str, tuple[int, int]] = {
     "held-out": (HELD_OUT_SEED, HELD_OUT_STATIONS),
     "validation": (VALIDATION_SEED, VALIDATION_STATIONS),
+    "validation-wide": (VALIDATION_SEED, WIDE_VALIDATION_STATIONS),
 }
 """Named station pools of ``--stations``: (first layout seed, layouts)."""
 
@@ -128,6 +134,11 @@ def evaluate(
     """
     from agents.policies import make_policy
 
+    if not policies:
+        from agents.policies import LEARNED, SCRIPTED
+
+        known = ", ".join([*SCRIPTED, *LEARNED])
+        raise ValueError(f"policies is empty; give at least one of {known} or a policy file")
     parallel = parallel or RayConfig()
     preflight(parallel)  # a bad --address fails before anything loads
     plan = episode_plan(stations, episodes, seed)

@@ -1,8 +1,9 @@
 """Tune a planner's settings on the validation stations (never the held-out ones).
 
 Runs each setting of a scripted planner on the same validation episodes (procedural seeds
-2,000,000-2,000,003, see ``agents evaluate --stations validation``) and prints the mean of
-the comparison's metrics, one row per setting::
+2,000,000-2,000,003, see ``agents evaluate --stations validation``; ``--stations
+validation-wide``: seeds 2,000,000-2,000,019) and prints the mean of the comparison's
+metrics, one row per setting::
 
     python experiments/planner_tuning.py --policy infogain --episodes 24 \\
         --grid '{"relook_weight": [0.5, 1, 2], "lookahead": [1, 2]}'
@@ -21,13 +22,31 @@ from agents.evaluate import episode_plan, make_eval_env, run_scored_episode
 from agents.policies import SCRIPTED
 from agents.stats import finite_mean
 
-COLUMNS = ("recall", "findable_recall", "recall_at_10", "false_alarms", "precision", "coverage")
+COLUMNS = (
+    "recall",
+    "findable_recall",
+    "recall_at_10",
+    "false_alarms",
+    "precision",
+    "coverage",
+    "arm_travel",
+)
+
+VALIDATION_POOLS = ("validation", "validation-wide")
+"""The station pools settings may be tuned on (never ``held-out``)."""
 
 
-def run(policy: str, grid: dict, episodes: int, seed: int, env_kwargs: dict) -> list[dict]:
+def run(
+    policy: str,
+    grid: dict,
+    episodes: int,
+    seed: int,
+    env_kwargs: dict,
+    stations: str = "validation",
+) -> list[dict]:
     """Mean metrics of every setting in ``grid`` over the same validation episodes."""
-    env = make_eval_env("validation", env_kwargs)
-    plan = episode_plan("validation", episodes, seed)
+    env = make_eval_env(stations, env_kwargs)
+    plan = episode_plan(stations, episodes, seed)
     names = sorted(grid)
     rows = []
     for values in itertools.product(*(grid[n] for n in names)):
@@ -50,8 +69,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=24)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--env", default="{}", help="more InspectStation-v1 options, JSON")
+    parser.add_argument("--stations", default="validation", choices=VALIDATION_POOLS)
     args = parser.parse_args()
-    run(args.policy, json.loads(args.grid), args.episodes, args.seed, json.loads(args.env))
+    grid, env = json.loads(args.grid), json.loads(args.env)
+    run(args.policy, grid, args.episodes, args.seed, env, args.stations)
 
 
 if __name__ == "__main__":

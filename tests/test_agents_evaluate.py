@@ -45,6 +45,19 @@ def test_validation_plan_is_its_own_pool():
     assert not {s for s, _ in held} & {s for s, _ in val}
 
 
+def test_wide_validation_pool_extends_validation_and_avoids_held_out():
+    held = episode_plan("held-out", 40)
+    val, wide = episode_plan("validation", 4), episode_plan("validation-wide", 40)
+    assert {layout for _, layout in wide} == set(range(20))
+    assert wide[:4] == val  # the same first episodes on the same four layouts
+    assert not {s for s, _ in held} & {s for s, _ in wide}
+
+
+def test_no_policies_is_refused_with_the_known_names():
+    with pytest.raises(ValueError, match="policies is empty.*infogain"):
+        evaluate([], episodes=1, stations="gateway-mock", env_kwargs=ENV, show_progress=False)
+
+
 def test_held_out_plan_never_touches_training_seeds():
     plan = episode_plan("held-out", 25, seed=2)
     assert all(s >= HELD_OUT_SEED for s, _ in plan)
