@@ -7,10 +7,10 @@ a table with one row per library viewpoint, so a network can score viewpoints wi
 weights and transfer across stations. Two columns are the scripted planners' own rankings
 (``greedy``'s resolution gain and ``infogain``'s one-step utility on the map), so a learned
 policy can start from them and learn when to leave them. With ``prior=True`` a last column,
-:data:`PRIOR_FEATURE`, holds the ``infogain`` planner's own utility (:data:`PRIOR_PLANNER`:
-its defaults when the shipped residual policy was trained, two-step lookahead): a residual
-policy (:class:`agents.networks.ViewpointPolicy` with ``prior_scale``) adds it to its
-logits, so it starts as the planner and learns corrections.
+:data:`PRIOR_FEATURE`, holds the ``infogain`` planner's own utility with the settings
+``prior_planner`` (a policy file records those it was trained with; :data:`PRIOR_PLANNER`
+for files that do not): a residual policy (:class:`agents.networks.ViewpointPolicy` with
+``prior_scale``) adds it to its logits, so it starts as the planner and learns corrections.
 """
 
 from __future__ import annotations
@@ -57,8 +57,10 @@ PRIOR_PLANNER: dict[str, Any] = {
     "discount": 0.9,
     "resolution": "density",
 }
-"""The ``InfoGainPolicy`` settings of the prior column: ``infogain``'s defaults when the
-shipped residual policy was trained, pinned so that retuning the planner leaves its input."""
+"""The ``InfoGainPolicy`` settings of the prior column of a policy file that does not record
+its own (``agents.networks.ViewpointPolicy``'s ``prior_planner``): ``infogain``'s defaults
+when the first residual policies were trained, pinned so that retuning the planner leaves
+their input."""
 
 PRIOR_FEATURE = "prior"
 """The last column with ``prior=True``: the shipped ``infogain``'s utility / its largest
@@ -82,7 +84,9 @@ class ViewpointFeatures(gym.ObservationWrapper):
     scaled to about [0, 1] and clipped to [0, 5].
     """
 
-    def __init__(self, env: gym.Env, prior: bool = False) -> None:
+    def __init__(
+        self, env: gym.Env, prior: bool = False, prior_planner: dict[str, Any] | None = None
+    ) -> None:
         super().__init__(env)
         base: Any = env.unwrapped
         config = base.config
@@ -104,7 +108,8 @@ class ViewpointFeatures(gym.ObservationWrapper):
         )
         # the settings the shipped policy was trained with (not infogain's later defaults)
         self._planner = InfoGainPolicy(**FEATURE_PLANNER)
-        self._prior_planner = InfoGainPolicy(**PRIOR_PLANNER) if self.prior else None
+        prior_settings = PRIOR_PLANNER if prior_planner is None else prior_planner
+        self._prior_planner = InfoGainPolicy(**prior_settings) if self.prior else None
         self._threshold: float | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -92,9 +92,19 @@ class ViewpointHeads(nn.Module):
 class ViewpointPolicy(MultiInputActorCriticPolicy):
     """``MultiInputActorCriticPolicy`` whose actor scores viewpoints with shared weights."""
 
-    def __init__(self, *args, hidden: int = 64, prior_scale: float = 0.0, **kwargs) -> None:
+    def __init__(
+        self,
+        *args,
+        hidden: int = 64,
+        prior_scale: float = 0.0,
+        prior_planner: dict | None = None,
+        **kwargs,
+    ) -> None:
         self._hidden = hidden
         self._prior_scale = float(prior_scale)
+        self.prior_planner = prior_planner
+        """The ``InfoGainPolicy`` settings of the prior column the policy was trained on
+        (saved with the policy's keyword arguments; None in files from before they were)."""
         kwargs.setdefault("features_extractor_class", ViewpointExtractor)
         kwargs.setdefault("features_extractor_kwargs", {"hidden": hidden, "prior": prior_scale > 0})
         super().__init__(*args, **kwargs)

@@ -36,10 +36,12 @@ def make_env(
     arch: str = "viewpoint",
     pool: list[Path] | None = None,
     prior: bool = False,
+    prior_planner: dict[str, Any] | None = None,
     **env_kwargs: Any,
 ) -> gym.Env:
     """One training env: ``InspectStation-v1`` (or a pool of stations) + features (with the
-    planner's prior column if ``prior``) + statistics."""
+    planner's prior column if ``prior``, from the ``InfoGainPolicy`` settings
+    ``prior_planner``) + statistics."""
     import inspect_env  # noqa: F401  (registers the env)
 
     if pool:
@@ -47,7 +49,7 @@ def make_env(
     else:
         env = gym.make("InspectStation-v1", station=station, detector=detector, **env_kwargs)
     if arch == "viewpoint":
-        env = ViewpointFeatures(env, prior=prior)
+        env = ViewpointFeatures(env, prior=prior, prior_planner=prior_planner)
     return Monitor(env)
 
 
@@ -70,6 +72,7 @@ def train(
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     torch.set_num_threads(config.threads)
+    config = config.with_resolved_prior()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "train.json").write_text(json.dumps(asdict(config), indent=2))
@@ -191,7 +194,13 @@ def _env_fn(config: TrainConfig, pool: list[Path] | None):
 
     def make() -> gym.Env:
         return make_env(
-            config.station, config.detector, config.arch, pool, config.prior_scale > 0, **env_kwargs
+            config.station,
+            config.detector,
+            config.arch,
+            pool,
+            config.prior_scale > 0,
+            config.prior_planner or None,
+            **env_kwargs,
         )
 
     return make
@@ -222,7 +231,9 @@ def _new_model(config: TrainConfig, algo_cls, venv, out: Path):
 
     use_viewpoint = config.arch == "viewpoint" and config.algo == "ppo"
     policy = ViewpointPolicy if use_viewpoint else "MultiInputPolicy"
-    policy_kwargs = {"prior_scale": config.prior_scale} if config.prior_scale else None
+    policy_kwargs = None
+    if config.prior_scale:
+        policy_kwargs = {"prior_scale": config.prior_scale, "prior_planner": config.prior_planner}
     common = dict(
         policy_kwargs=policy_kwargs,
         learning_rate=config.learning_rate,

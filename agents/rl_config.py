@@ -3,7 +3,7 @@ that reading them (the command line's defaults) needs no stable-baselines3."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from detector.validation import check_choice, check_finite_fields, check_int
 
@@ -49,6 +49,10 @@ class TrainConfig:
     """Residual on the ``infogain`` planner (PPO, viewpoint features): the actor's logits are
     the network's plus this times the planner's normalised utility (``agents.networks``); 0
     for none. The shipped policy was trained at 3; at 10, 8,192 steps left it the planner."""
+    prior_planner: dict = field(default_factory=dict)
+    """``InfoGainPolicy`` settings of that prior; empty: ``infogain``'s defaults, filled in
+    when training starts (:meth:`with_resolved_prior`), so ``train.json`` and the policy file
+    record every setting and a later change of the defaults leaves the policy's input."""
 
     def __post_init__(self) -> None:
         check_finite_fields(self)
@@ -90,5 +94,23 @@ class TrainConfig:
                 f"starts at its planner already (got prior_scale={self.prior_scale!r}, "
                 f"bc_planner={self.bc_planner!r})"
             )
+        if self.prior_planner:
+            if not self.prior_scale:
+                raise ValueError("TrainConfig.prior_planner needs prior_scale > 0")
+            from agents.policies.infogain import InfoGainPolicy
+
+            try:
+                InfoGainPolicy(**self.prior_planner)
+            except TypeError as e:
+                raise ValueError(f"TrainConfig.prior_planner: {e}") from None
         if self.n_envs * self.n_steps % self.batch_size and self.algo == "ppo":
             raise ValueError("batch_size must divide n_envs * n_steps")
+
+    def with_resolved_prior(self) -> TrainConfig:
+        """This config with ``prior_planner`` filled in from ``infogain``'s defaults where a
+        residual policy (``prior_scale > 0``) leaves it empty."""
+        if not self.prior_scale:
+            return self
+        from agents.policies.infogain import default_settings
+
+        return replace(self, prior_planner={**default_settings(), **self.prior_planner})

@@ -60,7 +60,8 @@ class SB3Policy:
         was trained for other observation or action spaces."""
         observation = None
         if self.uses_features:
-            self._features = ViewpointFeatures(env, prior=self.uses_prior)
+            prior_planner = getattr(self.model.policy, "prior_planner", None)
+            self._features = ViewpointFeatures(env, self.uses_prior, prior_planner)
             self._features.refresh()
             observation = self._features.observation_space
         check_spaces(

@@ -1,5 +1,6 @@
 """Training with stable-baselines3 runs, checkpoints, resumes; the trained policy acts."""
 
+import json
 from dataclasses import replace
 
 import gymnasium as gym
@@ -8,7 +9,8 @@ import pytest
 
 import inspect_env  # noqa: F401
 from agents.episode import run_episode
-from agents.features import AVAILABLE, VIEWPOINT_FEATURES, ViewpointFeatures
+from agents.features import AVAILABLE, PRIOR_PLANNER, VIEWPOINT_FEATURES, ViewpointFeatures
+from agents.policies.infogain import default_settings
 from agents.policies.scripted import GreedyPolicy
 from agents.rl import AtomicCheckpoint, TrainConfig, latest_checkpoint, train
 from agents.rl_policy import SB3Policy
@@ -244,7 +246,6 @@ def test_train_cli_passes_the_warm_start(monkeypatch, tmp_path):
 
 
 def test_prior_column_points_at_the_infogain_choice():
-    from agents.features import PRIOR_PLANNER
     from agents.policies.infogain import InfoGainPolicy
 
     env = gym.make("InspectStation-v1", detector="oracle", **ENV)
@@ -271,6 +272,10 @@ def test_residual_ppo_starts_as_the_planner_and_reloads_with_its_prior(tmp_path,
     final = train(config, progress=False)
     policy = SB3Policy.load(str(final))
     assert policy.uses_prior and policy.model.policy.mlp_extractor.prior_scale == 10.0
+    # the prior's settings travel with the file: infogain's defaults when it was trained
+    assert policy.model.policy.prior_planner == default_settings()
+    recorded = json.loads((final.parent / "train.json").read_text())
+    assert recorded["prior_planner"] == default_settings()
     env = gym.make("InspectStation-v1", detector="oracle", **ENV)
     a = run_episode(env, policy, seed=5)
     b = run_episode(env, make_policy("infogain"), seed=5)
@@ -279,6 +284,11 @@ def test_residual_ppo_starts_as_the_planner_and_reloads_with_its_prior(tmp_path,
     env.close()
     shipped = SB3Policy.load("ppo")  # residual on infogain too, at a scale of 3
     assert shipped.uses_prior and shipped.model.policy.mlp_extractor.prior_scale == 3.0
+    shipped.reset(env)  # its recorded prior settings, or the pinned ones of older files
+    expected = shipped.model.policy.prior_planner or PRIOR_PLANNER
+    prior = shipped._features._prior_planner
+    for name in ("travel_scale", "resolve_standoff", "relook_weight", "lookahead"):
+        assert getattr(prior, name) == expected[name]
 
 
 def test_prior_scale_is_validated():
@@ -288,6 +298,13 @@ def test_prior_scale_is_validated():
         TrainConfig(prior_scale=5.0, algo="dqn")
     with pytest.raises(ValueError, match="prior_scale and bc_planner exclude each other"):
         TrainConfig(prior_scale=5.0, bc_planner="greedy")
+    with pytest.raises(ValueError, match="prior_planner needs prior_scale"):
+        TrainConfig(prior_planner={"travel_scale": 60.0})
+    with pytest.raises(ValueError, match="prior_planner: .*travel_scal"):
+        TrainConfig(prior_scale=3.0, prior_planner={"travel_scal": 60.0})
+    resolved = TrainConfig(prior_scale=3.0, prior_planner={"travel_scale": 60.0})
+    assert resolved.with_resolved_prior().prior_planner["travel_scale"] == 60.0
+    assert TrainConfig().with_resolved_prior().prior_planner == {}  # no residual, no prior
 
 
 def test_curves_of_a_run_with_no_finished_episode_say_so_without_warnings(tmp_path):

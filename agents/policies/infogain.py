@@ -46,6 +46,7 @@ previous defaults' 0.74; held out 0.53 against 0.73): use ``infogain-standoff``
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import gymnasium as gym
@@ -256,6 +257,12 @@ class InfoGainPolicy(GreedyPolicy):
         utility = gain * np.exp(-travel / self.travel_scale)
         utility[visited] = -np.inf
         return utility
+
+
+def default_settings() -> dict[str, Any]:
+    """Every :class:`InfoGainPolicy` setting at its default (what ``infogain`` plans with)."""
+    parameters = inspect.signature(InfoGainPolicy.__init__).parameters.values()
+    return {p.name: p.default for p in parameters if p.default is not inspect.Parameter.empty}
 
 
 STANDOFF_SETTINGS: dict[str, Any] = {
