@@ -45,6 +45,19 @@ SAMPLING_EDGE = 1.0
 for flat faces; curved ones keep the SAGITTA bound), metres."""
 
 
+# The fields a layout, a component and an arm base may have (any other is an error).
+LAYOUT_FIELDS = ("name", "components", "arm_bases")
+COMPONENT_FIELDS = ("name", "shape", "size", "pos", "euler", "quat")
+ARM_BASE_FIELDS = ("name", "pos", "euler", "quat")
+
+
+def _check_fields(entry: dict[str, Any], allowed: tuple[str, ...], where: str) -> None:
+    """A ValueError naming ``where`` for the first key of ``entry`` not in ``allowed``."""
+    for key in entry:
+        if key not in allowed:
+            raise ValueError(f"{where}: unknown field {key!r}; allowed: {', '.join(allowed)}")
+
+
 def _numbers(entry: dict[str, Any], key: str, where: str) -> np.ndarray:
     """Field ``key`` of ``entry`` as a float array, or a ValueError naming ``where`` and it."""
     try:
@@ -58,12 +71,19 @@ def _quat_from_entry(entry: dict[str, Any], where: str) -> np.ndarray:
         raise ValueError(f"{where}: give either field 'euler' or field 'quat', not both")
     if "quat" in entry:
         quat = _numbers(entry, "quat", where)
-        if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
-            raise ValueError(f"{where}: field 'quat' must be 4 finite numbers [w, x, y, z]")
+        if quat.shape != (4,) or not np.all(np.isfinite(quat)):
+            raise ValueError(
+                f"{where}: field 'quat' must be 4 finite numbers [w, x, y, z], got {quat.tolist()}"
+            )
+        if np.linalg.norm(quat) < 1e-9:
+            raise ValueError(f"{where}: field 'quat' {quat.tolist()} has zero length")
         return quat / np.linalg.norm(quat)
     euler = _numbers(entry, "euler", where) if "euler" in entry else np.zeros(3)
     if euler.shape != (3,) or not np.all(np.isfinite(euler)):
-        raise ValueError(f"{where}: field 'euler' must be 3 finite angles (intrinsic XYZ, rad)")
+        raise ValueError(
+            f"{where}: field 'euler' must be 3 finite angles (intrinsic XYZ, rad), "
+            f"got {euler.tolist()}"
+        )
     x, y, z, w = Rotation.from_euler("XYZ", euler).as_quat()
     return np.array([w, x, y, z])
 
@@ -219,6 +239,7 @@ def parse_component(entry: dict[str, Any], index: int = 0) -> Component:
     where = f"component {entry.get('name', f'#{index}')!r}" if isinstance(entry, dict) else ""
     if not isinstance(entry, dict):
         raise ValueError(f"component #{index}: expected an object")
+    _check_fields(entry, COMPONENT_FIELDS, where)
     for key in ("name", "shape", "size", "pos"):
         if key not in entry:
             raise ValueError(f"{where}: missing field {key!r}")
@@ -238,6 +259,7 @@ def parse_arm_base(entry: dict[str, Any], index: int = 0) -> ArmBase:
     if not isinstance(entry, dict) or "name" not in entry:
         raise ValueError(f"arm base #{index}: missing field 'name'")
     where = f"arm base {entry['name']!r}"
+    _check_fields(entry, ARM_BASE_FIELDS, where)
     return ArmBase(
         name=str(entry["name"]),
         pos=_vector(entry, "pos", where),
@@ -251,14 +273,16 @@ def layout_from_dict(data: dict[str, Any], check_visibility: bool = True) -> Lay
     Raises
     ------
     ValueError
-        On a missing field, an unknown shape, a non-positive size, overlapping components,
-        a duplicate name, or (with ``check_visibility``) a component no arm mount can view.
+        On a missing or unknown field, an unknown shape, a non-positive size, overlapping
+        components, a duplicate name, or (with ``check_visibility``) a component no arm mount
+        can view.
     """
     if not isinstance(data, dict):
         raise ValueError(
             "layout: expected a JSON object with fields 'name', 'components', 'arm_bases'"
         )
-    for key in ("name", "components", "arm_bases"):
+    _check_fields(data, LAYOUT_FIELDS, "layout")
+    for key in LAYOUT_FIELDS:
         if key not in data:
             raise ValueError(f"layout: missing field {key!r}")
     if not isinstance(data["components"], list) or not data["components"]:

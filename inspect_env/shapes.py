@@ -46,11 +46,11 @@ def check_shape(shape: str, size: np.ndarray | Sequence[float], where: str = "co
     if shape not in SIZE_FIELDS:
         raise ValueError(f"{where}: field 'shape' is {shape!r}; allowed: {', '.join(SHAPES)}")
     fields = SIZE_FIELDS[shape]
-    values = np.asarray(size, dtype=float).ravel()
+    values = np.asarray(size, dtype=float)
     if values.shape != (len(fields),):
         raise ValueError(
             f"{where}: field 'size' of a {shape} needs {len(fields)} values "
-            f"[{', '.join(fields)}], got {list(np.ravel(size))}"
+            f"[{', '.join(fields)}], got {values.tolist()}"
         )
     if not np.all(np.isfinite(values)) or np.any(values <= 0):
         raise ValueError(

@@ -52,7 +52,8 @@ def test_euler_is_intrinsic_xyz():
     [
         (lambda d: d["components"][0].update(shape="sphere"), ["habitat", "shape", "cone"]),
         (lambda d: d["components"][1].update(size=[1.5, -3.0]), ["power_module", "size"]),
-        (lambda d: d["components"][2].update(size=[0.6]), ["thruster_nozzle", "size"]),
+        (lambda d: d["components"][2].update(size=[0.6]), ["thruster_nozzle", "got [0.6]"]),
+        (lambda d: d["components"][2].update(size=[[0.6, 1.0]]), ["thruster_nozzle", "size"]),
         (lambda d: d["components"][3].pop("pos"), ["refuel_module", "pos"]),
         (lambda d: d["components"][4].pop("shape"), ["comm_antenna", "shape"]),
         (lambda d: d.pop("arm_bases"), ["arm_bases"]),
@@ -60,6 +61,18 @@ def test_euler_is_intrinsic_xyz():
         (lambda d: d["components"][6].update(pos=[40.0, 0.0, 0.0]), ["logistics_block", "view"]),
         (lambda d: d["components"][7].update(name="habitat"), ["habitat", "name"]),
         (lambda d: d["components"][0].update(quat=[0, 0, 0, 0]), ["habitat", "quat"]),
+        (
+            lambda d: (
+                d["components"][0].update(quat=[0, 0, 0, 0]) or d["components"][0].pop("euler")
+            ),
+            ["habitat", "'quat'", "zero length"],
+        ),
+        (
+            lambda d: d["components"][0].update(eular=[0, 0, 0]),
+            ["habitat", "unknown field 'eular'", "allowed: name, shape, size, pos, euler, quat"],
+        ),
+        (lambda d: d["arm_bases"][0].update(eular=[0, 0, 0]), ["base0", "'eular'", "allowed"]),
+        (lambda d: d.update(comment="x"), ["layout", "'comment'", "components, arm_bases"]),
         (lambda d: d["components"][1].update(size="big"), ["power_module", "'size'", "big"]),
         (lambda d: d["components"][1].update(size=[1.5, "big"]), ["power_module", "'size'"]),
         (lambda d: d["components"][2].update(pos=[0, "x", 0]), ["thruster_nozzle", "'pos'"]),
@@ -77,6 +90,7 @@ def test_bad_layouts_name_the_component_and_field(mutate, words):
         layout_from_dict(data)
     for word in words:
         assert word in str(error.value)
+    assert "np." not in str(error.value)  # plain numbers, not numpy reprs
 
 
 def test_unknown_station_name_lists_the_shipped_ones():
