@@ -247,7 +247,7 @@ def test_map_observation_space_is_fixed_across_random_resets_and_steps():
         ("evidence", {"cell_threshold": -1.0}, "> 0"),
         ("evidence", {"detection_evidence": float("inf")}, "finite"),
         ("evidence", {"registration": "yes"}, "True or False"),
-        ("evidence", {"shape": "ball"}, "unexpected keyword"),
+        ("evidence", {"shape": "ball"}, "no option 'shape'; allowed: resolution"),
         ("damage_tier", "extreme", "medium"),
         ("damage_sites", -1, ">= 0"),
         ("scan_budget", 0, ">= 1"),
@@ -268,6 +268,13 @@ def test_bad_config_values_name_the_field_and_allowed_values(field, value, allow
 def test_unknown_option_and_gym_make_kwargs():
     with pytest.raises(ValueError, match="no option 'colour'"):
         gym.make("InspectStation-v1", colour="red", **FAST)
+    for name, value, allowed in (("evidence", {"resolutio": 0.02}, "resolution"),
+                                 ("lidar", {"rowz": 64}, "rows, cols")):  # fmt: skip
+        with pytest.raises(ValueError) as error:
+            gym.make("InspectStation-v1", **{**FAST, name: value})
+        message = str(error.value)
+        assert f"InspectStationConfig.{name} has no option {next(iter(value))!r}" in message
+        assert allowed in message.split("; allowed: ")[1]
     env = gym.make("InspectStation-v1", scan_budget=7, lidar={"rows": 32, "cols": 32},
                    detector="oracle", n_viewpoints=24)  # fmt: skip
     assert env.unwrapped.config.scan_budget == 7

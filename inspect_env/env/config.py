@@ -130,6 +130,7 @@ class InspectStationConfig:
         for name, kind in (("lidar", LidarConfig), ("evidence", EvidenceConfig)):
             value = getattr(self, name)
             if isinstance(value, dict):
+                _check_names(f"{_OWNER}.{name}", value, [f.name for f in fields(kind) if f.init])
                 try:
                     object.__setattr__(self, name, kind(**value))
                 except (TypeError, ValueError) as error:
@@ -215,13 +216,7 @@ class InspectStationConfig:
     @classmethod
     def from_kwargs(cls, base: InspectStationConfig | None = None, **overrides: Any):
         """``base`` (default: the defaults) with ``overrides``; unknown names raise."""
-        names = [f.name for f in fields(cls)]
-        unknown = sorted(set(overrides) - set(names))
-        if unknown:
-            raise ValueError(
-                f"InspectStation-v1 has no option {', '.join(map(repr, unknown))}; "
-                f"allowed: {', '.join(names)}"
-            )
+        _check_names("InspectStation-v1", overrides, [f.name for f in fields(cls)])
         return replace(base or cls(), **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -238,6 +233,15 @@ class InspectStationConfig:
         else:
             data["detector"] = str(self.detector)
         return data
+
+
+def _check_names(owner: str, given: dict[str, Any], allowed: list[str]) -> None:
+    """A ValueError naming ``owner``, the keys of ``given`` not in ``allowed`` and those."""
+    unknown = sorted(set(given) - set(allowed))
+    if unknown:
+        raise ValueError(
+            f"{owner} has no option {', '.join(map(repr, unknown))}; allowed: {', '.join(allowed)}"
+        )
 
 
 def _check_station(value: object) -> None:
