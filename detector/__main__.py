@@ -115,7 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     sc.add_argument(
         "--out", required=True, help="output folder: <name>-scored.ply, <name>.json per file"
     )
-    sc.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
+    sc.add_argument(
+        "--model",
+        "--checkpoint",
+        dest="model",
+        default=None,
+        help="checkpoint (default: the shipped model; --checkpoint is the old name)",
+    )
     sc.add_argument(
         "--sensor",
         type=float,
@@ -211,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             from detector.score_files import score_files
 
             scored = score_files(
-                _scoring_detector(args.checkpoint, args),
+                _scoring_detector(args.model, args),
                 args.scan,
                 args.out,
                 tuple(args.sensor) if args.sensor else None,

@@ -48,7 +48,7 @@ def test_score_command_writes_a_coloured_ply_and_a_summary(tmp_path, tiny_detect
                 str(tmp_path / "scan.npy"),
                 "--out",
                 str(out),
-                "--checkpoint",
+                "--model",
                 str(checkpoint),
                 "--device",
                 "cpu",
@@ -74,7 +74,7 @@ def test_score_command_writes_a_coloured_ply_and_a_summary(tmp_path, tiny_detect
 def test_score_command_resamples_when_asked_and_says_so(tmp_path, tiny_detector, cloud):
     checkpoint = save_detector(tmp_path / "det.pt", tiny_detector, {})
     np.save(tmp_path / "scan.npy", cloud)
-    args = ["score", str(tmp_path / "scan.npy"), "--checkpoint", str(checkpoint)]
+    args = ["score", str(tmp_path / "scan.npy"), "--checkpoint", str(checkpoint)]  # old name
     assert main([*args, "--out", str(tmp_path / "a"), "--resamples", "3"]) == 0
     summary = json.loads((tmp_path / "a" / "scan.json").read_text())
     expected = tiny_detector.with_scoring(resamples=3).score(cloud.astype(np.float32))
