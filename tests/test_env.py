@@ -239,6 +239,9 @@ def test_map_observation_space_is_fixed_across_random_resets_and_steps():
     [
         ("station", "nowhere", "gateway-mock"),
         ("detector", "magic", "oracle"),
+        ("station", "no/such.json", "(no such file: no/such.json); allowed: a shipped layout"),
+        ("detector", "missing.pt", "(no such file: missing.pt); allowed: pointnet"),
+        ("second_look", "missing.pt", "(no such file: missing.pt); allowed: None"),
         ("action_mode", "teleport", "joint"),
         ("obs_mode", "pixels", "pointcloud"),
         ("finding", "vote", "segment"),
@@ -263,6 +266,8 @@ def test_bad_config_values_name_the_field_and_allowed_values(field, value, allow
     with pytest.raises(ValueError, match=field) as error:
         InspectStationConfig(**{field: value})
     assert allowed in str(error.value)
+    if value in ("nowhere", "magic"):  # a name, not a path
+        assert "no such file" not in str(error.value)
 
 
 def test_unknown_option_and_gym_make_kwargs():

@@ -6,6 +6,7 @@ raises ``ValueError`` naming the field and the allowed values.
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -244,13 +245,24 @@ def _check_names(owner: str, given: dict[str, Any], allowed: list[str]) -> None:
         )
 
 
+def _missing_file(value: object, suffix: str) -> str:
+    """`` (no such file: PATH)`` where ``value`` looks like a path (a ``Path``, ``suffix`` at
+    its end or a path separator in it) and no file is there, else ``""``."""
+    if isinstance(value, str | Path) and not Path(value).exists():
+        text = str(value)
+        if isinstance(value, Path) or text.endswith(suffix) or "/" in text or os.sep in text:
+            return f" (no such file: {text})"
+    return ""
+
+
 def _check_station(value: object) -> None:
     if isinstance(value, str | Path):
         if value == RANDOM_STATION or value in shipped_layouts() or Path(value).is_file():
             return
     raise ValueError(
-        f"InspectStationConfig.station is {value!r}; allowed: a shipped layout "
-        f"({', '.join(shipped_layouts())}), a path to a layout JSON file, or 'random'"
+        f"InspectStationConfig.station is {value!r}{_missing_file(value, '.json')}; allowed: "
+        f"a shipped layout ({', '.join(shipped_layouts())}), a path to a layout JSON file, "
+        "or 'random'"
     )
 
 
@@ -260,8 +272,9 @@ def _check_second_look(value: object) -> None:
     if isinstance(value, str | Path) and Path(value).is_file():
         return
     raise ValueError(
-        f"{_OWNER}.second_look is {value!r}; allowed: None (off), 'fused' (the shipped "
-        "fused-cloud model) or the path of a detector checkpoint that exists"
+        f"{_OWNER}.second_look is {value!r}{_missing_file(value, '.pt')}; allowed: None "
+        "(off), 'fused' (the shipped fused-cloud model) or the path of a detector checkpoint "
+        "that exists"
     )
 
 
@@ -271,6 +284,7 @@ def _check_detector(value: object) -> None:
     if isinstance(value, str | Path) and (value in DETECTOR_NAMES or Path(value).is_file()):
         return
     raise ValueError(
-        f"InspectStationConfig.detector is {value!r}; allowed: {', '.join(DETECTOR_NAMES)}, "
-        "a detector checkpoint path, or an object with score_batch(clouds)"
+        f"InspectStationConfig.detector is {value!r}{_missing_file(value, '.pt')}; allowed: "
+        f"{', '.join(DETECTOR_NAMES)}, a detector checkpoint path, or an object with "
+        "score_batch(clouds)"
     )
