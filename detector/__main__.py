@@ -22,7 +22,7 @@ MODEL = ModelConfig()
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m detector", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     train = sub.add_parser("train", help="train (or resume) a detector on a dataset")
     train.add_argument("--out", required=True, help="run folder: last.pt, best.pt, log.csv")

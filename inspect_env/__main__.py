@@ -1,5 +1,5 @@
-"""Command line: ``python -m inspect_env {bench,bench-env,soak,record,replay,capture,baselines,
-layouts,env-card}``."""
+"""Command line: ``python -m inspect_env COMMAND`` (the commands are listed below; ``python -m
+inspect_env COMMAND --help`` gives a command's options)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from inspect_env.env.config import InspectStationConfig
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m inspect_env", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     bench = sub.add_parser("bench", help="print LiDAR and station-build benchmark figures")
     bench.add_argument("--repeats", type=int, default=50)
