@@ -22,7 +22,7 @@ MODEL = ModelConfig()
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m detector", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     train = sub.add_parser("train", help="train (or resume) a detector on a dataset")
     train.add_argument("--out", required=True, help="run folder: last.pt, best.pt, log.csv")
@@ -115,7 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     sc.add_argument(
         "--out", required=True, help="output folder: <name>-scored.ply, <name>.json per file"
     )
-    sc.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
+    sc.add_argument(
+        "--model",
+        "--checkpoint",
+        dest="model",
+        default=None,
+        help="checkpoint (default: the shipped model; --checkpoint is the old name)",
+    )
     sc.add_argument(
         "--sensor",
         type=float,
@@ -211,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             from detector.score_files import score_files
 
             scored = score_files(
-                _scoring_detector(args.checkpoint, args),
+                _scoring_detector(args.model, args),
                 args.scan,
                 args.out,
                 tuple(args.sensor) if args.sensor else None,

@@ -239,6 +239,9 @@ def test_map_observation_space_is_fixed_across_random_resets_and_steps():
     [
         ("station", "nowhere", "gateway-mock"),
         ("detector", "magic", "oracle"),
+        ("station", "no/such.json", "(no such file: no/such.json); allowed: a shipped layout"),
+        ("detector", "missing.pt", "(no such file: missing.pt); allowed: pointnet"),
+        ("second_look", "missing.pt", "(no such file: missing.pt); allowed: None"),
         ("action_mode", "teleport", "joint"),
         ("obs_mode", "pixels", "pointcloud"),
         ("finding", "vote", "segment"),
@@ -247,7 +250,7 @@ def test_map_observation_space_is_fixed_across_random_resets_and_steps():
         ("evidence", {"cell_threshold": -1.0}, "> 0"),
         ("evidence", {"detection_evidence": float("inf")}, "finite"),
         ("evidence", {"registration": "yes"}, "True or False"),
-        ("evidence", {"shape": "ball"}, "unexpected keyword"),
+        ("evidence", {"shape": "ball"}, "no option 'shape'; allowed: resolution"),
         ("damage_tier", "extreme", "medium"),
         ("damage_sites", -1, ">= 0"),
         ("scan_budget", 0, ">= 1"),
@@ -263,11 +266,20 @@ def test_bad_config_values_name_the_field_and_allowed_values(field, value, allow
     with pytest.raises(ValueError, match=field) as error:
         InspectStationConfig(**{field: value})
     assert allowed in str(error.value)
+    if value in ("nowhere", "magic"):  # a name, not a path
+        assert "no such file" not in str(error.value)
 
 
 def test_unknown_option_and_gym_make_kwargs():
     with pytest.raises(ValueError, match="no option 'colour'"):
         gym.make("InspectStation-v1", colour="red", **FAST)
+    for name, value, allowed in (("evidence", {"resolutio": 0.02}, "resolution"),
+                                 ("lidar", {"rowz": 64}, "rows, cols")):  # fmt: skip
+        with pytest.raises(ValueError) as error:
+            gym.make("InspectStation-v1", **{**FAST, name: value})
+        message = str(error.value)
+        assert f"InspectStationConfig.{name} has no option {next(iter(value))!r}" in message
+        assert allowed in message.split("; allowed: ")[1]
     env = gym.make("InspectStation-v1", scan_budget=7, lidar={"rows": 32, "cols": 32},
                    detector="oracle", n_viewpoints=24)  # fmt: skip
     assert env.unwrapped.config.scan_budget == 7
