@@ -1,4 +1,5 @@
-"""Command line: ``python -m agents {survey,train,sweep,evaluate,bench-parallel,site-returns}``."""
+"""Command line: ``python -m agents COMMAND`` (``python -m agents COMMAND --help`` gives a
+command's options)."""
 
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def _env_options(text: str) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     sv = sub.add_parser("survey", help="survey a station with one policy; write a report")
     s = SurveyConfig

@@ -40,7 +40,9 @@ def _plant_candidate(env, evidence_per_return: float) -> int:
 def test_with_an_empty_map_and_greedys_resolution_it_explores_like_greedy(env):
     obs, _ = env.reset(seed=1)
     greedy = GreedyPolicy()
-    infogain = InfoGainPolicy(lookahead=1, resolution="standoff", resolve_standoff=3.5)
+    infogain = InfoGainPolicy(
+        lookahead=1, travel_scale=15.0, resolution="standoff", resolve_standoff=3.5
+    )
     greedy.reset(env, seed=1)
     infogain.reset(env, seed=1)
     visited = infogain.visited(obs)

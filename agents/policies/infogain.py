@@ -31,17 +31,15 @@ layout's geometry and the evidence map the env exposes (``env.unwrapped.evidence
 ground truth.
 
 The defaults were chosen on the validation stations with the shipped detector
-(``experiments/planner_tuning.py``, episode seeds 0 and 1, 24 episodes each; never the
-held-out stations). The two-step lookahead found 0.26 of the sites against one step's 0.16
-(greedy's settings otherwise, whole-segment scoring). With chunked scoring, over episode
-seeds 0-3 (96 episodes), the density model at ``resolve_standoff=4.5`` and
-``relook_weight=4`` found 0.58 of the sites at 20 scans and 0.40 at 10, against 0.55 and 0.35
-for greedy's model at 3.5 m and weight 1 (the previous defaults); 2.5-3.0 m was worse under
-either model (too few views fit the budget), 6 m level with 4.5 m (``docs/results.md`` has
-the grid). With the nominal CAD
-detector second looks find little and these defaults do worse (validation 0.65 against the
-previous defaults' 0.74; held out 0.53 against 0.73): use ``infogain-standoff``
-(:class:`InfoGainStandoffPolicy`, the previous settings) for it.
+(``experiments/planner_tuning.py``; never the held-out stations; ``docs/results.md`` has
+the grids): the density model at ``resolve_standoff=4.5`` with ``relook_weight=4`` and the
+two-step lookahead on the four ``validation`` layouts, and ``travel_scale=1000`` on the
+twenty of ``validation-wide``: an episode is bounded by its scans, not by the arm's time, and
+a short travel scale (15 s) kept the planner near the arm, leaving surface that a single far
+view would have shown unseen (0.43 of the sites at 10 scans against 0.32, 0.55 at 20 against
+0.53, with 2.7x the arm travel; travel now mostly breaks ties between similar views). With
+the nominal CAD detector second looks find little and these defaults do worse: use
+``infogain-standoff`` (:class:`InfoGainStandoffPolicy`, the earlier settings) for it.
 """
 
 from __future__ import annotations
@@ -93,7 +91,7 @@ class InfoGainPolicy(GreedyPolicy):
 
     def __init__(
         self,
-        travel_scale: float = 15.0,
+        travel_scale: float = 1000.0,
         resolve_standoff: float = 4.5,
         power: float = 2.0,
         site_density: float = 0.02,
@@ -266,6 +264,7 @@ def default_settings() -> dict[str, Any]:
 
 
 STANDOFF_SETTINGS: dict[str, Any] = {
+    "travel_scale": 15.0,
     "resolution": "standoff",
     "resolve_standoff": 3.5,
     "relook_weight": 1.0,
