@@ -59,6 +59,12 @@ class SB3Policy:
         """Start an episode of ``env``; ValueError naming the space that differs when the model
         was trained for other observation or action spaces."""
         observation = None
+        mode = env.unwrapped.config.action_mode  # type: ignore[attr-defined]
+        if self.uses_features and mode != "viewpoint":
+            raise ValueError(
+                f"policy {self.name!r} scores library viewpoints (a feature table per "
+                f"viewpoint): it needs action_mode='viewpoint', got {mode!r}"
+            )
         if self.uses_features:
             prior_planner = getattr(self.model.policy, "prior_planner", None)
             self._features = ViewpointFeatures(env, self.uses_prior, prior_planner)

@@ -143,6 +143,13 @@ def test_a_policy_for_other_spaces_says_which_space_differs():
         check_spaces("p", obs, gym.spaces.Discrete(8), fewer, gym.spaces.Discrete(8))
 
 
+def test_the_shipped_ppo_in_joint_mode_names_itself_and_the_action_mode():
+    env = gym.make("InspectStation-v1", detector="oracle", action_mode="joint")
+    with pytest.raises(ValueError, match="policy 'ppo' .* needs action_mode='viewpoint'"):
+        make_policy("ppo").reset(env)
+    env.close()
+
+
 PLANNER_MODULE = '''
 import numpy as np
 from agents.policies import ViewpointPlanner
