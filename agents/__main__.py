@@ -16,10 +16,15 @@ from inspect_env.lidar import LidarConfig
 
 def _sites(text: str) -> int | tuple[int, int]:
     """``"3"`` -> 3, ``"1-4"`` -> (1, 4)."""
-    if "-" in text:
-        lo, hi = text.split("-", 1)
-        return int(lo), int(hi)
-    return int(text)
+    try:
+        if "-" in text:
+            lo, hi = text.split("-", 1)
+            return int(lo), int(hi)
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"sites per episode as N or LO-HI (e.g. 3 or 1-4), got {text!r}"
+        ) from None
 
 
 def _env_options(text: str) -> dict:
