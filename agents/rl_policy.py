@@ -10,7 +10,7 @@ import numpy as np
 
 import assets
 from agents.features import VIEWPOINT_FEATURES, ViewpointFeatures
-from agents.policies.base import Action, Observation
+from agents.policies.base import Action, Observation, action_mode
 
 SHIPPED = assets.path("agents", "ppo.zip")
 """The shipped PPO policy (see ``assets/agents/README.md``)."""
@@ -59,13 +59,12 @@ class SB3Policy:
         """Start an episode of ``env``; ValueError naming the space that differs when the model
         was trained for other observation or action spaces."""
         observation = None
-        mode = env.unwrapped.config.action_mode  # type: ignore[attr-defined]
-        if self.uses_features and mode != "viewpoint":
-            raise ValueError(
-                f"policy {self.name!r} scores library viewpoints (a feature table per "
-                f"viewpoint): it needs action_mode='viewpoint', got {mode!r}"
-            )
         if self.uses_features:
+            if (mode := action_mode(env)) != "viewpoint":
+                raise ValueError(
+                    f"policy {self.name!r} scores library viewpoints (a feature table per "
+                    f"viewpoint): it needs action_mode='viewpoint', got {mode!r}"
+                )
             prior_planner = getattr(self.model.policy, "prior_planner", None)
             self._features = ViewpointFeatures(env, self.uses_prior, prior_planner)
             self._features.refresh()
