@@ -135,10 +135,11 @@ def evaluate(
     from agents.policies import make_policy
 
     if not policies:
-        from agents.policies import LEARNED, SCRIPTED
+        from agents.policies import KNOWN
 
-        known = ", ".join([*SCRIPTED, *LEARNED])
-        raise ValueError(f"policies is empty; give at least one of {known} or a policy file")
+        raise ValueError(
+            f"policies is empty; give at least one of {', '.join(KNOWN)} or a policy file"
+        )
     parallel = parallel or RayConfig()
     preflight(parallel)  # a bad --address fails before anything loads
     plan = episode_plan(stations, episodes, seed)

@@ -18,7 +18,7 @@ import itertools
 import json
 from typing import Any
 
-from agents.evaluate import episode_plan, make_eval_env, run_scored_episode
+from agents.evaluate import STATION_POOLS, episode_plan, make_eval_env, run_scored_episode
 from agents.policies import SCRIPTED
 from agents.stats import finite_mean
 
@@ -32,8 +32,8 @@ COLUMNS = (
     "arm_travel",
 )
 
-VALIDATION_POOLS = ("validation", "validation-wide")
-"""The station pools settings may be tuned on (never ``held-out``)."""
+VALIDATION_POOLS = tuple(name for name in STATION_POOLS if name != "held-out")
+"""The station pools settings may be tuned on (every named pool but ``held-out``)."""
 
 
 def run(

@@ -26,6 +26,9 @@ SCRIPTED: dict[str, type[ViewpointPlanner]] = {
 LEARNED = ("ppo",)
 """Names of the shipped learned policies (``"ppo"``: ``assets/agents/ppo.zip``)."""
 
+KNOWN = (*SCRIPTED, *LEARNED)
+"""Every policy known by name (scripted planners, then the shipped learned ones)."""
+
 
 def make_policy(name: str, **kwargs) -> Policy:
     """A policy by name: a scripted planner (:data:`SCRIPTED`), ``"ppo"`` (the shipped
@@ -44,11 +47,10 @@ def make_policy(name: str, **kwargs) -> Policy:
     if ":" in name and not _is_path(name):
         return _from_entry_point(name, **kwargs)
     if name not in LEARNED and not _is_path(name):
-        known = [*SCRIPTED, *LEARNED]
-        close = difflib.get_close_matches(name, known, n=1)
+        close = difflib.get_close_matches(name, KNOWN, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ValueError(
-            f"unknown policy {name!r}{hint}: known policies are {', '.join(known)}, the path "
+            f"unknown policy {name!r}{hint}: known policies are {', '.join(KNOWN)}, the path "
             "of a model .zip saved by 'python -m agents train', or 'module:Class' for your own"
         )
     from agents.rl_policy import SB3Policy  # torch is imported only when needed
