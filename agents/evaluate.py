@@ -46,7 +46,7 @@ chosen on these, never on the held-out ones."""
 WIDE_VALIDATION_STATIONS = 20
 """Layouts of ``validation-wide`` (seeds ``VALIDATION_SEED ..``, the four of ``validation``
 first): a planner setting chosen on four layouts can fit them (with the oracle, ``infogain``
-found 0.97 of the findable sites there against 0.91 on these twenty)."""
+found 0.97 of the findable sites there against 0.92 on these twenty)."""
 
 STATION_POOLS: dict[str, tuple[int, int]] = {
     "held-out": (HELD_OUT_SEED, HELD_OUT_STATIONS),
