@@ -14,10 +14,13 @@ from detector.chamfer import chamfer_distance, nearest_sq_dist
 from detector.checkpoint import (
     Checkpoint,
     CheckpointError,
+    checkpoint_kind,
     load_checkpoint,
     load_detector,
+    load_raster_detector,
     save_checkpoint,
     save_detector,
+    save_raster_detector,
 )
 from detector.model import (
     LABEL_MAP,
@@ -28,6 +31,7 @@ from detector.model import (
     normalize_cloud,
     normalize_clouds,
 )
+from detector.raster import RasterDetector, RasterScore
 from detector.scoring import DamageScore, Detector
 
 SHIPPED_MODEL = assets.path("detector", "detector.pt")
@@ -36,6 +40,8 @@ SHIPPED_FUSED_MODEL = assets.path("detector", "fused.pt")
 """The previous shipped detector's damage networks fine-tuned on clouds fused over several
 scans (the env's second look; model card, "The fused-cloud model"); since 2026-12-17 the
 shipped detector holds the same networks, with a shape head and single-scan thresholds."""
+SHIPPED_RASTER_MODEL = assets.path("detector", "raster.pt")
+"""The shipped raster scorer (:mod:`detector.raster`; model card, "The raster scorer")."""
 
 
 def load(path: str | Path | None = None, device: str = "auto") -> Detector:
@@ -53,9 +59,27 @@ def load(path: str | Path | None = None, device: str = "auto") -> Detector:
     return load_detector(path).to(device)
 
 
+def load_raster(path: str | Path | None = None) -> RasterDetector:
+    """The shipped raster scorer, or the raster checkpoint at ``path`` (CPU)."""
+    path = Path(path) if path is not None else SHIPPED_RASTER_MODEL
+    if path == SHIPPED_RASTER_MODEL and not path.exists():
+        raise FileNotFoundError(
+            f"no shipped raster scorer at {path} yet; train one with "
+            "`python -m detector train-raster` and pass its raster.pt to detector.load_raster(path)"
+        )
+    return load_raster_detector(path)
+
+
 __all__ = [
     "SHIPPED_MODEL",
     "SHIPPED_FUSED_MODEL",
+    "SHIPPED_RASTER_MODEL",
+    "RasterDetector",
+    "RasterScore",
+    "checkpoint_kind",
+    "load_raster",
+    "load_raster_detector",
+    "save_raster_detector",
     "DamageScore",
     "Detector",
     "load",

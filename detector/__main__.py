@@ -1,5 +1,5 @@
-"""Command line: ``python -m detector COMMAND``: train, train-classifier, calibrate, sweep, eval,
-bench, score."""
+"""Command line: ``python -m detector COMMAND``: train, train-classifier, train-raster,
+calibrate, sweep, eval, bench, score."""
 
 from __future__ import annotations
 
@@ -10,11 +10,13 @@ import sys
 from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.model import PointNetConfig
 from detector.parallel import add_ray_arguments
+from detector.raster import RasterDetector
 from detector.scan_scoring import CHUNK_POINTS, SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS
 from detector.scoring import Detector, ModelConfig
 from detector.shape_head import ShapeHeadConfig
 from detector.train import TrainConfig
 from detector.train_classifier import ClassifierTrainConfig
+from detector.train_raster import RasterTrainConfig
 
 MODEL = ModelConfig()
 """The default model settings, the shipped detector's: the training options' defaults."""
@@ -57,6 +59,28 @@ def main(argv: list[str] | None = None) -> int:
     )
     tc.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     add_ray_arguments(tc)  # --workers / --address: the features on Ray workers
+
+    tr = sub.add_parser(
+        "train-raster", help="train (or resume) the raster scorer on LiDAR captures"
+    )
+    tr.add_argument(
+        "--data", required=True, action="append", help="dataset folder (repeat for several)"
+    )
+    tr.add_argument("--out", required=True, help="run folder: raster.pt, last.pt, log.csv")
+    raster_defaults = RasterTrainConfig()
+    for name in ("steps", "width", "seed", "threads", "eval_every"):
+        tr.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=int,
+            default=getattr(raster_defaults, name),
+            help=f"default {getattr(raster_defaults, name)}",
+        )
+    tr.add_argument(
+        "--pos-weight",
+        type=float,
+        default=raster_defaults.pos_weight,
+        help=f"weight of damaged returns in the loss (default {raster_defaults.pos_weight})",
+    )
 
     cal = sub.add_parser(
         "calibrate",
@@ -173,6 +197,18 @@ def main(argv: list[str] | None = None) -> int:
                 base, args.data, args.out, config, progress=True, parallel=from_args(args)
             )
             print(f"wrote {path}")
+        elif args.command == "train-raster":
+            from detector.train_raster import train_raster
+
+            config = RasterTrainConfig(
+                steps=args.steps,
+                width=args.width,
+                seed=args.seed,
+                threads=args.threads,
+                eval_every=args.eval_every,
+                pos_weight=args.pos_weight,
+            )
+            print(f"wrote {train_raster(args.data, args.out, config)}")
         elif args.command == "calibrate":
             from detector.calibrate import calibrate_checkpoint
 
@@ -208,9 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             from detector.evaluate import evaluate, write_report
 
             chunks = (args.chunk_points, args.chunk_extent) if args.chunk_points > 0 else None
-            result = evaluate(
-                _scoring_detector(args.model, args), Dataset(args.data), chunks=chunks
-            )
+            result = evaluate(_eval_detector(args.model, args), Dataset(args.data), chunks=chunks)
             report = write_report(result, args.out)
             print(report.read_text())
         elif args.command == "score":
@@ -235,9 +269,15 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             print(f"wrote {len(scored.summaries)} scored cloud(s) to {args.out}")
         else:
-            from detector.bench import run
+            from detector.bench import run, run_raster
 
-            for line in run(_scoring_detector(args.model, args), args.points):
+            model = _eval_detector(args.model, args)
+            lines = (
+                run_raster(model, args.points)
+                if isinstance(model, RasterDetector)
+                else run(model, args.points)
+            )
+            for line in lines:
                 print(line)
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
@@ -294,7 +334,24 @@ def _scoring_detector(path: str | None, args: argparse.Namespace) -> Detector:
     """The detector at ``path`` (None: the shipped one) on ``--device`` with ``--resamples``."""
     import detector
 
+    if path is not None and detector.checkpoint_kind(path) == "raster":
+        raise ValueError(
+            f"{path} is a raster scorer: `python -m detector eval` and `bench` take it; "
+            f"`{args.command}` takes a PointNet detector checkpoint"
+        )
     return detector.load(path, args.device).with_scoring(resamples=args.resamples)
+
+
+def _eval_detector(path: str | None, args: argparse.Namespace) -> Detector | RasterDetector:
+    """``eval``'s and ``bench``'s model: a raster scorer where ``path`` holds one
+    (``--resamples`` must then be 1), else :func:`_scoring_detector`'s."""
+    import detector
+
+    if path is None or detector.checkpoint_kind(path) != "raster":
+        return _scoring_detector(path, args)
+    if args.resamples != 1:
+        raise ValueError(f"--resamples is {args.resamples}; a raster scorer takes only 1")
+    return detector.load_raster(path)
 
 
 def _resamples_argument(parser: argparse.ArgumentParser) -> None:

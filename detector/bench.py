@@ -1,10 +1,11 @@
 """Inference benchmark of a detector (``python -m detector bench``): batched and single cloud.
 
-Every figure is measured in the same run for 1 and 2 torch threads, with the full output
-(classifier, thesis Chamfer score, damage scores) and with damage scores only
-(``classify=False``, what the environment asks for), then the CPU time of the shape head's
+For the PointNet detector every figure is measured in the same run for 1 and 2 torch threads,
+with the full output (classifier, thesis Chamfer score, damage scores) and with damage scores
+only (``classify=False``, what the environment asks for), then the CPU time of the shape head's
 descriptors alone. The load average is printed first: on a machine shared with other jobs two
-threads can be several times slower than one.
+threads can be several times slower than one. A raster scorer (:mod:`detector.raster`) is
+timed on segments cut from its raster (:func:`raster_cloud`), and on one whole raster.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 
 from detector.descriptors import descriptors_batch
+from detector.raster import Raster, RasterDetector
 from detector.scoring import Detector
 
 
@@ -26,8 +28,21 @@ def _synthetic_cloud(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.column_stack([xy, z]).astype(np.float32)
 
 
+def raster_cloud(rng: np.random.Generator, n: int, raster: Raster) -> np.ndarray:
+    """About ``n`` returns of a square block of the raster's pixels on a curved skin 3 m in
+    front of the sensor (at most the whole raster), in the sensor frame."""
+    side = min(int(round(np.sqrt(n))), raster.rows, raster.cols)
+    r0, c0 = (raster.rows - side) // 2, (raster.cols - side) // 2
+    rows, cols = np.meshgrid(np.arange(r0, r0 + side), np.arange(c0, c0 + side), indexing="ij")
+    d = raster.directions(rows.ravel(), cols.ravel())
+    ranges = (
+        3.0 / d[:, 2] + 0.15 * (d[:, 0] ** 2 + d[:, 1] ** 2) * 9 + rng.normal(0, 0.0015, len(d))
+    )
+    return (d * ranges[:, None]).astype(np.float32)
+
+
 def _timings(
-    detector: Detector, clouds: list[np.ndarray], classify: bool, repeats: int
+    detector: Detector | RasterDetector, clouds: list[np.ndarray], classify: bool, repeats: int
 ) -> tuple[float, float, float]:
     """(clouds/s batched, median and p90 single-cloud latency in ms)."""
     detector.score_batch(clouds[:4], classify=classify)
@@ -75,4 +90,33 @@ def run(detector: Detector, n_points: int = 2048, batch: int = 64, repeats: int 
         descriptors_batch(clouds, head.config.descriptors)
         per_cloud = 1000 * (time.process_time() - start) / len(clouds)
         lines.append(f"shape-head descriptors (numpy, one core): {per_cloud:.1f} ms of CPU a cloud")
+    return lines
+
+
+def run_raster(
+    detector: RasterDetector, n_points: int = 2048, batch: int = 64, repeats: int = 5
+) -> list[str]:
+    """Printable lines: segments/s and single-segment latency of a raster scorer on segments
+    of about ``n_points`` returns, and on one whole raster, on 1 and 2 threads."""
+    rng = np.random.default_rng(0)
+    raster = detector.raster
+    clouds = [raster_cloud(rng, n_points, raster) for _ in range(batch)]
+    whole = [raster_cloud(rng, raster.rows * raster.cols, raster) for _ in range(4)]
+    threads_before = torch.get_num_threads()
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    lines = [
+        f"raster scorer inference, segments of {len(clouds[0])} returns (batches of {batch}) and "
+        f"of the whole {raster.rows} x {raster.cols} raster; load average {load} on "
+        f"{os.cpu_count()} cores",
+        "| threads | segment | segments/s | single segment median ms | p90 ms |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for label, segments in ((f"{len(clouds[0])} returns", clouds), ("whole raster", whole)):
+                rate, median, p90 = _timings(detector, segments, False, repeats)
+                lines.append(f"| {threads} | {label} | {rate:,.0f} | {median:.1f} | {p90:.1f} |")
+    finally:
+        torch.set_num_threads(threads_before)
     return lines

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from detector.model import LABEL_MAP, PointNet, PointNetConfig
+from detector.raster import RESIDUAL_UNIT, SCALES, Raster, RasterDetector, RasterNet
 from detector.scoring import Detector, DetectorNet, ModelConfig
 
 FORMAT = "inspect-detector"
@@ -44,6 +45,9 @@ FORMAT_VERSION = 3
 """Newest ``format_version`` this code writes and reads (2 added ``weights_sha256``; 3 lets a
 detector's config hold ``shape_head``, the metric classification head, whose weights are the
 state dict's ``shape_head.*`` entries)."""
+
+RASTER_KIND = "raster"
+"""``"kind"`` of a raster scorer's file (:func:`save_raster_detector`)."""
 
 DEFAULT_THRESHOLD = "default"
 """Name under which a single float ``threshold`` is stored."""
@@ -428,6 +432,8 @@ def save_detector(
 
 def _detector_payload(path: Path, map_location: str | torch.device) -> tuple[dict, DetectorNet]:
     data = _read_payload(path, map_location)
+    if data.get("kind") == RASTER_KIND:
+        raise _incompatible(path, "it holds a raster scorer; load it with detector.load_raster()")
     if data.get("kind") != "detector":
         raise _incompatible(path, "it holds a bare PointNet; load it with load_checkpoint()")
     try:
@@ -462,3 +468,82 @@ def load_training_state(
     net.load_state_dict(saved.state_dict())
     optimizer.load_state_dict(data["optimizer"])
     return dict(data["training"])
+
+
+def save_raster_detector(
+    path: str | os.PathLike[str],
+    detector: RasterDetector,
+    *,
+    training: Mapping[str, Any] | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+) -> Path:
+    """Write a :class:`~detector.raster.RasterDetector` (network, raster, threshold, metadata)
+    atomically; ``optimizer`` and ``training`` make it resumable (:func:`load_raster_training`)."""
+    raster = detector.raster
+    config = {
+        "width": detector.net.width,
+        "raster": {k: getattr(raster, k) for k in ("rows", "cols", "h_fov", "v_fov")},
+        "scales": list(SCALES),
+        "residual_unit": RESIDUAL_UNIT,
+    }
+    normalization = {"features": "range residuals against local planes in the raster"}
+    payload = _payload(
+        detector.net,
+        config,
+        LABEL_MAP,
+        normalization,
+        _thresholds(detector.threshold),
+        detector.metadata,
+    )
+    payload["kind"] = RASTER_KIND
+    if optimizer is not None:
+        payload["optimizer"] = optimizer.state_dict()
+        payload["training"] = _to_plain(dict(training or {}), "training")
+    return _write_atomic(Path(path), payload)
+
+
+def checkpoint_kind(path: str | os.PathLike[str]) -> str:
+    """``"detector"``, ``"raster"`` or ``"pointnet"``: what a checkpoint file holds (errors as
+    :func:`load_checkpoint`)."""
+    return str(_read_payload(Path(path), "cpu").get("kind", "pointnet"))
+
+
+def _raster_payload(path: Path) -> tuple[dict, RasterDetector]:
+    data = _read_payload(path, "cpu")
+    if data.get("kind") != RASTER_KIND:
+        raise _incompatible(
+            path, f"it holds a {data.get('kind', 'pointnet')!r}, not a raster scorer"
+        )
+    config = data["config"]
+    if config.get("scales") != list(SCALES) or config.get("residual_unit") != RESIDUAL_UNIT:
+        raise _incompatible(
+            path,
+            f"its features (scales {config.get('scales')}, unit {config.get('residual_unit')}) "
+            f"are not this code's (scales {list(SCALES)}, unit {RESIDUAL_UNIT})",
+        )
+    try:
+        net = RasterNet(int(config["width"]))
+        raster = Raster(**config["raster"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise _incompatible(path, f"config rejected: {e}") from e
+    _load_state(path, net, data["state_dict"])
+    thresholds = _thresholds(data["thresholds"])
+    if DEFAULT_THRESHOLD not in thresholds:
+        raise _incompatible(path, "it has no calibrated 'default' threshold")
+    metadata = {**dict(data["metadata"]), "path": str(path)}
+    return data, RasterDetector(net, thresholds[DEFAULT_THRESHOLD], raster, metadata)
+
+
+def load_raster_detector(path: str | os.PathLike[str]) -> RasterDetector:
+    """Read a raster scorer written by :func:`save_raster_detector` (CPU; errors as
+    :func:`load_checkpoint`)."""
+    return _raster_payload(Path(path))[1]
+
+
+def load_raster_training(path: str | os.PathLike[str]) -> tuple[RasterDetector, dict, dict]:
+    """A resumable raster scorer file's detector, optimizer state dict and training state."""
+    path = Path(path)
+    data, detector = _raster_payload(path)
+    if "optimizer" not in data:
+        raise _incompatible(path, "it is not resumable (no optimizer state)")
+    return detector, data["optimizer"], dict(data["training"])

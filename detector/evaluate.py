@@ -31,12 +31,13 @@ from detector.metrics import (
     roc_curve,
     threshold_at_fpr,
 )
+from detector.raster import RasterDetector
 from detector.scan_scoring import score_in_chunks
 from detector.scoring import Detector
 
 
 def score_dataset(
-    detector: Detector,
+    detector: Detector | RasterDetector,
     dataset,
     batch: int = 64,
     chunks: tuple[int, float] | None = None,
@@ -47,22 +48,27 @@ def score_dataset(
     ``chunks`` (most returns, largest span in metres): damage scores come from scoring each
     cloud in spatial chunks (:func:`detector.scan_scoring.score_in_chunks`, as the environment
     does; ``context_scores`` as there), classes from the whole cloud; None: everything from
-    the whole cloud.
+    the whole cloud. A :class:`~detector.raster.RasterDetector` gives no classes (-1) and
+    scores whole segments (``chunks`` does not apply).
     """
     scores, preds, pointnet_preds, confidence, point_scores, masks = [], [], [], [], [], []
     sizes = []
+    classifies = isinstance(detector, Detector)
     for start in range(0, len(dataset), batch):
         records = [dataset[i] for i in range(start, min(start + batch, len(dataset)))]
         clouds = [r.points for r in records]
-        outs = detector.score_batch(clouds, damage=chunks is None)
+        if classifies:
+            outs = detector.score_batch(clouds, damage=chunks is None)
+        else:  # a damage-only scorer (the raster scorer) scores whole segments
+            outs = detector.score_batch(clouds)
         damage: list = outs
-        if chunks is not None:
+        if chunks is not None and classifies:
             damage = score_in_chunks(detector, clouds, *chunks, context_scores=context_scores)
         for record, out, scored in zip(records, outs, damage, strict=True):
             scores.append(scored.score)
-            preds.append(out.label)
-            pointnet_preds.append(int(out.pointnet_probs.argmax()))
-            confidence.append(float(out.pointnet_probs.max()))
+            preds.append(out.label if classifies else -1)
+            pointnet_preds.append(int(out.pointnet_probs.argmax()) if classifies else -1)
+            confidence.append(float(out.pointnet_probs.max()) if classifies else np.nan)
             point_scores.append(scored.point_scores)
             masks.append(np.asarray(record.damage_mask))
             sizes.append(len(record.points))
@@ -153,32 +159,41 @@ def segment_size_report(
     return report
 
 
-def evaluate(detector: Detector, dataset, chunks: tuple[int, float] | None = None) -> dict:
+def evaluate(
+    detector: Detector | RasterDetector, dataset, chunks: tuple[int, float] | None = None
+) -> dict:
     """All metrics of ``detector`` on ``dataset`` (see the module docstring) as plain data;
-    ``chunks`` as in :func:`score_dataset`."""
+    ``chunks`` as in :func:`score_dataset`. A raster scorer gets no classification."""
     s = score_dataset(detector, dataset, chunks=chunks)
     damaged = s["damaged"]
-    result: dict = {
-        "scoring": (
+    if isinstance(detector, Detector):
+        thresholds = dict(detector.thresholds)
+        resamples = detector.config.resamples
+        scoring = (
             "whole clouds"
             if chunks is None
             else f"chunks of at most {chunks[0]} returns and {chunks[1]:g} m, as the env scores"
-        )
-        + (f", {resamples} resamples" if (resamples := detector.config.resamples) > 1 else ""),
+        ) + (f", {resamples} resamples" if resamples > 1 else "")
+    else:
+        thresholds = {"default": detector.threshold}
+        scoring = "whole segments in the scan's raster (the raster scorer)"
+    result: dict = {
+        "scoring": scoring,
         "n_clouds": int(len(damaged)),
         "n_damaged": int(damaged.sum()),
-        "classification": {
+        "thresholds": thresholds,
+    }
+    if isinstance(detector, Detector):
+        result["classification"] = {
             **classification_report(s["label"], s["pred"], len(LABELS)),
             "labels": list(LABELS),
             "by": "shape head" if detector.net.shape_head is not None else "PointNet",
             "pointnet_accuracy": float((s["pointnet_pred"] == s["label"]).mean()),
-        },
-        "thresholds": detector.thresholds,
-    }
+        }
     if damaged.any() and not damaged.all():
         result["detection"] = {
             name: binary_report(s["score"], damaged, value).to_dict()
-            for name, value in detector.thresholds.items()
+            for name, value in thresholds.items()
         }
         result["per_tier"] = {}
         for code, tier in enumerate(TIERS):
@@ -230,8 +245,9 @@ def _markdown(result: dict, title: str) -> str:
         f"{result['n_clouds']} clouds, {result['n_damaged']} damaged. Damage scored on "
         f"{result.get('scoring', 'whole clouds')}.",
         "",
-        *_classification_markdown(result["classification"]),
     ]
+    if "classification" in result:
+        lines += _classification_markdown(result["classification"])
     if "detection" in result:
         lines += [
             "| threshold | value | recall | specificity | precision | AUROC | AUPR | "
@@ -293,7 +309,8 @@ def _markdown(result: dict, title: str) -> str:
             f"{b['observed_frequency']:.4f} |"
             for b in rel["bins"]
         ]
-    lines += ["", "![confusion](confusion.png) ![roc](roc.png)", "", "![scores](scores.png)"]
+    confusion = "![confusion](confusion.png) " if "classification" in result else ""
+    lines += ["", f"{confusion}![roc](roc.png)", "", "![scores](scores.png)"]
     if "point_reliability" in result:
         lines += ["", "![reliability](reliability.png)"]
     lines.append("")
@@ -341,26 +358,8 @@ def _plots(s: dict, result: dict, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    matrix = np.array(result["classification"]["confusion_matrix"])
-    share = matrix / np.maximum(matrix.sum(axis=1, keepdims=True), 1)  # of each true class
-    fig, ax = plt.subplots(figsize=(4.5, 4))
-    ax.imshow(share, cmap="Blues", vmin=0, vmax=1)
-    for (i, j), value in np.ndenumerate(matrix):
-        colour = "white" if share[i, j] > 0.5 else "black"
-        ax.text(j, i, str(value), ha="center", va="center", color=colour)
-    ax.set(
-        xticks=range(len(LABELS)),
-        yticks=range(len(LABELS)),
-        xticklabels=LABELS,
-        yticklabels=LABELS,
-        xlabel="predicted",
-        ylabel="true",
-        title="Confusion matrix (shade: share of the row)",
-    )
-    fig.tight_layout()
-    fig.savefig(out / "confusion.png", dpi=120)
-    plt.close(fig)
-
+    if "classification" in result:
+        _confusion_plot(np.array(result["classification"]["confusion_matrix"]), out)
     fig, ax = plt.subplots(figsize=(4.5, 4))
     damaged = s["damaged"]
     for code, tier in enumerate(TIERS):
@@ -412,3 +411,26 @@ def _plots(s: dict, result: dict, out: Path) -> None:
         fig.tight_layout()
         fig.savefig(out / "reliability.png", dpi=120)
         plt.close(fig)
+
+
+def _confusion_plot(matrix: np.ndarray, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    share = matrix / np.maximum(matrix.sum(axis=1, keepdims=True), 1)  # of each true class
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    ax.imshow(share, cmap="Blues", vmin=0, vmax=1)
+    for (i, j), value in np.ndenumerate(matrix):
+        colour = "white" if share[i, j] > 0.5 else "black"
+        ax.text(j, i, str(value), ha="center", va="center", color=colour)
+    ax.set(
+        xticks=range(len(LABELS)),
+        yticks=range(len(LABELS)),
+        xticklabels=LABELS,
+        yticklabels=LABELS,
+        xlabel="predicted",
+        ylabel="true",
+        title="Confusion matrix (shade: share of the row)",
+    )
+    fig.tight_layout()
+    fig.savefig(out / "confusion.png", dpi=120)
+    plt.close(fig)

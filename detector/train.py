@@ -30,9 +30,7 @@ line, and none is repeated), and temporary files of an interrupted save are remo
 
 from __future__ import annotations
 
-import csv
 import math
-import random
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -51,6 +49,7 @@ from detector.metrics import threshold_at_fpr, threshold_mean_std, threshold_per
 from detector.model import PointNet
 from detector.patch_model import surface_height
 from detector.patches import Patches, extract_patches
+from detector.run_log import append_csv, rng_state, set_rng_state, truncate_log
 from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, chunks_with_context, score_in_chunks
 from detector.scoring import (
     Detector,
@@ -280,11 +279,11 @@ def train(
         start_epoch, best, stale = state["epoch"] + 1, state["best"], state["stale"]
         minutes_before = state.get("minutes", 0.0)
         if "rng" in state:
-            _set_rng_state(state["rng"], rng)
+            set_rng_state(state["rng"], rng)
         else:  # written before the RNG states were saved
             rng = np.random.default_rng([config.seed, start_epoch])
         if "log" in state:
-            _truncate_log(log_path, state["log"])
+            truncate_log(log_path, state["log"])
     started = time.monotonic()
     n = model.scoring.n_points
     for epoch in range(start_epoch, config.epochs):
@@ -363,12 +362,12 @@ def train(
                 "stale": stale,
                 "minutes": row["minutes"],
                 "log": row,
-                "rng": _rng_state(rng),
+                "rng": rng_state(rng),
             },
         )
         if improved:
             save_detector(out / "best.pt", detector, metadata)
-        _append_csv(log_path, row)  # after the save: a resumed run writes no row twice
+        append_csv(log_path, row)  # after the save: a resumed run writes no row twice
         if on_epoch is not None:
             on_epoch(row)
         timed_out = row["minutes"] > config.max_minutes
@@ -499,40 +498,3 @@ def _check_finite(loss: float, epoch: int, what: str, config: TrainConfig) -> No
             f"TrainConfig.learning_rate (now {config.learning_rate}) and train again "
             "(last.pt and best.pt hold the last finite epoch)"
         )
-
-
-def _rng_state(rng: np.random.Generator) -> dict:
-    """The numpy, torch and Python RNG states, as plain data a checkpoint can hold."""
-    return {
-        "numpy": rng.bit_generator.state,
-        "torch": torch.get_rng_state(),
-        "python": random.getstate(),
-    }
-
-
-def _set_rng_state(state: dict, rng: np.random.Generator) -> None:
-    rng.bit_generator.state = state["numpy"]
-    torch.set_rng_state(state["torch"])
-    random.setstate(state["python"])
-
-
-def _truncate_log(path: Path, last: dict) -> None:
-    """Make ``log.csv`` end with the row of the checkpoint's epoch ``last``, atomically."""
-    rows = []
-    if path.exists():
-        with path.open(newline="") as handle:
-            rows = [r for r in csv.DictReader(handle) if int(r["epoch"]) < last["epoch"]]
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.unlink(missing_ok=True)
-    for row in [*rows, last]:
-        _append_csv(tmp, row)
-    tmp.replace(path)
-
-
-def _append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)

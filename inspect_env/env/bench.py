@@ -2,14 +2,14 @@
 
 On ``gateway-mock`` with the default LiDAR (128 x 128 rays), uniformly random actions in
 episodes of the default budget (20 scans; resets are timed apart, the evidence map starts
-empty at each):
-steps/s with the shipped detector (when ``assets/detector/detector.pt`` exists; on 1 and 2
-threads, with the previous resample gate, with every chunk given all four resamples instead
-of the gated ones, and with one resample a chunk), the oracle and the nominal-model
-detector, in viewpoint mode (moves between viewpoints already checked, see below) and joint
-mode; reset time on the fixed layout with new damage, and with ``station="random"``;
-rgb_array frames/s; and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm) steps/s on the same
-machine as the reference.
+empty at each): steps/s with the shipped detector (when ``assets/detector/detector.pt``
+exists; on 1 and 2 threads, with the previous resample gate, with every chunk given all four
+resamples instead of the gated ones, and with one resample a chunk), the raster scorer (when
+``assets/detector/raster.pt`` exists), the oracle and the nominal-model detector, in
+viewpoint mode (moves between viewpoints already checked, see below) and joint mode; reset
+time on the fixed layout with new damage, and with ``station="random"``; rgb_array frames/s;
+and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm) steps/s on the same machine as the
+reference.
 """
 
 from __future__ import annotations
@@ -146,6 +146,15 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
         chosen = ", ".join(f"{k}={v:g}" for k, v in settings.items())
         yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.1f} " \
               f"({1e3 / rate:.0f} ms a step)"  # fmt: skip
+
+    try:
+        raster = InspectStationEnv(detector="raster")
+    except FileNotFoundError:
+        yield "steps/s, raster scorer: not measured (assets/detector/raster.pt missing)"
+    else:
+        rate = _steps_per_second(raster, max(50, steps // 4))
+        yield f"steps/s, raster scorer, viewpoint mode: {rate:.1f} ({1e3 / rate:.0f} ms a step)"
+        yield _map_cost(raster, min(steps, 200))
 
     times = time_calls(lambda: env.reset(), resets, warmup=0)
     yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"

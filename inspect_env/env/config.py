@@ -41,8 +41,10 @@ class InspectStationConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
     """The LiDAR (a :class:`~inspect_env.lidar.LidarConfig` or a dict of its fields)."""
     detector: Any = "pointnet"
-    """``"pointnet"`` (the shipped model), ``"oracle"``, ``"nominal"``, a checkpoint path, or
-    an object with the detector protocol's ``score_batch``."""
+    """``"pointnet"`` (the shipped model), ``"raster"`` (the shipped raster scorer, which judges
+    each return against its neighbours in the scan's range image), ``"oracle"``,
+    ``"nominal"``, a checkpoint path (either kind), or an object with the detector protocol's
+    ``score_batch``."""
     scan_budget: int = 20
     """Scans per episode (one per step); the episode is truncated when they are spent."""
     action_mode: str = "viewpoint"

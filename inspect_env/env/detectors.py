@@ -8,6 +8,9 @@ hit) and asks a :class:`SegmentDetector` to score them. Three kinds:
   of ``(N, 3)`` float32 points in the sensor frame -> objects with ``score``, ``is_damaged``,
   ``point_scores``) is used as it is (:class:`BatchDetector`). Segments with fewer than 16
   returns are not scored.
+* ``"raster"`` (:class:`RasterSegmentDetector`): the shipped raster scorer,
+  ``detector.load_raster()`` (:mod:`detector.raster`), which judges each return against its
+  neighbours in the scan's range image; a raster checkpoint's path loads another.
 * ``"oracle"`` (:class:`OracleDetector`): ground truth; flags a segment exactly when some damage
   site has at least ``min_site_returns`` returns in it.
 * ``"nominal"`` (:class:`NominalDetector`): deviation from the undamaged CAD model, the
@@ -42,7 +45,7 @@ from inspect_env.lidar import Scan
 from inspect_env.shapes import SAGITTA
 from inspect_env.station import Station
 
-DETECTOR_NAMES = ("pointnet", "oracle", "nominal")
+DETECTOR_NAMES = ("pointnet", "raster", "oracle", "nominal")
 """Detector names the config accepts (besides a checkpoint path or a detector object)."""
 
 MIN_DETECTOR_POINTS = MIN_POINTS
@@ -283,13 +286,11 @@ class BatchDetector:
         self.threshold = threshold if threshold > 0 else None
         self.point_scale = threshold if threshold > 0 else 1.0
         self.independent_returns = False
-        self.log_odds_offset = float(metadata.get("map_log_odds_offset", LEARNED_LOG_ODDS_OFFSET))
-        self.cell_threshold = float(metadata.get("map_cell_threshold", LEARNED_CELL_THRESHOLD))
-        self.detection_evidence = float(
-            metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)
-        )
-        peak = metadata.get("map_peak_evidence", LEARNED_PEAK_EVIDENCE)
-        self.peak_evidence = None if peak is None else float(peak)
+        map_settings = learned_map_settings(metadata)
+        self.log_odds_offset = map_settings.log_odds_offset
+        self.cell_threshold = map_settings.cell_threshold
+        self.detection_evidence = map_settings.detection_evidence
+        self.peak_evidence = map_settings.peak_evidence
         # The shipped kind is scored chunk by chunk (detector.scan_scoring.SEGMENT_CHUNK_*,
         # overridden by the checkpoint's map_chunk_points / map_chunk_extent, then by
         # chunk_points: InspectStationConfig.detector_chunk_points, 0 for whole segments).
@@ -346,30 +347,110 @@ class BatchDetector:
         return bool(result.is_damaged)
 
     def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
-        points = np.asarray(result.point_scores, dtype=np.float64).ravel()
-        if len(points) != n:
-            raise ValueError(
-                f"detector {self.name!r} gave {len(points)} point scores for a cloud of {n} points"
-            )
-        if not np.all(np.isfinite(points)) or not np.isfinite(float(result.score)):
-            raise ValueError(f"detector {self.name!r} gave NaN or infinite scores")
-        if points.min(initial=0.0) < 0.0 or points.max(initial=0.0) > 1.0:
-            raise ValueError(
-                f"detector {self.name!r} gave point scores outside [0, 1]; point_scores must be "
-                "probabilities of damage"
-            )
-        depths = getattr(result, "point_depths", None)
-        return SegmentScore(
-            float(result.score),
-            is_damaged,
-            points.astype(np.float32),
-            np.clip(
-                logit(points, POINT_LOG_ODDS_LIMIT) - self.log_odds_offset,
-                -POINT_LOG_ODDS_LIMIT,
-                POINT_LOG_ODDS_LIMIT,
-            ),
-            None if depths is None else np.asarray(depths, np.float32).reshape(n),
+        return learned_segment_score(result, is_damaged, n, self.name, self.log_odds_offset)
+
+
+@dataclass(frozen=True)
+class LearnedMapSettings:
+    """A learned detector's evidence-map settings (its checkpoint's, else the defaults)."""
+
+    log_odds_offset: float
+    cell_threshold: float
+    detection_evidence: float
+    peak_evidence: float | None
+
+
+def learned_map_settings(metadata: dict[str, Any]) -> LearnedMapSettings:
+    """The map settings a checkpoint's ``metadata`` stores, the ``LEARNED_*`` defaults for
+    those it does not."""
+    peak = metadata.get("map_peak_evidence", LEARNED_PEAK_EVIDENCE)
+    return LearnedMapSettings(
+        float(metadata.get("map_log_odds_offset", LEARNED_LOG_ODDS_OFFSET)),
+        float(metadata.get("map_cell_threshold", LEARNED_CELL_THRESHOLD)),
+        float(metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)),
+        None if peak is None else float(peak),
+    )
+
+
+def learned_segment_score(
+    result: Any, is_damaged: bool, n: int, name: str, log_odds_offset: float
+) -> SegmentScore:
+    """A learned detector's verdict on a segment of ``n`` returns as a :class:`SegmentScore`:
+    its point probabilities checked, their logits less ``log_odds_offset`` as the map's
+    log-odds."""
+    points = np.asarray(result.point_scores, dtype=np.float64).ravel()
+    if len(points) != n:
+        raise ValueError(
+            f"detector {name!r} gave {len(points)} point scores for a cloud of {n} points"
         )
+    if not np.all(np.isfinite(points)) or not np.isfinite(float(result.score)):
+        raise ValueError(f"detector {name!r} gave NaN or infinite scores")
+    if points.min(initial=0.0) < 0.0 or points.max(initial=0.0) > 1.0:
+        raise ValueError(
+            f"detector {name!r} gave point scores outside [0, 1]; point_scores must be "
+            "probabilities of damage"
+        )
+    depths = getattr(result, "point_depths", None)
+    return SegmentScore(
+        float(result.score),
+        is_damaged,
+        points.astype(np.float32),
+        np.clip(
+            logit(points, POINT_LOG_ODDS_LIMIT) - log_odds_offset,
+            -POINT_LOG_ODDS_LIMIT,
+            POINT_LOG_ODDS_LIMIT,
+        ),
+        None if depths is None else np.asarray(depths, np.float32).reshape(n),
+    )
+
+
+class RasterSegmentDetector:
+    """The raster scorer (:class:`detector.raster.RasterDetector`): each segment's returns
+    judged in the scan's range image, placed there by their ray indices; map settings from
+    the checkpoint's metadata as for :class:`BatchDetector`."""
+
+    def __init__(self, model: Any, name: str = "raster", threads: int = 1) -> None:
+        self.model = model
+        self.name = name
+        self.threads = threads
+        """torch threads while scoring (``InspectStationConfig.detector_threads``)."""
+        self.min_points = MIN_DETECTOR_POINTS
+        self.threshold = float(model.threshold)
+        self.point_scale = float(model.threshold)
+        self.independent_returns = False
+        settings = learned_map_settings(model.metadata)
+        self.log_odds_offset = settings.log_odds_offset
+        self.cell_threshold = settings.cell_threshold
+        self.detection_evidence = settings.detection_evidence
+        self.peak_evidence = settings.peak_evidence
+
+    def score_segments(
+        self, station: Station, scan: Scan, segments: list[Segment]
+    ) -> list[SegmentScore]:
+        import torch
+
+        raster, lidar = self.model.raster, scan.config
+        grid = (lidar.rows, lidar.cols, lidar.h_fov, lidar.v_fov)
+        if grid != (raster.rows, raster.cols, raster.h_fov, raster.v_fov):
+            raise ValueError(
+                f"detector {self.name!r} reads a {raster.rows} x {raster.cols} raster over "
+                f"{raster.h_fov:.4f} x {raster.v_fov:.4f} rad, but the LiDAR has "
+                f"rows={lidar.rows}, cols={lidar.cols}, h_fov={lidar.h_fov:.4f}, "
+                f"v_fov={lidar.v_fov:.4f}; train one for this LiDAR or use detector='pointnet'"
+            )
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            results = [
+                self.model.score(scan.points_sensor[s.index], scan.ray_index[s.index])
+                for s in segments
+            ]
+        finally:
+            torch.set_num_threads(threads)
+        return [
+            learned_segment_score(r, bool(r.is_damaged), len(s), self.name, self.log_odds_offset)
+            for r, s in zip(results, segments, strict=True)
+        ]
 
 
 def _with_map_scoring(model: Any, resamples: int | None, resample_gate: float | None) -> Any:
@@ -412,6 +493,10 @@ def resolve_detector(
         "resamples": resamples,
         "resample_gate": resample_gate,
     }
+    from detector.raster import RasterDetector
+
+    if isinstance(value, RasterDetector):
+        return _raster(value, type(value).__name__, threads, min_site_returns)
     if hasattr(value, "score_batch"):
         return _learned(value, type(value).__name__, threads, min_site_returns, **options)
     if value == "oracle":
@@ -429,6 +514,10 @@ def resolve_detector(
                 "detector='nominal' (or a checkpoint path) to InspectStation-v1"
             ) from None
         return _learned(model, "pointnet", threads, min_site_returns, **options)
+    if value == "raster":
+        return _raster(detector.load_raster(), "raster", threads, min_site_returns)
+    if detector.checkpoint_kind(Path(value)) == "raster":
+        return _raster(detector.load_raster(Path(value)), str(value), threads, min_site_returns)
     model = detector.load(Path(value), device)
     return _learned(model, str(value), threads, min_site_returns, **options)
 
@@ -469,3 +558,8 @@ def _learned(
 ) -> BatchDetector:
     check_labelling(getattr(model, "metadata", None), min_site_returns, name)
     return BatchDetector(model, name, threads, chunk_points, resamples, resample_gate)
+
+
+def _raster(model: Any, name: str, threads: int, min_site_returns: int) -> RasterSegmentDetector:
+    check_labelling(model.metadata, min_site_returns, name)
+    return RasterSegmentDetector(model, name, threads)

@@ -1,0 +1,275 @@
+"""Damage read from the LiDAR's raster: each return judged against its neighbours in the scan.
+
+A LiDAR scan is a range image: a return's neighbours on the surface are the adjacent pixels,
+so no sampling, sorting or gathering is needed to find them. For every return of a segment
+(one component's returns of one scan) :func:`raster_features` fits a plane to the other
+returns of square windows around it (three sizes; a least-squares fit of ``1 / r`` over the
+rays' directions, exact for a plane at any tilt) and keeps how far the return lies beyond
+it along its ray: a dent lies farther than its surroundings predict, a convex skin nearer.
+A small convolutional network (:class:`RasterNet`) reads those residuals with how full each
+window is and the incidence angle, and gives every return a damage logit; a segment's score
+is the sigmoid of the mean of its :data:`TOP_K` largest (:class:`RasterDetector`).
+
+Sensor convention (:class:`Raster`): rays in a ``rows x cols`` grid spanning ``h_fov`` and
+``v_fov`` radians, direction ``(cos el sin az, sin el, cos el cos az)`` in the sensor frame,
+row-major (the project's LiDAR, ``inspect_env.lidar.LidarConfig``). A cloud whose pixels are
+not known is placed in the raster from its directions (:meth:`Raster.pixels`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from detector.scan_io import check_cloud
+
+SCALES = (2, 4, 8)
+"""Half-widths (pixels) of the windows the local planes are fitted in."""
+
+RESIDUAL_UNIT = 0.01
+"""Residuals are given to the network in this unit (metres)."""
+
+PAD = max(SCALES)
+"""Pixels around a segment's bounding box kept in its crop."""
+
+N_FEATURES = 2 * len(SCALES) + 2
+"""Channels of :func:`raster_features`: residual and fill per scale, slope, mask."""
+
+
+@dataclass(frozen=True)
+class Raster:
+    """The scanner's ray grid (the project's LiDAR by default)."""
+
+    rows: int = 128
+    cols: int = 128
+    h_fov: float = math.radians(40.0)
+    v_fov: float = math.radians(40.0)
+
+    def pixels(self, points: np.ndarray) -> np.ndarray:
+        """(N,) row-major pixel index of each sensor-frame point (N, 3) from its direction."""
+        p = np.asarray(points, np.float64)
+        r = np.linalg.norm(p, axis=1)
+        az = np.arctan2(p[:, 0], p[:, 2])
+        el = np.arcsin(np.clip(p[:, 1] / np.maximum(r, 1e-12), -1, 1))
+        col = np.floor((az + self.h_fov / 2) / self.h_fov * self.cols).astype(np.int64)
+        row = np.floor((el + self.v_fov / 2) / self.v_fov * self.rows).astype(np.int64)
+        return np.clip(row, 0, self.rows - 1) * self.cols + np.clip(col, 0, self.cols - 1)
+
+    def directions(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Unit ray directions (..., 3) of pixels ``(rows, cols)`` (broadcast; pixels outside
+        the raster continue its angles)."""
+        az = (np.asarray(cols) + 0.5) / self.cols * self.h_fov - self.h_fov / 2
+        el = (np.asarray(rows) + 0.5) / self.rows * self.v_fov - self.v_fov / 2
+        az, el = np.broadcast_arrays(az, el)
+        return np.stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)], -1)
+
+
+def segment_image(
+    ranges: np.ndarray, pixels: np.ndarray, raster: Raster
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """A segment's range image cropped to its pixels' bounding box plus :data:`PAD`.
+
+    Returns ``(image (H, W) float64, mask (H, W) bool, (row0, col0))``; ``row0, col0`` is the
+    crop's corner in the raster (may be negative: the crop is padded with empty pixels).
+    """
+    row, col = np.divmod(np.asarray(pixels, np.int64), raster.cols)
+    r0, c0 = int(row.min()) - PAD, int(col.min()) - PAD
+    h, w = int(row.max()) - r0 + PAD + 1, int(col.max()) - c0 + PAD + 1
+    image = np.zeros((h, w))
+    mask = np.zeros((h, w), bool)
+    image[row - r0, col - c0] = ranges
+    mask[row - r0, col - c0] = True
+    return image, mask, (r0, c0)
+
+
+def raster_features(
+    image: np.ndarray, mask: np.ndarray, raster: Raster, corner: tuple[int, int] = (0, 0)
+) -> np.ndarray:
+    """(N_FEATURES, H, W) float32 features of a range image whose pixel ``(0, 0)`` is the
+    raster's pixel ``corner`` (see the module docstring and :func:`segment_image`).
+
+    Per scale ``s`` of :data:`SCALES`: the plane through the other valid returns of each
+    pixel's ``(2s+1)^2`` window, fitted as ``1 / r = alpha . d`` over their ray directions
+    ``d`` (linear least squares; exact for a plane, whatever its tilt), and the pixel's range
+    less the plane's along its ray, in :data:`RESIDUAL_UNIT` (0 where fewer than 4
+    neighbours); and the window's valid share. Then the tangent of the incidence angle on the
+    middle scale's plane and the mask. Empty pixels are 0 in every channel.
+
+    The window sums come from one integral image of the moments, read at the valid pixels
+    only; the image is padded where a window would leave it.
+    """
+    h, w = image.shape
+    out = np.zeros((N_FEATURES, h, w), np.float32)
+    rows, cols = np.nonzero(mask)
+    if not len(rows):
+        return out
+    pad = max(0, PAD - min(rows.min(), cols.min(), h - 1 - rows.max(), w - 1 - cols.max()))
+    if pad:
+        image, mask = np.pad(image, pad), np.pad(mask, pad)
+        rows, cols = rows + pad, cols + pad
+    m = mask.astype(np.float64)
+    grid_rows = np.arange(m.shape[0]) + corner[0] - pad
+    grid_cols = np.arange(m.shape[1]) + corner[1] - pad
+    d = raster.directions(grid_rows[:, None], grid_cols[None, :])  # (H, W, 3)
+    inverse = np.divide(m, image, out=np.zeros_like(m), where=mask)
+    dx, dy, dz = d[..., 0] * m, d[..., 1] * m, d[..., 2] * m
+    # window sums of m * (1, dd^T, d / r)
+    stack = np.stack(
+        [m, dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz, inverse * dx, inverse * dy,
+         inverse * dz]
+    )  # fmt: skip
+    width = m.shape[1] + 1
+    integral = np.zeros((len(stack), m.shape[0] + 1, width))
+    integral[:, 1:, 1:] = stack.cumsum(axis=1).cumsum(axis=2)
+    integral = integral.reshape(len(stack), -1)
+    own = stack[:, rows, cols]  # each pixel's own moments, left out of its fit
+    di = d[rows, cols]
+    ranges = image[rows, cols]
+    features = []
+    tangent = np.zeros(len(rows))
+    for s in SCALES:
+        lo, hi = (rows - s) * width, (rows + s + 1) * width
+        S = (
+            np.take(integral, hi + cols + s + 1, axis=1)
+            - np.take(integral, lo + cols + s + 1, axis=1)
+            - np.take(integral, hi + cols - s, axis=1)
+            + np.take(integral, lo + cols - s, axis=1)
+        ) - own
+        n, xx, yy, zz, xy, xz, yz, bx, by, bz = S
+        # alpha = A^-1 b by cofactors (A symmetric)
+        c00, c01, c02 = yy * zz - yz * yz, xz * yz - xy * zz, xy * yz - yy * xz
+        c11, c12, c22 = xx * zz - xz * xz, xy * xz - xx * yz, xx * yy - xy * xy
+        det = xx * c00 + xy * c01 + xz * c02
+        ok = (n >= 4) & (det > 1e-12 * np.maximum(xx * yy * zz, 1e-300))
+        safe = np.where(ok, det, 1.0)
+        alpha = np.stack(
+            [c00 * bx + c01 * by + c02 * bz, c01 * bx + c11 * by + c12 * bz,
+             c02 * bx + c12 * by + c22 * bz], -1,
+        ) / safe[:, None]  # fmt: skip
+        along = np.einsum("ij,ij->i", alpha, di)
+        ok &= along > 0
+        predicted = np.divide(1.0, along, out=np.zeros_like(along), where=ok)
+        features += [
+            np.where(ok, ranges - predicted, 0.0) / RESIDUAL_UNIT,
+            n / ((2 * s + 1) ** 2 - 1),
+        ]
+        if s == SCALES[1]:
+            cosine = np.divide(
+                along, np.linalg.norm(alpha, axis=1), out=np.ones_like(along), where=ok
+            )
+            tangent = np.where(
+                ok, np.sqrt(np.maximum(1.0 - cosine**2, 0.0)) / np.maximum(cosine, 1e-3), 0.0
+            )
+    features += [np.minimum(tangent, 10.0), np.ones(len(rows))]
+    out[:, rows - pad, cols - pad] = np.stack(features)
+    return out
+
+
+def segment_features(
+    points: np.ndarray, pixels: np.ndarray, raster: Raster
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """A segment's :func:`raster_features` on its crop (:func:`segment_image`) from its
+    sensor-frame points (N, 3) and pixels (N,), and where each point lies in the crop
+    (``(rows, cols)``, index arrays)."""
+    ranges = np.linalg.norm(np.asarray(points, np.float64), axis=1)
+    image, mask, (r0, c0) = segment_image(ranges, pixels, raster)
+    row, col = np.divmod(np.asarray(pixels, np.int64), raster.cols)
+    return raster_features(image, mask, raster, (r0, c0)), (row - r0, col - c0)
+
+
+class RasterNet(nn.Module):
+    """Per-pixel damage logits (B, H, W) from :func:`raster_features` (B, N_FEATURES, H, W):
+    3 x 3 convolutions at dilations 1, 2, 4, then a 1 x 1 read-out."""
+
+    def __init__(self, width: int = 16) -> None:
+        super().__init__()
+        self.width = width
+        layers: list[nn.Module] = []
+        c = N_FEATURES
+        for dilation in (1, 2, 4):
+            layers += [nn.Conv2d(c, width, 3, padding=dilation, dilation=dilation), nn.ReLU()]
+            c = width
+        layers.append(nn.Conv2d(c, 1, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)[:, 0]
+
+
+TOP_K = 20
+"""A segment's score is the sigmoid of the mean of its this many largest return logits."""
+
+
+@dataclass(frozen=True)
+class RasterScore:
+    """The raster scorer's verdict on one segment."""
+
+    score: float
+    """Sigmoid of the mean of the :data:`TOP_K` largest return logits."""
+    is_damaged: bool
+    point_scores: np.ndarray
+    """(N,) probability that each return lies on damage."""
+    point_depths: np.ndarray
+    """(N,) range residual against the smallest window's plane, metres (positive: farther
+    than the surroundings, as a dent)."""
+
+
+class RasterDetector:
+    """Scores segments of a raster scan (see the module docstring); ``threshold`` flags a
+    segment's score, ``metadata`` holds the training record and the map settings."""
+
+    kind = "raster"
+
+    def __init__(
+        self,
+        net: RasterNet,
+        threshold: float,
+        raster: Raster | None = None,
+        metadata: dict | None = None,
+    ) -> None:
+        self.net = net.eval()
+        self.threshold = float(threshold)
+        self.raster = raster or Raster()
+        self.metadata = dict(metadata or {})
+
+    @torch.no_grad()
+    def score(self, points: np.ndarray, pixels: np.ndarray | None = None) -> RasterScore:
+        """Score one segment: sensor-frame points (N, 3), ``N >= MIN_POINTS``, and their
+        row-major pixel indices (None: from the points' directions, :meth:`Raster.pixels`).
+
+        Points that share a pixel (a cloud that is not one raster scan) are each given that
+        pixel's score, the features read from the last of them.
+        """
+        cloud = check_cloud(points)
+        if pixels is None:
+            pixels = self.raster.pixels(cloud)
+        pixels = np.asarray(pixels, np.int64)
+        if pixels.shape != (len(cloud),):
+            raise ValueError(f"pixels must be ({len(cloud)},), got {pixels.shape}")
+        n_pixels = self.raster.rows * self.raster.cols
+        if pixels.min() < 0 or pixels.max() >= n_pixels:
+            raise ValueError(
+                f"pixels must lie in 0..{n_pixels - 1} "
+                f"(a {self.raster.rows} x {self.raster.cols} raster)"
+            )
+        features, at = segment_features(cloud, pixels, self.raster)
+        logits = self.net(torch.from_numpy(features)[None])[0].numpy()
+        point_logits = logits[at].astype(np.float64)
+        top = np.sort(point_logits)[-TOP_K:]
+        score = float(1.0 / (1.0 + np.exp(-top.mean())))
+        return RasterScore(
+            score=score,
+            is_damaged=score > self.threshold,
+            point_scores=(1.0 / (1.0 + np.exp(-point_logits))).astype(np.float32),
+            point_depths=(features[0][at] * RESIDUAL_UNIT).astype(np.float32),
+        )
+
+    def score_batch(self, clouds, pixels=None, **_: object) -> list[RasterScore]:
+        """:meth:`score` of each cloud (``pixels``: one array or None per cloud); other
+        keywords of the learned detector's ``score_batch`` (``classify``...) are ignored."""
+        pixels = [None] * len(clouds) if pixels is None else pixels
+        return [self.score(c, p) for c, p in zip(clouds, pixels, strict=True)]

@@ -1,0 +1,208 @@
+"""The raster scorer: pixels from directions, plane residuals, scoring, files, training, the env."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import detector
+from detector.checkpoint import (
+    CheckpointError,
+    load_raster_detector,
+    save_detector,
+    save_raster_detector,
+)
+from detector.evaluate import evaluate, write_report
+from detector.raster import (
+    N_FEATURES,
+    RESIDUAL_UNIT,
+    Raster,
+    RasterDetector,
+    RasterNet,
+    raster_features,
+    segment_image,
+)
+from detector.scoring import Detector, DetectorNet
+from detector.train_raster import RasterTrainConfig, train_raster
+from inspect_env.captures import CaptureConfig, capture
+from inspect_env.env.detectors import RasterSegmentDetector
+from inspect_env.lidar import LidarConfig
+from tests.test_detector import TINY
+
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+TINY_TRAINING = RasterTrainConfig(steps=4, batch=4, crop=16, width=4, eval_every=2)
+
+
+@pytest.fixture(scope="module")
+def small_capture(tmp_path_factory):
+    config = CaptureConfig(stations=2, scans_per_station=4, seed=3, min_points=64)
+    return capture(tmp_path_factory.mktemp("raster") / "capture", config, False, chunk_size=5).root
+
+
+@pytest.fixture(scope="module")
+def tiny_raster():
+    torch.manual_seed(0)
+    return RasterDetector(RasterNet(4), threshold=0.5)
+
+
+def plane_scan(distance: float = 3.0, tilt: float = 0.4) -> tuple[np.ndarray, np.ndarray]:
+    """The project LiDAR's returns (sensor frame) on a tilted plane, and their ray indices."""
+    dirs = LidarConfig().ray_directions()
+    normal = np.array([math.sin(tilt), 0.0, -math.cos(tilt)])  # facing the sensor
+    t = distance / -(dirs @ normal)  # the plane n . p = -distance... at distance from origin
+    return dirs * t[:, None], np.arange(len(dirs))
+
+
+def test_pixels_invert_the_lidar_ray_directions():
+    points, index = plane_scan()
+    assert np.array_equal(Raster().pixels(points), index)
+    assert np.array_equal(Raster().pixels(points.astype(np.float32)), index)
+
+
+def test_a_plane_leaves_no_residual_and_a_dent_a_positive_one():
+    raster = Raster()
+    points, index = plane_scan()
+    ranges = np.linalg.norm(points, axis=1)
+    keep = (index // raster.cols > 20) & (index // raster.cols < 100)  # a band of rows
+    keep &= (index % raster.cols > 30) & (index % raster.cols < 90)
+    image, mask, (r0, c0) = segment_image(ranges[keep], index[keep], raster)
+    features = raster_features(image, mask, raster, (r0, c0))
+    assert features.shape == (N_FEATURES, *image.shape)
+    assert np.abs(features[[0, 2, 4]][:, mask]).max() * RESIDUAL_UNIT < 1e-7  # exact, to rounding
+    assert np.all(features[:, ~mask] == 0)
+    dented = ranges.copy()
+    centre = 60 * raster.cols + 60
+    dented[centre] += 0.01  # one return 1 cm farther along its ray
+    image, mask, _ = segment_image(dented[keep], index[keep], raster)
+    features = raster_features(image, mask, raster, (r0, c0))
+    at = (60 - r0, 60 - c0)
+    for channel in (0, 2, 4):
+        assert features[channel][at] * RESIDUAL_UNIT == pytest.approx(0.01, abs=1e-6)
+    assert features[6][at] == pytest.approx(math.tan(0.4), rel=0.1)  # the slope channel
+
+
+def test_scores_are_per_return_probabilities_and_deterministic(tiny_raster):
+    points, index = plane_scan()
+    result = tiny_raster.score(points[:3000], index[:3000])
+    assert result.point_scores.shape == (3000,)
+    assert np.all((result.point_scores >= 0) & (result.point_scores <= 1))
+    assert 0 <= result.score <= 1 and result.is_damaged == (result.score > 0.5)
+    again = tiny_raster.score(points[:3000])  # pixels from the directions
+    assert np.array_equal(result.point_scores, again.point_scores)
+
+
+def test_bad_input_is_named(tiny_raster):
+    points, index = plane_scan()
+    with pytest.raises(ValueError, match="at least 16 points"):
+        tiny_raster.score(points[:5])
+    bad = points[:100].copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        tiny_raster.score(bad)
+    with pytest.raises(ValueError, match=r"pixels must be \(100,\)"):
+        tiny_raster.score(points[:100], index[:99])
+    with pytest.raises(ValueError, match=r"pixels must lie in 0..16383"):
+        tiny_raster.score(points[:100], index[:100] + 16384)
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path, tiny_raster):
+    path = save_raster_detector(tmp_path / "raster.pt", tiny_raster)
+    assert detector.checkpoint_kind(path) == "raster"
+    loaded = detector.load_raster(path)
+    points, index = plane_scan()
+    assert np.array_equal(
+        loaded.score(points[:500], index[:500]).point_scores,
+        tiny_raster.score(points[:500], index[:500]).point_scores,
+    )
+    with pytest.raises(CheckpointError, match="raster scorer; load it with detector.load_raster"):
+        detector.load(path)
+    pointnet = save_detector(tmp_path / "det.pt", Detector(DetectorNet(TINY), 0.5), {})
+    with pytest.raises(CheckpointError, match="holds a 'detector', not a raster scorer"):
+        load_raster_detector(pointnet)
+    truncated = tmp_path / "cut.pt"
+    truncated.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_raster_detector(truncated)
+
+
+def test_training_writes_a_calibrated_scorer_and_resumes_identically(
+    small_capture, tmp_path, monkeypatch
+):
+    whole = train_raster([small_capture], tmp_path / "whole", TINY_TRAINING)
+    model = detector.load_raster(whole)
+    calibration = model.metadata["threshold_calibration"]
+    assert calibration["target_fpr"] == 0.05 and calibration["n_normal"] > 0
+    assert 0 < model.threshold < 1
+    with (tmp_path / "whole" / "log.csv").open() as handle:
+        assert [int(r["step"]) for r in csv.DictReader(handle)] == [2, 4]
+
+    import detector.train_raster as module
+
+    calls = {"n": 0}
+    real = module.validate
+
+    def fail_second(net, val):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(net, val)
+
+    monkeypatch.setattr(module, "validate", fail_second)
+    with pytest.raises(KeyboardInterrupt):
+        train_raster([small_capture], tmp_path / "part", TINY_TRAINING)
+    monkeypatch.setattr(module, "validate", real)
+    resumed = detector.load_raster(train_raster([small_capture], tmp_path / "part", TINY_TRAINING))
+    for name, tensor in model.net.state_dict().items():
+        assert torch.equal(tensor, resumed.net.state_dict()[name]), name
+    assert resumed.threshold == model.threshold
+    with pytest.raises(ValueError, match="trained with other settings"):
+        other = RasterTrainConfig(steps=4, batch=4, crop=16, width=4, eval_every=2, seed=1)
+        train_raster([small_capture], tmp_path / "part", other)
+
+
+def test_training_config_names_the_field():
+    with pytest.raises(ValueError, match="RasterTrainConfig.steps"):
+        RasterTrainConfig(steps=0)
+    with pytest.raises(ValueError, match=r"RasterTrainConfig.val_fraction must be in \(0, 1\)"):
+        RasterTrainConfig(val_fraction=1.0)
+
+
+def test_eval_reports_detection_without_classes(small_capture, tmp_path, tiny_raster):
+    from detector.dataset import Dataset
+
+    result = evaluate(tiny_raster, Dataset(small_capture))
+    assert "classification" not in result
+    assert result["scoring"].startswith("whole segments in the scan's raster")
+    assert set(result["per_tier"]) and "per_point_auroc" in result
+    report = write_report(result, tmp_path / "eval")
+    assert "Classification" not in report.read_text()
+    assert (tmp_path / "eval" / "roc.png").exists()
+    assert not (tmp_path / "eval" / "confusion.png").exists()
+
+
+def test_the_env_scores_with_the_raster_scorer(tmp_path, tiny_raster):
+    path = save_raster_detector(tmp_path / "raster.pt", tiny_raster)
+    env = gym.make("InspectStation-v1", detector=str(path), scan_budget=2)
+    try:
+        env.reset(seed=0)
+        u = env.unwrapped
+        assert isinstance(u._detector, RasterSegmentDetector)
+        _, _, _, _, info = env.step(env.action_space.sample())
+        assert info["segments"] and len(u.last_point_log_odds) == len(u.last_scan.points_sensor)
+    finally:
+        env.close()
+    small = gym.make(
+        "InspectStation-v1", detector=str(path), lidar={"rows": 64, "cols": 64}, scan_budget=1
+    )
+    try:
+        small.reset(seed=0)
+        with pytest.raises(ValueError, match="reads a 128 x 128 raster .* rows=64, cols=64"):
+            small.step(small.action_space.sample())
+    finally:
+        small.close()
