@@ -53,22 +53,25 @@ def score_dataset(
     """
     scores, preds, pointnet_preds, confidence, point_scores, masks = [], [], [], [], [], []
     sizes = []
-    classifies = isinstance(detector, Detector)
     for start in range(0, len(dataset), batch):
         records = [dataset[i] for i in range(start, min(start + batch, len(dataset)))]
         clouds = [r.points for r in records]
-        if classifies:
+        if isinstance(detector, Detector):
             outs = detector.score_batch(clouds, damage=chunks is None)
-        else:  # a damage-only scorer (the raster scorer) scores whole segments
-            outs = detector.score_batch(clouds)
-        damage: list = outs
-        if chunks is not None and classifies:
-            damage = score_in_chunks(detector, clouds, *chunks, context_scores=context_scores)
-        for record, out, scored in zip(records, outs, damage, strict=True):
+            damage: list = outs
+            if chunks is not None:
+                damage = score_in_chunks(detector, clouds, *chunks, context_scores=context_scores)
+            for out in outs:
+                preds.append(out.label)
+                pointnet_preds.append(int(out.pointnet_probs.argmax()))
+                confidence.append(float(out.pointnet_probs.max()))
+        else:  # a damage-only scorer (the raster scorer) scores whole segments, no classes
+            damage = detector.score_batch(clouds)
+            preds += [-1] * len(clouds)
+            pointnet_preds += [-1] * len(clouds)
+            confidence += [np.nan] * len(clouds)
+        for record, scored in zip(records, damage, strict=True):
             scores.append(scored.score)
-            preds.append(out.label if classifies else -1)
-            pointnet_preds.append(int(out.pointnet_probs.argmax()) if classifies else -1)
-            confidence.append(float(out.pointnet_probs.max()) if classifies else np.nan)
             point_scores.append(scored.point_scores)
             masks.append(np.asarray(record.damage_mask))
             sizes.append(len(record.points))

@@ -87,7 +87,8 @@ class SegmentImage:
 
     def returns(self) -> tuple[np.ndarray, np.ndarray]:
         """Indices (rows, cols) of its returns."""
-        return np.nonzero(self.labels >= 0)
+        rows, cols = np.nonzero(self.labels >= 0)
+        return rows, cols
 
 
 def segment_images(dataset: Dataset, raster: Raster) -> list[SegmentImage]:
@@ -200,7 +201,7 @@ def train_raster(
         optimizer, config.learning_rate, total_steps=config.steps
     )
     rng = np.random.default_rng([config.seed, 1])
-    step, best, best_state, minutes_before = 0, -math.inf, None, 0.0
+    step, best, best_step, best_state, minutes_before = 0, -math.inf, 0, None, 0.0
     log_path = out / "log.csv"
     if (out / "last.pt").exists():
         saved, optimizer_state, state = load_raster_training(out / "last.pt")
@@ -214,6 +215,7 @@ def train_raster(
         schedule.load_state_dict(state["schedule"])
         set_rng_state(state["rng"], rng)
         step, best, minutes_before = state["step"], state["best"], state["minutes"]
+        best_step, row = state["best_step"], dict(state["log"])
         best_state = dict(state["best_state"])
         truncate_log(log_path, state["log"])
     metadata = {
@@ -248,7 +250,7 @@ def train_raster(
             "minutes": minutes_before + (time.monotonic() - started) / 60,
         }
         if best_state is None or not row["val_point_ap"] <= best:  # NaN: the latest is kept
-            best = row["val_point_ap"]
+            best, best_step = row["val_point_ap"], step
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         save_raster_detector(
             out / "last.pt",
@@ -257,6 +259,7 @@ def train_raster(
             training={
                 "step": step,
                 "best": best,
+                "best_step": best_step,
                 "best_state": best_state,
                 "minutes": row["minutes"],
                 "log": row,
@@ -270,7 +273,8 @@ def train_raster(
     assert best_state is not None
     best_net = RasterNet(config.width)
     best_net.load_state_dict(best_state)
-    detector = calibrate_raster(RasterDetector(best_net, 0.5, raster, metadata), val, config)
+    record = {**metadata, "best_step": best_step, "minutes": row["minutes"]}
+    detector = calibrate_raster(RasterDetector(best_net, 0.5, raster, record), val, config)
     return save_raster_detector(out / "raster.pt", detector)
 
 
