@@ -110,6 +110,37 @@ def _crop_directions(raster: Raster, row0: int, col0: int, shape: tuple[int, int
     return raster.directions(np.arange(row0, row0 + h)[:, None], np.arange(col0, col0 + w)[None, :])
 
 
+def _window_canvas(
+    image: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[int, int]]:
+    """The image and mask on the valid pixels' bounding box plus :data:`PAD` on every side
+    (empty where that leaves the image), its corner in the image and the box's shape."""
+    rows, cols = np.nonzero(mask)
+    top, left = int(rows.min()) - PAD, int(cols.min()) - PAD
+    box = (int(rows.max()) - top - PAD + 1, int(cols.max()) - left - PAD + 1)
+    shape = (box[0] + 2 * PAD, box[1] + 2 * PAD)
+    if (top, left) == (0, 0) and image.shape == shape:
+        return np.asarray(image, np.float64), mask, (top, left), box
+    canvas, valid = np.zeros(shape), np.zeros(shape, bool)
+    r0, c0 = max(top, 0), max(left, 0)
+    r1, c1 = min(top + shape[0], image.shape[0]), min(left + shape[1], image.shape[1])
+    canvas[r0 - top : r1 - top, c0 - left : c1 - left] = image[r0:r1, c0:c1]
+    valid[r0 - top : r1 - top, c0 - left : c1 - left] = mask[r0:r1, c0:c1]
+    return canvas, valid, (top, left), box
+
+
+def _box_sums(integral: np.ndarray, s: int, box: tuple[int, int]) -> np.ndarray:
+    """Sums over the ``(2s+1)^2`` windows centred on the canvas pixels ``[PAD, PAD + h) x
+    [PAD, PAD + w)`` from the integral image (C, H + 1, W + 1) of a canvas."""
+    (h, w), a, b = box, PAD - s, PAD + s + 1
+    return (
+        integral[:, b : b + h, b : b + w]
+        - integral[:, a : a + h, b : b + w]
+        - integral[:, b : b + h, a : a + w]
+        + integral[:, a : a + h, a : a + w]
+    )
+
+
 def raster_features(
     image: np.ndarray, mask: np.ndarray, raster: Raster, corner: tuple[int, int] = (0, 0)
 ) -> np.ndarray:
@@ -123,71 +154,53 @@ def raster_features(
     neighbours); and the window's valid share. Then the tangent of the incidence angle on the
     middle scale's plane and the mask. Empty pixels are 0 in every channel.
 
-    The window sums come from one integral image of the moments, read at the valid pixels
-    only; the image is padded where a window would leave it.
+    The window sums come from one integral image of the moments over the valid pixels'
+    bounding box and a :data:`PAD` margin; the fit is solved on that box, in float64.
     """
-    h, w = image.shape
-    out = np.zeros((N_FEATURES, h, w), np.float32)
-    rows, cols = np.nonzero(mask)
-    if not len(rows):
+    out = np.zeros((N_FEATURES, *image.shape), np.float32)
+    if not mask.any():
         return out
-    pad = max(0, PAD - min(rows.min(), cols.min(), h - 1 - rows.max(), w - 1 - cols.max()))
-    if pad:
-        image, mask = np.pad(image, pad), np.pad(mask, pad)
-        rows, cols = rows + pad, cols + pad
-    m = mask.astype(np.float64)
-    d = _crop_directions(raster, corner[0] - pad, corner[1] - pad, m.shape)  # (H, W, 3)
-    inverse = np.divide(m, image, out=np.zeros_like(m), where=mask)
+    canvas, valid_canvas, (top, left), box = _window_canvas(image, mask)
+    m = valid_canvas.astype(np.float64)
+    d = _crop_directions(raster, corner[0] + top, corner[1] + left, m.shape)  # (H, W, 3)
+    inverse = np.divide(m, canvas, out=np.zeros_like(m), where=valid_canvas)
     dx, dy, dz = d[..., 0] * m, d[..., 1] * m, d[..., 2] * m
     # window sums of m * (1, dd^T, d / r)
     stack = np.stack(
         [m, dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz, inverse * dx, inverse * dy,
          inverse * dz]
     )  # fmt: skip
-    width = m.shape[1] + 1
-    integral = np.zeros((len(stack), m.shape[0] + 1, width))
-    integral[:, 1:, 1:] = stack.cumsum(axis=1).cumsum(axis=2)
-    integral = integral.reshape(len(stack), -1)
-    own = stack[:, rows, cols]  # each pixel's own moments, left out of its fit
-    di = d[rows, cols]
-    ranges = image[rows, cols]
-    features = []
-    tangent = np.zeros(len(rows))
-    for s in SCALES:
-        lo, hi = (rows - s) * width, (rows + s + 1) * width
-        S = (
-            np.take(integral, hi + cols + s + 1, axis=1)
-            - np.take(integral, lo + cols + s + 1, axis=1)
-            - np.take(integral, hi + cols - s, axis=1)
-            + np.take(integral, lo + cols - s, axis=1)
-        ) - own
-        n, xx, yy, zz, xy, xz, yz, bx, by, bz = S
+    padded = np.zeros((len(stack), m.shape[0] + 1, m.shape[1] + 1))
+    padded[:, 1:, 1:] = stack
+    integral = torch.from_numpy(padded).cumsum(1).cumsum(2).numpy()  # 9x numpy's cumsum
+    inner = (slice(PAD, PAD + box[0]), slice(PAD, PAD + box[1]))
+    own = stack[(slice(None), *inner)]  # each pixel's own moments, left out of its fit
+    di, valid, ranges = d[inner], valid_canvas[inner], canvas[inner]
+    features = np.zeros((N_FEATURES, *box))
+    for k, s in enumerate(SCALES):
+        n, xx, yy, zz, xy, xz, yz, bx, by, bz = _box_sums(integral, s, box) - own
         # alpha = A^-1 b by cofactors (A symmetric)
         c00, c01, c02 = yy * zz - yz * yz, xz * yz - xy * zz, xy * yz - yy * xz
         c11, c12, c22 = xx * zz - xz * xz, xy * xz - xx * yz, xx * yy - xy * xy
         det = xx * c00 + xy * c01 + xz * c02
-        ok = (n >= 4) & (det > 1e-12 * np.maximum(xx * yy * zz, 1e-300))
+        ok = valid & (n >= 4) & (det > 1e-12 * np.maximum(xx * yy * zz, 1e-300))
         safe = np.where(ok, det, 1.0)
-        alpha = np.stack(
-            [c00 * bx + c01 * by + c02 * bz, c01 * bx + c11 * by + c12 * bz,
-             c02 * bx + c12 * by + c22 * bz], -1,
-        ) / safe[:, None]  # fmt: skip
-        along = np.einsum("ij,ij->i", alpha, di)
+        ax = (c00 * bx + c01 * by + c02 * bz) / safe
+        ay = (c01 * bx + c11 * by + c12 * bz) / safe
+        az = (c02 * bx + c12 * by + c22 * bz) / safe
+        along = ax * di[..., 0] + ay * di[..., 1] + az * di[..., 2]
         ok &= along > 0
         predicted = np.divide(1.0, along, out=np.zeros_like(along), where=ok)
-        features += [
-            np.where(ok, ranges - predicted, 0.0) / RESIDUAL_UNIT,
-            n / ((2 * s + 1) ** 2 - 1),
-        ]
+        features[2 * k] = np.where(ok, ranges - predicted, 0.0) / RESIDUAL_UNIT
+        features[2 * k + 1] = np.where(valid, n, 0.0) / ((2 * s + 1) ** 2 - 1)
         if s == SCALES[1]:
-            cosine = np.divide(
-                along, np.linalg.norm(alpha, axis=1), out=np.ones_like(along), where=ok
-            )
-            tangent = np.where(
-                ok, np.sqrt(np.maximum(1.0 - cosine**2, 0.0)) / np.maximum(cosine, 1e-3), 0.0
-            )
-    features += [np.minimum(tangent, 10.0), np.ones(len(rows))]
-    out[:, rows - pad, cols - pad] = np.stack(features)
+            norm = np.sqrt(ax * ax + ay * ay + az * az)
+            cosine = np.divide(along, norm, out=np.ones_like(along), where=ok)
+            tangent = np.sqrt(np.maximum(1.0 - cosine**2, 0.0)) / np.maximum(cosine, 1e-3)
+            features[-2] = np.minimum(np.where(ok, tangent, 0.0), 10.0)
+    features[-1] = valid
+    # the box lies inside the image: it bounds the image's valid pixels
+    out[:, top + PAD : top + PAD + box[0], left + PAD : left + PAD + box[1]] = features
     return out
 
 

@@ -87,6 +87,29 @@ def test_a_plane_leaves_no_residual_and_a_dent_a_positive_one():
     assert features[6][at] == pytest.approx(math.tan(0.4), rel=0.1)  # the slope channel
 
 
+def test_features_do_not_depend_on_how_the_image_is_framed():
+    raster = Raster()
+    points, index = plane_scan()
+    ranges = np.linalg.norm(points, axis=1) + 0.01 * np.sin(np.arange(len(points)) / 7.0)
+    keep = np.isin(index // raster.cols, np.arange(40, 70)) & (index % raster.cols < 50)
+    image, mask, (r0, c0) = segment_image(ranges[keep], index[keep], raster)
+    cropped = raster_features(image, mask, raster, (r0, c0))
+    # the whole raster: the returns reach its left edge, where the windows leave the image
+    whole = np.zeros(raster.rows * raster.cols)
+    whole[index[keep]] = ranges[keep]
+    full = raster_features(
+        whole.reshape(raster.rows, raster.cols),
+        (whole > 0).reshape(raster.rows, raster.cols),
+        raster,
+    )
+    rows, cols = np.nonzero(mask)
+    assert c0 < 0  # the crop is padded beyond the raster
+    np.testing.assert_allclose(
+        full[:, rows + r0, cols + c0], cropped[:, rows, cols], rtol=1e-5, atol=1e-5
+    )
+    assert np.count_nonzero(full[-1]) == keep.sum()
+
+
 def test_scores_are_per_return_probabilities_and_deterministic(tiny_raster):
     points, index = plane_scan()
     result = tiny_raster.score(points[:3000], index[:3000])
