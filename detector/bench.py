@@ -63,26 +63,40 @@ def _timings(
     )
 
 
+def _load_average() -> str:
+    return ", ".join(f"{x:.1f}" for x in os.getloadavg()) + f" on {os.cpu_count()} cores"
+
+
+def _thread_rows(
+    detector: Detector | RasterDetector,
+    cases: list[tuple[str, list[np.ndarray], bool]],
+    repeats: int,
+) -> list[str]:
+    """One table row per thread count (1, 2) and case ``(label, clouds, classify)``."""
+    threads_before = torch.get_num_threads()
+    rows = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for label, clouds, classify in cases:
+                rate, median, p90 = _timings(detector, clouds, classify, repeats)
+                rows.append(f"| {threads} | {label} | {rate:,.0f} | {median:.1f} | {p90:.1f} |")
+    finally:
+        torch.set_num_threads(threads_before)
+    return rows
+
+
 def run(detector: Detector, n_points: int = 2048, batch: int = 64, repeats: int = 5) -> list[str]:
     """Printable lines: clouds/s of ``score_batch`` on ``batch`` clouds and single-cloud latency."""
     rng = np.random.default_rng(0)
     clouds = [_synthetic_cloud(rng, n_points) for _ in range(batch)]
-    threads_before = torch.get_num_threads()
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
         f"detector inference, {n_points} points per cloud, batches of {batch}, "
-        f"{detector.config.resamples} resample(s); load average {load} on {os.cpu_count()} cores",
+        f"{detector.config.resamples} resample(s); load average {_load_average()}",
         "| threads | output | batched clouds/s | single cloud median ms | p90 ms |",
         "| --- | --- | --- | --- | --- |",
+        *_thread_rows(detector, [("full", clouds, True), ("damage only", clouds, False)], repeats),
     ]
-    try:
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            for classify, label in ((True, "full"), (False, "damage only")):
-                rate, median, p90 = _timings(detector, clouds, classify, repeats)
-                lines.append(f"| {threads} | {label} | {rate:,.0f} | {median:.1f} | {p90:.1f} |")
-    finally:
-        torch.set_num_threads(threads_before)
     head = detector.net.shape_head
     if head is not None:
         descriptors_batch(clouds, head.config.descriptors)  # warm-up
@@ -102,21 +116,12 @@ def run_raster(
     raster = detector.raster
     clouds = [raster_cloud(rng, n_points, raster) for _ in range(batch)]
     whole = [raster_cloud(rng, raster.rows * raster.cols, raster) for _ in range(4)]
-    threads_before = torch.get_num_threads()
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
         f"raster scorer inference, segments of {len(clouds[0])} returns (batches of {batch}) and "
-        f"of the whole {raster.rows} x {raster.cols} raster; load average {load} on "
-        f"{os.cpu_count()} cores",
+        f"of the whole {raster.rows} x {raster.cols} raster; load average {_load_average()}",
         "| threads | segment | segments/s | single segment median ms | p90 ms |",
         "| --- | --- | --- | --- | --- |",
     ]
-    try:
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            for label, segments in ((f"{len(clouds[0])} returns", clouds), ("whole raster", whole)):
-                rate, median, p90 = _timings(detector, segments, False, repeats)
-                lines.append(f"| {threads} | {label} | {rate:,.0f} | {median:.1f} | {p90:.1f} |")
-    finally:
-        torch.set_num_threads(threads_before)
+    cases = [(f"{len(clouds[0])} returns", clouds, False), ("whole raster", whole, False)]
+    lines += _thread_rows(detector, cases, repeats)
     return lines

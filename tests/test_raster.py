@@ -229,3 +229,18 @@ def test_the_env_scores_with_the_raster_scorer(tmp_path, tiny_raster):
             small.step(small.action_space.sample())
     finally:
         small.close()
+
+
+def test_bench_times_segments_and_the_whole_raster(tiny_raster):
+    from detector.bench import run_raster
+
+    lines = run_raster(tiny_raster, n_points=256, batch=4, repeats=1)
+    assert "segments of 256 returns" in lines[0]
+    rows = [[cell.strip() for cell in line.split("|")[1:4]] for line in lines[3:]]
+    assert [row[:2] for row in rows] == [
+        ["1", "256 returns"],
+        ["1", "whole raster"],
+        ["2", "256 returns"],
+        ["2", "whole raster"],
+    ]
+    assert all(float(row[2].replace(",", "")) > 0 for row in rows)
