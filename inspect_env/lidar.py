@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from detector.raster import Raster
 from detector.validation import check_finite_fields
 from inspect_env.raycast import RAY_THREADS, SURFACES, cast_rays, site_near
 from inspect_env.station import Station
@@ -100,12 +101,11 @@ class LidarConfig:
         return self.rows * self.cols
 
     def ray_directions(self) -> np.ndarray:
-        """Unit ray directions in the sensor frame, (rows * cols, 3), row-major."""
-        az = (np.arange(self.cols) + 0.5) / self.cols * self.h_fov - self.h_fov / 2
-        el = (np.arange(self.rows) + 0.5) / self.rows * self.v_fov - self.v_fov / 2
-        el, az = np.meshgrid(el, az, indexing="ij")
-        d = np.stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)], -1)
-        return d.reshape(-1, 3)
+        """Unit ray directions in the sensor frame, (rows * cols, 3), row-major (the
+        convention of :class:`detector.raster.Raster`, which the raster scorer reads)."""
+        raster = Raster(self.rows, self.cols, self.h_fov, self.v_fov)
+        rows, cols = np.arange(self.rows)[:, None], np.arange(self.cols)[None, :]
+        return raster.directions(rows, cols).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
