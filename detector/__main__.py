@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
 
     cal = sub.add_parser(
         "calibrate",
-        help="set the default threshold on a validation capture (and move a shape head)",
+        help="set the default threshold on a validation capture (and move a shape head); "
+        "for a raster scorer also fit its logit scaling",
     )
     cal.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
     cal.add_argument("--data", required=True, help="validation capture (never held out)")
@@ -209,6 +210,20 @@ def main(argv: list[str] | None = None) -> int:
                 pos_weight=args.pos_weight,
             )
             print(f"wrote {train_raster(args.data, args.out, config)}")
+        elif args.command == "calibrate" and _is_raster(args.model):
+            from detector.train_raster import calibrate_raster_checkpoint
+
+            if args.head_from is not None:
+                raise ValueError("--head-from: a raster scorer has no shape head")
+            raster = calibrate_raster_checkpoint(args.model, args.data, args.out, args.fpr)
+            record = raster.metadata["threshold_calibration"]
+            print(
+                f"logit scaling {record['logit_scaling']['scale']:.4f} x + "
+                f"{record['logit_scaling']['bias']:.4f} from {record['n_returns']:,} returns, "
+                f"threshold {raster.threshold:.4f} ({args.fpr:.0%} of {record['n_normal']} "
+                f"normal segments of {args.data}); wrote {args.out}; its map settings are the "
+                "previous ones: choose them again (experiments/map_calibration.py)"
+            )
         elif args.command == "calibrate":
             from detector.calibrate import calibrate_checkpoint
 
@@ -330,14 +345,20 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
     _device_argument(parser)
 
 
+def _is_raster(path: str | None) -> bool:
+    import detector
+
+    return path is not None and detector.checkpoint_kind(path) == "raster"
+
+
 def _scoring_detector(path: str | None, args: argparse.Namespace) -> Detector:
     """The detector at ``path`` (None: the shipped one) on ``--device`` with ``--resamples``."""
     import detector
 
-    if path is not None and detector.checkpoint_kind(path) == "raster":
+    if _is_raster(path):
         raise ValueError(
-            f"{path} is a raster scorer: `python -m detector eval` and `bench` take it; "
-            f"`{args.command}` takes a PointNet detector checkpoint"
+            f"{path} is a raster scorer: `python -m detector eval`, `bench` and `calibrate` "
+            f"take it; `{args.command}` takes a PointNet detector checkpoint"
         )
     return detector.load(path, args.device).with_scoring(resamples=args.resamples)
 
@@ -347,7 +368,7 @@ def _eval_detector(path: str | None, args: argparse.Namespace) -> Detector | Ras
     (``--resamples`` must then be 1), else :func:`_scoring_detector`'s."""
     import detector
 
-    if path is None or detector.checkpoint_kind(path) != "raster":
+    if not _is_raster(path):
         return _scoring_detector(path, args)
     if args.resamples != 1:
         raise ValueError(f"--resamples is {args.resamples}; a raster scorer takes only 1")

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from detector.model import LABEL_MAP, PointNet, PointNetConfig
+from detector.platt import LogitScaling
 from detector.raster import RESIDUAL_UNIT, SCALES, Raster, RasterDetector, RasterNet
 from detector.scoring import Detector, DetectorNet, ModelConfig
 
@@ -485,6 +486,7 @@ def save_raster_detector(
         "raster": {k: getattr(raster, k) for k in ("rows", "cols", "h_fov", "v_fov")},
         "scales": list(SCALES),
         "residual_unit": RESIDUAL_UNIT,
+        "logit_scaling": {"scale": detector.scaling.scale, "bias": detector.scaling.bias},
     }
     normalization = {"features": "range residuals against local planes in the raster"}
     payload = _payload(
@@ -524,6 +526,7 @@ def _raster_payload(path: Path) -> tuple[dict, RasterDetector]:
     try:
         net = RasterNet(int(config["width"]))
         raster = Raster(**config["raster"])
+        scaling = LogitScaling(**config.get("logit_scaling", {}))  # files before it: identity
     except (KeyError, TypeError, ValueError) as e:
         raise _incompatible(path, f"config rejected: {e}") from e
     _load_state(path, net, data["state_dict"])
@@ -531,7 +534,7 @@ def _raster_payload(path: Path) -> tuple[dict, RasterDetector]:
     if DEFAULT_THRESHOLD not in thresholds:
         raise _incompatible(path, "it has no calibrated 'default' threshold")
     metadata = {**dict(data["metadata"]), "path": str(path)}
-    return data, RasterDetector(net, thresholds[DEFAULT_THRESHOLD], raster, metadata)
+    return data, RasterDetector(net, thresholds[DEFAULT_THRESHOLD], raster, metadata, scaling)
 
 
 def load_raster_detector(path: str | os.PathLike[str]) -> RasterDetector:

@@ -8,7 +8,9 @@ rays' directions, exact for a plane at any tilt) and keeps how far the return li
 it along its ray: a dent lies farther than its surroundings predict, a convex skin nearer.
 A small convolutional network (:class:`RasterNet`) reads those residuals with how full each
 window is and the incidence angle, and gives every return a damage logit; a segment's score
-is the sigmoid of the mean of its :data:`TOP_K` largest (:class:`RasterDetector`).
+is the sigmoid of the mean of its :data:`TOP_K` largest, and a return's damage probability the
+sigmoid of its logit through a Platt scaling fitted on validation returns
+(:class:`RasterDetector`).
 
 Sensor convention (:class:`Raster`): rays in a ``rows x cols`` grid spanning ``h_fov`` and
 ``v_fov`` radians, direction ``(cos el sin az, sin el, cos el cos az)`` in the sensor frame,
@@ -27,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from detector.platt import LogitScaling
 from detector.scan_io import check_cloud
 
 SCALES = (2, 4, 8)
@@ -244,7 +247,8 @@ class RasterScore:
     """The raster scorer's verdict on one segment."""
 
     score: float
-    """Sigmoid of the mean of the :data:`TOP_K` largest return logits."""
+    """Sigmoid of the mean of the :data:`TOP_K` largest return logits (a ranking score: the
+    detector's threshold flags a share of normal validation segments)."""
     is_damaged: bool
     point_scores: np.ndarray
     """(N,) probability that each return lies on damage."""
@@ -255,7 +259,8 @@ class RasterScore:
 
 class RasterDetector:
     """Scores segments of a raster scan (see the module docstring); ``threshold`` flags a
-    segment's score, ``metadata`` holds the training record and the map settings."""
+    segment's score, ``scaling`` calibrates the network's return logits (Platt scaling,
+    :mod:`detector.platt`), ``metadata`` holds the training record and the map settings."""
 
     kind = "raster"
 
@@ -265,6 +270,7 @@ class RasterDetector:
         threshold: float,
         raster: Raster | None = None,
         metadata: dict | None = None,
+        scaling: LogitScaling | None = None,
     ) -> None:
         self.net = net.eval()
         # a copy in channels-last layout: the same logits (to rounding), 1.7x faster on a CPU
@@ -273,6 +279,25 @@ class RasterDetector:
         self.threshold = float(threshold)
         self.raster = raster or Raster()
         self.metadata = dict(metadata or {})
+        self.scaling = scaling or LogitScaling()
+
+    def with_changes(
+        self,
+        *,
+        threshold: float | None = None,
+        metadata: dict | None = None,
+        scaling: LogitScaling | None = None,
+    ) -> RasterDetector:
+        """A copy with the same network and raster and these parts replaced (``metadata``
+        without the ``path`` its file was loaded from)."""
+        kept = {k: v for k, v in self.metadata.items() if k != "path"}
+        return RasterDetector(
+            self.net,
+            self.threshold if threshold is None else threshold,
+            self.raster,
+            kept if metadata is None else metadata,
+            self.scaling if scaling is None else scaling,
+        )
 
     @torch.no_grad()
     def score(self, points: np.ndarray, pixels: np.ndarray | None = None) -> RasterScore:
@@ -303,7 +328,7 @@ class RasterDetector:
         return RasterScore(
             score=score,
             is_damaged=score > self.threshold,
-            point_scores=(1.0 / (1.0 + np.exp(-point_logits))).astype(np.float32),
+            point_scores=(1.0 / (1.0 + np.exp(-self.scaling(point_logits)))).astype(np.float32),
             point_depths=(features[0][at] * RESIDUAL_UNIT).astype(np.float32),
         )
 

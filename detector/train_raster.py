@@ -8,7 +8,8 @@ minimises the binary cross-entropy of the return logits (damaged returns weighte
 ``val_fraction`` of each dataset's records (its last stations) is held out: every
 ``eval_every`` steps the per-return average precision on it decides which weights are kept
 (the last round's where it has no damaged return),
-and at the end the segment threshold is set to flag ``target_fpr`` of its normal segments.
+and at the end (:func:`calibrate_raster`) the return logits get a Platt scaling fitted on its
+returns and the segment threshold is set to flag ``target_fpr`` of its normal segments.
 
 The run folder gets ``last.pt`` (resumable: optimiser, schedule and RNG states) after every
 round of ``eval_every`` steps, ``raster.pt`` (the best round's weights, calibrated) and
@@ -30,6 +31,7 @@ import torch.nn.functional as F
 
 from detector.dataset import Dataset
 from detector.metrics import auroc, average_precision, threshold_at_fpr
+from detector.platt import LogitScaling, fit_logit_scaling
 from detector.raster import (
     N_FEATURES,
     TOP_K,
@@ -274,22 +276,49 @@ def train_raster(
     best_net = RasterNet(config.width)
     best_net.load_state_dict(best_state)
     record = {**metadata, "best_step": best_step, "minutes": row["minutes"]}
-    detector = calibrate_raster(RasterDetector(best_net, 0.5, raster, record), val, config)
-    return save_raster_detector(out / "raster.pt", detector)
+    chosen = RasterDetector(best_net, 0.5, raster, record)
+    return save_raster_detector(out / "raster.pt", calibrate_raster(chosen, val, config.target_fpr))
 
 
 def calibrate_raster(
-    detector: RasterDetector, val: Sequence[SegmentImage], config: RasterTrainConfig
+    detector: RasterDetector, val: Sequence[SegmentImage], target_fpr: float = 0.05
 ) -> RasterDetector:
-    """``detector`` with its threshold flagging ``target_fpr`` of the normal ``val`` segments
-    and the validation figures in its metadata."""
+    """``detector`` with a Platt scaling of its return logits fitted on the returns of
+    ``val`` (the identity where they lack a class), its threshold flagging ``target_fpr`` of
+    the normal ``val`` segments and the validation figures in its metadata."""
     s = score_segments(detector.net, val)
+    both_classes = s["labels"].any() and not s["labels"].all()
+    scaling = fit_logit_scaling(s["logits"], s["labels"]) if both_classes else LogitScaling()
     damaged = np.array([seg.damaged for seg in val])
-    threshold = threshold_at_fpr(s["scores"][~damaged], config.target_fpr)
+    threshold = threshold_at_fpr(s["scores"][~damaged], target_fpr)
     calibration = {
-        "target_fpr": config.target_fpr,
+        "target_fpr": target_fpr,
         "n_normal": int((~damaged).sum()),
+        "n_returns": len(s["labels"]),
+        "logit_scaling": {"scale": scaling.scale, "bias": scaling.bias},
+        "previous": detector.metadata.get("threshold_calibration"),
         **{f"val_point_{k}": v for k, v in _ranking(s["logits"], s["labels"]).items()},
     }
-    metadata = {**detector.metadata, "threshold_calibration": calibration}
-    return RasterDetector(detector.net, threshold, detector.raster, metadata)
+    metadata = {**detector.with_changes().metadata, "threshold_calibration": calibration}
+    return detector.with_changes(threshold=threshold, metadata=metadata, scaling=scaling)
+
+
+def calibrate_raster_checkpoint(
+    model: str | Path, data: str | Path, out: str | Path, target_fpr: float = 0.05
+) -> RasterDetector:
+    """Load the raster scorer ``model``, calibrate it (:func:`calibrate_raster`) on every
+    segment of the validation capture ``data`` and write it to ``out`` (atomically; its other
+    metadata, the map settings included, kept); returns what was written."""
+    from detector.checkpoint import load_raster_detector, save_raster_detector
+
+    if not 0.0 < target_fpr < 1.0:
+        raise ValueError(f"fpr must be in (0, 1), got {target_fpr!r}")
+    loaded = load_raster_detector(model)
+    dataset = Dataset(data)
+    segments = segment_images(dataset, loaded.raster)
+    if all(seg.damaged for seg in segments) or not any(seg.damaged for seg in segments):
+        raise ValueError(f"data: {dataset.root} needs damaged and normal segments to calibrate on")
+    result = calibrate_raster(loaded, segments, target_fpr)
+    result.metadata["threshold_calibration"]["data"] = str(dataset.root)
+    save_raster_detector(out, result)
+    return result

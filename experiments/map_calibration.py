@@ -176,14 +176,12 @@ def apply(detector: str, out: str, settings: dict[str, float | None]) -> Path:
     """Copy checkpoint ``detector`` to ``out`` with the given map ``settings`` in its metadata."""
     import detector as detector_package
     from detector.checkpoint import save_detector, save_raster_detector
-    from detector.raster import RasterDetector
 
     chosen = {METADATA_KEYS[k]: v for k, v in settings.items() if v is not None}
     if detector_package.checkpoint_kind(detector) == "raster":
         raster = detector_package.load_raster(detector)
-        kept = {k: v for k, v in raster.metadata.items() if k != "path"}  # set again on loading
-        updated = RasterDetector(raster.net, raster.threshold, raster.raster, {**kept, **chosen})
-        return save_raster_detector(out, updated)
+        kept = raster.with_changes().metadata  # without its path, set again on loading
+        return save_raster_detector(out, raster.with_changes(metadata={**kept, **chosen}))
     loaded = detector_package.load(detector, "cpu")
     kept = {k: v for k, v in loaded.metadata.items() if k != "path"}  # set again on loading
     return save_detector(out, loaded, {**kept, **chosen})

@@ -18,6 +18,7 @@ from detector.checkpoint import (
     save_raster_detector,
 )
 from detector.evaluate import evaluate, write_report
+from detector.platt import LogitScaling, fit_logit_scaling
 from detector.raster import (
     N_FEATURES,
     RESIDUAL_UNIT,
@@ -244,3 +245,47 @@ def test_bench_times_segments_and_the_whole_raster(tiny_raster):
         ["2", "whole raster"],
     ]
     assert all(float(row[2].replace(",", "")) > 0 for row in rows)
+
+
+def test_platt_scaling_recovers_a_known_line_and_names_bad_input():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(0.0, 2.0, 100_000)
+    labels = rng.random(len(logits)) < 1.0 / (1.0 + np.exp(-(0.5 * logits - 1.0)))
+    fitted = fit_logit_scaling(logits, labels)
+    assert fitted.scale == pytest.approx(0.5, abs=0.02)
+    assert fitted.bias == pytest.approx(-1.0, abs=0.03)
+    with pytest.raises(ValueError, match="need both classes"):
+        fit_logit_scaling(logits, np.zeros(len(logits), bool))
+    with pytest.raises(ValueError, match="same shape"):
+        fit_logit_scaling(logits, labels[:-1])
+    with pytest.raises(ValueError, match=r"LogitScaling.scale must be finite and > 0"):
+        LogitScaling(scale=-1.0)
+
+
+def test_scaling_calibrates_the_point_probabilities_only(tmp_path, tiny_raster):
+    points, index = plane_scan()
+    scaling = LogitScaling(0.5, -1.0)
+    scaled = tiny_raster.with_changes(scaling=scaling)
+    raw, out = tiny_raster.score(points[:800], index[:800]), scaled.score(points[:800], index[:800])
+    assert out.score == raw.score  # the segment score ranks with the raw logits
+    logit = np.log(raw.point_scores.astype(np.float64) / (1 - raw.point_scores))
+    expected = 1.0 / (1.0 + np.exp(-(0.5 * logit - 1.0)))
+    np.testing.assert_allclose(out.point_scores, expected, rtol=1e-4, atol=1e-6)
+    loaded = detector.load_raster(save_raster_detector(tmp_path / "scaled.pt", scaled))
+    assert loaded.scaling == scaling
+
+
+def test_calibrate_command_fits_the_scaling_and_threshold(small_capture, tmp_path, tiny_raster):
+    from detector.__main__ import main
+
+    model = save_raster_detector(tmp_path / "raw.pt", tiny_raster)
+    out = tmp_path / "calibrated.pt"
+    assert main(["calibrate", "--model", str(model), "--data", str(small_capture),
+                 "--out", str(out)]) == 0  # fmt: skip
+    calibrated = detector.load_raster(out)
+    record = calibrated.metadata["threshold_calibration"]
+    assert record["data"] == str(small_capture) and record["n_returns"] > 0
+    assert calibrated.scaling == LogitScaling(**record["logit_scaling"]) != LogitScaling()
+    assert calibrated.threshold != tiny_raster.threshold
+    assert main(["calibrate", "--model", str(model), "--data", str(small_capture), "--out",
+                 str(out), "--head-from", str(model)]) == 2  # fmt: skip
