@@ -242,6 +242,13 @@ TOP_K = 20
 """A segment's score is the sigmoid of the mean of its this many largest return logits."""
 
 
+def segment_score(return_logits: np.ndarray) -> float:
+    """A segment's score from its returns' raw logits: the sigmoid of the mean of the
+    :data:`TOP_K` largest."""
+    top = np.sort(np.asarray(return_logits, np.float64))[-TOP_K:]
+    return float(1.0 / (1.0 + np.exp(-top.mean())))
+
+
 @dataclass(frozen=True)
 class RasterScore:
     """The raster scorer's verdict on one segment."""
@@ -323,8 +330,7 @@ class RasterDetector:
         x = torch.from_numpy(features)[None].contiguous(memory_format=torch.channels_last)
         logits = self._scoring_net(x)[0].numpy()
         point_logits = logits[at].astype(np.float64)
-        top = np.sort(point_logits)[-TOP_K:]
-        score = float(1.0 / (1.0 + np.exp(-top.mean())))
+        score = segment_score(point_logits)
         return RasterScore(
             score=score,
             is_damaged=score > self.threshold,

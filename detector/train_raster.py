@@ -34,11 +34,11 @@ from detector.metrics import auroc, average_precision, threshold_at_fpr
 from detector.platt import LogitScaling, fit_logit_scaling
 from detector.raster import (
     N_FEATURES,
-    TOP_K,
     Raster,
     RasterDetector,
     RasterNet,
     segment_features,
+    segment_score,
 )
 from detector.run_log import append_csv, rng_state, set_rng_state, truncate_log
 from detector.validation import check_finite_fields, check_int, check_real
@@ -150,8 +150,7 @@ def score_segments(net: RasterNet, segments: Sequence[SegmentImage]) -> dict[str
         at = seg.returns()
         logits.append(out[at])
         labels.append(seg.labels[at])
-        top = np.sort(out[at])[-TOP_K:]
-        scores.append(1.0 / (1.0 + math.exp(-float(top.mean()))))
+        scores.append(segment_score(out[at]))
     return {
         "logits": np.concatenate(logits),
         "labels": np.concatenate(labels).astype(bool),
