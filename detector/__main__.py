@@ -353,23 +353,27 @@ def _is_raster(path: str | None) -> bool:
 
 def _scoring_detector(path: str | None, args: argparse.Namespace) -> Detector:
     """The detector at ``path`` (None: the shipped one) on ``--device`` with ``--resamples``."""
-    import detector
-
     if _is_raster(path):
         raise ValueError(
             f"{path} is a raster scorer: `python -m detector eval`, `bench` and `calibrate` "
             f"take it; `{args.command}` takes a PointNet detector checkpoint"
         )
+    return _pointnet_detector(path, args)
+
+
+def _pointnet_detector(path: str | None, args: argparse.Namespace) -> Detector:
+    import detector
+
     return detector.load(path, args.device).with_scoring(resamples=args.resamples)
 
 
 def _eval_detector(path: str | None, args: argparse.Namespace) -> Detector | RasterDetector:
     """``eval``'s and ``bench``'s model: a raster scorer where ``path`` holds one
-    (``--resamples`` must then be 1), else :func:`_scoring_detector`'s."""
+    (``--resamples`` must then be 1), else the detector on ``--device`` with ``--resamples``."""
     import detector
 
     if not _is_raster(path):
-        return _scoring_detector(path, args)
+        return _pointnet_detector(path, args)
     if args.resamples != 1:
         raise ValueError(f"--resamples is {args.resamples}; a raster scorer takes only 1")
     return detector.load_raster(path)

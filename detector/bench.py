@@ -14,9 +14,9 @@ import os
 import time
 
 import numpy as np
-import torch
 
 from detector.descriptors import descriptors_batch
+from detector.device import torch_threads
 from detector.raster import Raster, RasterDetector
 from detector.scoring import Detector
 
@@ -73,16 +73,12 @@ def _thread_rows(
     repeats: int,
 ) -> list[str]:
     """One table row per thread count (1, 2) and case ``(label, clouds, classify)``."""
-    threads_before = torch.get_num_threads()
     rows = []
-    try:
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
+    for threads in (1, 2):
+        with torch_threads(threads):
             for label, clouds, classify in cases:
                 rate, median, p90 = _timings(detector, clouds, classify, repeats)
                 rows.append(f"| {threads} | {label} | {rate:,.0f} | {median:.1f} | {p90:.1f} |")
-    finally:
-        torch.set_num_threads(threads_before)
     return rows
 
 

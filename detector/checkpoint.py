@@ -357,8 +357,9 @@ def load_checkpoint(
     )
 
 
-def _read_payload(path: Path, map_location: str | torch.device) -> dict:
-    """The checked top level of a checkpoint file (format, version, entries)."""
+def _read_payload(path: Path, map_location: str | torch.device, check_tensors: bool = True) -> dict:
+    """The checked top level of a checkpoint file (format, version, entries), and its
+    tensors' hashes and finiteness unless ``check_tensors`` is False."""
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint file at {path}")
     try:
@@ -394,7 +395,8 @@ def _read_payload(path: Path, map_location: str | torch.device) -> dict:
     missing = [k for k in _KEYS if k not in data]
     if missing:
         raise _incompatible(path, f"missing entries {missing}")
-    _check_tensors(path, data)
+    if check_tensors:
+        _check_tensors(path, data)
     return data
 
 
@@ -506,8 +508,9 @@ def save_raster_detector(
 
 def checkpoint_kind(path: str | os.PathLike[str]) -> str:
     """``"detector"``, ``"raster"`` or ``"pointnet"``: what a checkpoint file holds (errors as
-    :func:`load_checkpoint`)."""
-    return str(_read_payload(Path(path), "cpu").get("kind", "pointnet"))
+    :func:`load_checkpoint` for a missing, unreadable or foreign file; its weights are checked
+    when it is loaded, not here)."""
+    return str(_read_payload(Path(path), "cpu", check_tensors=False).get("kind", "pointnet"))
 
 
 def _raster_payload(path: Path) -> tuple[dict, RasterDetector]:

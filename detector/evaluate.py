@@ -169,6 +169,7 @@ def evaluate(
     ``chunks`` as in :func:`score_dataset`. A raster scorer gets no classification."""
     s = score_dataset(detector, dataset, chunks=chunks)
     damaged = s["damaged"]
+    classification = None
     if isinstance(detector, Detector):
         thresholds = dict(detector.thresholds)
         resamples = detector.config.resamples
@@ -177,6 +178,12 @@ def evaluate(
             if chunks is None
             else f"chunks of at most {chunks[0]} returns and {chunks[1]:g} m, as the env scores"
         ) + (f", {resamples} resamples" if resamples > 1 else "")
+        classification = {
+            **classification_report(s["label"], s["pred"], len(LABELS)),
+            "labels": list(LABELS),
+            "by": "shape head" if detector.net.shape_head is not None else "PointNet",
+            "pointnet_accuracy": float((s["pointnet_pred"] == s["label"]).mean()),
+        }
     else:
         thresholds = {"default": detector.threshold}
         scoring = "whole segments in the scan's raster (the raster scorer)"
@@ -186,13 +193,8 @@ def evaluate(
         "n_damaged": int(damaged.sum()),
         "thresholds": thresholds,
     }
-    if isinstance(detector, Detector):
-        result["classification"] = {
-            **classification_report(s["label"], s["pred"], len(LABELS)),
-            "labels": list(LABELS),
-            "by": "shape head" if detector.net.shape_head is not None else "PointNet",
-            "pointnet_accuracy": float((s["pointnet_pred"] == s["label"]).mean()),
-        }
+    if classification is not None:
+        result["classification"] = classification
     if damaged.any() and not damaged.all():
         result["detection"] = {
             name: binary_report(s["score"], damaged, value).to_dict()

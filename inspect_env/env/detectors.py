@@ -38,6 +38,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from detector.constants import MIN_POINTS
+from detector.device import torch_threads
 from detector.scan_scoring import SEGMENT_CHUNK_EXTENT, SEGMENT_CHUNK_POINTS, score_in_chunks
 from inspect_env.env.evidence import logit
 from inspect_env.env.task import segment_has_findable_site
@@ -241,7 +242,57 @@ class NominalDetector:
         return np.clip(llr, -POINT_LOG_ODDS_LIMIT, POINT_LOG_ODDS_LIMIT)
 
 
-class BatchDetector:
+class LearnedSegmentDetector:
+    """What the learned detectors share: ``model`` scored on ``threads`` torch threads
+    (``InspectStationConfig.detector_threads``), the evidence-map settings of its checkpoint's
+    ``metadata`` (``map_log_odds_offset``, ``map_cell_threshold``, ``detection_evidence``,
+    ``map_peak_evidence``; the ``LEARNED_*`` defaults for those it lacks), and its verdicts as
+    :class:`SegmentScore`: point probabilities checked, their logits less the offset as the
+    map's log-odds."""
+
+    independent_returns = False
+    min_points = MIN_DETECTOR_POINTS
+
+    def __init__(self, model: Any, name: str, threads: int, metadata: dict[str, Any]) -> None:
+        self.model = model
+        self.name = name
+        self.threads = threads
+        self.log_odds_offset = float(metadata.get("map_log_odds_offset", LEARNED_LOG_ODDS_OFFSET))
+        self.cell_threshold = float(metadata.get("map_cell_threshold", LEARNED_CELL_THRESHOLD))
+        self.detection_evidence = float(
+            metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)
+        )
+        peak = metadata.get("map_peak_evidence", LEARNED_PEAK_EVIDENCE)
+        self.peak_evidence = None if peak is None else float(peak)
+
+    def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
+        points = np.asarray(result.point_scores, dtype=np.float64).ravel()
+        if len(points) != n:
+            raise ValueError(
+                f"detector {self.name!r} gave {len(points)} point scores for a cloud of {n} points"
+            )
+        if not np.all(np.isfinite(points)) or not np.isfinite(float(result.score)):
+            raise ValueError(f"detector {self.name!r} gave NaN or infinite scores")
+        if points.min(initial=0.0) < 0.0 or points.max(initial=0.0) > 1.0:
+            raise ValueError(
+                f"detector {self.name!r} gave point scores outside [0, 1]; point_scores must be "
+                "probabilities of damage"
+            )
+        depths = getattr(result, "point_depths", None)
+        return SegmentScore(
+            float(result.score),
+            is_damaged,
+            points.astype(np.float32),
+            np.clip(
+                logit(points, POINT_LOG_ODDS_LIMIT) - self.log_odds_offset,
+                -POINT_LOG_ODDS_LIMIT,
+                POINT_LOG_ODDS_LIMIT,
+            ),
+            None if depths is None else np.asarray(depths, np.float32).reshape(n),
+        )
+
+
+class BatchDetector(LearnedSegmentDetector):
     """Adapter for any object with the detector protocol's ``score_batch`` (sensor frame).
 
     A :class:`detector.scoring.Detector` scores each chunk from ``resamples`` canonical
@@ -269,13 +320,9 @@ class BatchDetector:
         metadata = getattr(model, "metadata", None) or {}
         if isinstance(model, Detector):
             model = _with_map_scoring(model, resamples, resample_gate)
-        self.model = model
-        self.name = name
-        self.threads = threads
-        """torch threads while scoring (``InspectStationConfig.detector_threads``)."""
+        super().__init__(model, name, threads, metadata)
         # The env needs damage scores only: skip the shipped detector's classifier.
         self._options = {"classify": False} if isinstance(model, Detector) else {}
-        self.min_points = MIN_DETECTOR_POINTS
         # The flag threshold the checkpoint stores for its map_resamples (and gate), where the
         # env scores with them; else the detector's own, calibrated on one resample.
         stored = metadata.get("map_segment_threshold")
@@ -285,12 +332,6 @@ class BatchDetector:
         threshold = float(stored if stored is not None else getattr(model, "threshold", 0) or 0)
         self.threshold = threshold if threshold > 0 else None
         self.point_scale = threshold if threshold > 0 else 1.0
-        self.independent_returns = False
-        map_settings = learned_map_settings(metadata)
-        self.log_odds_offset = map_settings.log_odds_offset
-        self.cell_threshold = map_settings.cell_threshold
-        self.detection_evidence = map_settings.detection_evidence
-        self.peak_evidence = map_settings.peak_evidence
         # The shipped kind is scored chunk by chunk (detector.scan_scoring.SEGMENT_CHUNK_*,
         # overridden by the checkpoint's map_chunk_points / map_chunk_extent, then by
         # chunk_points: InspectStationConfig.detector_chunk_points, 0 for whole segments).
@@ -313,11 +354,7 @@ class BatchDetector:
         if not segments:
             return []
         clouds = [scan.points_sensor[s.index] for s in segments]
-        import torch
-
-        threads = torch.get_num_threads()
-        torch.set_num_threads(self.threads)
-        try:
+        with torch_threads(self.threads):
             if self.chunk_points is None:
                 results = self.model.score_batch(clouds, **self._options)
             else:
@@ -328,8 +365,6 @@ class BatchDetector:
                     self.chunk_extent,
                     context_scores=self.context_scores,
                 )
-        finally:
-            torch.set_num_threads(threads)
         if len(results) != len(segments):
             raise ValueError(
                 f"detector {self.name!r} returned {len(results)} scores for {len(segments)} clouds"
@@ -346,89 +381,20 @@ class BatchDetector:
             return float(result.score) > float(self.threshold or 0.0)
         return bool(result.is_damaged)
 
-    def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
-        return learned_segment_score(result, is_damaged, n, self.name, self.log_odds_offset)
 
-
-@dataclass(frozen=True)
-class LearnedMapSettings:
-    """A learned detector's evidence-map settings (its checkpoint's, else the defaults)."""
-
-    log_odds_offset: float
-    cell_threshold: float
-    detection_evidence: float
-    peak_evidence: float | None
-
-
-def learned_map_settings(metadata: dict[str, Any]) -> LearnedMapSettings:
-    """The map settings a checkpoint's ``metadata`` stores, the ``LEARNED_*`` defaults for
-    those it does not."""
-    peak = metadata.get("map_peak_evidence", LEARNED_PEAK_EVIDENCE)
-    return LearnedMapSettings(
-        float(metadata.get("map_log_odds_offset", LEARNED_LOG_ODDS_OFFSET)),
-        float(metadata.get("map_cell_threshold", LEARNED_CELL_THRESHOLD)),
-        float(metadata.get("detection_evidence", LEARNED_DETECTION_EVIDENCE)),
-        None if peak is None else float(peak),
-    )
-
-
-def learned_segment_score(
-    result: Any, is_damaged: bool, n: int, name: str, log_odds_offset: float
-) -> SegmentScore:
-    """A learned detector's verdict on a segment of ``n`` returns as a :class:`SegmentScore`:
-    its point probabilities checked, their logits less ``log_odds_offset`` as the map's
-    log-odds."""
-    points = np.asarray(result.point_scores, dtype=np.float64).ravel()
-    if len(points) != n:
-        raise ValueError(
-            f"detector {name!r} gave {len(points)} point scores for a cloud of {n} points"
-        )
-    if not np.all(np.isfinite(points)) or not np.isfinite(float(result.score)):
-        raise ValueError(f"detector {name!r} gave NaN or infinite scores")
-    if points.min(initial=0.0) < 0.0 or points.max(initial=0.0) > 1.0:
-        raise ValueError(
-            f"detector {name!r} gave point scores outside [0, 1]; point_scores must be "
-            "probabilities of damage"
-        )
-    depths = getattr(result, "point_depths", None)
-    return SegmentScore(
-        float(result.score),
-        is_damaged,
-        points.astype(np.float32),
-        np.clip(
-            logit(points, POINT_LOG_ODDS_LIMIT) - log_odds_offset,
-            -POINT_LOG_ODDS_LIMIT,
-            POINT_LOG_ODDS_LIMIT,
-        ),
-        None if depths is None else np.asarray(depths, np.float32).reshape(n),
-    )
-
-
-class RasterSegmentDetector:
+class RasterSegmentDetector(LearnedSegmentDetector):
     """The raster scorer (:class:`detector.raster.RasterDetector`): each segment's returns
     judged in the scan's range image, placed there by their ray indices; map settings from
     the checkpoint's metadata as for :class:`BatchDetector`."""
 
     def __init__(self, model: Any, name: str = "raster", threads: int = 1) -> None:
-        self.model = model
-        self.name = name
-        self.threads = threads
-        """torch threads while scoring (``InspectStationConfig.detector_threads``)."""
-        self.min_points = MIN_DETECTOR_POINTS
+        super().__init__(model, name, threads, model.metadata)
         self.threshold = float(model.threshold)
         self.point_scale = float(model.threshold)
-        self.independent_returns = False
-        settings = learned_map_settings(model.metadata)
-        self.log_odds_offset = settings.log_odds_offset
-        self.cell_threshold = settings.cell_threshold
-        self.detection_evidence = settings.detection_evidence
-        self.peak_evidence = settings.peak_evidence
 
     def score_segments(
         self, station: Station, scan: Scan, segments: list[Segment]
     ) -> list[SegmentScore]:
-        import torch
-
         raster, lidar = self.model.raster, scan.config
         grid = (lidar.rows, lidar.cols, lidar.h_fov, lidar.v_fov)
         if grid != (raster.rows, raster.cols, raster.h_fov, raster.v_fov):
@@ -438,17 +404,13 @@ class RasterSegmentDetector:
                 f"rows={lidar.rows}, cols={lidar.cols}, h_fov={lidar.h_fov:.4f}, "
                 f"v_fov={lidar.v_fov:.4f}; train one for this LiDAR or use detector='pointnet'"
             )
-        threads = torch.get_num_threads()
-        torch.set_num_threads(self.threads)
-        try:
+        with torch_threads(self.threads):
             results = [
                 self.model.score(scan.points_sensor[s.index], scan.ray_index[s.index])
                 for s in segments
             ]
-        finally:
-            torch.set_num_threads(threads)
         return [
-            learned_segment_score(r, bool(r.is_damaged), len(s), self.name, self.log_odds_offset)
+            self._segment_score(r, bool(r.is_damaged), len(s))
             for r, s in zip(results, segments, strict=True)
         ]
 
