@@ -59,15 +59,16 @@ def load(path: str | Path | None = None, device: str = "auto") -> Detector:
     return load_detector(path).to(device)
 
 
-def load_raster(path: str | Path | None = None) -> RasterDetector:
-    """The shipped raster scorer, or the raster checkpoint at ``path`` (CPU)."""
+def load_raster(path: str | Path | None = None, device: str = "auto") -> RasterDetector:
+    """The shipped raster scorer, or the raster checkpoint at ``path``, its network on
+    ``device`` (as for :func:`load`; the features are computed on the CPU)."""
     path = Path(path) if path is not None else SHIPPED_RASTER_MODEL
     if path == SHIPPED_RASTER_MODEL and not path.exists():
         raise FileNotFoundError(
             f"no shipped raster scorer at {path} yet; train one with "
             "`python -m detector train-raster` and pass its raster.pt to detector.load_raster(path)"
         )
-    return load_raster_detector(path)
+    return load_raster_detector(path).to(device)
 
 
 __all__ = [

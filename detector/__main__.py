@@ -81,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         default=raster_defaults.pos_weight,
         help=f"weight of damaged returns in the loss (default {raster_defaults.pos_weight})",
     )
+    _device_argument(tr)
 
     cal = sub.add_parser(
         "calibrate",
@@ -208,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                 threads=args.threads,
                 eval_every=args.eval_every,
                 pos_weight=args.pos_weight,
+                device=args.device,
             )
             print(f"wrote {train_raster(args.data, args.out, config)}")
         elif args.command == "calibrate" and _is_raster(args.model):
@@ -215,7 +217,9 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.head_from is not None:
                 raise ValueError("--head-from: a raster scorer has no shape head")
-            raster = calibrate_raster_checkpoint(args.model, args.data, args.out, args.fpr)
+            raster = calibrate_raster_checkpoint(
+                args.model, args.data, args.out, args.fpr, args.device
+            )
             record = raster.metadata["threshold_calibration"]
             print(
                 f"logit scaling {record['logit_scaling']['scale']:.4f} x + "
@@ -376,7 +380,7 @@ def _eval_detector(path: str | None, args: argparse.Namespace) -> Detector | Ras
         return _pointnet_detector(path, args)
     if args.resamples != 1:
         raise ValueError(f"--resamples is {args.resamples}; a raster scorer takes only 1")
-    return detector.load_raster(path)
+    return detector.load_raster(path, args.device)
 
 
 def _resamples_argument(parser: argparse.ArgumentParser) -> None:

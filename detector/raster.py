@@ -28,12 +28,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
+from detector.compiled import jit
 from detector.platt import LogitScaling
 from detector.scan_io import check_cloud
 
 SCALES = (2, 4, 8)
 """Half-widths (pixels) of the windows the local planes are fitted in."""
+
+_SCALES = np.array(SCALES, np.int64)
 
 RESIDUAL_UNIT = 0.01
 """Residuals are given to the network in this unit (metres)."""
@@ -132,16 +136,74 @@ def _window_canvas(
     return canvas, valid, (top, left), box
 
 
-def _box_sums(integral: np.ndarray, s: int, box: tuple[int, int]) -> np.ndarray:
-    """Sums over the ``(2s+1)^2`` windows centred on the canvas pixels ``[PAD, PAD + h) x
-    [PAD, PAD + w)`` from the integral image (C, H + 1, W + 1) of a canvas."""
-    (h, w), a, b = box, PAD - s, PAD + s + 1
-    return (
-        integral[:, b : b + h, b : b + w]
-        - integral[:, a : a + h, b : b + w]
-        - integral[:, b : b + h, a : a + w]
-        + integral[:, a : a + h, a : a + w]
-    )
+N_MOMENTS = 10
+"""Window sums a plane fit needs: the count, the six of ``d d^T`` and the three of ``d / r``."""
+
+
+@jit
+def _plane_features(ranges, valid, directions, scales, out, top, left):  # pragma: no cover
+    """:func:`raster_features` of a canvas (H, W) whose box ``[PAD, H - PAD) x [PAD, W - PAD)``
+    holds every valid pixel: writes each valid pixel ``(i, j)``'s features into ``out[:, top +
+    i, left + j]`` (the rest of ``out`` must be zero). Rounds as the numpy expressions it
+    replaced: the integral image summed down the rows, then along them; a window's sum as
+    ``((I[b, b] - I[a, b]) - I[b, a]) + I[a, a]``, less the pixel's own moments."""
+    height, width = ranges.shape
+    integral = np.zeros((height + 1, width + 1, N_MOMENTS))
+    column = np.zeros((width + 1, N_MOMENTS))  # the image summed down the rows so far
+    for i in range(height):
+        for j in range(width):
+            if valid[i, j]:
+                dx, dy, dz = directions[i, j, 0], directions[i, j, 1], directions[i, j, 2]
+                inverse = 1.0 / ranges[i, j]
+                moments = (1.0, dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz,
+                           inverse * dx, inverse * dy, inverse * dz)  # fmt: skip
+                for c in range(N_MOMENTS):
+                    column[j + 1, c] += moments[c]
+            for c in range(N_MOMENTS):
+                integral[i + 1, j + 1, c] = integral[i + 1, j, c] + column[j + 1, c]
+    sums = np.empty(N_MOMENTS)
+    for i in range(PAD, height - PAD):
+        for j in range(PAD, width - PAD):
+            if not valid[i, j]:
+                continue
+            dx, dy, dz = directions[i, j, 0], directions[i, j, 1], directions[i, j, 2]
+            inverse = 1.0 / ranges[i, j]
+            own = (1.0, dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz,
+                   inverse * dx, inverse * dy, inverse * dz)  # fmt: skip
+            fi, fj = top + i, left + j
+            for k in range(len(scales)):
+                s = scales[k]
+                for c in range(N_MOMENTS):
+                    sums[c] = (
+                        integral[i + s + 1, j + s + 1, c]
+                        - integral[i - s, j + s + 1, c]
+                        - integral[i + s + 1, j - s, c]
+                        + integral[i - s, j - s, c]
+                    ) - own[c]
+                n, xx, yy, zz, xy, xz, yz, bx, by, bz = (
+                    sums[0], sums[1], sums[2], sums[3], sums[4],
+                    sums[5], sums[6], sums[7], sums[8], sums[9],
+                )  # fmt: skip
+                c00, c01, c02 = yy * zz - yz * yz, xz * yz - xy * zz, xy * yz - yy * xz
+                c11, c12, c22 = xx * zz - xz * xz, xy * xz - xx * yz, xx * yy - xy * xy
+                det = xx * c00 + xy * c01 + xz * c02
+                ok = n >= 4 and det > 1e-12 * max(xx * yy * zz, 1e-300)
+                safe = det if ok else 1.0
+                ax = (c00 * bx + c01 * by + c02 * bz) / safe
+                ay = (c01 * bx + c11 * by + c12 * bz) / safe
+                az = (c02 * bx + c12 * by + c22 * bz) / safe
+                along = ax * dx + ay * dy + az * dz
+                ok = ok and along > 0
+                residual = (ranges[i, j] - 1.0 / along) / RESIDUAL_UNIT if ok else 0.0
+                out[2 * k, fi, fj] = residual
+                out[2 * k + 1, fi, fj] = n / ((2 * s + 1) ** 2 - 1)
+                if k == 1:
+                    tangent = 0.0
+                    if ok:
+                        cosine = along / np.sqrt(ax * ax + ay * ay + az * az)
+                        tangent = np.sqrt(max(1.0 - cosine * cosine, 0.0)) / max(cosine, 1e-3)
+                    out[N_FEATURES - 2, fi, fj] = min(tangent, 10.0)
+            out[N_FEATURES - 1, fi, fj] = 1.0
 
 
 def raster_features(
@@ -158,53 +220,30 @@ def raster_features(
     middle scale's plane and the mask. Empty pixels are 0 in every channel.
 
     The window sums come from one integral image of the moments over the valid pixels'
-    bounding box and a :data:`PAD` margin; the fit is solved on that box, in float64.
+    bounding box and a :data:`PAD` margin; the fit is solved in float64 (a compiled kernel,
+    :mod:`detector.compiled`).
     """
     out = np.zeros((N_FEATURES, *image.shape), np.float32)
     if not mask.any():
         return out
-    canvas, valid_canvas, (top, left), box = _window_canvas(image, mask)
-    m = valid_canvas.astype(np.float64)
-    d = _crop_directions(raster, corner[0] + top, corner[1] + left, m.shape)  # (H, W, 3)
-    inverse = np.divide(m, canvas, out=np.zeros_like(m), where=valid_canvas)
-    dx, dy, dz = d[..., 0] * m, d[..., 1] * m, d[..., 2] * m
-    # window sums of m * (1, dd^T, d / r)
-    stack = np.stack(
-        [m, dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz, inverse * dx, inverse * dy,
-         inverse * dz]
-    )  # fmt: skip
-    padded = np.zeros((len(stack), m.shape[0] + 1, m.shape[1] + 1))
-    padded[:, 1:, 1:] = stack
-    integral = torch.from_numpy(padded).cumsum(1).cumsum(2).numpy()  # 9x numpy's cumsum
-    inner = (slice(PAD, PAD + box[0]), slice(PAD, PAD + box[1]))
-    own = stack[(slice(None), *inner)]  # each pixel's own moments, left out of its fit
-    di, valid, ranges = d[inner], valid_canvas[inner], canvas[inner]
-    features = np.zeros((N_FEATURES, *box))
-    for k, s in enumerate(SCALES):
-        n, xx, yy, zz, xy, xz, yz, bx, by, bz = _box_sums(integral, s, box) - own
-        # alpha = A^-1 b by cofactors (A symmetric)
-        c00, c01, c02 = yy * zz - yz * yz, xz * yz - xy * zz, xy * yz - yy * xz
-        c11, c12, c22 = xx * zz - xz * xz, xy * xz - xx * yz, xx * yy - xy * xy
-        det = xx * c00 + xy * c01 + xz * c02
-        ok = valid & (n >= 4) & (det > 1e-12 * np.maximum(xx * yy * zz, 1e-300))
-        safe = np.where(ok, det, 1.0)
-        ax = (c00 * bx + c01 * by + c02 * bz) / safe
-        ay = (c01 * bx + c11 * by + c12 * bz) / safe
-        az = (c02 * bx + c12 * by + c22 * bz) / safe
-        along = ax * di[..., 0] + ay * di[..., 1] + az * di[..., 2]
-        ok &= along > 0
-        predicted = np.divide(1.0, along, out=np.zeros_like(along), where=ok)
-        features[2 * k] = np.where(ok, ranges - predicted, 0.0) / RESIDUAL_UNIT
-        features[2 * k + 1] = np.where(valid, n, 0.0) / ((2 * s + 1) ** 2 - 1)
-        if s == SCALES[1]:
-            norm = np.sqrt(ax * ax + ay * ay + az * az)
-            cosine = np.divide(along, norm, out=np.ones_like(along), where=ok)
-            tangent = np.sqrt(np.maximum(1.0 - cosine**2, 0.0)) / np.maximum(cosine, 1e-3)
-            features[-2] = np.minimum(np.where(ok, tangent, 0.0), 10.0)
-    features[-1] = valid
-    # the box lies inside the image: it bounds the image's valid pixels
-    out[:, top + PAD : top + PAD + box[0], left + PAD : left + PAD + box[1]] = features
+    canvas, valid, (top, left), _ = _window_canvas(image, mask)
+    _canvas_features(canvas, valid, raster, (corner[0] + top, corner[1] + left), out, top, left)
     return out
+
+
+def _canvas_features(
+    canvas: np.ndarray,
+    valid: np.ndarray,
+    raster: Raster,
+    corner: tuple[int, int],
+    out: np.ndarray,
+    top: int,
+    left: int,
+) -> None:
+    """Write the features of a canvas (its valid pixels at least :data:`PAD` from its edges,
+    its pixel ``(0, 0)`` the raster's ``corner``) into ``out`` shifted by ``(top, left)``."""
+    directions = np.ascontiguousarray(_crop_directions(raster, *corner, canvas.shape))
+    _plane_features(canvas, valid, directions, _SCALES, out, top, left)
 
 
 def segment_features(
@@ -213,10 +252,25 @@ def segment_features(
     """A segment's :func:`raster_features` on its crop (:func:`segment_image`) from its
     sensor-frame points (N, 3) and pixels (N,), and where each point lies in the crop
     (``(rows, cols)``, index arrays)."""
+    return _features_around(points, pixels, raster, PAD)
+
+
+def _features_around(
+    points: np.ndarray, pixels: np.ndarray, raster: Raster, margin: int, channels_last: bool = False
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """:func:`segment_features` on the pixels' bounding box plus ``margin`` (at most
+    :data:`PAD`), in a buffer laid out as torch's channels-last (H, W, C) if asked."""
     ranges = np.linalg.norm(np.asarray(points, np.float64), axis=1)
     image, mask, (r0, c0) = segment_image(ranges, pixels, raster)
+    trim = PAD - margin
+    shape = (image.shape[0] - 2 * trim, image.shape[1] - 2 * trim)
+    if channels_last:
+        out = np.zeros((*shape, N_FEATURES), np.float32).transpose(2, 0, 1)
+    else:
+        out = np.zeros((N_FEATURES, *shape), np.float32)
+    _canvas_features(image, mask, raster, (r0, c0), out, -trim, -trim)  # the crop is a canvas
     row, col = np.divmod(np.asarray(pixels, np.int64), raster.cols)
-    return raster_features(image, mask, raster, (r0, c0)), (row - r0, col - c0)
+    return out, (row - r0 - trim, col - c0 - trim)
 
 
 class RasterNet(nn.Module):
@@ -234,8 +288,29 @@ class RasterNet(nn.Module):
         layers.append(nn.Conv2d(c, 1, 1))
         self.net = nn.Sequential(*layers)
 
+    @property
+    def radius(self) -> int:
+        """Pixels from a pixel to the farthest input its logit reads (7)."""
+        return sum(c.dilation[0] * (c.kernel_size[0] // 2) for c in self._convolutions())
+
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features)[:, 0]
+
+    def inner_logits(self, features: torch.Tensor) -> torch.Tensor:
+        """The logits (B, H - 2 radius, W - 2 radius) of the pixels at least :attr:`radius`
+        from the edge of ``features`` (B, N_FEATURES, H, W), by unpadded convolutions: those
+        of :meth:`forward` (to float32 rounding) where the input's zero padding reaches none of
+        them, at less cost (no logits of the margin)."""
+        convolutions = self._convolutions()
+        x = features
+        for k, conv in enumerate(convolutions):
+            x = F.conv2d(x, conv.weight, conv.bias, dilation=conv.dilation)
+            if k < len(convolutions) - 1:
+                x = torch.relu_(x)
+        return x[:, 0]
+
+    def _convolutions(self) -> list[nn.Conv2d]:
+        return [m for m in self.net if isinstance(m, nn.Conv2d)]
 
 
 TOP_K = 20
@@ -245,7 +320,10 @@ TOP_K = 20
 def segment_score(return_logits: np.ndarray) -> float:
     """A segment's score from its returns' raw logits: the sigmoid of the mean of the
     :data:`TOP_K` largest."""
-    top = np.sort(np.asarray(return_logits, np.float64))[-TOP_K:]
+    logits = np.asarray(return_logits, np.float64)
+    if len(logits) > TOP_K:  # the same TOP_K in the same (ascending) order as a full sort
+        logits = np.partition(logits, -TOP_K)[-TOP_K:]
+    top = np.sort(logits)
     return float(1.0 / (1.0 + np.exp(-top.mean())))
 
 
@@ -280,6 +358,9 @@ class RasterDetector:
         scaling: LogitScaling | None = None,
     ) -> None:
         self.net = net.eval()
+        self.device = next(net.parameters()).device
+        """Where the network runs (:meth:`to`); the features are computed on the CPU and the
+        scores come back as numpy arrays either way."""
         # a copy in channels-last layout: the same logits (to rounding), 1.7x faster on a CPU
         layout = torch.channels_last
         self._scoring_net = copy.deepcopy(self.net).to(memory_format=layout)  # type: ignore[call-overload]
@@ -287,6 +368,16 @@ class RasterDetector:
         self.raster = raster or Raster()
         self.metadata = dict(metadata or {})
         self.scaling = scaling or LogitScaling()
+
+    def to(self, device: str | torch.device = "auto") -> RasterDetector:
+        """Move the network to ``device`` (``auto``, ``cpu``, ``cuda``; see
+        :func:`detector.device.resolve_device`); returns ``self``."""
+        from detector.device import resolve_device
+
+        self.device = resolve_device(device)
+        self.net.to(self.device)
+        self._scoring_net.to(self.device)
+        return self
 
     def with_changes(
         self,
@@ -326,16 +417,18 @@ class RasterDetector:
                 f"pixels must lie in 0..{n_pixels - 1} "
                 f"(a {self.raster.rows} x {self.raster.cols} raster)"
             )
-        features, at = segment_features(cloud, pixels, self.raster)
-        x = torch.from_numpy(features)[None].contiguous(memory_format=torch.channels_last)
-        logits = self._scoring_net(x)[0].numpy()
-        point_logits = logits[at].astype(np.float64)
+        # the box's logits read only the network's radius around it
+        radius = self._scoring_net.radius
+        features, (rows, cols) = _features_around(cloud, pixels, self.raster, radius, True)
+        x = torch.from_numpy(features.transpose(1, 2, 0))[None].permute(0, 3, 1, 2)
+        logits = self._scoring_net.inner_logits(x.to(self.device))[0].cpu().numpy()
+        point_logits = logits[rows - radius, cols - radius].astype(np.float64)
         score = segment_score(point_logits)
         return RasterScore(
             score=score,
             is_damaged=score > self.threshold,
             point_scores=(1.0 / (1.0 + np.exp(-self.scaling(point_logits)))).astype(np.float32),
-            point_depths=(features[0][at] * RESIDUAL_UNIT).astype(np.float32),
+            point_depths=(features[0][rows, cols] * RESIDUAL_UNIT).astype(np.float32),
         )
 
     def score_batch(self, clouds, pixels=None, **_: object) -> list[RasterScore]:

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from detector.dataset import Dataset
+from detector.device import DEFAULT_DEVICE, resolve_device
 from detector.metrics import auroc, average_precision, threshold_at_fpr
 from detector.platt import LogitScaling, fit_logit_scaling
 from detector.raster import (
@@ -62,8 +63,13 @@ class RasterTrainConfig:
     eval_every: int = 1000
     target_fpr: float = 0.05
     threads: int = 1
+    device: str = DEFAULT_DEVICE
+    """``auto``, ``cpu`` or ``cuda`` (:func:`detector.device.resolve_device`): where the network
+    trains; the features, crops and random draws stay on the CPU, so a device changes only
+    the arithmetic's rounding."""
 
     def __post_init__(self) -> None:
+        resolve_device(self.device, f"{_OWNER}.device")
         check_finite_fields(self)
         for name, low in (("steps", 1), ("batch", 1), ("crop", 8), ("width", 1)):
             check_int(_OWNER, name, getattr(self, name), low)
@@ -145,8 +151,10 @@ def crops(
 def score_segments(net: RasterNet, segments: Sequence[SegmentImage]) -> dict[str, np.ndarray]:
     """Return logits and labels (concatenated) and segment scores of ``segments``."""
     logits, labels, scores = [], [], []
+    device = next(net.parameters()).device
     for seg in segments:
-        out = net(torch.from_numpy(seg.features.astype(np.float32))[None])[0].numpy()
+        features = torch.from_numpy(seg.features.astype(np.float32))[None].to(device)
+        out = net(features)[0].cpu().numpy()
         at = seg.returns()
         logits.append(out[at])
         labels.append(seg.labels[at])
@@ -194,7 +202,8 @@ def train_raster(
     datasets = [Dataset(d) for d in data]
     train, val = split(datasets, raster, config.val_fraction)
     torch.manual_seed(config.seed)
-    net = RasterNet(config.width)
+    device = resolve_device(config.device, f"{_OWNER}.device")
+    net = RasterNet(config.width).to(device)
     optimizer = torch.optim.AdamW(
         net.parameters(), config.learning_rate, weight_decay=config.weight_decay
     )
@@ -227,11 +236,12 @@ def train_raster(
         "n_val_segments": len(val),
     }
     started = time.monotonic()
-    pos_weight = torch.tensor(config.pos_weight)
+    pos_weight = torch.tensor(config.pos_weight, device=device)
     while step < config.steps:
         net.train()
         for _ in range(min(config.eval_every, config.steps - step)):
             x, y = crops(train, rng, config.batch, config.crop)
+            x, y = x.to(device), y.to(device)
             valid = y >= 0
             loss = F.binary_cross_entropy_with_logits(
                 net(x)[valid], y[valid].float(), pos_weight=pos_weight
@@ -303,16 +313,21 @@ def calibrate_raster(
 
 
 def calibrate_raster_checkpoint(
-    model: str | Path, data: str | Path, out: str | Path, target_fpr: float = 0.05
+    model: str | Path,
+    data: str | Path,
+    out: str | Path,
+    target_fpr: float = 0.05,
+    device: str = DEFAULT_DEVICE,
 ) -> RasterDetector:
-    """Load the raster scorer ``model``, calibrate it (:func:`calibrate_raster`) on every
-    segment of the validation capture ``data`` and write it to ``out`` (atomically; its other
-    metadata, the map settings included, kept); returns what was written."""
+    """Load the raster scorer ``model``, calibrate it (:func:`calibrate_raster`, its network
+    on ``device``) on every segment of the validation capture ``data`` and write it to ``out``
+    (atomically; its other metadata, the map settings included, kept); returns what was
+    written."""
     from detector.checkpoint import load_raster_detector, save_raster_detector
 
     if not 0.0 < target_fpr < 1.0:
         raise ValueError(f"fpr must be in (0, 1), got {target_fpr!r}")
-    loaded = load_raster_detector(model)
+    loaded = load_raster_detector(model).to(device)
     dataset = Dataset(data)
     segments = segment_images(dataset, loaded.raster)
     if all(seg.damaged for seg in segments) or not any(seg.damaged for seg in segments):

@@ -191,3 +191,15 @@ def test_damaged_episode_files_are_refused_naming_the_file(tmp_path):
     for name in [*damaged, "other"]:
         with pytest.raises(ValueError, match=rf"episode file .*{name}\.npz.* corrupt"):
             load_episode(tmp_path / f"{name}.npz")
+
+
+def test_bench_env_times_the_detector_inside_the_steps():
+    from inspect_env.env.bench import _timed_steps
+
+    env = InspectStationEnv(detector="oracle", scan_budget=3)
+    try:
+        rate, scoring = _timed_steps(env, steps=4)
+        assert rate > 0 and 0 < scoring < 1e3 / rate  # a share of each step
+        assert "score_segments" not in vars(env.detector)  # the class's method again
+    finally:
+        env.close()

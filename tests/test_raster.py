@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 import torch
 
 import detector
+from detector.__main__ import main
 from detector.checkpoint import (
     CheckpointError,
     load_raster_detector,
@@ -22,11 +24,14 @@ from detector.platt import LogitScaling, fit_logit_scaling
 from detector.raster import (
     N_FEATURES,
     RESIDUAL_UNIT,
+    TOP_K,
     Raster,
     RasterDetector,
     RasterNet,
     raster_features,
+    segment_features,
     segment_image,
+    segment_score,
 )
 from detector.scoring import Detector, DetectorNet
 from detector.train_raster import RasterTrainConfig, train_raster
@@ -121,6 +126,37 @@ def test_scores_are_per_return_probabilities_and_deterministic(tiny_raster):
     assert np.array_equal(result.point_scores, again.point_scores)
 
 
+def test_scoring_reads_the_training_networks_logits(tiny_raster):
+    """score() runs unpadded convolutions on a tighter crop: the logits training computes."""
+    points, index = plane_scan()
+    keep = (index // 128 > 30) & (index // 128 < 60) & (index % 128 < 70)
+    points = points[keep] * (1 + 0.01 * np.sin(np.arange(keep.sum()) / 5.0))[:, None]
+    features, at = segment_features(points, index[keep], tiny_raster.raster)
+    with torch.no_grad():
+        logits = tiny_raster.net(torch.from_numpy(features)[None])[0].numpy()[at]
+    result = tiny_raster.score(points, index[keep])
+    probabilities = 1 / (1 + np.exp(-tiny_raster.scaling(logits.astype(np.float64))))
+    np.testing.assert_allclose(result.point_scores, probabilities, atol=1e-6)
+    assert result.score == pytest.approx(segment_score(logits), abs=1e-6)
+    np.testing.assert_array_equal(result.point_depths, features[0][at] * np.float32(RESIDUAL_UNIT))
+    # any input, its edges included: the inner logits are the padded network's
+    net = tiny_raster.net
+    x = torch.randn(2, N_FEATURES, 23, 31)
+    with torch.no_grad():
+        inner = net.inner_logits(x)
+        padded = net(x)[:, net.radius : -net.radius, net.radius : -net.radius]
+    assert net.radius == 7 and inner.shape == padded.shape == (2, 9, 17)
+    torch.testing.assert_close(inner, padded, atol=1e-5, rtol=1e-5)
+
+
+def test_segment_score_is_the_mean_of_the_largest_logits():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=500)
+    top = np.sort(logits)[-TOP_K:]
+    assert segment_score(logits) == 1 / (1 + np.exp(-top.mean()))
+    assert segment_score(logits[:5]) == pytest.approx(1 / (1 + np.exp(-logits[:5].mean())))
+
+
 def test_bad_input_is_named(tiny_raster):
     points, index = plane_scan()
     with pytest.raises(ValueError, match="at least 16 points"):
@@ -188,6 +224,32 @@ def test_training_writes_a_calibrated_scorer_and_resumes_identically(
     with pytest.raises(ValueError, match="trained with other settings"):
         other = RasterTrainConfig(steps=4, batch=4, crop=16, width=4, eval_every=2, seed=1)
         train_raster([small_capture], tmp_path / "part", other)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_the_device_choice_is_checked_and_auto_is_the_cpu_here(small_capture, tmp_path, capsys):
+    with pytest.raises(ValueError, match="RasterTrainConfig.device is 'cuda' but torch sees no"):
+        RasterTrainConfig(device="cuda")
+    with pytest.raises(ValueError, match="RasterTrainConfig.device is 'gpu'; allowed: auto"):
+        RasterTrainConfig(device="gpu")
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="device is 'cuda' but torch sees no CUDA GPU"):
+        RasterDetector(RasterNet(4), threshold=0.5).to("cuda")
+    path = train_raster([small_capture], tmp_path / "auto", TINY_TRAINING)
+    on_cpu = train_raster([small_capture], tmp_path / "cpu", replace(TINY_TRAINING, device="cpu"))
+    a, b = detector.load_raster(path, "auto"), detector.load_raster(on_cpu, "cpu")
+    assert a.device.type == b.device.type == "cpu"
+    for name, tensor in a.net.state_dict().items():
+        assert torch.equal(tensor, b.net.state_dict()[name]), name
+    points, index = plane_scan()
+    assert np.array_equal(a.score(points[:900], index[:900]).point_scores,
+                          b.score(points[:900], index[:900]).point_scores)  # fmt: skip
+    args = ["--model", str(path), "--device", "cuda"]
+    assert main(["eval", "--data", str(small_capture), "--out", str(tmp_path / "e"), *args]) == 2
+    assert "torch sees no CUDA GPU" in capsys.readouterr().err
+    assert main(["train-raster", "--data", str(small_capture), "--out", str(tmp_path / "t"),
+                 "--device", "cuda"]) == 2  # fmt: skip
+    assert "RasterTrainConfig.device is 'cuda'" in capsys.readouterr().err
 
 
 def test_training_config_names_the_field():
@@ -276,8 +338,6 @@ def test_scaling_calibrates_the_point_probabilities_only(tmp_path, tiny_raster):
 
 
 def test_calibrate_command_fits_the_scaling_and_threshold(small_capture, tmp_path, tiny_raster):
-    from detector.__main__ import main
-
     model = save_raster_detector(tmp_path / "raw.pt", tiny_raster)
     out = tmp_path / "calibrated.pt"
     assert main(["calibrate", "--model", str(model), "--data", str(small_capture),

@@ -43,19 +43,49 @@ gate on 1 and 2 threads, the lower gate shipped before (-2: more chunks rescored
 with every resample (a gate below any logit), and one resample a chunk."""
 
 
+WARMUP_STEPS = 10
+"""Untimed steps before each rate (compiled kernels and caches load on the first)."""
+
+
 def _steps_per_second(env: gym.Env, steps: int, seed: int = 0) -> float:
     """Random-action steps/s, resets excluded."""
-    env.action_space.seed(seed)
-    env.reset(seed=seed)
-    elapsed = 0.0
-    for _ in range(steps):
-        action = env.action_space.sample()
-        start = time.perf_counter()
-        _, _, terminated, truncated, _ = env.step(action)
-        elapsed += time.perf_counter() - start
-        if terminated or truncated:
-            env.reset()
-    return steps / elapsed
+    return _timed_steps(env, steps, seed)[0]
+
+
+def _timed_steps(env: gym.Env, steps: int, seed: int = 0) -> tuple[float, float]:
+    """Random-action steps/s after :data:`WARMUP_STEPS`, resets excluded, and the milliseconds
+    of a step its detector's ``score_segments`` took (0 for an env that is not
+    InspectStation)."""
+    unwrapped = env.unwrapped
+    detector = unwrapped.detector if isinstance(unwrapped, InspectStationEnv) else None
+    scoring = [0.0]
+    if detector is not None:
+        score_segments = detector.score_segments
+
+        def timed(*args: Any) -> Any:
+            start = time.perf_counter()
+            result = score_segments(*args)
+            scoring[0] += time.perf_counter() - start
+            return result
+
+        detector.score_segments = timed  # type: ignore[method-assign,assignment]
+    try:
+        env.action_space.seed(seed)
+        env.reset(seed=seed)
+        elapsed = 0.0
+        for k in range(WARMUP_STEPS + steps):
+            if k == WARMUP_STEPS:
+                elapsed, scoring[0] = 0.0, 0.0
+            action = env.action_space.sample()
+            start = time.perf_counter()
+            _, _, terminated, truncated, _ = env.step(action)
+            elapsed += time.perf_counter() - start
+            if terminated or truncated:
+                env.reset()
+    finally:
+        if detector is not None:
+            del detector.score_segments  # the class's method again
+    return steps / elapsed, scoring[0] / steps * 1e3
 
 
 def _map_cost(env: InspectStationEnv, scans: int) -> str:
@@ -142,18 +172,23 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
         except FileNotFoundError:
             yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"
             break
-        rate = _steps_per_second(shipped, max(50, steps // 4))
+        rate, scoring = _timed_steps(shipped, max(50, steps // 4))
         chosen = ", ".join(f"{k}={v:g}" for k, v in settings.items())
         yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.1f} " \
-              f"({1e3 / rate:.0f} ms a step)"  # fmt: skip
+              f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"  # fmt: skip
 
-    try:
-        raster = InspectStationEnv(detector="raster")
-    except FileNotFoundError:
-        yield "steps/s, raster scorer: not measured (assets/detector/raster.pt missing)"
+    for threads in (1, 2):
+        try:
+            raster = InspectStationEnv(detector="raster", detector_threads=threads)
+        except FileNotFoundError:
+            yield "steps/s, raster scorer: not measured (assets/detector/raster.pt missing)"
+            break
+        rate, scoring = _timed_steps(raster, max(50, steps // 4))
+        yield (
+            f"steps/s, raster scorer, viewpoint mode, detector_threads={threads}: {rate:.1f} "
+            f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"
+        )
     else:
-        rate = _steps_per_second(raster, max(50, steps // 4))
-        yield f"steps/s, raster scorer, viewpoint mode: {rate:.1f} ({1e3 / rate:.0f} ms a step)"
         yield _map_cost(raster, min(steps, 200))
 
     times = time_calls(lambda: env.reset(), resets, warmup=0)

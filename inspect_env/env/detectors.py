@@ -477,9 +477,10 @@ def resolve_detector(
             ) from None
         return _learned(model, "pointnet", threads, min_site_returns, **options)
     if value == "raster":
-        return _raster(detector.load_raster(), "raster", threads, min_site_returns)
+        return _raster(detector.load_raster(device=device), "raster", threads, min_site_returns)
     if detector.checkpoint_kind(Path(value)) == "raster":
-        return _raster(detector.load_raster(Path(value)), str(value), threads, min_site_returns)
+        raster = detector.load_raster(Path(value), device)
+        return _raster(raster, str(value), threads, min_site_returns)
     model = detector.load(Path(value), device)
     return _learned(model, str(value), threads, min_site_returns, **options)
 
