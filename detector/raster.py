@@ -144,9 +144,9 @@ N_MOMENTS = 10
 def _plane_features(ranges, valid, directions, scales, out, top, left):  # pragma: no cover
     """:func:`raster_features` of a canvas (H, W) whose box ``[PAD, H - PAD) x [PAD, W - PAD)``
     holds every valid pixel: writes each valid pixel ``(i, j)``'s features into ``out[:, top +
-    i, left + j]`` (the rest of ``out`` must be zero). Rounds as the numpy expressions it
-    replaced: the integral image summed down the rows, then along them; a window's sum as
-    ``((I[b, b] - I[a, b]) - I[b, a]) + I[a, a]``, less the pixel's own moments."""
+    i, left + j]`` (the rest of ``out`` must be zero). The sums have a fixed order: the
+    integral image down the rows, then along them; a window's sum ``((I[b, b] - I[a, b]) -
+    I[b, a]) + I[a, a]``, less the pixel's own moments (``docs/dev/compiled-kernels.md``)."""
     height, width = ranges.shape
     integral = np.zeros((height + 1, width + 1, N_MOMENTS))
     column = np.zeros((width + 1, N_MOMENTS))  # the image summed down the rows so far

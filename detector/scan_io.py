@@ -151,8 +151,8 @@ def check_cloud(points: np.ndarray, where: str = "cloud") -> np.ndarray:
         )
     if len(points) < MIN_POINTS:
         raise ValueError(f"{where}: needs at least {MIN_POINTS} points, got {len(points)}")
-    bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
+    if not np.isfinite(points).all():
+        bad = ~np.isfinite(points).all(axis=1)
         first = int(np.flatnonzero(bad)[0])
         raise ValueError(
             f"{where}: {int(bad.sum())} of {len(points)} points have NaN or infinite "
