@@ -87,6 +87,21 @@ def test_a_growing_detection_keeps_its_id_and_merges_keep_the_oldest():
     assert merged.id == first.id
 
 
+def test_returns_that_move_a_cells_centre_relink_the_detections():
+    """Clusters are recomputed when a scan moves their cells' centres, though no cell changed
+    its evidence (the map reuses a clustering only while nothing it depends on changed)."""
+    evidence_map = _map()
+    spot = np.array([[0.001, 0.01, 0.01], [0.139, 0.01, 0.01]])  # cells 0.138 m apart
+    _add(evidence_map, spot, 5.0)
+    assert len(evidence_map.detections) == 2  # beyond the link distance of 0.12 m
+    _add(evidence_map, spot, 0.0)  # nothing changed: the same two
+    assert len(evidence_map.detections) == 2
+    inner = np.repeat([[0.0199, 0.01, 0.01], [0.1201, 0.01, 0.01]], 20, axis=0)
+    _add(evidence_map, inner, 0.0)  # no evidence, but the centres now lie 0.10 m apart
+    (linked,) = evidence_map.detections
+    assert linked.cells == 2
+
+
 def test_a_verifier_holds_a_cluster_back_until_it_accepts_it_and_not_after():
     evidence_map, asked = _map(), []
 

@@ -189,6 +189,14 @@ class EvidenceMap:
         self._tracked = np.zeros(0, np.int64)  # the cells with a detection id
         self._tracks: dict[int, _Track] = {}
         self._next_id = 0
+        # the latest clusterings, reused while their cells (and the strong cells' positions)
+        # are unchanged: (cells, count, labels) of the hot and of the strong cells
+        empty: tuple[np.ndarray, int, np.ndarray] = (
+            np.zeros(0, np.int64),
+            0,
+            np.zeros(0, np.int64),
+        )
+        self._hot_clusters, self._strong_clusters = empty, empty
         self.n_scans = 0
         self.detections: list[Detection] = []
         """The detections reported after the latest scan, strongest first."""
@@ -388,6 +396,20 @@ class EvidenceMap:
         )
         return connected_components(graph, directed=False)
 
+    def _cached_clusters(self, cells: np.ndarray, distance: float | None) -> tuple[int, np.ndarray]:
+        """:meth:`_clusters`, reused from the previous scan where ``cells`` are the same and
+        none whose position links them (``distance`` given) was seen in this scan."""
+        hot = distance is None
+        before, count, labels = self._hot_clusters if hot else self._strong_clusters
+        moved = not hot and bool(np.any(self._last_scan[cells] == self.n_scans))
+        if moved or not np.array_equal(before, cells):
+            count, labels = self._clusters(cells, distance)
+            if hot:
+                self._hot_clusters = (cells, count, labels)
+            else:
+                self._strong_clusters = (cells, count, labels)
+        return count, labels
+
     def _summaries(
         self, cells: np.ndarray, labels: np.ndarray, pick: np.ndarray
     ) -> list[dict[str, Any]]:
@@ -438,7 +460,7 @@ class EvidenceMap:
         hot = np.flatnonzero(self._log_odds[:n] > self.cell_threshold)
         previous = self._cell_track
         assigned: list[tuple[np.ndarray, int]] = []
-        count, labels = self._clusters(hot, None)
+        count, labels = self._cached_clusters(hot, None)
         mass = np.bincount(labels, weights=self._log_odds[hot], minlength=count)
         keep = mass >= self.detection_evidence
         if math.isfinite(self.peak_evidence):
@@ -446,7 +468,7 @@ class EvidenceMap:
             np.maximum.at(peak, labels, self._log_odds[hot])
             keep |= peak >= self.peak_evidence
         strong = hot[keep[labels]]
-        count, labels = self._clusters(strong, self.config.link_distance)
+        count, labels = self._cached_clusters(strong, self.config.link_distance)
         reported: list[Detection] = []
         claimed: set[int] = set()
         for cluster in self._summaries(strong, labels, np.arange(count)):
