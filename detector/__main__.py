@@ -81,6 +81,12 @@ def main(argv: list[str] | None = None) -> int:
         default=raster_defaults.pos_weight,
         help=f"weight of damaged returns in the loss (default {raster_defaults.pos_weight})",
     )
+    tr.add_argument(
+        "--separable",
+        action="store_true",
+        help="depthwise-separable dilated layers (a third of the multiply-adds) instead of "
+        "the shipped model's full 3 x 3 convolutions",
+    )
     _device_argument(tr)
 
     cal = sub.add_parser(
@@ -209,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
                 threads=args.threads,
                 eval_every=args.eval_every,
                 pos_weight=args.pos_weight,
+                separable=args.separable,
                 device=args.device,
             )
             print(f"wrote {train_raster(args.data, args.out, config)}")

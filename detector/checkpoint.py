@@ -485,6 +485,7 @@ def save_raster_detector(
     raster = detector.raster
     config = {
         "width": detector.net.width,
+        "separable": detector.net.separable,
         "raster": {k: getattr(raster, k) for k in ("rows", "cols", "h_fov", "v_fov")},
         "scales": list(SCALES),
         "residual_unit": RESIDUAL_UNIT,
@@ -527,7 +528,7 @@ def _raster_payload(path: Path) -> tuple[dict, RasterDetector]:
             f"are not this code's (scales {list(SCALES)}, unit {RESIDUAL_UNIT})",
         )
     try:
-        net = RasterNet(int(config["width"]))
+        net = RasterNet(int(config["width"]), bool(config.get("separable", False)))
         raster = Raster(**config["raster"])
         scaling = LogitScaling(**config.get("logit_scaling", {}))  # files before it: identity
     except (KeyError, TypeError, ValueError) as e:

@@ -275,17 +275,25 @@ def _features_around(
 
 class RasterNet(nn.Module):
     """Per-pixel damage logits (B, H, W) from :func:`raster_features` (B, N_FEATURES, H, W):
-    3 x 3 convolutions at dilations 1, 2, 4, then a 1 x 1 read-out."""
+    a 3 x 3 convolution, then 3 x 3 convolutions at dilations 2 and 4, then a 1 x 1 read-out.
+    ``separable`` makes the dilated ones depthwise-separable (a 3 x 3 filter per channel, then
+    a 1 x 1 mix): 2,049 weights instead of 5,825 at width 16, a third of the multiply-adds."""
 
-    def __init__(self, width: int = 16) -> None:
+    def __init__(self, width: int = 16, separable: bool = False) -> None:
         super().__init__()
         self.width = width
-        layers: list[nn.Module] = []
-        c = N_FEATURES
-        for dilation in (1, 2, 4):
-            layers += [nn.Conv2d(c, width, 3, padding=dilation, dilation=dilation), nn.ReLU()]
-            c = width
-        layers.append(nn.Conv2d(c, 1, 1))
+        self.separable = separable
+        layers: list[nn.Module] = [nn.Conv2d(N_FEATURES, width, 3, padding=1), nn.ReLU()]
+        for dilation in (2, 4):
+            if separable:
+                layers += [
+                    nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation, groups=width),
+                    nn.Conv2d(width, width, 1),
+                ]
+            else:
+                layers.append(nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation))
+            layers.append(nn.ReLU())
+        layers.append(nn.Conv2d(width, 1, 1))
         self.net = nn.Sequential(*layers)
 
     @property
@@ -301,11 +309,13 @@ class RasterNet(nn.Module):
         from the edge of ``features`` (B, N_FEATURES, H, W), by unpadded convolutions: those
         of :meth:`forward` (to float32 rounding) where the input's zero padding reaches none of
         them, at less cost (no logits of the margin)."""
-        convolutions = self._convolutions()
         x = features
-        for k, conv in enumerate(convolutions):
-            x = F.conv2d(x, conv.weight, conv.bias, dilation=conv.dilation)
-            if k < len(convolutions) - 1:
+        for layer in self.net:
+            if isinstance(layer, nn.Conv2d):
+                x = F.conv2d(
+                    x, layer.weight, layer.bias, dilation=layer.dilation, groups=layer.groups
+                )
+            else:
                 x = torch.relu_(x)
         return x[:, 0]
 

@@ -42,7 +42,7 @@ from detector.raster import (
     segment_score,
 )
 from detector.run_log import append_csv, rng_state, set_rng_state, truncate_log
-from detector.validation import check_finite_fields, check_int, check_real
+from detector.validation import check_bool, check_finite_fields, check_int, check_real
 
 _OWNER = "RasterTrainConfig"
 
@@ -55,6 +55,9 @@ class RasterTrainConfig:
     batch: int = 32
     crop: int = 48
     width: int = 16
+    separable: bool = False
+    """Depthwise-separable dilated layers (:class:`~detector.raster.RasterNet`); False: full
+    convolutions, the shipped model's architecture."""
     learning_rate: float = 3e-3
     weight_decay: float = 1e-4
     pos_weight: float = 3.0
@@ -76,6 +79,7 @@ class RasterTrainConfig:
         check_int(_OWNER, "eval_every", self.eval_every, 1)
         check_int(_OWNER, "seed", self.seed, 0)
         check_int(_OWNER, "threads", self.threads, 1)
+        check_bool(_OWNER, "separable", self.separable)
         for name in ("learning_rate", "pos_weight"):
             check_real(_OWNER, name, getattr(self, name), positive=True)
         check_real(_OWNER, "weight_decay", self.weight_decay)
@@ -203,7 +207,7 @@ def train_raster(
     train, val = split(datasets, raster, config.val_fraction)
     torch.manual_seed(config.seed)
     device = resolve_device(config.device, f"{_OWNER}.device")
-    net = RasterNet(config.width).to(device)
+    net = RasterNet(config.width, config.separable).to(device)
     optimizer = torch.optim.AdamW(
         net.parameters(), config.learning_rate, weight_decay=config.weight_decay
     )
@@ -282,7 +286,7 @@ def train_raster(
         append_csv(log_path, row)  # after the save: a resumed run writes no row twice
         print(", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
     assert best_state is not None
-    best_net = RasterNet(config.width)
+    best_net = RasterNet(config.width, config.separable)
     best_net.load_state_dict(best_state)
     record = {**metadata, "best_step": best_step, "minutes": row["minutes"]}
     chosen = RasterDetector(best_net, 0.5, raster, record)

@@ -257,6 +257,25 @@ def test_training_config_names_the_field():
         RasterTrainConfig(steps=0)
     with pytest.raises(ValueError, match=r"RasterTrainConfig.val_fraction must be in \(0, 1\)"):
         RasterTrainConfig(val_fraction=1.0)
+    with pytest.raises(ValueError, match="RasterTrainConfig.separable"):
+        RasterTrainConfig(separable="yes")
+
+
+def test_a_separable_network_scores_saves_and_loads_as_one(tmp_path):
+    torch.manual_seed(0)
+    net = RasterNet(4, separable=True)
+    assert net.radius == 7 and sum(p.numel() for p in net.parameters()) < sum(
+        p.numel() for p in RasterNet(4).parameters()
+    )
+    x = torch.randn(1, N_FEATURES, 20, 24)
+    with torch.no_grad():
+        torch.testing.assert_close(net.inner_logits(x), net(x)[:, 7:-7, 7:-7], atol=1e-5, rtol=1e-5)
+    scorer = RasterDetector(net, threshold=0.5)
+    loaded = detector.load_raster(save_raster_detector(tmp_path / "sep.pt", scorer))
+    assert loaded.net.separable and not detector.load_raster().net.separable  # the shipped one
+    points, index = plane_scan()
+    assert np.array_equal(loaded.score(points[:700], index[:700]).point_scores,
+                          scorer.score(points[:700], index[:700]).point_scores)  # fmt: skip
 
 
 def test_eval_reports_detection_without_classes(small_capture, tmp_path, tiny_raster):
