@@ -119,21 +119,20 @@ def _crop_directions(raster: Raster, row0: int, col0: int, shape: tuple[int, int
 
 def _window_canvas(
     image: np.ndarray, mask: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[int, int]]:
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """The image and mask on the valid pixels' bounding box plus :data:`PAD` on every side
-    (empty where that leaves the image), its corner in the image and the box's shape."""
+    (empty where that leaves the image), and its corner in the image."""
     rows, cols = np.nonzero(mask)
     top, left = int(rows.min()) - PAD, int(cols.min()) - PAD
-    box = (int(rows.max()) - top - PAD + 1, int(cols.max()) - left - PAD + 1)
-    shape = (box[0] + 2 * PAD, box[1] + 2 * PAD)
+    shape = (int(rows.max()) - top + PAD + 1, int(cols.max()) - left + PAD + 1)
     if (top, left) == (0, 0) and image.shape == shape:
-        return np.asarray(image, np.float64), mask, (top, left), box
+        return np.asarray(image, np.float64), mask, (top, left)
     canvas, valid = np.zeros(shape), np.zeros(shape, bool)
     r0, c0 = max(top, 0), max(left, 0)
     r1, c1 = min(top + shape[0], image.shape[0]), min(left + shape[1], image.shape[1])
     canvas[r0 - top : r1 - top, c0 - left : c1 - left] = image[r0:r1, c0:c1]
     valid[r0 - top : r1 - top, c0 - left : c1 - left] = mask[r0:r1, c0:c1]
-    return canvas, valid, (top, left), box
+    return canvas, valid, (top, left)
 
 
 N_MOMENTS = 10
@@ -226,7 +225,7 @@ def raster_features(
     out = np.zeros((N_FEATURES, *image.shape), np.float32)
     if not mask.any():
         return out
-    canvas, valid, (top, left), _ = _window_canvas(image, mask)
+    canvas, valid, (top, left) = _window_canvas(image, mask)
     _canvas_features(canvas, valid, raster, (corner[0] + top, corner[1] + left), out, top, left)
     return out
 
@@ -295,11 +294,9 @@ class RasterNet(nn.Module):
             layers.append(nn.ReLU())
         layers.append(nn.Conv2d(width, 1, 1))
         self.net = nn.Sequential(*layers)
-
-    @property
-    def radius(self) -> int:
+        convolutions = [m for m in self.net if isinstance(m, nn.Conv2d)]
+        self.radius = sum(c.dilation[0] * (c.kernel_size[0] // 2) for c in convolutions)
         """Pixels from a pixel to the farthest input its logit reads (7)."""
-        return sum(c.dilation[0] * (c.kernel_size[0] // 2) for c in self._convolutions())
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features)[:, 0]
@@ -318,9 +315,6 @@ class RasterNet(nn.Module):
             else:
                 x = torch.relu_(x)
         return x[:, 0]
-
-    def _convolutions(self) -> list[nn.Conv2d]:
-        return [m for m in self.net if isinstance(m, nn.Conv2d)]
 
 
 TOP_K = 20
