@@ -188,7 +188,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
             f"steps/s, raster scorer, viewpoint mode, detector_threads={threads}: {rate:.1f} "
             f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"
         )
-    else:
+    else:  # both rows measured: the map alone, with the raster scorer's evidence
         yield _map_cost(raster, min(steps, 200))
 
     times = time_calls(lambda: env.reset(), resets, warmup=0)

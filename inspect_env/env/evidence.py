@@ -189,14 +189,9 @@ class EvidenceMap:
         self._tracked = np.zeros(0, np.int64)  # the cells with a detection id
         self._tracks: dict[int, _Track] = {}
         self._next_id = 0
-        # the latest clusterings, reused while their cells (and the strong cells' positions)
-        # are unchanged: (cells, count, labels) of the hot and of the strong cells
-        empty: tuple[np.ndarray, int, np.ndarray] = (
-            np.zeros(0, np.int64),
-            0,
-            np.zeros(0, np.int64),
-        )
-        self._hot_clusters, self._strong_clusters = empty, empty
+        # the latest clustering of each kind (keyed by its link distance, None: touching
+        # voxels) as (cells, count, labels), reused while nothing it depends on changed
+        self._clusterings: dict[float | None, tuple[np.ndarray, int, np.ndarray]] = {}
         self.n_scans = 0
         self.detections: list[Detection] = []
         """The detections reported after the latest scan, strongest first."""
@@ -399,15 +394,12 @@ class EvidenceMap:
     def _cached_clusters(self, cells: np.ndarray, distance: float | None) -> tuple[int, np.ndarray]:
         """:meth:`_clusters`, reused from the previous scan where ``cells`` are the same and
         none whose position links them (``distance`` given) was seen in this scan."""
-        hot = distance is None
-        before, count, labels = self._hot_clusters if hot else self._strong_clusters
-        moved = not hot and bool(np.any(self._last_scan[cells] == self.n_scans))
-        if moved or not np.array_equal(before, cells):
-            count, labels = self._clusters(cells, distance)
-            if hot:
-                self._hot_clusters = (cells, count, labels)
-            else:
-                self._strong_clusters = (cells, count, labels)
+        cached = self._clusterings.get(distance)
+        moved = distance is not None and bool(np.any(self._last_scan[cells] == self.n_scans))
+        if cached is not None and not moved and np.array_equal(cached[0], cells):
+            return cached[1], cached[2]
+        count, labels = self._clusters(cells, distance)
+        self._clusterings[distance] = (cells, count, labels)
         return count, labels
 
     def _summaries(
