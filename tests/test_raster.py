@@ -272,7 +272,21 @@ def test_a_separable_network_scores_saves_and_loads_as_one(tmp_path):
         torch.testing.assert_close(net.inner_logits(x), net(x)[:, 7:-7, 7:-7], atol=1e-5, rtol=1e-5)
     scorer = RasterDetector(net, threshold=0.5)
     loaded = detector.load_raster(save_raster_detector(tmp_path / "sep.pt", scorer))
-    assert loaded.net.separable and not detector.load_raster().net.separable  # the shipped one
+    assert loaded.net.separable and detector.load_raster().net.separable  # the shipped one
+    points, index = plane_scan()
+    assert np.array_equal(loaded.score(points[:700], index[:700]).point_scores,
+                          scorer.score(points[:700], index[:700]).point_scores)  # fmt: skip
+
+
+def test_a_checkpoint_without_the_separable_field_loads_full_convolutions(tmp_path):
+    torch.manual_seed(0)
+    scorer = RasterDetector(RasterNet(4), threshold=0.5)
+    path = save_raster_detector(tmp_path / "old.pt", scorer)
+    payload = torch.load(path, weights_only=False)
+    del payload["config"]["separable"]  # as the files written before the field
+    torch.save(payload, path)
+    loaded = detector.load_raster(path)
+    assert not loaded.net.separable
     points, index = plane_scan()
     assert np.array_equal(loaded.score(points[:700], index[:700]).point_scores,
                           scorer.score(points[:700], index[:700]).point_scores)  # fmt: skip
