@@ -85,14 +85,55 @@ def segment_image(
     Returns ``(image (H, W) float64, mask (H, W) bool, (row0, col0))``; ``row0, col0`` is the
     crop's corner in the raster (may be negative: the crop is padded with empty pixels).
     """
-    row, col = np.divmod(np.asarray(pixels, np.int64), raster.cols)
-    r0, c0 = int(row.min()) - PAD, int(col.min()) - PAD
-    h, w = int(row.max()) - r0 + PAD + 1, int(col.max()) - c0 + PAD + 1
-    image = np.zeros((h, w))
-    mask = np.zeros((h, w), bool)
-    image[row - r0, col - c0] = ranges
-    mask[row - r0, col - c0] = True
-    return image, mask, (r0, c0)
+    image, mask, corner, _ = _segment_crop(ranges, pixels, raster)
+    return image, mask, corner
+
+
+def _segment_crop(
+    ranges: np.ndarray, pixels: np.ndarray, raster: Raster
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """:func:`segment_image` and where each return lies in the crop (``(rows, cols)``), from
+    two compiled passes over the returns; pixels outside the raster are a ``ValueError``."""
+    pixels = np.asarray(pixels, np.int64)
+    low, high, first_row, last_row, first_col, last_col = _pixel_box(pixels, raster.cols)
+    if low < 0 or high >= raster.rows * raster.cols:
+        raise ValueError(
+            f"pixels must lie in 0..{raster.rows * raster.cols - 1} "
+            f"(a {raster.rows} x {raster.cols} raster)"
+        )
+    r0, c0 = int(first_row) - PAD, int(first_col) - PAD
+    shape = (int(last_row) - r0 + PAD + 1, int(last_col) - c0 + PAD + 1)
+    image, mask = np.zeros(shape), np.zeros(shape, bool)
+    rows, cols = np.empty(len(pixels), np.int64), np.empty(len(pixels), np.int64)
+    _fill_image(
+        np.asarray(ranges, np.float64), pixels, raster.cols, r0, c0, image, mask, rows, cols
+    )
+    return image, mask, (r0, c0), (rows, cols)
+
+
+@jit
+def _pixel_box(pixels, cols):  # pragma: no cover
+    """``(lowest pixel, highest pixel, first row, last row, first column, last column)`` of
+    row-major ``pixels`` (N,), N >= 1, in one pass."""
+    low, high = pixels[0], pixels[0]
+    row0, col0 = pixels[0] // cols, pixels[0] % cols
+    row1, col1 = row0, col0
+    for p in pixels:
+        row, col = p // cols, p % cols
+        low, high = min(low, p), max(high, p)
+        row0, row1, col0, col1 = min(row0, row), max(row1, row), min(col0, col), max(col1, col)
+    return low, high, row0, row1, col0, col1
+
+
+@jit
+def _fill_image(ranges, pixels, cols, row0, col0, image, mask, rows, columns):  # pragma: no cover
+    """Write each return's range into ``image`` and ``mask`` at its pixel less ``(row0,
+    col0)``, and that place into ``rows``, ``columns``."""
+    for k in range(len(pixels)):
+        row, col = pixels[k] // cols - row0, pixels[k] % cols - col0
+        image[row, col] = ranges[k]
+        mask[row, col] = True
+        rows[k], columns[k] = row, col
 
 
 @functools.lru_cache(maxsize=8)
@@ -260,7 +301,7 @@ def _features_around(
     """:func:`segment_features` on the pixels' bounding box plus ``margin`` (at most
     :data:`PAD`), in a buffer laid out as torch's channels-last (H, W, C) if asked."""
     ranges = np.linalg.norm(np.asarray(points, np.float64), axis=1)
-    image, mask, (r0, c0) = segment_image(ranges, pixels, raster)
+    image, mask, (r0, c0), (rows, cols) = _segment_crop(ranges, pixels, raster)
     trim = PAD - margin
     shape = (image.shape[0] - 2 * trim, image.shape[1] - 2 * trim)
     if channels_last:
@@ -268,8 +309,7 @@ def _features_around(
     else:
         out = np.zeros((N_FEATURES, *shape), np.float32)
     _canvas_features(image, mask, raster, (r0, c0), out, -trim, -trim)  # the crop is a canvas
-    row, col = np.divmod(np.asarray(pixels, np.int64), raster.cols)
-    return out, (row - r0 - trim, col - c0 - trim)
+    return out, (rows - trim, cols - trim)
 
 
 class RasterNet(nn.Module):
@@ -415,13 +455,8 @@ class RasterDetector:
         pixels = np.asarray(pixels, np.int64)
         if pixels.shape != (len(cloud),):
             raise ValueError(f"pixels must be ({len(cloud)},), got {pixels.shape}")
-        n_pixels = self.raster.rows * self.raster.cols
-        if pixels.min() < 0 or pixels.max() >= n_pixels:
-            raise ValueError(
-                f"pixels must lie in 0..{n_pixels - 1} "
-                f"(a {self.raster.rows} x {self.raster.cols} raster)"
-            )
-        # the box's logits read only the network's radius around it
+        # the box's logits read only the network's radius around it (pixels outside the
+        # raster are refused there)
         radius = self._scoring_net.radius
         features, (rows, cols) = _features_around(cloud, pixels, self.raster, radius, True)
         x = torch.from_numpy(features.transpose(1, 2, 0))[None].permute(0, 3, 1, 2)
