@@ -83,8 +83,9 @@ class InspectStationConfig:
     """The nominal detector's threshold in units of the LiDAR range noise (plus 0.5 mm)."""
     detector_threads: int = 1
     """torch threads while a learned detector scores a step's segments. 1 is the robust choice
-    where other processes share the cores (vector envs, training); 2 are faster on an idle
-    2-core machine (``python -m inspect_env bench-env`` measures both)."""
+    where other processes share the cores (vector envs, training); 2 make ``detector.pt``
+    faster on an idle 2-core machine and the raster scorer slower (its images are too small
+    to split; ``python -m inspect_env bench-env`` measures both)."""
     detector_chunk_points: int | None = None
     """A learned detector of the shipped kind scores each segment in spatial chunks of at
     most this many returns (:func:`detector.scan_scoring.score_in_chunks`): None, its
