@@ -94,7 +94,12 @@ def _segment_crop(
 ) -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[np.ndarray, np.ndarray]]:
     """:func:`segment_image` and where each return lies in the crop (``(rows, cols)``), from
     two compiled passes over the returns; pixels outside the raster are a ``ValueError``."""
-    pixels = np.asarray(pixels, np.int64)
+    pixels, ranges = np.asarray(pixels, np.int64), np.asarray(ranges, np.float64)
+    if pixels.ndim != 1 or len(pixels) == 0 or ranges.shape != pixels.shape:
+        raise ValueError(
+            f"a segment needs one range per pixel, at least one: got ranges {ranges.shape} "
+            f"and pixels {pixels.shape}"
+        )
     low, high, first_row, last_row, first_col, last_col = _pixel_box(pixels, raster.cols)
     if low < 0 or high >= raster.rows * raster.cols:
         raise ValueError(
@@ -105,9 +110,7 @@ def _segment_crop(
     shape = (int(last_row) - r0 + PAD + 1, int(last_col) - c0 + PAD + 1)
     image, mask = np.zeros(shape), np.zeros(shape, bool)
     rows, cols = np.empty(len(pixels), np.int64), np.empty(len(pixels), np.int64)
-    _fill_image(
-        np.asarray(ranges, np.float64), pixels, raster.cols, r0, c0, image, mask, rows, cols
-    )
+    _fill_image(ranges, pixels, raster.cols, r0, c0, image, mask, rows, cols)
     return image, mask, (r0, c0), (rows, cols)
 
 

@@ -23,6 +23,7 @@ from detector.evaluate import evaluate, write_report
 from detector.platt import LogitScaling, fit_logit_scaling
 from detector.raster import (
     N_FEATURES,
+    PAD,
     RESIDUAL_UNIT,
     TOP_K,
     Raster,
@@ -276,6 +277,19 @@ def test_a_separable_network_scores_saves_and_loads_as_one(tmp_path):
     points, index = plane_scan()
     assert np.array_equal(loaded.score(points[:700], index[:700]).point_scores,
                           scorer.score(points[:700], index[:700]).point_scores)  # fmt: skip
+
+
+def test_a_crop_needs_one_range_per_pixel_inside_the_raster():
+    raster = Raster()
+    with pytest.raises(ValueError, match=r"one range per pixel, at least one: got ranges \(0,\)"):
+        segment_image(np.zeros(0), np.zeros(0, np.int64), raster)
+    with pytest.raises(ValueError, match=r"got ranges \(3,\) and pixels \(2,\)"):
+        segment_image(np.ones(3), np.array([5, 6]), raster)
+    with pytest.raises(ValueError, match=r"pixels must lie in 0..16383"):
+        segment_image(np.ones(2), np.array([5, 128 * 128]), raster)
+    image, mask, (r0, c0) = segment_image(np.array([2.0, 3.0]), np.array([130, 131]), raster)
+    assert (r0, c0) == (1 - PAD, 2 - PAD) and mask.sum() == 2
+    assert image[PAD, PAD] == 2.0 and image[PAD, PAD + 1] == 3.0
 
 
 def test_a_checkpoint_without_the_separable_field_loads_full_convolutions(tmp_path):
