@@ -32,6 +32,11 @@ def main(argv: list[str] | None = None) -> int:
     bench_env.add_argument("--steps", type=int, default=2000, help="steps per timing")
     bench_env.add_argument("--resets", type=int, default=30, help="resets per timing")
     bench_env.add_argument("--random-resets", type=int, default=3, help="station='random' resets")
+    bench_env.add_argument(
+        "--learned",
+        default="pointnet,raster",
+        help="learned detectors to time, comma-separated (pointnet, raster), or 'none'",
+    )
 
     record = sub.add_parser("record", help="run an InspectStation-v1 episode and record it")
     record.add_argument("--out", default="runs/episodes", help="folder for episode-NNNN.npz")
@@ -104,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "bench-env":
             from inspect_env.env.bench import run as run_env_bench
 
-            for line in run_env_bench(args.steps, args.resets, args.random_resets):
+            learned = [] if args.learned == "none" else args.learned.split(",")
+            for line in run_env_bench(args.steps, args.resets, args.random_resets, learned):
                 print(line, flush=True)
         elif args.command == "record":
             from inspect_env.env.replay import record_random_episode

@@ -203,3 +203,18 @@ def test_bench_env_times_the_detector_inside_the_steps():
         assert "score_segments" not in vars(env.detector)  # the class's method again
     finally:
         env.close()
+
+
+def test_bench_env_runs_every_row_and_skips_the_learned_ones_not_asked_for():
+    from inspect_env.env.bench import run
+
+    with pytest.raises(
+        ValueError, match="learned detector.s. resnet unknown; allowed: pointnet, raster"
+    ):
+        next(run(learned=("resnet",)))
+    lines = list(run(steps=4, resets=1, random_resets=0, learned=()))
+    text = "\n".join(lines)
+    for row in ("oracle detector, viewpoint mode", "nominal detector", "joint mode", "reset,",
+                "build_station", "rgb_array", "Pusher-v5"):  # fmt: skip
+        assert row in text, row
+    assert "shipped detector" not in text and "raster scorer" not in text

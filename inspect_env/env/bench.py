@@ -18,7 +18,7 @@ import contextlib
 import os
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -137,8 +137,24 @@ def _cache_at(folder: str) -> Iterator[None]:
             os.environ["INSPECT_ENV_CACHE"] = old
 
 
-def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator[str]:
-    """Yield the benchmark's report lines."""
+LEARNED_ROWS = ("pointnet", "raster")
+"""The learned detectors whose rows :func:`run` can time (their checkpoints are shipped)."""
+
+
+def run(
+    steps: int = 2000,
+    resets: int = 30,
+    random_resets: int = 3,
+    learned: Sequence[str] = LEARNED_ROWS,
+) -> Iterator[str]:
+    """Yield the benchmark's report lines; ``learned`` picks the learned detectors' rows (the
+    shipped detector's five take most of the run)."""
+    unknown = sorted(set(learned) - set(LEARNED_ROWS))
+    if unknown:
+        raise ValueError(
+            f"bench-env: learned detector(s) {', '.join(unknown)} unknown; allowed: "
+            f"{', '.join(LEARNED_ROWS)}"
+        )
     start = time.perf_counter()
     env = InspectStationEnv(detector="oracle")
     built = time.perf_counter() - start
@@ -166,7 +182,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
     yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
     # The shipped settings on 1 and 2 threads, then the previous gate, every chunk with every
     # resample (no gate), then one resample a chunk: what the gate and the resamples cost.
-    for settings in SHIPPED_DETECTOR_SETTINGS:
+    for settings in SHIPPED_DETECTOR_SETTINGS if "pointnet" in learned else ():
         try:
             shipped = InspectStationEnv(detector="pointnet", **settings)
         except FileNotFoundError:
@@ -177,7 +193,7 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
         yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.1f} " \
               f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"  # fmt: skip
 
-    for threads in (1, 2):
+    for threads in (1, 2) if "raster" in learned else ():
         try:
             raster = InspectStationEnv(detector="raster", detector_threads=threads)
         except FileNotFoundError:
@@ -189,7 +205,8 @@ def run(steps: int = 2000, resets: int = 30, random_resets: int = 3) -> Iterator
             f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"
         )
     else:  # both rows measured: the map alone, with the raster scorer's evidence
-        yield _map_cost(raster, min(steps, 200))
+        if "raster" in learned:
+            yield _map_cost(raster, min(steps, 200))
 
     times = time_calls(lambda: env.reset(), resets, warmup=0)
     yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"
