@@ -212,9 +212,10 @@ def test_bench_env_runs_every_row_and_skips_the_learned_ones_not_asked_for():
         ValueError, match="learned detector.s. resnet unknown; allowed: pointnet, raster"
     ):
         next(run(learned=("resnet",)))
-    lines = list(run(steps=4, resets=1, random_resets=0, learned=()))
+    lines = list(run(steps=4, resets=1, random_resets=0, learned=("raster",)))
     text = "\n".join(lines)
-    for row in ("oracle detector, viewpoint mode", "nominal detector", "joint mode", "reset,",
-                "build_station", "rgb_array", "Pusher-v5"):  # fmt: skip
+    for row in ("oracle detector, viewpoint mode", "nominal detector", "joint mode",
+                "raster scorer, viewpoint mode, detector_threads=2", "per scan (raster)",
+                "reset,", "build_station", "rgb_array", "Pusher-v5"):  # fmt: skip
         assert row in text, row
-    assert "shipped detector" not in text and "raster scorer" not in text
+    assert "shipped detector" not in text

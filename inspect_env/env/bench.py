@@ -137,6 +137,38 @@ def _cache_at(folder: str) -> Iterator[None]:
             os.environ["INSPECT_ENV_CACHE"] = old
 
 
+def _shipped_detector_rows(steps: int) -> Iterator[str]:
+    """The shipped detector's rows: its settings on 1 and 2 threads, then the previous gate,
+    every chunk with every resample (no gate), then one resample a chunk (what the gate and
+    the resamples cost)."""
+    for settings in SHIPPED_DETECTOR_SETTINGS:
+        try:
+            shipped = InspectStationEnv(detector="pointnet", **settings)
+        except FileNotFoundError:
+            yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"
+            return
+        rate, scoring = _timed_steps(shipped, max(50, steps // 4))
+        chosen = ", ".join(f"{k}={v:g}" for k, v in settings.items())
+        yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.1f} " \
+              f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"  # fmt: skip
+
+
+def _raster_rows(steps: int) -> Iterator[str]:
+    """The raster scorer's rows on 1 and 2 threads, then the map alone with its evidence."""
+    for threads in (1, 2):
+        try:
+            raster = InspectStationEnv(detector="raster", detector_threads=threads)
+        except FileNotFoundError:
+            yield "steps/s, raster scorer: not measured (assets/detector/raster.pt missing)"
+            return
+        rate, scoring = _timed_steps(raster, max(50, steps // 4))
+        yield (
+            f"steps/s, raster scorer, viewpoint mode, detector_threads={threads}: {rate:.1f} "
+            f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"
+        )
+    yield _map_cost(raster, min(steps, 200))
+
+
 LEARNED_ROWS = ("pointnet", "raster")
 """The learned detectors whose rows :func:`run` can time (their checkpoints are shipped)."""
 
@@ -180,33 +212,10 @@ def run(
     yield f"steps/s, nominal detector, viewpoint mode: {nominal:.0f}"
     joint = _steps_per_second(InspectStationEnv(detector="oracle", action_mode="joint"), steps // 4)
     yield f"steps/s, oracle detector, joint mode (every ray cast, path checked): {joint:.0f}"
-    # The shipped settings on 1 and 2 threads, then the previous gate, every chunk with every
-    # resample (no gate), then one resample a chunk: what the gate and the resamples cost.
-    for settings in SHIPPED_DETECTOR_SETTINGS if "pointnet" in learned else ():
-        try:
-            shipped = InspectStationEnv(detector="pointnet", **settings)
-        except FileNotFoundError:
-            yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"
-            break
-        rate, scoring = _timed_steps(shipped, max(50, steps // 4))
-        chosen = ", ".join(f"{k}={v:g}" for k, v in settings.items())
-        yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.1f} " \
-              f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"  # fmt: skip
-
-    for threads in (1, 2) if "raster" in learned else ():
-        try:
-            raster = InspectStationEnv(detector="raster", detector_threads=threads)
-        except FileNotFoundError:
-            yield "steps/s, raster scorer: not measured (assets/detector/raster.pt missing)"
-            break
-        rate, scoring = _timed_steps(raster, max(50, steps // 4))
-        yield (
-            f"steps/s, raster scorer, viewpoint mode, detector_threads={threads}: {rate:.1f} "
-            f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"
-        )
-    else:  # both rows measured: the map alone, with the raster scorer's evidence
-        if "raster" in learned:
-            yield _map_cost(raster, min(steps, 200))
+    if "pointnet" in learned:
+        yield from _shipped_detector_rows(steps)
+    if "raster" in learned:
+        yield from _raster_rows(steps)
 
     times = time_calls(lambda: env.reset(), resets, warmup=0)
     yield f"reset, gateway-mock, new damage: {_median_iqr(times)} over {resets}"
