@@ -84,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument(
         "--separable",
         action="store_true",
-        help="depthwise-separable dilated layers (a third of the multiply-adds) instead of "
-        "the shipped model's full 3 x 3 convolutions",
+        help="depthwise-separable dilated layers, as the shipped model (a third of the "
+        "multiply-adds); without it full 3 x 3 convolutions, as the first raster scorer",
     )
     _device_argument(tr)
 

@@ -56,8 +56,8 @@ class RasterTrainConfig:
     crop: int = 48
     width: int = 16
     separable: bool = False
-    """Depthwise-separable dilated layers (:class:`~detector.raster.RasterNet`); False: full
-    convolutions, the shipped model's architecture."""
+    """Depthwise-separable dilated layers (:class:`~detector.raster.RasterNet`), the shipped
+    model's architecture; False: full 3 x 3 convolutions, the first raster scorer's."""
     learning_rate: float = 3e-3
     weight_decay: float = 1e-4
     pos_weight: float = 3.0
