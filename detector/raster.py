@@ -115,6 +115,17 @@ def _segment_crop(
 
 
 @jit
+def _ranges(points):  # pragma: no cover
+    """(N,) float64 range of each point (N, 3), summed as ``np.linalg.norm(p, axis=1)`` sums
+    it (``(x^2 + y^2) + z^2`` in float64), so the same to the bit."""
+    out = np.empty(points.shape[0])
+    for k in range(points.shape[0]):
+        x, y, z = np.float64(points[k, 0]), np.float64(points[k, 1]), np.float64(points[k, 2])
+        out[k] = np.sqrt((x * x + y * y) + z * z)
+    return out
+
+
+@jit
 def _pixel_box(pixels, cols):  # pragma: no cover
     """``(lowest pixel, highest pixel, first row, last row, first column, last column)`` of
     row-major ``pixels`` (N,), N >= 1, in one pass."""
@@ -303,8 +314,12 @@ def _features_around(
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """:func:`segment_features` on the pixels' bounding box plus ``margin`` (at most
     :data:`PAD`), in a buffer laid out as torch's channels-last (H, W, C) if asked."""
-    ranges = np.linalg.norm(np.asarray(points, np.float64), axis=1)
-    image, mask, (r0, c0), (rows, cols) = _segment_crop(ranges, pixels, raster)
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"a segment's points must be (N, 3), got {points.shape}")
+    if points.dtype not in (np.float32, np.float64):
+        points = points.astype(np.float64)
+    image, mask, (r0, c0), (rows, cols) = _segment_crop(_ranges(points), pixels, raster)
     trim = PAD - margin
     shape = (image.shape[0] - 2 * trim, image.shape[1] - 2 * trim)
     if channels_last:
@@ -389,6 +404,20 @@ class RasterScore:
     than the surroundings, as a dent)."""
 
 
+@jit
+def _gather_returns(logits, residuals, rows, cols, radius):  # pragma: no cover
+    """Each return's logit (float64) from the inner logits (their pixel ``(0, 0)`` the
+    crop's ``(radius, radius)``) and its depth in metres (float32, the residual channel times
+    :data:`RESIDUAL_UNIT` in float32, as numpy multiplies them) at ``(rows, cols)`` of the crop."""
+    n = rows.shape[0]
+    point_logits, depths = np.empty(n), np.empty(n, np.float32)
+    unit = np.float32(RESIDUAL_UNIT)
+    for k in range(n):
+        point_logits[k] = logits[rows[k] - radius, cols[k] - radius]
+        depths[k] = residuals[rows[k], cols[k]] * unit
+    return point_logits, depths
+
+
 class RasterDetector:
     """Scores segments of a raster scan (see the module docstring); ``threshold`` flags a
     segment's score, ``scaling`` calibrates the network's return logits (Platt scaling,
@@ -464,13 +493,13 @@ class RasterDetector:
         features, (rows, cols) = _features_around(cloud, pixels, self.raster, radius, True)
         x = torch.from_numpy(features.transpose(1, 2, 0))[None].permute(0, 3, 1, 2)
         logits = self._scoring_net.inner_logits(x.to(self.device))[0].cpu().numpy()
-        point_logits = logits[rows - radius, cols - radius].astype(np.float64)
+        point_logits, depths = _gather_returns(logits, features[0], rows, cols, radius)
         score = segment_score(point_logits)
         return RasterScore(
             score=score,
             is_damaged=score > self.threshold,
             point_scores=(1.0 / (1.0 + np.exp(-self.scaling(point_logits)))).astype(np.float32),
-            point_depths=(features[0][rows, cols] * RESIDUAL_UNIT).astype(np.float32),
+            point_depths=depths,
         )
 
     def score_batch(self, clouds, pixels=None, **_: object) -> list[RasterScore]:

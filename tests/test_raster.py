@@ -29,6 +29,7 @@ from detector.raster import (
     Raster,
     RasterDetector,
     RasterNet,
+    _ranges,
     raster_features,
     segment_features,
     segment_image,
@@ -290,6 +291,16 @@ def test_a_crop_needs_one_range_per_pixel_inside_the_raster():
     image, mask, (r0, c0) = segment_image(np.array([2.0, 3.0]), np.array([130, 131]), raster)
     assert (r0, c0) == (1 - PAD, 2 - PAD) and mask.sum() == 2
     assert image[PAD, PAD] == 2.0 and image[PAD, PAD + 1] == 3.0
+
+
+def test_ranges_are_numpys_norms_to_the_bit_and_points_must_be_n_by_3():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(5000, 3)) * rng.uniform(0.1, 30.0, size=(5000, 1))
+    for cloud in (points, points.astype(np.float32)):
+        norms = np.linalg.norm(cloud.astype(np.float64), axis=1)
+        assert np.array_equal(_ranges(cloud), norms)
+    with pytest.raises(ValueError, match=r"points must be \(N, 3\), got \(4, 2\)"):
+        segment_features(np.ones((4, 2)), np.arange(4), Raster())
 
 
 def test_a_checkpoint_without_the_separable_field_loads_full_convolutions(tmp_path):
