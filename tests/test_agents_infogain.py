@@ -136,6 +136,18 @@ def test_density_views_add_up_where_standoff_views_keep_the_best():
     np.testing.assert_allclose(density.explore_gain(np.zeros(2)), [1.5, 0.25])
 
 
+def test_a_detection_power_favours_views_that_complete_a_sample():
+    linear = _two_views_of_two_samples("density")
+    convex = _two_views_of_two_samples("density")
+    convex.detection_power = 2.0
+    np.testing.assert_allclose(convex.explore_gain(np.zeros(2)), [1.0 + 0.25, 0.0625])
+    # from half resolved, the near view completes the facing sample (1 - 0.25) and takes the
+    # tilted one from 0 to 0.5 (0.25); the far one adds 0.75^2 - 0.5^2 to the first
+    half = np.array([0.5, 0.0])
+    np.testing.assert_allclose(convex.explore_gain(half), [0.75 + 0.25, 0.3125])
+    np.testing.assert_allclose(linear.explore_gain(half), [0.5 + 0.5, 0.25])
+
+
 def test_the_standoff_model_is_greedys(env):
     obs, _ = env.reset(seed=1)
     greedy = GreedyPolicy()
@@ -168,6 +180,7 @@ def test_both_resolution_models_run_full_episodes_deterministically(env, resolut
         ("lookahead", 3),
         ("beam", 0),
         ("resolution", "area"),
+        ("detection_power", 0.0),
     ],
 )
 def test_bad_settings_name_the_field(field, value):

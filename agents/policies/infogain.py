@@ -81,6 +81,10 @@ class InfoGainPolicy(GreedyPolicy):
         How a view resolves the surface (module docstring): ``"density"``, per surface sample
         from its range and incidence, added up over views; ``"standoff"``, greedy's model (the
         view's stand-off for everything it sees, the best view counting).
+    detection_power
+        ``"density"`` only: a sample at resolution ``x`` counts ``x ** detection_power``
+        towards exploration (1: linear; above 1, a view that brings a sample near a head-on
+        scan's returns counts for more than scattered grazing ones).
     lookahead
         1: one-step; 2: add the best second step for the ``beam`` best first steps.
     beam, discount
@@ -102,6 +106,7 @@ class InfoGainPolicy(GreedyPolicy):
         beam: int = 8,
         discount: float = 0.9,
         resolution: str = "density",
+        detection_power: float = 1.0,
     ) -> None:
         super().__init__(travel_scale, resolve_standoff, power)
         owner = "InfoGainPolicy"
@@ -114,6 +119,8 @@ class InfoGainPolicy(GreedyPolicy):
         check_int(owner, "beam", beam, 1)
         check_real(owner, "discount", discount)
         check_choice(owner, "resolution", resolution, RESOLUTIONS)
+        check_real(owner, "detection_power", detection_power, positive=True)
+        self.detection_power = float(detection_power)
         self.resolution = resolution
         self.site_density = site_density
         self.relook_weight = relook_weight
@@ -177,11 +184,15 @@ class InfoGainPolicy(GreedyPolicy):
     # --- the two terms ------------------------------------------------------------------
     def explore_gain(self, resolved: np.ndarray) -> np.ndarray:
         """(K,) surface samples each viewpoint would newly resolve (greedy's gain), given the
-        (S,) resolution the visited viewpoints reached (:meth:`resolved`)."""
+        (S,) resolution the visited viewpoints reached (:meth:`resolved`); with ``"density"``
+        a sample at resolution ``x`` counts ``x ** detection_power``."""
         if self.resolution == "standoff":
             gain = np.maximum(0.0, self._views - resolved[None, :])
-        else:
+        elif self.detection_power == 1.0:
             gain = np.minimum(1.0, resolved[None, :] + self._views) - resolved[None, :]
+        else:
+            after = np.minimum(1.0, resolved[None, :] + self._views)
+            gain = after**self.detection_power - resolved[None, :] ** self.detection_power
         return gain.sum(axis=1)
 
     def relook_gain(self) -> np.ndarray:
