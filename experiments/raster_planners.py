@@ -1,9 +1,11 @@
-"""Planner settings chosen for the raster scorer, as entry points for ``--policies``.
+"""``infogain`` at a fixed relook weight, as entry points for ``--policies``.
 
-``infogain`` with ``relook_weight=0``, the weight chosen for a raster scorer on the wide
-validation pool (``assets/detector/raster.md``, "How the separable network was chosen")::
+``infogain`` takes the relook weight tuned for the env's detector (0 with a raster scorer, 4
+otherwise: ``agents.policies.infogain.default_relook_weight``); these pin one, so that the
+raster card's rows at either weight can be rerun with any detector
+(``assets/detector/raster.md``)::
 
-    python -m agents evaluate --policies experiments.raster_planners:infogain_relook0 \\
+    python -m agents evaluate --policies experiments.raster_planners:infogain_relook4 \\
         --episodes 30 --stations held-out --seed 0 --detector raster
 """
 
@@ -14,8 +16,17 @@ from typing import Any
 from agents.policies import InfoGainPolicy
 
 
+def _at_relook_weight(weight: float, settings: dict[str, Any]) -> InfoGainPolicy:
+    policy = InfoGainPolicy(**{"relook_weight": weight, **settings})
+    policy.name = f"infogain-relook{weight:g}"
+    return policy
+
+
 def infogain_relook0(**settings: Any) -> InfoGainPolicy:
     """``infogain`` without the relook term (other settings as given, else its defaults)."""
-    policy = InfoGainPolicy(**{"relook_weight": 0.0, **settings})
-    policy.name = "infogain-relook0"
-    return policy
+    return _at_relook_weight(0.0, settings)
+
+
+def infogain_relook4(**settings: Any) -> InfoGainPolicy:
+    """``infogain`` at ``detector.pt``'s relook weight, 4, whatever the detector."""
+    return _at_relook_weight(4.0, settings)

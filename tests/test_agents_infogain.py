@@ -197,3 +197,25 @@ def test_the_standoff_variant_has_the_earlier_settings_and_takes_overrides():
     assert {k: getattr(policy, k) for k in STANDOFF_SETTINGS} == STANDOFF_SETTINGS
     assert make_policy("infogain-standoff", relook_weight=2.0).relook_weight == 2.0
     assert make_policy("infogain").resolution == "density"
+
+
+def test_the_relook_weight_defaults_to_the_one_tuned_for_the_detector(env):
+    from types import SimpleNamespace
+
+    from agents.policies.infogain import (
+        RASTER_RELOOK_WEIGHT,
+        RELOOK_WEIGHT,
+        default_relook_weight,
+    )
+    from detector.raster import RasterDetector, RasterNet
+    from inspect_env.env.detectors import RasterSegmentDetector
+
+    raster = RasterSegmentDetector(RasterDetector(RasterNet(4, separable=True), 0.5))
+    raster_env = SimpleNamespace(unwrapped=SimpleNamespace(detector=raster))
+    assert default_relook_weight(raster_env) == RASTER_RELOOK_WEIGHT == 0.0
+    assert default_relook_weight(env) == RELOOK_WEIGHT == 4.0  # the nominal detector
+    policy, asked = InfoGainPolicy(), InfoGainPolicy(relook_weight=1.5)
+    for p in (policy, asked):
+        p.reset(env, seed=0)
+    assert policy.relook_setting is None and policy.relook_weight == RELOOK_WEIGHT
+    assert asked.relook_weight == 1.5

@@ -258,10 +258,11 @@ def test_shape_head_probe_scores_every_row_on_the_same_validation_segments():
         assert len(accuracies) == 2 and float(c[4]) == pytest.approx(np.mean(accuracies), abs=1e-4)
 
 
-def test_the_raster_planner_entry_point_is_infogain_without_relooks():
+def test_the_raster_planner_entry_points_pin_infogains_relook_weight():
     from agents.policies import InfoGainPolicy, make_policy
 
     policy = make_policy("experiments.raster_planners:infogain_relook0", travel_scale=15.0)
     assert isinstance(policy, InfoGainPolicy) and policy.name == "infogain-relook0"
     assert policy.relook_weight == 0.0 and policy.travel_scale == 15.0
-    assert make_policy("infogain").relook_weight > 0  # the default keeps its relooks
+    pinned = make_policy("experiments.raster_planners:infogain_relook4")
+    assert pinned.name == "infogain-relook4" and pinned.relook_setting == 4.0

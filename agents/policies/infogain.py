@@ -39,7 +39,11 @@ a short travel scale (15 s) kept the planner near the arm, leaving surface that 
 view would have shown unseen (0.43 of the sites at 10 scans against 0.32, 0.55 at 20 against
 0.53, with 2.7x the arm travel; travel now mostly breaks ties between similar views). With
 the nominal CAD detector second looks find little and these defaults do worse: use
-``infogain-standoff`` (:class:`InfoGainStandoffPolicy`, the earlier settings) for it.
+``infogain-standoff`` (:class:`InfoGainStandoffPolicy`, the earlier settings) for it. With
+the raster scorer (``detector="raster"``, or any raster checkpoint) the relook weight is 0 by
+default (:data:`RASTER_RELOOK_WEIGHT`): its map holds more unreported candidates, and
+looking again at them took scans from exploration (chosen on ``validation-wide``,
+``assets/detector/raster.md``).
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ from scipy.spatial import cKDTree
 from agents.policies.base import Geometry, Observation
 from agents.policies.scripted import GreedyPolicy
 from detector.validation import check_choice, check_int, check_real
+from inspect_env.env.detectors import RasterSegmentDetector
 
 RESOLUTIONS = ("standoff", "density")
 """Resolution models of :class:`InfoGainPolicy` (its ``resolution``)."""
@@ -71,7 +76,8 @@ class InfoGainPolicy(GreedyPolicy):
         looking again (a station of ~4,000 samples with 1-4 sites of ~30 samples each: ~0.02).
     relook_weight
         Weight of looking again at candidates (1: a candidate's value is its chance of being
-        found, in the same units as exploration's expected sites).
+        found, in the same units as exploration's expected sites). None: the weight tuned for
+        the env's detector, set at :meth:`reset` (:func:`default_relook_weight`).
     candidate_radius
         Surface samples within this distance (m) of a candidate's centre, or its extent if
         larger, are the surface a second look must see.
@@ -99,7 +105,7 @@ class InfoGainPolicy(GreedyPolicy):
         resolve_standoff: float = 4.5,
         power: float = 2.0,
         site_density: float = 0.02,
-        relook_weight: float = 4.0,
+        relook_weight: float | None = None,
         candidate_radius: float = 0.15,
         candidates: int = 16,
         lookahead: int = 2,
@@ -111,7 +117,8 @@ class InfoGainPolicy(GreedyPolicy):
         super().__init__(travel_scale, resolve_standoff, power)
         owner = "InfoGainPolicy"
         check_real(owner, "site_density", site_density, positive=True)
-        check_real(owner, "relook_weight", relook_weight)
+        if relook_weight is not None:
+            check_real(owner, "relook_weight", relook_weight)
         check_real(owner, "candidate_radius", candidate_radius, positive=True)
         check_int(owner, "candidates", candidates, 1)
         if lookahead not in (1, 2) or isinstance(lookahead, bool):
@@ -123,7 +130,10 @@ class InfoGainPolicy(GreedyPolicy):
         self.detection_power = float(detection_power)
         self.resolution = resolution
         self.site_density = site_density
-        self.relook_weight = relook_weight
+        self.relook_setting = relook_weight
+        """The weight asked for (None: the detector's, :func:`default_relook_weight`)."""
+        self.relook_weight = RELOOK_WEIGHT if relook_weight is None else float(relook_weight)
+        """The weight planned with (the detector's from :meth:`reset` where not asked for)."""
         self.candidate_radius = candidate_radius
         self.n_candidates = candidates
         self.lookahead = lookahead
@@ -138,6 +148,8 @@ class InfoGainPolicy(GreedyPolicy):
     ) -> None:
         super().reset(env, seed, geometry)
         self._env = env.unwrapped
+        if self.relook_setting is None:
+            self.relook_weight = default_relook_weight(env)
         g = self._geom
         self._trees = {}
         for c in range(len(g.component_names)):
@@ -266,6 +278,22 @@ class InfoGainPolicy(GreedyPolicy):
         utility = gain * np.exp(-travel / self.travel_scale)
         utility[visited] = -np.inf
         return utility
+
+
+RELOOK_WEIGHT = 4.0
+"""``relook_weight`` with ``detector.pt``, the other learned detectors and the oracle."""
+
+RASTER_RELOOK_WEIGHT = 0.0
+"""``relook_weight`` with a raster scorer: of 0 and 4, the better on ``validation-wide``
+(recall 0.66 against 0.54 at 20 scans, 0.47 against 0.36 at 10, seeds 0 and 1 pooled)."""
+
+
+def default_relook_weight(env: gym.Env) -> float:
+    """The relook weight tuned for ``env``'s detector: :data:`RASTER_RELOOK_WEIGHT` for a
+    raster scorer, else :data:`RELOOK_WEIGHT`."""
+    detector = getattr(env.unwrapped, "detector", None)
+    raster = isinstance(detector, RasterSegmentDetector)
+    return RASTER_RELOOK_WEIGHT if raster else RELOOK_WEIGHT
 
 
 def default_settings() -> dict[str, Any]:
