@@ -200,7 +200,7 @@ class InfoGainPolicy(GreedyPolicy):
         a sample at resolution ``x`` counts ``x ** detection_power``."""
         if self.resolution == "standoff":
             gain = np.maximum(0.0, self._views - resolved[None, :])
-        elif self.detection_power == 1.0:
+        elif self.detection_power == 1.0:  # the same values without a (K, S) power each call
             gain = np.minimum(1.0, resolved[None, :] + self._views) - resolved[None, :]
         else:
             after = np.minimum(1.0, resolved[None, :] + self._views)
