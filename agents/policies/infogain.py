@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 
 from agents.policies.base import Geometry, Observation
 from agents.policies.scripted import GreedyPolicy
+from agents.policies.sparse_gain import SparseRows, explore_gains
 from detector.validation import check_choice, check_int, check_real
 from inspect_env.env.detectors import RasterSegmentDetector
 
@@ -142,6 +143,7 @@ class InfoGainPolicy(GreedyPolicy):
         self._env: Any = None
         self._trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
         self._views = np.zeros((0, 0))
+        self._sparse_views = SparseRows.of(self._views)
 
     def reset(
         self, env: gym.Env, seed: int | None = None, geometry: Geometry | None = None
@@ -161,6 +163,7 @@ class InfoGainPolicy(GreedyPolicy):
     def _prepare_views(self) -> None:
         """:meth:`view_resolution` of the layout's geometry, fixed for the episode."""
         self._views = self.view_resolution()
+        self._sparse_views = SparseRows.of(self._views)
 
     # --- resolution -----------------------------------------------------------------------
     def view_resolution(self) -> np.ndarray:
@@ -200,8 +203,8 @@ class InfoGainPolicy(GreedyPolicy):
         a sample at resolution ``x`` counts ``x ** detection_power``."""
         if self.resolution == "standoff":
             gain = np.maximum(0.0, self._views - resolved[None, :])
-        elif self.detection_power == 1.0:  # the same values without a (K, S) power each call
-            gain = np.minimum(1.0, resolved[None, :] + self._views) - resolved[None, :]
+        elif self.detection_power == 1.0:  # the dense sum's bits from the nonzero entries
+            return explore_gains(self._sparse_views, resolved)
         else:
             after = np.minimum(1.0, resolved[None, :] + self._views)
             gain = after**self.detection_power - resolved[None, :] ** self.detection_power
