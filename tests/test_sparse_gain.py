@@ -6,7 +6,9 @@ import pytest
 from agents.policies.sparse_gain import BLOCK, SparseRows, explore_gains, pairwise_plan
 
 
-def _dense(table: np.ndarray, resolved: np.ndarray) -> np.ndarray:
+def _dense(table: np.ndarray, resolved: np.ndarray, best_view: bool = False) -> np.ndarray:
+    if best_view:
+        return np.maximum(0.0, table - resolved[None, :]).sum(axis=1)
     return (np.minimum(1.0, resolved[None, :] + table) - resolved[None, :]).sum(axis=1)
 
 
@@ -17,9 +19,11 @@ def test_gains_are_the_dense_sum_to_the_bit(columns, density):
     table = rng.uniform(0, 1, (12, columns)) * (rng.uniform(size=(12, columns)) < density)
     table[0] = 0.0  # a viewpoint that sees nothing
     resolved = np.minimum(1.0, rng.uniform(0, 1.3, columns)) * (rng.uniform(size=columns) < 0.6)
-    gains = explore_gains(SparseRows.of(table), resolved)
-    assert np.array_equal(gains, _dense(table, resolved))  # not allclose: the same bits
-    assert gains[0] == 0.0
+    rows = SparseRows.of(table)
+    for best_view in (False, True):
+        gains = explore_gains(rows, resolved, best_view)
+        assert np.array_equal(gains, _dense(table, resolved, best_view))  # the same bits
+        assert gains[0] == 0.0
 
 
 def test_the_plan_is_numpys_pairwise_tree():

@@ -201,13 +201,11 @@ class InfoGainPolicy(GreedyPolicy):
         """(K,) surface samples each viewpoint would newly resolve (greedy's gain), given the
         (S,) resolution the visited viewpoints reached (:meth:`resolved`); with ``"density"``
         a sample at resolution ``x`` counts ``x ** detection_power``."""
-        if self.resolution == "standoff":
-            gain = np.maximum(0.0, self._views - resolved[None, :])
-        elif self.detection_power == 1.0:  # the dense sum's bits from the nonzero entries
-            return explore_gains(self._sparse_views, resolved)
-        else:
-            after = np.minimum(1.0, resolved[None, :] + self._views)
-            gain = after**self.detection_power - resolved[None, :] ** self.detection_power
+        if self.resolution == "standoff" or self.detection_power == 1.0:
+            # the dense sums' bits from the nonzero entries
+            return explore_gains(self._sparse_views, resolved, self.resolution == "standoff")
+        after = np.minimum(1.0, resolved[None, :] + self._views)
+        gain = after**self.detection_power - resolved[None, :] ** self.detection_power
         return gain.sum(axis=1)
 
     def relook_gain(self) -> np.ndarray:

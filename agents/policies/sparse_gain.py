@@ -1,8 +1,9 @@
 """Exploration gains over sparse viewpoint rows, summed to numpy's bits.
 
 ``infogain``'s exploration term sums, for each viewpoint ``k``, ``min(1, r + V[k]) - r`` over
-every surface sample: ``V`` (viewpoints x samples) is mostly zeros (a view sees a few per cent
-of a station), and a zero entry adds exactly ``+0``. :func:`explore_gains` visits only the
+every surface sample (``max(0, V[k] - r)`` with greedy's resolution model): ``V`` (viewpoints x
+samples) is mostly zeros (a view sees a few per cent of a station), and a zero entry adds
+exactly ``+0`` (``r`` lies in [0, 1]). :func:`explore_gains` visits only the
 nonzero entries (:class:`SparseRows`) yet adds them in the tree numpy's pairwise summation
 uses for a dense row (``numpy/_core/src/umath/loops_utils.h.src``: halves cut at a multiple of
 8 down to blocks of at most 128, each block summed in 8 interleaved partial sums, its last
@@ -72,18 +73,30 @@ def pairwise_plan(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     )
 
 
-def explore_gains(rows: SparseRows, resolved: np.ndarray) -> np.ndarray:
+def explore_gains(rows: SparseRows, resolved: np.ndarray, best_view: bool = False) -> np.ndarray:
     """(K,) ``(np.minimum(1, resolved + V) - resolved).sum(axis=1)`` of the table ``V`` whose
-    nonzero entries are ``rows``, to the bit; ``resolved`` (S,) in [0, 1]."""
+    nonzero entries are ``rows``, to the bit; ``resolved`` (S,) in [0, 1]. ``best_view``:
+    ``np.maximum(0, V - resolved).sum(axis=1)`` instead (only the best view of a sample counts)."""
     resolved = np.ascontiguousarray(resolved, np.float64)
     if resolved.shape != (rows.n_columns,):
         raise ValueError(f"resolved must be ({rows.n_columns},), got {resolved.shape}")
     starts, sizes, program = pairwise_plan(rows.n_columns)
-    return _explore_gains(rows.indptr, rows.indices, rows.values, resolved, starts, sizes, program)
+    return _explore_gains(
+        rows.indptr, rows.indices, rows.values, resolved, starts, sizes, program, best_view
+    )
+
+
+@jit(inline="always")
+def _gain(view, resolved, best_view):  # pragma: no cover
+    if best_view:
+        return max(0.0, view - resolved)
+    return min(1.0, resolved + view) - resolved
 
 
 @jit
-def _explore_gains(indptr, indices, values, resolved, starts, sizes, program):  # pragma: no cover
+def _explore_gains(
+    indptr, indices, values, resolved, starts, sizes, program, best_view
+):  # pragma: no cover
     n_rows, n_leaves = indptr.size - 1, starts.size
     out = np.empty(n_rows)
     leaf = np.empty(n_leaves)
@@ -101,14 +114,14 @@ def _explore_gains(indptr, indices, values, resolved, starts, sizes, program):  
                         partial[j] = 0.0
                     while p < end and indices[p] < interleaved:
                         s = indices[p]
-                        partial[(s - start) & 7] += min(1.0, resolved[s] + values[p]) - resolved[s]
+                        partial[(s - start) & 7] += _gain(values[p], resolved[s], best_view)
                         p += 1
                     total = ((partial[0] + partial[1]) + (partial[2] + partial[3])) + (
                         (partial[4] + partial[5]) + (partial[6] + partial[7])
                     )
                 while p < end and indices[p] < start + size:
                     s = indices[p]
-                    total += min(1.0, resolved[s] + values[p]) - resolved[s]
+                    total += _gain(values[p], resolved[s], best_view)
                     p += 1
             leaf[b] = total
         top = 0
