@@ -108,8 +108,8 @@ def _explore_gains(
             start, size = starts[b], sizes[b]
             total = 0.0
             if p < end and indices[p] < start + size:
-                interleaved = start + size - size % 8 if size >= 8 else start
-                if size >= 8:
+                if size >= 8:  # 8 interleaved partial sums, then the last size % 8 items
+                    interleaved = start + size - size % 8
                     for j in range(8):
                         partial[j] = 0.0
                     while p < end and indices[p] < interleaved:
