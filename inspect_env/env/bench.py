@@ -137,6 +137,17 @@ def _cache_at(folder: str) -> Iterator[None]:
             os.environ["INSPECT_ENV_CACHE"] = old
 
 
+def _scoring_row(label: str, env: InspectStationEnv, settings: dict[str, Any], steps: int) -> str:
+    """A learned detector's row: steps/s over a quarter of ``steps`` (at least 50), the
+    milliseconds of a step and of its scoring, with the env ``settings`` it was built with."""
+    rate, scoring = _timed_steps(env, max(50, steps // 4))
+    chosen = ", ".join(f"{k}={v:g}" for k, v in settings.items())
+    return (
+        f"steps/s, {label}, viewpoint mode, {chosen}: {rate:.1f} "
+        f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"
+    )
+
+
 def _shipped_detector_rows(steps: int) -> Iterator[str]:
     """The shipped detector's rows: its settings on 1 and 2 threads, then the previous gate,
     every chunk with every resample (no gate), then one resample a chunk (what the gate and
@@ -147,10 +158,7 @@ def _shipped_detector_rows(steps: int) -> Iterator[str]:
         except FileNotFoundError:
             yield "steps/s, shipped detector: not measured (assets/detector/detector.pt missing)"
             return
-        rate, scoring = _timed_steps(shipped, max(50, steps // 4))
-        chosen = ", ".join(f"{k}={v:g}" for k, v in settings.items())
-        yield f"steps/s, shipped detector, viewpoint mode, {chosen}: {rate:.1f} " \
-              f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"  # fmt: skip
+        yield _scoring_row("shipped detector", shipped, settings, steps)
 
 
 def _raster_rows(steps: int) -> Iterator[str]:
@@ -161,11 +169,7 @@ def _raster_rows(steps: int) -> Iterator[str]:
         except FileNotFoundError:
             yield "steps/s, raster scorer: not measured (assets/detector/raster.pt missing)"
             return
-        rate, scoring = _timed_steps(raster, max(50, steps // 4))
-        yield (
-            f"steps/s, raster scorer, viewpoint mode, detector_threads={threads}: {rate:.1f} "
-            f"({1e3 / rate:.0f} ms a step, {scoring:.1f} ms of them scoring)"
-        )
+        yield _scoring_row("raster scorer", raster, {"detector_threads": threads}, steps)
     yield _map_cost(raster, min(steps, 200))
 
 
