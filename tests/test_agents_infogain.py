@@ -219,3 +219,26 @@ def test_the_relook_weight_defaults_to_the_one_tuned_for_the_detector(env):
         p.reset(env, seed=0)
     assert policy.relook_setting is None and policy.relook_weight == RELOOK_WEIGHT
     assert asked.relook_weight == 1.5
+
+
+def test_the_resolution_standoff_defaults_to_the_one_tuned_for_the_detector(env):
+    from agents.policies.infogain import (
+        ORACLE_RESOLVE_STANDOFF,
+        RESOLVE_STANDOFF,
+        default_resolve_standoff,
+    )
+
+    oracle_env = gym.make("InspectStation-v1", detector="oracle", scan_budget=6)
+    assert default_resolve_standoff(oracle_env) == ORACLE_RESOLVE_STANDOFF == 8.0
+    assert default_resolve_standoff(env) == RESOLVE_STANDOFF == 4.5  # the nominal detector
+    policy, asked = InfoGainPolicy(), InfoGainPolicy(resolve_standoff=6.0)
+    policy.reset(oracle_env, seed=0)
+    asked.reset(oracle_env, seed=0)
+    assert policy.standoff_setting is None and policy.resolve_standoff == 8.0
+    assert asked.resolve_standoff == 6.0
+    far = policy.view_resolution()  # the views' table follows the stand-off planned with
+    policy.resolve_standoff = RESOLVE_STANDOFF
+    assert (far >= policy.view_resolution()).all() and (far > policy.view_resolution()).any()
+    policy.reset(env, seed=0)
+    assert policy.resolve_standoff == RESOLVE_STANDOFF
+    oracle_env.close()

@@ -43,7 +43,10 @@ the nominal CAD detector second looks find little and these defaults do worse: u
 the raster scorer (``detector="raster"``, or any raster checkpoint) the relook weight is 0 by
 default (:data:`RASTER_RELOOK_WEIGHT`): its map holds more unreported candidates, and
 looking again at them took scans from exploration (chosen on ``validation-wide``,
-``assets/detector/raster.md``).
+``assets/detector/raster.md``). With the oracle, which reports a site from its first returns,
+the resolution stand-off is 8 m by default (:data:`ORACLE_RESOLVE_STANDOFF`): far views
+resolve enough for it, and covering more surface finds more (chosen on ``validation-wide``,
+``docs/results.md``).
 """
 
 from __future__ import annotations
@@ -59,7 +62,7 @@ from agents.policies.base import Geometry, Observation
 from agents.policies.scripted import GreedyPolicy
 from agents.policies.sparse_gain import SparseRows, explore_gains
 from detector.validation import check_choice, check_int, check_real
-from inspect_env.env.detectors import RasterSegmentDetector
+from inspect_env.env.detectors import OracleDetector, RasterSegmentDetector
 
 RESOLUTIONS = ("standoff", "density")
 """Resolution models of :class:`InfoGainPolicy` (its ``resolution``)."""
@@ -70,8 +73,11 @@ class InfoGainPolicy(GreedyPolicy):
 
     Parameters
     ----------
-    travel_scale, resolve_standoff, power
+    travel_scale, power
         As for :class:`~agents.policies.scripted.GreedyPolicy`.
+    resolve_standoff
+        As for :class:`~agents.policies.scripted.GreedyPolicy`. None: the stand-off tuned for
+        the env's detector, set at :meth:`reset` (:func:`default_resolve_standoff`).
     site_density
         Prior chance that a surface sample lies on a site, weighting exploration against
         looking again (a station of ~4,000 samples with 1-4 sites of ~30 samples each: ~0.02).
@@ -103,7 +109,7 @@ class InfoGainPolicy(GreedyPolicy):
     def __init__(
         self,
         travel_scale: float = 1000.0,
-        resolve_standoff: float = 4.5,
+        resolve_standoff: float | None = None,
         power: float = 2.0,
         site_density: float = 0.02,
         relook_weight: float | None = None,
@@ -115,7 +121,8 @@ class InfoGainPolicy(GreedyPolicy):
         resolution: str = "density",
         detection_power: float = 1.0,
     ) -> None:
-        super().__init__(travel_scale, resolve_standoff, power)
+        standoff = RESOLVE_STANDOFF if resolve_standoff is None else resolve_standoff
+        super().__init__(travel_scale, standoff, power)
         owner = "InfoGainPolicy"
         check_real(owner, "site_density", site_density, positive=True)
         if relook_weight is not None:
@@ -135,6 +142,8 @@ class InfoGainPolicy(GreedyPolicy):
         """The weight asked for (None: the detector's, :func:`default_relook_weight`)."""
         self.relook_weight = RELOOK_WEIGHT if relook_weight is None else float(relook_weight)
         """The weight planned with (the detector's from :meth:`reset` where not asked for)."""
+        self.standoff_setting = resolve_standoff
+        """The stand-off asked for (None: the detector's, :func:`default_resolve_standoff`)."""
         self.candidate_radius = candidate_radius
         self.n_candidates = candidates
         self.lookahead = lookahead
@@ -152,6 +161,8 @@ class InfoGainPolicy(GreedyPolicy):
         self._env = env.unwrapped
         if self.relook_setting is None:
             self.relook_weight = default_relook_weight(env)
+        if self.standoff_setting is None:
+            self.resolve_standoff = default_resolve_standoff(env)
         g = self._geom
         self._trees = {}
         for c in range(len(g.component_names)):
@@ -292,9 +303,30 @@ RASTER_RELOOK_WEIGHT = 0.0
 def default_relook_weight(env: gym.Env) -> float:
     """The relook weight tuned for ``env``'s detector: :data:`RASTER_RELOOK_WEIGHT` for a
     raster scorer, else :data:`RELOOK_WEIGHT`."""
-    detector = getattr(env.unwrapped, "detector", None)
-    raster = isinstance(detector, RasterSegmentDetector)
+    raster = isinstance(_detector(env), RasterSegmentDetector)
     return RASTER_RELOOK_WEIGHT if raster else RELOOK_WEIGHT
+
+
+RESOLVE_STANDOFF = 4.5
+"""``resolve_standoff`` (m) with the learned detectors and the nominal one."""
+
+ORACLE_RESOLVE_STANDOFF = 8.0
+"""``resolve_standoff`` (m) with the oracle, which reports a site from its first returns: of
+4.5, 6, 8 and 12 m the best on ``validation-wide`` (0.970 of the findable sites at 20 scans
+against 0.940 at 4.5 m, 0.865 of the sites at 10 scans against 0.778, seeds 0 and 1 pooled;
+``docs/results.md``)."""
+
+
+def default_resolve_standoff(env: gym.Env) -> float:
+    """The resolution stand-off tuned for ``env``'s detector: :data:`ORACLE_RESOLVE_STANDOFF`
+    for the oracle, else :data:`RESOLVE_STANDOFF`."""
+    oracle = isinstance(_detector(env), OracleDetector)
+    return ORACLE_RESOLVE_STANDOFF if oracle else RESOLVE_STANDOFF
+
+
+def _detector(env: gym.Env) -> Any:
+    """The env's segment detector (None where it has none)."""
+    return getattr(env.unwrapped, "detector", None)
 
 
 def default_settings() -> dict[str, Any]:
