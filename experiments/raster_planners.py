@@ -1,12 +1,15 @@
-"""``infogain`` at a fixed relook weight, as entry points for ``--policies``.
+"""``infogain`` with a detector-tuned setting pinned, as entry points for ``--policies``.
 
 ``infogain`` takes the relook weight tuned for the env's detector (0 with a raster scorer, 4
-otherwise: ``agents.policies.infogain.default_relook_weight``); these pin one, so that the
-raster card's rows at either weight can be rerun with any detector
-(``assets/detector/raster.md``)::
+otherwise: ``agents.policies.infogain.default_relook_weight``) and its resolution stand-off
+(8 m with the oracle, 4.5 m otherwise: ``default_resolve_standoff``); these pin one, so that
+rows measured at either value can be rerun with any detector (``assets/detector/raster.md``,
+``docs/results.md``)::
 
     python -m agents evaluate --policies experiments.raster_planners:infogain_relook4 \\
         --episodes 30 --stations held-out --seed 0 --detector raster
+    python -m agents evaluate --policies experiments.raster_planners:infogain_resolve45 \\
+        --episodes 30 --stations held-out --seed 0 --detector oracle
 """
 
 from __future__ import annotations
@@ -30,3 +33,11 @@ def infogain_relook0(**settings: Any) -> InfoGainPolicy:
 def infogain_relook4(**settings: Any) -> InfoGainPolicy:
     """``infogain`` at ``detector.pt``'s relook weight, 4, whatever the detector."""
     return _at_relook_weight(4.0, settings)
+
+
+def infogain_resolve45(**settings: Any) -> InfoGainPolicy:
+    """``infogain`` at the learned detectors' resolution stand-off, 4.5 m, whatever the
+    detector (the oracle's rows before its own stand-off)."""
+    policy = InfoGainPolicy(**{"resolve_standoff": 4.5, **settings})
+    policy.name = "infogain-resolve4.5"
+    return policy

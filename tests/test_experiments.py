@@ -258,7 +258,7 @@ def test_shape_head_probe_scores_every_row_on_the_same_validation_segments():
         assert len(accuracies) == 2 and float(c[4]) == pytest.approx(np.mean(accuracies), abs=1e-4)
 
 
-def test_the_raster_planner_entry_points_pin_infogains_relook_weight():
+def test_the_pinned_planner_entry_points_pin_infogains_detector_tuned_settings():
     from agents.policies import InfoGainPolicy, make_policy
 
     policy = make_policy("experiments.raster_planners:infogain_relook0", travel_scale=15.0)
@@ -266,3 +266,5 @@ def test_the_raster_planner_entry_points_pin_infogains_relook_weight():
     assert policy.relook_weight == 0.0 and policy.travel_scale == 15.0
     pinned = make_policy("experiments.raster_planners:infogain_relook4")
     assert pinned.name == "infogain-relook4" and pinned.relook_setting == 4.0
+    near = make_policy("experiments.raster_planners:infogain_resolve45")
+    assert near.name == "infogain-resolve4.5" and near.standoff_setting == 4.5
