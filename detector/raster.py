@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import copy
 import functools
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -310,24 +312,108 @@ def segment_features(
 
 
 def _features_around(
-    points: np.ndarray, pixels: np.ndarray, raster: Raster, margin: int, channels_last: bool = False
+    points: np.ndarray, pixels: np.ndarray, raster: Raster, margin: int
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """:func:`segment_features` on the pixels' bounding box plus ``margin`` (at most
-    :data:`PAD`), in a buffer laid out as torch's channels-last (H, W, C) if asked."""
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"a segment's points must be (N, 3), got {points.shape}")
-    if points.dtype not in (np.float32, np.float64):
-        points = points.astype(np.float64)
-    image, mask, (r0, c0), (rows, cols) = _segment_crop(_ranges(points), pixels, raster)
-    trim = PAD - margin
-    shape = (image.shape[0] - 2 * trim, image.shape[1] - 2 * trim)
-    if channels_last:
-        out = np.zeros((*shape, N_FEATURES), np.float32).transpose(2, 0, 1)
-    else:
-        out = np.zeros((N_FEATURES, *shape), np.float32)
-    _canvas_features(image, mask, raster, (r0, c0), out, -trim, -trim)  # the crop is a canvas
-    return out, (rows - trim, cols - trim)
+    :data:`PAD`)."""
+    crop = _SegmentCrop.of(points, pixels, raster, margin)
+    out = np.zeros((N_FEATURES, *crop.shape), np.float32)
+    crop.write_features(out)
+    return out, crop.at
+
+
+@dataclass(frozen=True)
+class _SegmentCrop:
+    """A segment's range image (:func:`segment_image`) with where its returns lie, ready to
+    write its features on its box plus ``margin`` pixels (at most :data:`PAD`)."""
+
+    raster: Raster
+    image: np.ndarray
+    mask: np.ndarray
+    corner: tuple[int, int]
+    at: tuple[np.ndarray, np.ndarray]
+    """Each return's ``(rows, cols)`` in the features' crop."""
+    trim: int
+    """Pixels of the image's :data:`PAD` margin the features leave out on each side."""
+
+    @classmethod
+    def of(
+        cls, points: np.ndarray, pixels: np.ndarray, raster: Raster, margin: int
+    ) -> _SegmentCrop:
+        points = np.asarray(points)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"a segment's points must be (N, 3), got {points.shape}")
+        if points.dtype not in (np.float32, np.float64):
+            points = points.astype(np.float64)
+        image, mask, corner, (rows, cols) = _segment_crop(_ranges(points), pixels, raster)
+        trim = PAD - margin
+        return cls(raster, image, mask, corner, (rows - trim, cols - trim), trim)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The features' crop (H, W): the box plus ``margin`` on each side."""
+        return self.image.shape[0] - 2 * self.trim, self.image.shape[1] - 2 * self.trim
+
+    def write_features(self, out: np.ndarray) -> None:
+        """Write the features into ``out`` (N_FEATURES, *shape; zero beforehand, any strides)."""
+        _canvas_features(
+            self.image, self.mask, self.raster, self.corner, out, -self.trim, -self.trim
+        )
+
+
+CANVAS_PIXELS = 1 << 16
+"""Most pixels of boxes :meth:`RasterDetector.score_batch` packs on one canvas (a scan's
+segments together are at most the raster and its margin, about 20,000; a segment larger than
+this has a canvas of its own)."""
+
+
+def _canvas_groups(shapes: Sequence[tuple[int, int]]) -> list[list[int]]:
+    """Consecutive runs of boxes ``(h, w)`` whose areas add up to at most
+    :data:`CANVAS_PIXELS` (a larger box alone)."""
+    groups: list[list[int]] = []
+    area = CANVAS_PIXELS + 1
+    for k, (h, w) in enumerate(shapes):
+        if area + h * w > CANVAS_PIXELS:
+            groups.append([])
+            area = 0
+        groups[-1].append(k)
+        area += h * w
+    return groups
+
+
+def pack_boxes(
+    shapes: Sequence[tuple[int, int]],
+) -> tuple[tuple[int, int], list[tuple[int, int]]]:
+    """Place boxes ``(h, w)`` (at least one) on one canvas without overlap: in columns as tall
+    as the tallest box, tallest first, each box in the first column with room left; or the
+    same in rows as wide as the widest box, whichever canvas is smaller. Returns the canvas
+    ``(H, W)`` and each box's top-left ``(row, col)``."""
+    (h, w), corners = _pack_in_columns([(w, h) for h, w in shapes])
+    by_rows = (w, h), [(row, col) for col, row in corners]
+    by_columns = _pack_in_columns(shapes)
+    return min(by_columns, by_rows, key=lambda packing: packing[0][0] * packing[0][1])
+
+
+def _pack_in_columns(
+    shapes: Sequence[tuple[int, int]],
+) -> tuple[tuple[int, int], list[tuple[int, int]]]:
+    """:func:`pack_boxes` in columns only."""
+    order = sorted(range(len(shapes)), key=lambda k: -shapes[k][0])
+    height = shapes[order[0]][0]
+    widths: list[int] = []
+    filled: list[int] = []
+    placed: list[tuple[int, int]] = [(0, 0)] * len(shapes)  # (row, column index)
+    for k in order:
+        h, w = shapes[k]
+        column = next((c for c, used in enumerate(filled) if used + h <= height), len(filled))
+        if column == len(filled):
+            widths.append(0)
+            filled.append(0)
+        placed[k] = (filled[column], column)
+        widths[column] = max(widths[column], w)
+        filled[column] += h
+    lefts = [0, *itertools.accumulate(widths)]
+    return (height, lefts[-1]), [(row, lefts[column]) for row, column in placed]
 
 
 class RasterNet(nn.Module):
@@ -473,7 +559,6 @@ class RasterDetector:
             self.scaling if scaling is None else scaling,
         )
 
-    @torch.no_grad()
     def score(self, points: np.ndarray, pixels: np.ndarray | None = None) -> RasterScore:
         """Score one segment: sensor-frame points (N, 3), ``N >= MIN_POINTS``, and their
         row-major pixel indices (None: from the points' directions, :meth:`Raster.pixels`).
@@ -481,19 +566,62 @@ class RasterDetector:
         Points that share a pixel (a cloud that is not one raster scan) are each given that
         pixel's score, the features read from the last of them.
         """
+        return self.score_batch([points], [pixels])[0]
+
+    def score_batch(self, clouds, pixels=None, **_: object) -> list[RasterScore]:
+        """:meth:`score` of each cloud (``pixels``: one array or None per cloud), in few passes
+        of the network: consecutive segments' crops are packed side by side on one canvas of
+        up to :data:`CANVAS_PIXELS` (:func:`pack_boxes`), each with the network's radius of
+        empty pixels around its box, so no logit reads another segment (the same scores as one
+        at a time, to float32 rounding). Other keywords of the learned detector's
+        ``score_batch`` (``classify``...) are ignored."""
+        pixels = [None] * len(clouds) if pixels is None else pixels
+        if len(pixels) != len(clouds):
+            raise ValueError(
+                f"pixels: one array or None per cloud, got {len(pixels)} for {len(clouds)}"
+            )
+        radius = self._scoring_net.radius
+        crops = [
+            _SegmentCrop.of(*self._checked(c, p), self.raster, radius)
+            for c, p in zip(clouds, pixels, strict=True)
+        ]
+        results: list[RasterScore] = []
+        for group in _canvas_groups([crop.shape for crop in crops]):
+            results += self._score_packed([crops[k] for k in group])
+        return results
+
+    @torch.no_grad()
+    def _score_packed(self, crops: list[_SegmentCrop]) -> list[RasterScore]:
+        """The verdicts on segments' crops packed on one canvas, from one network pass."""
+        radius = self._scoring_net.radius
+        (height, width), corners = pack_boxes([crop.shape for crop in crops])
+        canvas = np.zeros((height, width, N_FEATURES), np.float32).transpose(2, 0, 1)
+        for crop, (row, col) in zip(crops, corners, strict=True):
+            h, w = crop.shape
+            crop.write_features(canvas[:, row : row + h, col : col + w])
+        x = torch.from_numpy(canvas.transpose(1, 2, 0))[None].permute(0, 3, 1, 2)
+        logits = self._scoring_net.inner_logits(x.to(self.device))[0].cpu().numpy()
+        return [
+            self._verdict(
+                *_gather_returns(logits, canvas[0], crop.at[0] + row, crop.at[1] + col, radius)
+            )
+            for crop, (row, col) in zip(crops, corners, strict=True)
+        ]
+
+    def _checked(
+        self, points: np.ndarray, pixels: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A segment's points (checked) and pixels (from their directions where None)."""
         cloud = check_cloud(points)
         if pixels is None:
             pixels = self.raster.pixels(cloud)
         pixels = np.asarray(pixels, np.int64)
         if pixels.shape != (len(cloud),):
             raise ValueError(f"pixels must be ({len(cloud)},), got {pixels.shape}")
-        # the box's logits read only the network's radius around it (pixels outside the
-        # raster are refused there)
-        radius = self._scoring_net.radius
-        features, (rows, cols) = _features_around(cloud, pixels, self.raster, radius, True)
-        x = torch.from_numpy(features.transpose(1, 2, 0))[None].permute(0, 3, 1, 2)
-        logits = self._scoring_net.inner_logits(x.to(self.device))[0].cpu().numpy()
-        point_logits, depths = _gather_returns(logits, features[0], rows, cols, radius)
+        return cloud, pixels
+
+    def _verdict(self, point_logits: np.ndarray, depths: np.ndarray) -> RasterScore:
+        """A segment's :class:`RasterScore` from its returns' logits and depths."""
         score = segment_score(point_logits)
         return RasterScore(
             score=score,
@@ -501,9 +629,3 @@ class RasterDetector:
             point_scores=(1.0 / (1.0 + np.exp(-self.scaling(point_logits)))).astype(np.float32),
             point_depths=depths,
         )
-
-    def score_batch(self, clouds, pixels=None, **_: object) -> list[RasterScore]:
-        """:meth:`score` of each cloud (``pixels``: one array or None per cloud); other
-        keywords of the learned detector's ``score_batch`` (``classify``...) are ignored."""
-        pixels = [None] * len(clouds) if pixels is None else pixels
-        return [self.score(c, p) for c, p in zip(clouds, pixels, strict=True)]

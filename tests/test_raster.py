@@ -30,6 +30,7 @@ from detector.raster import (
     RasterDetector,
     RasterNet,
     _ranges,
+    pack_boxes,
     raster_features,
     segment_features,
     segment_image,
@@ -149,6 +150,48 @@ def test_scoring_reads_the_training_networks_logits(tiny_raster):
         padded = net(x)[:, net.radius : -net.radius, net.radius : -net.radius]
     assert net.radius == 7 and inner.shape == padded.shape == (2, 9, 17)
     torch.testing.assert_close(inner, padded, atol=1e-5, rtol=1e-5)
+
+
+def test_packed_boxes_lie_inside_their_canvas_without_overlap():
+    rng = np.random.default_rng(0)
+    for count in (1, 2, 3, 7):
+        shapes = [tuple(int(v) for v in rng.integers(15, 90, 2)) for _ in range(count)]
+        (height, width), corners = pack_boxes(shapes)
+        occupied = np.zeros((height, width), int)
+        for (h, w), (row, col) in zip(shapes, corners, strict=True):
+            assert row >= 0 and col >= 0 and row + h <= height and col + w <= width
+            occupied[row : row + h, col : col + w] += 1
+        assert occupied.max() == 1
+        assert height * width <= sum(h for h, _ in shapes) * max(w for _, w in shapes)
+    assert pack_boxes([(30, 40)]) == ((30, 40), [(0, 0)])
+    # a tall box and two flat ones: the flat ones stack in one column beside the tall one
+    assert pack_boxes([(60, 20), (30, 50), (30, 40)]) == ((60, 70), [(0, 0), (0, 20), (30, 20)])
+
+
+def test_a_batch_scores_each_segment_as_it_scores_alone(tiny_raster, monkeypatch):
+    """Segments packed on one canvas (their boxes overlapping in the raster, one of them
+    dented) get the scores each gets alone: no logit reads a neighbour on the canvas."""
+    points, index = plane_scan()
+    row, col = index // 128, index % 128
+    boxes = [(10, 40, 10, 60), (50, 90, 20, 30), (35, 45, 55, 120), (30, 60, 40, 80)]
+    segments = []
+    for k, (r0, r1, c0, c1) in enumerate(boxes):
+        keep = (row >= r0) & (row < r1) & (col >= c0) & (col < c1)
+        if k == 3:  # pixels of the first box's rows too, not taken by the first segment
+            keep &= ~((row < 40) & (col < 60))
+        wave = 1 + 0.002 * np.sin(np.arange(keep.sum()) * (0.3 + k))
+        segments.append((points[keep] * wave[:, None], index[keep]))
+    alone = [tiny_raster.score(p, i) for p, i in segments]
+    for canvas_pixels in (1 << 16, 3000):  # one canvas; several
+        monkeypatch.setattr("detector.raster.CANVAS_PIXELS", canvas_pixels)
+        batch = tiny_raster.score_batch([p for p, _ in segments], [i for _, i in segments])
+        for one, packed in zip(alone, batch, strict=True):
+            np.testing.assert_allclose(packed.point_scores, one.point_scores, atol=1e-6)
+            np.testing.assert_array_equal(packed.point_depths, one.point_depths)
+            assert packed.score == pytest.approx(one.score, abs=1e-6)
+    assert tiny_raster.score_batch([]) == []
+    with pytest.raises(ValueError, match="one array or None per cloud, got 1 for 2"):
+        tiny_raster.score_batch([segments[0][0], segments[1][0]], [segments[0][1]])
 
 
 def test_segment_score_is_the_mean_of_the_largest_logits():

@@ -405,10 +405,10 @@ class RasterSegmentDetector(LearnedSegmentDetector):
                 f"v_fov={lidar.v_fov:.4f}; train one for this LiDAR or use detector='pointnet'"
             )
         with torch_threads(self.threads):
-            results = [
-                self.model.score(scan.points_sensor[s.index], scan.ray_index[s.index])
-                for s in segments
-            ]
+            results = self.model.score_batch(
+                [scan.points_sensor[s.index] for s in segments],
+                [scan.ray_index[s.index] for s in segments],
+            )
         return [
             self._segment_score(r, bool(r.is_damaged), len(s))
             for r, s in zip(results, segments, strict=True)
