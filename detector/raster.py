@@ -244,13 +244,13 @@ def _plane_features(ranges, valid, directions, scales, out, top, left):  # pragm
                 c11, c12, c22 = xx * zz - xz * xz, xy * xz - xx * yz, xx * yy - xy * xy
                 det = xx * c00 + xy * c01 + xz * c02
                 ok = n >= 4 and det > 1e-12 * max(xx * yy * zz, 1e-300)
-                safe = det if ok else 1.0
-                ax = (c00 * bx + c01 * by + c02 * bz) / safe
-                ay = (c01 * bx + c11 * by + c12 * bz) / safe
-                az = (c02 * bx + c12 * by + c22 * bz) / safe
+                # the plane's alpha is (ax, ay, az) / det; det > 0 where ok
+                ax = c00 * bx + c01 * by + c02 * bz
+                ay = c01 * bx + c11 * by + c12 * bz
+                az = c02 * bx + c12 * by + c22 * bz
                 along = ax * dx + ay * dy + az * dz
                 ok = ok and along > 0
-                residual = (ranges[i, j] - 1.0 / along) / RESIDUAL_UNIT if ok else 0.0
+                residual = (ranges[i, j] - det / along) / RESIDUAL_UNIT if ok else 0.0
                 out[2 * k, fi, fj] = residual
                 out[2 * k + 1, fi, fj] = n / ((2 * s + 1) ** 2 - 1)
                 if k == 1:
@@ -571,9 +571,9 @@ class RasterDetector:
     def score_batch(self, clouds, pixels=None, **_: object) -> list[RasterScore]:
         """:meth:`score` of each cloud (``pixels``: one array or None per cloud), in few passes
         of the network: consecutive segments' crops are packed side by side on one canvas of
-        up to :data:`CANVAS_PIXELS` (:func:`pack_boxes`), each with the network's radius of
-        empty pixels around its box, so no logit reads another segment (the same scores as one
-        at a time, to float32 rounding). Other keywords of the learned detector's
+        up to :data:`CANVAS_PIXELS` (:func:`pack_boxes`), their boxes the network's radius of
+        empty pixels apart, so no logit reads another segment (the same scores as one at a
+        time, to float32 rounding). Other keywords of the learned detector's
         ``score_batch`` (``classify``...) are ignored."""
         pixels = [None] * len(clouds) if pixels is None else pixels
         if len(pixels) != len(clouds):
@@ -594,8 +594,12 @@ class RasterDetector:
     def _score_packed(self, crops: list[_SegmentCrop]) -> list[RasterScore]:
         """The verdicts on segments' crops packed on one canvas, from one network pass."""
         radius = self._scoring_net.radius
-        (height, width), corners = pack_boxes([crop.shape for crop in crops])
-        canvas = np.zeros((height, width, N_FEATURES), np.float32).transpose(2, 0, 1)
+        # neighbours share their margins: each box is placed with the margin on its top and
+        # left only, and the canvas gets one more at its bottom and right
+        cells = [(h - radius, w - radius) for h, w in (crop.shape for crop in crops)]
+        (height, width), corners = pack_boxes(cells)
+        canvas = np.zeros((height + radius, width + radius, N_FEATURES), np.float32)
+        canvas = canvas.transpose(2, 0, 1)
         for crop, (row, col) in zip(crops, corners, strict=True):
             h, w = crop.shape
             crop.write_features(canvas[:, row : row + h, col : col + w])
