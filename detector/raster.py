@@ -10,7 +10,8 @@ A small convolutional network (:class:`RasterNet`) reads those residuals with ho
 window is and the incidence angle, and gives every return a damage logit; a segment's score
 is the sigmoid of the mean of its :data:`TOP_K` largest, and a return's damage probability the
 sigmoid of its logit through a Platt scaling fitted on validation returns
-(:class:`RasterDetector`).
+(:class:`RasterDetector`). Segments scored together (a scan's, in the environment) share one
+pass of the network, their crops packed on one canvas (:meth:`RasterDetector.score_batch`).
 
 Sensor convention (:class:`Raster`): rays in a ``rows x cols`` grid spanning ``h_fov`` and
 ``v_fov`` radians, direction ``(cos el sin az, sin el, cos el cos az)`` in the sensor frame,
@@ -568,7 +569,12 @@ class RasterDetector:
         """
         return self.score_batch([points], [pixels])[0]
 
-    def score_batch(self, clouds, pixels=None, **_: object) -> list[RasterScore]:
+    def score_batch(
+        self,
+        clouds: Sequence[np.ndarray],
+        pixels: Sequence[np.ndarray | None] | None = None,
+        **_: object,
+    ) -> list[RasterScore]:
         """:meth:`score` of each cloud (``pixels``: one array or None per cloud), in few passes
         of the network: consecutive segments' crops are packed side by side on one canvas of
         up to :data:`CANVAS_PIXELS` (:func:`pack_boxes`), their boxes the network's radius of
