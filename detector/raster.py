@@ -309,15 +309,7 @@ def segment_features(
     """A segment's :func:`raster_features` on its crop (:func:`segment_image`) from its
     sensor-frame points (N, 3) and pixels (N,), and where each point lies in the crop
     (``(rows, cols)``, index arrays)."""
-    return _features_around(points, pixels, raster, PAD)
-
-
-def _features_around(
-    points: np.ndarray, pixels: np.ndarray, raster: Raster, margin: int
-) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
-    """:func:`segment_features` on the pixels' bounding box plus ``margin`` (at most
-    :data:`PAD`)."""
-    crop = _SegmentCrop.of(points, pixels, raster, margin)
+    crop = _SegmentCrop.of(points, pixels, raster, PAD)
     out = np.zeros((N_FEATURES, *crop.shape), np.float32)
     crop.write_features(out)
     return out, crop.at
