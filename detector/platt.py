@@ -9,6 +9,7 @@ the probabilities match the observed rate of damage.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,9 +32,16 @@ class LogitScaling:
         return self.scale * logits + self.bias
 
 
+MIN_SCALE = 1e-6
+"""The scale :func:`fit_logit_scaling` falls back to where the best line's slope is not
+positive: the ranking is kept and every probability is about the labels' base rate."""
+
+
 def fit_logit_scaling(logits: np.ndarray, labels: np.ndarray, iterations: int = 50) -> LogitScaling:
     """The :class:`LogitScaling` that maximises the likelihood of ``labels`` (bool) under
-    ``sigmoid(scale * logits + bias)`` (Newton's method from the identity)."""
+    ``sigmoid(scale * logits + bias)`` (Newton's method from the identity). Where the best
+    slope is not positive (logits that rank damaged returns no higher than normal ones, as an
+    untrained network's may), a warning, and :data:`MIN_SCALE` with the base rate's bias."""
     x = np.asarray(logits, np.float64).ravel()
     y = np.asarray(labels, bool).ravel()
     if x.shape != y.shape:
@@ -60,4 +68,11 @@ def fit_logit_scaling(logits: np.ndarray, labels: np.ndarray, iterations: int = 
         w, previous, current = w - step, current, loss(w - step)
         if previous - current < 1e-12:
             break
+    if not w[0] > 0:
+        warnings.warn(
+            f"the logits do not rank damaged returns above normal ones (fitted slope "
+            f"{w[0]:.3g}); probabilities fall back to the base rate {y.mean():.3g}",
+            stacklevel=2,
+        )
+        return LogitScaling(MIN_SCALE, math.log(y.mean() / (1.0 - y.mean())))
     return LogitScaling(float(w[0]), float(w[1]))

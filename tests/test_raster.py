@@ -423,6 +423,11 @@ def test_platt_scaling_recovers_a_known_line_and_names_bad_input():
         fit_logit_scaling(logits, labels[:-1])
     with pytest.raises(ValueError, match=r"LogitScaling.scale must be finite and > 0"):
         LogitScaling(scale=-1.0)
+    # logits that rank backwards (an untrained network's): the base rate, with a warning
+    with pytest.warns(UserWarning, match="do not rank damaged returns above normal ones"):
+        backwards = fit_logit_scaling(-logits, labels)
+    assert 0 < backwards.scale <= 1e-6
+    assert backwards.bias == pytest.approx(np.log(labels.mean() / (1 - labels.mean())))
 
 
 def test_scaling_calibrates_the_point_probabilities_only(tmp_path, tiny_raster):
