@@ -19,25 +19,24 @@ from typing import Any
 from agents.policies import InfoGainPolicy
 
 
-def _at_relook_weight(weight: float, settings: dict[str, Any]) -> InfoGainPolicy:
-    policy = InfoGainPolicy(**{"relook_weight": weight, **settings})
-    policy.name = f"infogain-relook{weight:g}"
+def _pinned(name: str, pinned: dict[str, float], settings: dict[str, Any]) -> InfoGainPolicy:
+    """``infogain`` named ``name`` with ``pinned`` settings (``settings`` may override them)."""
+    policy = InfoGainPolicy(**{**pinned, **settings})
+    policy.name = name
     return policy
 
 
 def infogain_relook0(**settings: Any) -> InfoGainPolicy:
     """``infogain`` without the relook term (other settings as given, else its defaults)."""
-    return _at_relook_weight(0.0, settings)
+    return _pinned("infogain-relook0", {"relook_weight": 0.0}, settings)
 
 
 def infogain_relook4(**settings: Any) -> InfoGainPolicy:
     """``infogain`` at ``detector.pt``'s relook weight, 4, whatever the detector."""
-    return _at_relook_weight(4.0, settings)
+    return _pinned("infogain-relook4", {"relook_weight": 4.0}, settings)
 
 
 def infogain_resolve45(**settings: Any) -> InfoGainPolicy:
     """``infogain`` at the learned detectors' resolution stand-off, 4.5 m, whatever the
     detector (the oracle's rows before its own stand-off)."""
-    policy = InfoGainPolicy(**{"resolve_standoff": 4.5, **settings})
-    policy.name = "infogain-resolve4.5"
-    return policy
+    return _pinned("infogain-resolve4.5", {"resolve_standoff": 4.5}, settings)
