@@ -37,6 +37,22 @@ def test_policies_are_deterministic_under_a_seed(default_env):
     assert [s.action for s in a.steps] != [s.action for s in c.steps]
 
 
+def test_random_takes_every_viewpoint_once_before_repeating_one(default_env):
+    """So ``--policies random --budget 96`` is every view of the library once (the bound
+    docs/results.md measures a detector with)."""
+    policy = make_policy("random")
+    obs, _ = default_env.reset(seed=4)
+    policy.reset(default_env, seed=4)
+    n = default_env.action_space.n
+    visited = np.zeros(n, bool)
+    chosen = []
+    for _ in range(n):
+        chosen.append(policy.choose(obs, visited))
+        visited[chosen[-1]] = True
+    assert sorted(chosen) == list(range(n))
+    assert 0 <= policy.choose(obs, visited) < n  # then any view again
+
+
 def test_greedy_beats_sweep_on_coverage_and_takes_the_largest_gain(default_env):
     greedy = GreedyPolicy()
     g = run_episode(default_env, greedy, seed=1)
