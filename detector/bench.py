@@ -17,7 +17,8 @@ import numpy as np
 
 from detector.descriptors import descriptors_batch
 from detector.device import torch_threads
-from detector.raster import Raster, RasterDetector
+from detector.raster import RasterDetector
+from detector.raster_features import Raster
 from detector.scoring import Detector
 
 

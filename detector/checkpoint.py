@@ -36,7 +36,8 @@ import torch
 
 from detector.model import LABEL_MAP, PointNet, PointNetConfig
 from detector.platt import LogitScaling
-from detector.raster import RESIDUAL_UNIT, SCALES, Raster, RasterDetector, RasterNet
+from detector.raster import RasterDetector, RasterNet
+from detector.raster_features import RESIDUAL_UNIT, SCALES, Raster
 from detector.scoring import Detector, DetectorNet, ModelConfig
 
 FORMAT = "inspect-detector"

@@ -1,15 +1,15 @@
 """Training the raster scorer (:mod:`detector.raster`) on LiDAR captures.
 
 Every segment of the captures (``inspect-clouds`` datasets of the project's LiDAR) becomes its
-range image's features and per-return damage labels (:func:`detector.raster.segment_features`).
-Training draws random ``crop x crop`` windows, half of them centred near a damaged return, and
-minimises the binary cross-entropy of the return logits (damaged returns weighted
-``pos_weight``; empty pixels ignored), AdamW with a one-cycle schedule. The last
-``val_fraction`` of each dataset's records (its last stations) is held out: every
-``eval_every`` steps the per-return average precision on it decides which weights are kept
-(the last round's where it has no damaged return),
-and at the end (:func:`calibrate_raster`) the return logits get a Platt scaling fitted on its
-returns and the segment threshold is set to flag ``target_fpr`` of its normal segments.
+range image's features and per-return damage labels
+(:func:`detector.raster_features.segment_features`). Training draws random ``crop x crop``
+windows, half of them centred near a damaged return, and minimises the binary cross-entropy of
+the return logits (damaged returns weighted ``pos_weight``; empty pixels ignored), AdamW with a
+one-cycle schedule. The last ``val_fraction`` of each dataset's records (its last stations) is
+held out: every ``eval_every`` steps the per-return average precision on it decides which
+weights are kept (the last round's where it has no damaged return), and at the end
+(:func:`calibrate_raster`) the return logits get a Platt scaling fitted on its returns and the
+segment threshold is set to flag ``target_fpr`` of its normal segments.
 
 The run folder gets ``last.pt`` (resumable: optimiser, schedule and RNG states) after every
 round of ``eval_every`` steps, ``raster.pt`` (the best round's weights, calibrated) and
@@ -33,14 +33,8 @@ from detector.dataset import Dataset
 from detector.device import DEFAULT_DEVICE, resolve_device
 from detector.metrics import auroc, average_precision, threshold_at_fpr
 from detector.platt import LogitScaling, fit_logit_scaling
-from detector.raster import (
-    N_FEATURES,
-    Raster,
-    RasterDetector,
-    RasterNet,
-    segment_features,
-    segment_score,
-)
+from detector.raster import RasterDetector, RasterNet, segment_score
+from detector.raster_features import N_FEATURES, Raster, segment_features
 from detector.run_log import append_csv, rng_state, set_rng_state, truncate_log
 from detector.validation import check_bool, check_finite_fields, check_int, check_real
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from detector.raster import Raster
+from detector.raster_features import Raster
 from detector.validation import check_finite_fields
 from inspect_env.raycast import RAY_THREADS, SURFACES, cast_rays, site_near
 from inspect_env.station import Station
@@ -102,7 +102,7 @@ class LidarConfig:
 
     def ray_directions(self) -> np.ndarray:
         """Unit ray directions in the sensor frame, (rows * cols, 3), row-major (the
-        convention of :class:`detector.raster.Raster`, which the raster scorer reads)."""
+        convention of :class:`detector.raster_features.Raster`, which the raster scorer reads)."""
         raster = Raster(self.rows, self.cols, self.h_fov, self.v_fov)
         rows, cols = np.arange(self.rows)[:, None], np.arange(self.cols)[None, :]
         return raster.directions(rows, cols).reshape(-1, 3)

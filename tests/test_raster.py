@@ -21,20 +21,16 @@ from detector.checkpoint import (
 )
 from detector.evaluate import evaluate, write_report
 from detector.platt import LogitScaling, fit_logit_scaling
-from detector.raster import (
+from detector.raster import TOP_K, RasterDetector, RasterNet, pack_boxes, segment_score
+from detector.raster_features import (
     N_FEATURES,
     PAD,
     RESIDUAL_UNIT,
-    TOP_K,
     Raster,
-    RasterDetector,
-    RasterNet,
     _ranges,
-    pack_boxes,
     raster_features,
     segment_features,
     segment_image,
-    segment_score,
 )
 from detector.scoring import Detector, DetectorNet
 from detector.train_raster import RasterTrainConfig, train_raster
