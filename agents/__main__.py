@@ -9,9 +9,13 @@ import sys
 
 from agents.rl_config import TrainConfig
 from agents.survey import SurveyConfig
+from detector.cli import CommandParser
 from detector.parallel import add_ray_arguments, from_args
 from inspect_env.env.config import InspectStationConfig
 from inspect_env.lidar import LidarConfig
+
+DETECTORS = "pointnet, raster, oracle, nominal or a checkpoint path"
+"""The ``--detector`` values of the agents' commands."""
 
 
 def _sites(text: str) -> int | tuple[int, int]:
@@ -27,6 +31,12 @@ def _sites(text: str) -> int | tuple[int, int]:
         ) from None
 
 
+def _sites_text(sites: int | tuple[int, int]) -> str:
+    """The ``--sites`` text of a sites setting (argparse parses a text default with
+    :func:`_sites`): 3 -> ``"3"``, (1, 4) -> ``"1-4"``."""
+    return f"{sites[0]}-{sites[1]}" if isinstance(sites, tuple) else str(sites)
+
+
 def _env_options(text: str) -> dict:
     try:
         options = json.loads(text)
@@ -38,7 +48,7 @@ def _env_options(text: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m agents", description=__doc__)
+    parser = CommandParser(prog="python -m agents", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     sv = sub.add_parser("survey", help="survey a station with one policy; write a report")
@@ -50,28 +60,32 @@ def main(argv: list[str] | None = None) -> int:
         "module:Class (your own planner)",
     )
     sv.add_argument("--station", default=s.station, help="shipped name, JSON path or 'random'")
-    sv.add_argument("--seed", type=int, default=s.seed)
+    sv.add_argument("--seed", type=int, default=s.seed, help="reset seed: the damage draw")
     sv.add_argument("--out", default=s.out, help="output folder")
-    sv.add_argument("--detector", default=s.detector, help="pointnet, oracle, nominal or a .pt")
+    sv.add_argument("--detector", default=s.detector, help=DETECTORS)
     sv.add_argument("--tier", default=s.damage_tier, help="damage tier: easy, medium or hard")
-    sv.add_argument("--sites", type=_sites, default=s.damage_sites, help="damage sites: N or LO-HI")
+    sv.add_argument(
+        "--sites", type=_sites, default=_sites_text(s.damage_sites), help="damage sites: N or LO-HI"
+    )
     sv.add_argument(
         "--budget",
         type=int,
         default=s.scan_budget,
-        help=f"scan budget ({s.scan_budget}: a survey of the whole station; the benchmark "
-        f"budget is {InspectStationConfig.scan_budget})",
+        help="scans: the default surveys the whole station; the benchmark's budget is "
+        f"{InspectStationConfig.scan_budget} (default: {s.scan_budget})",
     )
     sv.add_argument("--no-video", action="store_true", help="skip replay.mp4")
 
     tr = sub.add_parser("train", help="train a stable-baselines3 policy (resumes)")
     tr.add_argument("--algo", default=TrainConfig.algo, help="ppo or dqn")
-    tr.add_argument("--seed", type=int, default=TrainConfig.seed)
+    tr.add_argument("--seed", type=int, default=TrainConfig.seed, help="training seed")
     tr.add_argument(
         "--out", default=TrainConfig.out, help="run folder (resumes from its checkpoints)"
     )
     tr.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
-    tr.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
+    tr.add_argument(
+        "--learning-rate", type=float, default=TrainConfig.learning_rate, help="optimiser step"
+    )
     tr.add_argument(
         "--gamma",
         type=float,
@@ -83,8 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         default=TrainConfig.bc_planner,
         help="PPO warm start: clone this scripted planner first (e.g. infogain-standoff)",
     )
-    tr.add_argument("--bc-episodes", type=int, default=TrainConfig.bc_episodes)
-    tr.add_argument("--bc-epochs", type=int, default=TrainConfig.bc_epochs)
+    tr.add_argument(
+        "--bc-episodes", type=int, default=TrainConfig.bc_episodes, help="planner episodes cloned"
+    )
+    tr.add_argument(
+        "--bc-epochs", type=int, default=TrainConfig.bc_epochs, help="cloning passes over them"
+    )
     tr.add_argument(
         "--prior-scale",
         type=float,
@@ -113,11 +131,15 @@ def main(argv: list[str] | None = None) -> int:
     bp.add_argument("--stations", type=int, default=BenchConfig.stations, help="capture stations")
     bp.add_argument("--scans", type=int, default=BenchConfig.scans, help="scans per station")
     bp.add_argument("--episodes", type=int, default=BenchConfig.episodes, help="per policy")
-    bp.add_argument("--workers", type=int, default=BenchConfig.workers)
+    bp.add_argument("--workers", type=int, default=BenchConfig.workers, help="Ray workers")
 
     ev = sub.add_parser("evaluate", help="compare policies on the same stations and seeds")
-    ev.add_argument("--policies", default="random,sweep,greedy,confirm,infogain,ppo")
-    ev.add_argument("--episodes", type=int, default=20)
+    ev.add_argument(
+        "--policies",
+        default="random,sweep,greedy,confirm,infogain,ppo",
+        help="comma-separated: the names of survey's --policy, .zip files or module:Class",
+    )
+    ev.add_argument("--episodes", type=int, default=20, help="per policy")
     ev.add_argument(
         "--stations",
         default="held-out",
@@ -125,17 +147,31 @@ def main(argv: list[str] | None = None) -> int:
         "for tuning), or an env station",
     )
     env = InspectStationConfig
-    ev.add_argument("--detector", default=env.detector)
-    ev.add_argument("--tier", default=env.damage_tier)
-    ev.add_argument("--sites", type=_sites, default=env.damage_sites)
-    ev.add_argument("--budget", type=int, default=env.scan_budget)
+    ev.add_argument("--detector", default=env.detector, help=DETECTORS)
+    ev.add_argument("--tier", default=env.damage_tier, help="damage tier: easy, medium or hard")
+    ev.add_argument(
+        "--sites",
+        type=_sites,
+        default=_sites_text(env.damage_sites),
+        help="damage sites: N or LO-HI",
+    )
+    ev.add_argument(
+        "--budget",
+        type=int,
+        default=env.scan_budget,
+        help="scans an episode (the library's size with random: every view once)",
+    )
     ev.add_argument(
         "--finding",
         default="map",
         help="finding rules to compare, comma-separated: map (v1's default), segment (v0's)",
     )
-    ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--out", default="runs/compare")
+    ev.add_argument(
+        "--seed", type=int, default=0, help="episode plan: the same seed, the same episodes"
+    )
+    ev.add_argument(
+        "--out", default="runs/compare", help="comparison.md, comparison.json, curves.png"
+    )
     add_ray_arguments(ev)
     ev.add_argument(
         "--env",
@@ -255,12 +291,21 @@ def _training_arguments(parser: argparse.ArgumentParser, n_envs: int) -> None:
     """Options shared by ``train`` and ``sweep``: the env and the training schedule."""
     t = TrainConfig
     parser.add_argument("--timesteps", type=int, default=t.timesteps, help="total env steps")
-    parser.add_argument("--n-envs", type=int, default=n_envs)
-    parser.add_argument("--station", default=t.station)
-    parser.add_argument("--detector", default=t.detector)
+    parser.add_argument("--n-envs", type=int, default=n_envs, help="training envs (subprocesses)")
+    parser.add_argument(
+        "--station", default=t.station, help="shipped name, JSON or 'random' (procedural)"
+    )
+    parser.add_argument("--detector", default=t.detector, help=DETECTORS)
     parser.add_argument("--arch", default=t.arch, help="viewpoint (shared scorer) or mlp")
-    parser.add_argument("--eval-freq", type=int, default=t.eval_freq)
-    parser.add_argument("--checkpoint-freq", type=int, default=t.checkpoint_freq)
+    parser.add_argument(
+        "--eval-freq", type=int, default=t.eval_freq, help="env steps between evaluations"
+    )
+    parser.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=t.checkpoint_freq,
+        help="env steps between checkpoints",
+    )
     parser.add_argument(
         "--pool-size",
         type=int,

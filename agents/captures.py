@@ -37,6 +37,7 @@ import numpy as np
 
 from agents.policies import SCRIPTED, make_policy
 from agents.pool import HELD_OUT_SEED, pool_layouts
+from detector.cli import CommandParser
 from detector.constants import DAMAGE_TIERS
 from detector.dataset import LABELS, TIERS, CloudRecord, Dataset, DatasetWriter
 from inspect_env.captures import read_progress, resume_point, write_progress
@@ -299,14 +300,24 @@ def add_survey_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of a survey capture (``--out``, stations, episodes, planners, seeds...)."""
     d = SurveyCaptureConfig()
     parser.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
-    parser.add_argument("--stations", type=int, default=d.stations)
+    parser.add_argument("--stations", type=int, default=d.stations, help="procedural stations")
     parser.add_argument("--episodes", type=int, default=d.episodes_per_station, help="per station")
     parser.add_argument("--scans", type=int, default=d.scans, help="scan budget per episode")
     parser.add_argument("--planners", default=",".join(d.planners), help="comma-separated")
     parser.add_argument("--tiers", default=",".join(d.tiers), help="comma-separated damage tiers")
-    parser.add_argument("--pose-error-fraction", type=float, default=d.pose_error_fraction)
-    parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--first-layout-seed", type=int, default=d.first_layout_seed)
+    parser.add_argument(
+        "--pose-error-fraction",
+        type=float,
+        default=d.pose_error_fraction,
+        help="share of the episodes with a sensor pose error",
+    )
+    parser.add_argument("--seed", type=int, default=d.seed, help="damage draws and poses")
+    parser.add_argument(
+        "--first-layout-seed",
+        type=int,
+        default=d.first_layout_seed,
+        help="station j is the procedural layout of this seed + j",
+    )
     parser.add_argument("--layouts", default="runs/layouts", help="folder for layout JSON files")
 
 
@@ -339,9 +350,7 @@ def run_capture(
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m agents.captures --out DIR``: write (or resume) a survey capture."""
-    parser = argparse.ArgumentParser(
-        prog="python -m agents.captures", description=__doc__.split("\n")[0]
-    )
+    parser = CommandParser(prog="python -m agents.captures", description=__doc__.split("\n")[0])
     add_survey_arguments(parser)
     args = parser.parse_args(argv)
     return run_capture(

@@ -43,6 +43,7 @@ from agents.captures import (
     survey_config,
     write_capture,
 )
+from detector.cli import CommandParser
 from detector.dataset import LABELS, CloudRecord, Dataset
 from detector.validation import check_int, check_real
 from inspect_env.env.fused_cloud import FusedCloud
@@ -176,7 +177,7 @@ def fused_capture(
 def main(argv: list[str] | None = None) -> int:
     """``python -m agents.fused_captures --out DIR``: write (or resume) a fused capture."""
     d = FusedCaptureConfig()
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="python -m agents.fused_captures", description=__doc__.split("\n")[0]
     )
     add_survey_arguments(parser)

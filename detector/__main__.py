@@ -7,6 +7,7 @@ import argparse
 import json
 import sys
 
+from detector.cli import CommandParser
 from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.model import PointNetConfig
 from detector.parallel import add_ray_arguments
@@ -23,12 +24,14 @@ MODEL = ModelConfig()
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m detector", description=__doc__)
+    parser = CommandParser(prog="python -m detector", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     train = sub.add_parser("train", help="train (or resume) a detector on a dataset")
     train.add_argument("--out", required=True, help="run folder: last.pt, best.pt, log.csv")
-    train.add_argument("--lr", type=float, default=TrainConfig.learning_rate)
+    train.add_argument(
+        "--lr", type=float, default=TrainConfig.learning_rate, help="Adam learning rate"
+    )
     train.add_argument(
         "--base-width", type=int, default=MODEL.classifier.base_width, help="PointNet base width"
     )
@@ -49,8 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     tc.add_argument("--out", required=True, help="run folder: detector.pt, report.json")
     tc.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
-    tc.add_argument("--epochs", type=int, default=ClassifierTrainConfig.epochs)
-    tc.add_argument("--seed", type=int, default=ClassifierTrainConfig.seed)
+    tc.add_argument("--epochs", type=int, default=ClassifierTrainConfig.epochs, help="per MLP")
+    tc.add_argument(
+        "--seed", type=int, default=ClassifierTrainConfig.seed, help="MLP j from seed + j"
+    )
     tc.add_argument(
         "--members",
         type=int,
@@ -131,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
 
     bench = sub.add_parser("bench", help="inference throughput and latency")
     bench.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
-    bench.add_argument("--points", type=int, default=2048)
+    bench.add_argument("--points", type=int, default=2048, help="points per cloud")
     _resamples_argument(bench)
     _device_argument(bench)
 
@@ -315,10 +320,15 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
     """Options shared by ``train`` and ``sweep``: the data, the base model and training."""
     parser.add_argument("--data", required=True, help="dataset folder (inspect-clouds format)")
     t, m = TrainConfig, MODEL
-    parser.add_argument("--epochs", type=int, default=t.epochs)
-    parser.add_argument("--batch-size", type=int, default=t.batch_size)
+    parser.add_argument("--epochs", type=int, default=t.epochs, help="passes over the records")
+    parser.add_argument("--batch-size", type=int, default=t.batch_size, help="clouds a step")
     parser.add_argument("--patience", type=int, default=t.patience, help="early-stopping patience")
-    parser.add_argument("--max-minutes", type=float, default=t.max_minutes)
+    parser.add_argument(
+        "--max-minutes",
+        type=float,
+        default=t.max_minutes,
+        help="stop after this much wall time (the epoch in progress finishes)",
+    )
     parser.add_argument(
         "--val-fraction",
         type=float,
@@ -352,7 +362,9 @@ def _training_arguments(parser: argparse.ArgumentParser) -> None:
         default=t.init,
         help="fine-tune: start from this checkpoint's damage networks (its model settings)",
     )
-    parser.add_argument("--seed", type=int, default=t.seed)
+    parser.add_argument(
+        "--seed", type=int, default=t.seed, help="initialisation, batches and augmentation"
+    )
     _device_argument(parser)
 
 

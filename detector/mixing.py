@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.cli import CommandParser
 from detector.dataset import Dataset, DatasetWriter
 
 
@@ -83,14 +84,12 @@ def _part(text: str) -> tuple[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m detector.mixing", description=__doc__.split("\n")[0]
-    )
+    parser = CommandParser(prog="python -m detector.mixing", description=__doc__.split("\n")[0])
     parser.add_argument(
         "parts", nargs="+", type=_part, help="FOLDER[:KEEP_CLEAN], last = validation"
     )
     parser.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="which clean records are kept")
     args = parser.parse_args(argv)
     try:
         dataset = mix_datasets(args.out, args.parts, args.seed)

@@ -3,30 +3,33 @@ inspect_env COMMAND --help`` gives a command's options)."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
 import numpy as np
 
+from detector.cli import CommandParser
 from detector.device import DEFAULT_DEVICE, DEVICES
 from detector.parallel import add_ray_arguments, from_args
 from inspect_env.baselines import BaselineConfig
 from inspect_env.captures import CaptureConfig
 from inspect_env.env.config import InspectStationConfig
 
+DETECTORS = "pointnet, raster, oracle, nominal or a checkpoint path"
+"""The ``--detector`` values of the env's commands."""
+
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m inspect_env", description=__doc__)
+    parser = CommandParser(prog="python -m inspect_env", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     bench = sub.add_parser("bench", help="print LiDAR and station-build benchmark figures")
-    bench.add_argument("--repeats", type=int, default=50)
+    bench.add_argument("--repeats", type=int, default=50, help="timed calls per figure")
 
     soak = sub.add_parser("soak", help="resident memory over a long run of the env")
-    soak.add_argument("--steps", type=int, default=10_000)
+    soak.add_argument("--steps", type=int, default=10_000, help="env steps in all")
     soak.add_argument("--warmup", type=int, default=500, help="steps before the first figure")
-    soak.add_argument("--detector", default="oracle", help="pointnet, oracle, nominal or a path")
+    soak.add_argument("--detector", default="oracle", help=DETECTORS)
 
     bench_env = sub.add_parser("bench-env", help="print InspectStation-v1 benchmark figures")
     bench_env.add_argument("--steps", type=int, default=2000, help="steps per timing")
@@ -40,27 +43,31 @@ def main(argv: list[str] | None = None) -> int:
 
     record = sub.add_parser("record", help="run an InspectStation-v1 episode and record it")
     record.add_argument("--out", default="runs/episodes", help="folder for episode-NNNN.npz")
-    record.add_argument("--seed", type=int, default=0)
-    record.add_argument("--detector", default="oracle", help="pointnet, oracle, nominal or a path")
+    record.add_argument("--seed", type=int, default=0, help="reset seed")
+    record.add_argument("--detector", default="oracle", help=DETECTORS)
     env = InspectStationConfig
-    record.add_argument("--station", default=env.station)
+    record.add_argument(
+        "--station", default=env.station, help="shipped name, JSON path or 'random'"
+    )
     record.add_argument("--action-mode", default=env.action_mode, help="viewpoint or joint")
     record.add_argument("--budget", type=int, default=env.scan_budget, help="scan budget")
 
     replay = sub.add_parser("replay", help="re-render a recorded episode to MP4 or GIF")
     replay.add_argument("episode", help="an episode .npz file (see `record`)")
     replay.add_argument("--out", default="replay.mp4", help="output .mp4 or .gif")
-    replay.add_argument("--fps", type=int, default=20)
+    replay.add_argument("--fps", type=int, default=20, help="frames per second")
     replay.add_argument("--speedup", type=float, default=20.0, help="x real time for moves")
-    replay.add_argument("--width", type=int, default=None)
-    replay.add_argument("--height", type=int, default=None)
+    replay.add_argument("--width", type=int, default=None, help="pixels (default: the episode's)")
+    replay.add_argument("--height", type=int, default=None, help="pixels (default: the episode's)")
 
     cap = sub.add_parser("capture", help="LiDAR segments of random stations (detector dataset)")
     c = CaptureConfig
-    cap.add_argument("--stations", type=int, default=c.stations)
+    cap.add_argument("--stations", type=int, default=c.stations, help="procedural stations")
     cap.add_argument("--scans", type=int, default=c.scans_per_station, help="scans per station")
     cap.add_argument("--tiers", default=",".join(c.tiers), help="comma-separated damage tiers")
-    cap.add_argument("--seed", type=int, default=c.seed)
+    cap.add_argument(
+        "--seed", type=int, default=c.seed, help="capture seed: station j from [seed, j]"
+    )
     cap.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
     add_ray_arguments(cap)
 
@@ -70,8 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     base.add_argument("--out", required=True, help="folder for baselines.md and baselines.json")
     base.add_argument("--model", default=None, help="checkpoint (default: the shipped model)")
-    base.add_argument("--stations", type=int, default=defaults.stations)
-    base.add_argument("--scans", type=int, default=defaults.scans_per_station)
+    base.add_argument("--stations", type=int, default=defaults.stations, help="procedural stations")
+    base.add_argument(
+        "--scans", type=int, default=defaults.scans_per_station, help="scans per station"
+    )
     base.add_argument("--seed", type=int, default=defaults.seed, help="capture seed")
     base.add_argument(
         "--pose-error-position", type=float, default=defaults.pose_error_position, help="m"
@@ -79,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     base.add_argument(
         "--pose-error-angle", type=float, default=defaults.pose_error_angle, help="rad"
     )
-    base.add_argument("--device", choices=DEVICES, default=DEFAULT_DEVICE)
+    base.add_argument(
+        "--device", choices=DEVICES, default=DEFAULT_DEVICE, help="where the learned detector runs"
+    )
     base.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
     layouts = sub.add_parser("layouts", help="list shipped layouts, or write a random one")
