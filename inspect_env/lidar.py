@@ -33,12 +33,13 @@ Above the facets' largest deviation from curved surfaces (0.5 mm, ``shapes.SAGIT
 
 @dataclass(frozen=True)
 class LidarConfig:
-    """LiDAR settings, validated on construction (angles in radians, distances in metres)."""
+    """LiDAR settings, validated on construction (angles in radians, distances in metres);
+    the ray grid's defaults are the raster scorer's (:class:`detector.raster_features.Raster`)."""
 
-    rows: int = 128
-    cols: int = 128
-    h_fov: float = math.radians(40.0)
-    v_fov: float = math.radians(40.0)
+    rows: int = Raster.rows
+    cols: int = Raster.cols
+    h_fov: float = Raster.h_fov
+    v_fov: float = Raster.v_fov
     min_range: float = 0.3
     max_range: float = 8.0
     range_noise: float = 0.0015
