@@ -12,10 +12,8 @@ from agents.survey import SurveyConfig
 from detector.cli import CommandParser
 from detector.parallel import add_ray_arguments, from_args
 from inspect_env.env.config import InspectStationConfig
+from inspect_env.env.detectors import DETECTOR_CHOICES
 from inspect_env.lidar import LidarConfig
-
-DETECTORS = "pointnet, raster, oracle, nominal or a checkpoint path"
-"""The ``--detector`` values of the agents' commands."""
 
 
 def _sites(text: str) -> int | tuple[int, int]:
@@ -62,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     sv.add_argument("--station", default=s.station, help="shipped name, JSON path or 'random'")
     sv.add_argument("--seed", type=int, default=s.seed, help="reset seed: the damage draw")
     sv.add_argument("--out", default=s.out, help="output folder")
-    sv.add_argument("--detector", default=s.detector, help=DETECTORS)
+    sv.add_argument("--detector", default=s.detector, help=DETECTOR_CHOICES)
     sv.add_argument("--tier", default=s.damage_tier, help="damage tier: easy, medium or hard")
     sv.add_argument(
         "--sites", type=_sites, default=_sites_text(s.damage_sites), help="damage sites: N or LO-HI"
@@ -147,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         "for tuning), or an env station",
     )
     env = InspectStationConfig
-    ev.add_argument("--detector", default=env.detector, help=DETECTORS)
+    ev.add_argument("--detector", default=env.detector, help=DETECTOR_CHOICES)
     ev.add_argument("--tier", default=env.damage_tier, help="damage tier: easy, medium or hard")
     ev.add_argument(
         "--sites",
@@ -295,7 +293,7 @@ def _training_arguments(parser: argparse.ArgumentParser, n_envs: int) -> None:
     parser.add_argument(
         "--station", default=t.station, help="shipped name, JSON or 'random' (procedural)"
     )
-    parser.add_argument("--detector", default=t.detector, help=DETECTORS)
+    parser.add_argument("--detector", default=t.detector, help=DETECTOR_CHOICES)
     parser.add_argument("--arch", default=t.arch, help="viewpoint (shared scorer) or mlp")
     parser.add_argument(
         "--eval-freq", type=int, default=t.eval_freq, help="env steps between evaluations"

@@ -14,9 +14,7 @@ from detector.parallel import add_ray_arguments, from_args
 from inspect_env.baselines import BaselineConfig
 from inspect_env.captures import CaptureConfig
 from inspect_env.env.config import InspectStationConfig
-
-DETECTORS = "pointnet, raster, oracle, nominal or a checkpoint path"
-"""The ``--detector`` values of the env's commands."""
+from inspect_env.env.detectors import DETECTOR_CHOICES
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     soak = sub.add_parser("soak", help="resident memory over a long run of the env")
     soak.add_argument("--steps", type=int, default=10_000, help="env steps in all")
     soak.add_argument("--warmup", type=int, default=500, help="steps before the first figure")
-    soak.add_argument("--detector", default="oracle", help=DETECTORS)
+    soak.add_argument("--detector", default="oracle", help=DETECTOR_CHOICES)
 
     bench_env = sub.add_parser("bench-env", help="print InspectStation-v1 benchmark figures")
     bench_env.add_argument("--steps", type=int, default=2000, help="steps per timing")
@@ -44,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     record = sub.add_parser("record", help="run an InspectStation-v1 episode and record it")
     record.add_argument("--out", default="runs/episodes", help="folder for episode-NNNN.npz")
     record.add_argument("--seed", type=int, default=0, help="reset seed")
-    record.add_argument("--detector", default="oracle", help=DETECTORS)
+    record.add_argument("--detector", default="oracle", help=DETECTOR_CHOICES)
     env = InspectStationConfig
     record.add_argument(
         "--station", default=env.station, help="shipped name, JSON path or 'random'"

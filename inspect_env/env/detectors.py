@@ -49,6 +49,9 @@ from inspect_env.station import Station
 DETECTOR_NAMES = ("pointnet", "raster", "oracle", "nominal")
 """Detector names the config accepts (besides a checkpoint path or a detector object)."""
 
+DETECTOR_CHOICES = f"{', '.join(DETECTOR_NAMES)} or a checkpoint path"
+"""What a command line's ``--detector`` takes (its help)."""
+
 MIN_DETECTOR_POINTS = MIN_POINTS
 """The learned detector cannot score clouds with fewer points (``detector.constants``)."""
 
