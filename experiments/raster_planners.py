@@ -1,9 +1,10 @@
 """``infogain`` with a detector-tuned setting pinned, as entry points for ``--policies``.
 
-``infogain`` takes the relook weight tuned for the env's detector (0 with a raster scorer, 4
-otherwise: ``agents.policies.infogain.default_relook_weight``) and its resolution stand-off
-(8 m with the oracle, 4.5 m otherwise: ``default_resolve_standoff``); these pin one, so that
-rows measured at either value can be rerun with any detector (``assets/detector/raster.md``,
+``infogain`` takes the settings tuned for the env's detector
+(``agents.policies.infogain.tuned_settings``): among them the relook weight (0 with a raster
+scorer, 1 with the nominal detector, 4 otherwise) and the resolution stand-off (8 m with the
+oracle, 3.5 m with the nominal detector, 4.5 m otherwise). These pin one, so that rows
+measured at either value can be rerun with any detector (``assets/detector/raster.md``,
 ``docs/results.md``)::
 
     python -m agents evaluate --policies experiments.raster_planners:infogain_relook4 \\

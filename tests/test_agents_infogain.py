@@ -199,46 +199,44 @@ def test_the_standoff_variant_has_the_earlier_settings_and_takes_overrides():
     assert make_policy("infogain").resolution == "density"
 
 
-def test_the_relook_weight_defaults_to_the_one_tuned_for_the_detector(env):
+def test_unset_settings_take_the_ones_tuned_for_the_detector(env):
+    """None (the default) for a tuned setting means the env's detector's value at reset:
+    the raster scorer's relook weight, the oracle's stand-off, the nominal detector's
+    ``infogain-standoff`` settings, :data:`DEFAULTS` for the rest; a value asked for stays."""
     from types import SimpleNamespace
 
     from agents.policies.infogain import (
+        DEFAULTS,
         RASTER_RELOOK_WEIGHT,
-        RELOOK_WEIGHT,
+        STANDOFF_SETTINGS,
+        TUNED,
         default_relook_weight,
+        default_resolve_standoff,
+        tuned_settings,
     )
     from detector.raster import RasterDetector, RasterNet
     from inspect_env.env.detectors import RasterSegmentDetector
 
+    def of(detector):
+        return SimpleNamespace(unwrapped=SimpleNamespace(detector=detector))
+
     raster = RasterSegmentDetector(RasterDetector(RasterNet(4, separable=True), 0.5))
-    raster_env = SimpleNamespace(unwrapped=SimpleNamespace(detector=raster))
-    assert default_relook_weight(raster_env) == RASTER_RELOOK_WEIGHT == 0.0
-    assert default_relook_weight(env) == RELOOK_WEIGHT == 4.0  # the nominal detector
-    policy, asked = InfoGainPolicy(), InfoGainPolicy(relook_weight=1.5)
+    oracle_env = gym.make("InspectStation-v1", detector="oracle", scan_budget=6)
+    assert tuned_settings(of(object())) == DEFAULTS  # detector.pt, your own
+    assert tuned_settings(of(raster)) == {**DEFAULTS, "relook_weight": RASTER_RELOOK_WEIGHT}
+    assert tuned_settings(oracle_env) == {**DEFAULTS, "resolve_standoff": 8.0}
+    assert tuned_settings(env) == STANDOFF_SETTINGS  # the nominal detector
+    assert default_relook_weight(of(raster)) == 0.0 and default_resolve_standoff(oracle_env) == 8.0
+
+    policy, asked = InfoGainPolicy(), InfoGainPolicy(resolve_standoff=6.0, relook_weight=1.5)
+    assert {k: getattr(policy, k) for k in TUNED} == DEFAULTS  # before any reset
     for p in (policy, asked):
         p.reset(env, seed=0)
-    assert policy.relook_setting is None and policy.relook_weight == RELOOK_WEIGHT
-    assert asked.relook_weight == 1.5
-
-
-def test_the_resolution_standoff_defaults_to_the_one_tuned_for_the_detector(env):
-    from agents.policies.infogain import (
-        ORACLE_RESOLVE_STANDOFF,
-        RESOLVE_STANDOFF,
-        default_resolve_standoff,
-    )
-
-    oracle_env = gym.make("InspectStation-v1", detector="oracle", scan_budget=6)
-    assert default_resolve_standoff(oracle_env) == ORACLE_RESOLVE_STANDOFF == 8.0
-    assert default_resolve_standoff(env) == RESOLVE_STANDOFF == 4.5  # the nominal detector
-    policy, asked = InfoGainPolicy(), InfoGainPolicy(resolve_standoff=6.0)
+    assert {k: getattr(policy, k) for k in TUNED} == STANDOFF_SETTINGS
+    assert (asked.resolve_standoff, asked.relook_weight, asked.resolution) == (6.0, 1.5, "standoff")
     policy.reset(oracle_env, seed=0)
-    asked.reset(oracle_env, seed=0)
-    assert policy.standoff_setting is None and policy.resolve_standoff == 8.0
-    assert asked.resolve_standoff == 6.0
+    assert {k: getattr(policy, k) for k in TUNED} == {**DEFAULTS, "resolve_standoff": 8.0}
     far = policy.view_resolution()  # the views' table follows the stand-off planned with
-    policy.resolve_standoff = RESOLVE_STANDOFF
+    policy.resolve_standoff = DEFAULTS["resolve_standoff"]
     assert (far >= policy.view_resolution()).all() and (far > policy.view_resolution()).any()
-    policy.reset(env, seed=0)
-    assert policy.resolve_standoff == RESOLVE_STANDOFF
     oracle_env.close()

@@ -265,6 +265,6 @@ def test_the_pinned_planner_entry_points_pin_infogains_detector_tuned_settings()
     assert isinstance(policy, InfoGainPolicy) and policy.name == "infogain-relook0"
     assert policy.relook_weight == 0.0 and policy.travel_scale == 15.0
     pinned = make_policy("experiments.raster_planners:infogain_relook4")
-    assert pinned.name == "infogain-relook4" and pinned.relook_setting == 4.0
+    assert pinned.name == "infogain-relook4" and pinned.settings_asked["relook_weight"] == 4.0
     near = make_policy("experiments.raster_planners:infogain_resolve45")
-    assert near.name == "infogain-resolve4.5" and near.standoff_setting == 4.5
+    assert near.name == "infogain-resolve4.5" and near.settings_asked["resolve_standoff"] == 4.5

@@ -38,15 +38,18 @@ twenty of ``validation-wide``: an episode is bounded by its scans, not by the ar
 a short travel scale (15 s) kept the planner near the arm, leaving surface that a single far
 view would have shown unseen (0.43 of the sites at 10 scans against 0.32, 0.55 at 20 against
 0.53, with 2.7x the arm travel; travel now mostly breaks ties between similar views). With
-the nominal CAD detector second looks find little and these defaults do worse: use
-``infogain-standoff`` (:class:`InfoGainStandoffPolicy`, the earlier settings) for it. With
+the nominal CAD detector second looks find little and these defaults do worse, so with it
+``infogain`` plans with ``infogain-standoff``'s settings (:data:`STANDOFF_SETTINGS`: greedy's
+resolution model at 3.5 m, a relook weight of 1, a travel scale of 15 s; chosen on
+``validation-wide``, ``docs/results.md``). With
 the raster scorer (``detector="raster"``, or any raster checkpoint) the relook weight is 0 by
 default (:data:`RASTER_RELOOK_WEIGHT`): its map holds more unreported candidates, and
 looking again at them took scans from exploration (chosen on ``validation-wide``,
 ``assets/detector/raster.md``). With the oracle, which reports a site from its first returns,
 the resolution stand-off is 8 m by default (:data:`ORACLE_RESOLVE_STANDOFF`): far views
 resolve enough for it, and covering more surface finds more (chosen on ``validation-wide``,
-``docs/results.md``).
+``docs/results.md``). Those four settings (:data:`TUNED`), where left None, take the
+values tuned for the env's detector at :meth:`InfoGainPolicy.reset` (:func:`tuned_settings`).
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ from agents.policies.base import Geometry, Observation
 from agents.policies.scripted import GreedyPolicy
 from agents.policies.sparse_gain import SparseRows, explore_gains
 from detector.validation import check_choice, check_int, check_real
-from inspect_env.env.detectors import OracleDetector, RasterSegmentDetector
+from inspect_env.env.detectors import NominalDetector, OracleDetector, RasterSegmentDetector
 
 RESOLUTIONS = ("standoff", "density")
 """Resolution models of :class:`InfoGainPolicy` (its ``resolution``)."""
@@ -73,18 +76,18 @@ class InfoGainPolicy(GreedyPolicy):
 
     Parameters
     ----------
-    travel_scale, power
+    travel_scale, resolve_standoff
+        As for :class:`~agents.policies.scripted.GreedyPolicy`. None: the value tuned for the
+        env's detector, set at :meth:`reset` (:func:`tuned_settings`).
+    power
         As for :class:`~agents.policies.scripted.GreedyPolicy`.
-    resolve_standoff
-        As for :class:`~agents.policies.scripted.GreedyPolicy`. None: the stand-off tuned for
-        the env's detector, set at :meth:`reset` (:func:`default_resolve_standoff`).
     site_density
         Prior chance that a surface sample lies on a site, weighting exploration against
         looking again (a station of ~4,000 samples with 1-4 sites of ~30 samples each: ~0.02).
     relook_weight
         Weight of looking again at candidates (1: a candidate's value is its chance of being
         found, in the same units as exploration's expected sites). None: the weight tuned for
-        the env's detector, set at :meth:`reset` (:func:`default_relook_weight`).
+        the env's detector, set at :meth:`reset` (:func:`tuned_settings`).
     candidate_radius
         Surface samples within this distance (m) of a candidate's centre, or its extent if
         larger, are the surface a second look must see.
@@ -93,7 +96,8 @@ class InfoGainPolicy(GreedyPolicy):
     resolution
         How a view resolves the surface (module docstring): ``"density"``, per surface sample
         from its range and incidence, added up over views; ``"standoff"``, greedy's model (the
-        view's stand-off for everything it sees, the best view counting).
+        view's stand-off for everything it sees, the best view counting). None: the model
+        tuned for the env's detector, set at :meth:`reset`.
     detection_power
         ``"density"`` only: a sample at resolution ``x`` counts ``x ** detection_power``
         towards exploration (1: linear; above 1, a view that brings a sample near a head-on
@@ -108,7 +112,7 @@ class InfoGainPolicy(GreedyPolicy):
 
     def __init__(
         self,
-        travel_scale: float = 1000.0,
+        travel_scale: float | None = None,
         resolve_standoff: float | None = None,
         power: float = 2.0,
         site_density: float = 0.02,
@@ -118,11 +122,18 @@ class InfoGainPolicy(GreedyPolicy):
         lookahead: int = 2,
         beam: int = 8,
         discount: float = 0.9,
-        resolution: str = "density",
+        resolution: str | None = None,
         detection_power: float = 1.0,
     ) -> None:
-        standoff = RESOLVE_STANDOFF if resolve_standoff is None else resolve_standoff
-        super().__init__(travel_scale, standoff, power)
+        self.settings_asked = {
+            "travel_scale": travel_scale,
+            "resolve_standoff": resolve_standoff,
+            "relook_weight": relook_weight,
+            "resolution": resolution,
+        }
+        """The :data:`TUNED` settings as asked for (None: the detector's, at :meth:`reset`)."""
+        planned = {**DEFAULTS, **{k: v for k, v in self.settings_asked.items() if v is not None}}
+        super().__init__(planned["travel_scale"], planned["resolve_standoff"], power)
         owner = "InfoGainPolicy"
         check_real(owner, "site_density", site_density, positive=True)
         if relook_weight is not None:
@@ -133,17 +144,12 @@ class InfoGainPolicy(GreedyPolicy):
             raise ValueError(f"{owner}.lookahead is {lookahead!r}; allowed: 1, 2")
         check_int(owner, "beam", beam, 1)
         check_real(owner, "discount", discount)
-        check_choice(owner, "resolution", resolution, RESOLUTIONS)
+        check_choice(owner, "resolution", planned["resolution"], RESOLUTIONS)
         check_real(owner, "detection_power", detection_power, positive=True)
         self.detection_power = float(detection_power)
-        self.resolution = resolution
+        self.resolution = planned["resolution"]
         self.site_density = site_density
-        self.relook_setting = relook_weight
-        """The weight asked for (None: the detector's, :func:`default_relook_weight`)."""
-        self.relook_weight = RELOOK_WEIGHT if relook_weight is None else float(relook_weight)
-        """The weight planned with (the detector's from :meth:`reset` where not asked for)."""
-        self.standoff_setting = resolve_standoff
-        """The stand-off asked for (None: the detector's, :func:`default_resolve_standoff`)."""
+        self.relook_weight = float(planned["relook_weight"])
         self.candidate_radius = candidate_radius
         self.n_candidates = candidates
         self.lookahead = lookahead
@@ -159,10 +165,9 @@ class InfoGainPolicy(GreedyPolicy):
     ) -> None:
         super().reset(env, seed, geometry)
         self._env = env.unwrapped
-        if self.relook_setting is None:
-            self.relook_weight = default_relook_weight(env)
-        if self.standoff_setting is None:
-            self.resolve_standoff = default_resolve_standoff(env)
+        tuned = tuned_settings(env)
+        for name, asked in self.settings_asked.items():
+            setattr(self, name, tuned[name] if asked is None else asked)
         g = self._geom
         self._trees = {}
         for c in range(len(g.component_names)):
@@ -300,15 +305,8 @@ RASTER_RELOOK_WEIGHT = 0.0
 (recall 0.66 against 0.54 at 20 scans, 0.47 against 0.36 at 10, seeds 0 and 1 pooled)."""
 
 
-def default_relook_weight(env: gym.Env) -> float:
-    """The relook weight tuned for ``env``'s detector: :data:`RASTER_RELOOK_WEIGHT` for a
-    raster scorer, else :data:`RELOOK_WEIGHT`."""
-    raster = isinstance(_detector(env), RasterSegmentDetector)
-    return RASTER_RELOOK_WEIGHT if raster else RELOOK_WEIGHT
-
-
 RESOLVE_STANDOFF = 4.5
-"""``resolve_standoff`` (m) with the learned detectors and the nominal one."""
+"""``resolve_standoff`` (m) with the learned detectors."""
 
 ORACLE_RESOLVE_STANDOFF = 8.0
 """``resolve_standoff`` (m) with the oracle, which reports a site from its first returns: of
@@ -316,17 +314,53 @@ ORACLE_RESOLVE_STANDOFF = 8.0
 against 0.940 at 4.5 m, 0.865 of the sites at 10 scans against 0.778, seeds 0 and 1 pooled;
 ``docs/results.md``)."""
 
+STANDOFF_SETTINGS: dict[str, Any] = {
+    "travel_scale": 15.0,
+    "resolution": "standoff",
+    "resolve_standoff": 3.5,
+    "relook_weight": 1.0,
+}
+"""``infogain``'s settings before the density model (greedy's resolution model); its settings
+with the nominal CAD detector: on ``validation-wide`` they found 0.73 of the findable sites
+at 20 scans against 0.63 for the density model's, 0.50 of the sites at 10 scans against
+0.44 (seeds 0 and 1 pooled; ``docs/results.md``)."""
+
+DEFAULTS: dict[str, Any] = {
+    "travel_scale": 1000.0,
+    "resolve_standoff": RESOLVE_STANDOFF,
+    "relook_weight": RELOOK_WEIGHT,
+    "resolution": "density",
+}
+"""The tuned settings with ``detector.pt`` and any detector without an entry of its own in
+:data:`DETECTOR_SETTINGS` (module docstring)."""
+
+TUNED = tuple(DEFAULTS)
+"""The settings that, left None, take the values tuned for the env's detector."""
+
+DETECTOR_SETTINGS: dict[type, dict[str, Any]] = {
+    RasterSegmentDetector: {"relook_weight": RASTER_RELOOK_WEIGHT},
+    OracleDetector: {"resolve_standoff": ORACLE_RESOLVE_STANDOFF},
+    NominalDetector: STANDOFF_SETTINGS,
+}
+"""Where a detector's tuned settings differ from :data:`DEFAULTS`, by its env adapter's type."""
+
+
+def tuned_settings(env: gym.Env) -> dict[str, Any]:
+    """The :data:`TUNED` settings for ``env``'s detector: :data:`DEFAULTS` with its entry of
+    :data:`DETECTOR_SETTINGS`."""
+    detector = getattr(env.unwrapped, "detector", None)
+    own = next((v for kind, v in DETECTOR_SETTINGS.items() if isinstance(detector, kind)), {})
+    return {**DEFAULTS, **own}
+
+
+def default_relook_weight(env: gym.Env) -> float:
+    """The relook weight tuned for ``env``'s detector (:func:`tuned_settings`)."""
+    return float(tuned_settings(env)["relook_weight"])
+
 
 def default_resolve_standoff(env: gym.Env) -> float:
-    """The resolution stand-off tuned for ``env``'s detector: :data:`ORACLE_RESOLVE_STANDOFF`
-    for the oracle, else :data:`RESOLVE_STANDOFF`."""
-    oracle = isinstance(_detector(env), OracleDetector)
-    return ORACLE_RESOLVE_STANDOFF if oracle else RESOLVE_STANDOFF
-
-
-def _detector(env: gym.Env) -> Any:
-    """The env's segment detector (None where it has none)."""
-    return getattr(env.unwrapped, "detector", None)
+    """The resolution stand-off tuned for ``env``'s detector (:func:`tuned_settings`)."""
+    return float(tuned_settings(env)["resolve_standoff"])
 
 
 def default_settings() -> dict[str, Any]:
@@ -335,20 +369,11 @@ def default_settings() -> dict[str, Any]:
     return {p.name: p.default for p in parameters if p.default is not inspect.Parameter.empty}
 
 
-STANDOFF_SETTINGS: dict[str, Any] = {
-    "travel_scale": 15.0,
-    "resolution": "standoff",
-    "resolve_standoff": 3.5,
-    "relook_weight": 1.0,
-}
-"""``infogain``'s settings before the density model (greedy's resolution model)."""
-
-
 class InfoGainStandoffPolicy(InfoGainPolicy):
     """``infogain`` with greedy's resolution model and its earlier defaults
-    (:data:`STANDOFF_SETTINGS`): the reference for the density model, and the better choice
-    with the nominal CAD detector (module docstring). Other settings as for
-    :class:`InfoGainPolicy`."""
+    (:data:`STANDOFF_SETTINGS`), whatever the detector: the reference for the density model
+    (with the nominal CAD detector ``infogain`` plans with these settings too). Other settings
+    as for :class:`InfoGainPolicy`."""
 
     name = "infogain-standoff"
 
