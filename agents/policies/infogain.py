@@ -109,6 +109,9 @@ class InfoGainPolicy(GreedyPolicy):
     """
 
     name = "infogain"
+    resolution: str
+    relook_weight: float
+    """Planned with, as the other :data:`TUNED` settings (:meth:`_plan_with`)."""
 
     def __init__(
         self,
@@ -132,7 +135,7 @@ class InfoGainPolicy(GreedyPolicy):
             "resolution": resolution,
         }
         """The :data:`TUNED` settings as asked for (None: the detector's, at :meth:`reset`)."""
-        planned = {**DEFAULTS, **{k: v for k, v in self.settings_asked.items() if v is not None}}
+        planned = self._plan_with(DEFAULTS)
         super().__init__(planned["travel_scale"], planned["resolve_standoff"], power)
         owner = "InfoGainPolicy"
         check_real(owner, "site_density", site_density, positive=True)
@@ -147,9 +150,7 @@ class InfoGainPolicy(GreedyPolicy):
         check_choice(owner, "resolution", planned["resolution"], RESOLUTIONS)
         check_real(owner, "detection_power", detection_power, positive=True)
         self.detection_power = float(detection_power)
-        self.resolution = planned["resolution"]
         self.site_density = site_density
-        self.relook_weight = float(planned["relook_weight"])
         self.candidate_radius = candidate_radius
         self.n_candidates = candidates
         self.lookahead = lookahead
@@ -160,14 +161,19 @@ class InfoGainPolicy(GreedyPolicy):
         self._views = np.zeros((0, 0))
         self._sparse_views = SparseRows.of(self._views)
 
+    def _plan_with(self, tuned: dict[str, Any]) -> dict[str, Any]:
+        """Set the :data:`TUNED` settings to those asked for, else ``tuned``'s; returns them."""
+        planned = {**tuned, **{k: v for k, v in self.settings_asked.items() if v is not None}}
+        for name, value in planned.items():
+            setattr(self, name, value)
+        return planned
+
     def reset(
         self, env: gym.Env, seed: int | None = None, geometry: Geometry | None = None
     ) -> None:
         super().reset(env, seed, geometry)
         self._env = env.unwrapped
-        tuned = tuned_settings(env)
-        for name, asked in self.settings_asked.items():
-            setattr(self, name, tuned[name] if asked is None else asked)
+        self._plan_with(tuned_settings(env))
         g = self._geom
         self._trees = {}
         for c in range(len(g.component_names)):
