@@ -24,13 +24,19 @@ from torch.nn import functional as F
 
 from detector.compiled import jit
 from detector.platt import LogitScaling
-from detector.raster_features import N_FEATURES, RESIDUAL_UNIT, Raster, SegmentCrop
-from detector.scan_io import check_cloud
+from detector.raster_features import N_FEATURES, RESIDUAL_UNIT, Raster, SegmentCrop, index_array
+from detector.scan_io import validate_cloud
 
 CANVAS_PIXELS = 1 << 16
 """Most pixels of boxes :meth:`RasterDetector.score_batch` packs on one canvas (a scan's
 segments together are at most the raster and its margin, about 20,000; a segment larger than
 this has a canvas of its own)."""
+
+CANVAS_QUANTUM = 16
+"""A canvas's height and width are rounded up to a multiple of this many pixels (empty): the
+CPU convolutions (oneDNN) build their kernels for each new input shape, about 0.8 ms a scan
+where every canvas is new (the scans of new stations), and rounding keeps the shapes few
+(at most 17 x 17 up to 272 pixels, each built once) for about 9 % more pixels."""
 
 
 def _canvas_groups(shapes: Sequence[tuple[int, int]]) -> list[list[int]]:
@@ -45,6 +51,10 @@ def _canvas_groups(shapes: Sequence[tuple[int, int]]) -> list[list[int]]:
         groups[-1].append(k)
         area += h * w
     return groups
+
+
+def _round_up(n: int, quantum: int) -> int:
+    return -(-n // quantum) * quantum
 
 
 def pack_boxes(
@@ -270,7 +280,8 @@ class RasterDetector:
         # left only, and the canvas gets one more at its bottom and right
         cells = [(h - radius, w - radius) for h, w in (crop.shape for crop in crops)]
         (height, width), corners = pack_boxes(cells)
-        canvas = np.zeros((height + radius, width + radius, N_FEATURES), np.float32)
+        height, width = (_round_up(n + radius, CANVAS_QUANTUM) for n in (height, width))
+        canvas = np.zeros((height, width, N_FEATURES), np.float32)
         canvas = canvas.transpose(2, 0, 1)
         for crop, (row, col) in zip(crops, corners, strict=True):
             h, w = crop.shape
@@ -288,10 +299,10 @@ class RasterDetector:
         self, points: np.ndarray, pixels: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]:
         """A segment's points (checked) and pixels (from their directions where None)."""
-        cloud = check_cloud(points)
+        cloud = validate_cloud(points)
         if pixels is None:
             pixels = self.raster.pixels(cloud)
-        pixels = np.asarray(pixels, np.int64)
+        pixels = index_array(pixels)
         if pixels.shape != (len(cloud),):
             raise ValueError(f"pixels must be ({len(cloud)},), got {pixels.shape}")
         return cloud, pixels

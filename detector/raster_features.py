@@ -81,12 +81,19 @@ def segment_image(
     return image, mask, corner
 
 
+def index_array(values: np.ndarray) -> np.ndarray:
+    """``values`` as an int32 or int64 array (the kernels read either; other dtypes are
+    converted to int64)."""
+    values = np.asarray(values)
+    return values if values.dtype in (np.int32, np.int64) else values.astype(np.int64)
+
+
 def _segment_crop(
     ranges: np.ndarray, pixels: np.ndarray, raster: Raster
 ) -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[np.ndarray, np.ndarray]]:
     """:func:`segment_image` and where each return lies in the crop (``(rows, cols)``), from
     two compiled passes over the returns; pixels outside the raster are a ``ValueError``."""
-    pixels, ranges = np.asarray(pixels, np.int64), np.asarray(ranges, np.float64)
+    pixels, ranges = index_array(pixels), np.asarray(ranges, np.float64)
     if pixels.ndim != 1 or len(pixels) == 0 or ranges.shape != pixels.shape:
         raise ValueError(
             f"a segment needs one range per pixel, at least one: got ranges {ranges.shape} "

@@ -140,6 +140,12 @@ def check_cloud(points: np.ndarray, where: str = "cloud") -> np.ndarray:
     Checks, in order: a floating-point dtype, shape ``(N, 3)``, at least
     :data:`~detector.scoring.MIN_POINTS` points, every coordinate finite.
     """
+    return validate_cloud(points, where).astype(np.float64)
+
+
+def validate_cloud(points: np.ndarray, where: str = "cloud") -> np.ndarray:
+    """:func:`check_cloud`'s checks, ``points`` returned as an array of its own dtype (no
+    copy)."""
     points = np.asarray(points)
     if not np.issubdtype(points.dtype, np.floating):
         raise ValueError(
@@ -159,7 +165,7 @@ def check_cloud(points: np.ndarray, where: str = "cloud") -> np.ndarray:
             f"coordinates (first: point {first}, {points[first].tolist()}); remove them first "
             "(python -m detector score --drop-nonfinite does)"
         )
-    return points.astype(np.float64)
+    return points
 
 
 def probability_colours(probability: np.ndarray) -> np.ndarray:

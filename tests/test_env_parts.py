@@ -215,7 +215,8 @@ def test_bench_env_runs_every_row_and_skips_the_learned_ones_not_asked_for():
     lines = list(run(steps=4, resets=1, random_resets=0, learned=("raster",)))
     text = "\n".join(lines)
     for row in ("oracle detector, viewpoint mode", "nominal detector", "joint mode",
-                "raster scorer, viewpoint mode, detector_threads=2", "per scan (raster)",
+                "raster scorer, viewpoint mode, detector_threads=2",
+                "raster scorer, new stations, viewpoint mode", "per scan (raster)",
                 "reset,", "build_station", "rgb_array", "Pusher-v5"):  # fmt: skip
         assert row in text, row
     assert "shipped detector" not in text

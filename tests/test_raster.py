@@ -12,6 +12,7 @@ import pytest
 import torch
 
 import detector
+import detector.raster as raster_module
 from detector.__main__ import main
 from detector.checkpoint import (
     CheckpointError,
@@ -28,10 +29,12 @@ from detector.raster_features import (
     RESIDUAL_UNIT,
     Raster,
     _ranges,
+    index_array,
     raster_features,
     segment_features,
     segment_image,
 )
+from detector.scan_io import check_cloud, validate_cloud
 from detector.scoring import Detector, DetectorNet
 from detector.train_raster import RasterTrainConfig, train_raster
 from inspect_env.captures import CaptureConfig, capture
@@ -190,6 +193,32 @@ def test_a_batch_scores_each_segment_as_it_scores_alone(tiny_raster, monkeypatch
         tiny_raster.score_batch([segments[0][0], segments[1][0]], [segments[0][1]])
 
 
+def test_canvases_reach_the_network_in_few_shapes(tiny_raster, monkeypatch):
+    """Every canvas is rounded up to CANVAS_QUANTUM pixels, the rounding empty: the scores
+    are those of the exact canvas (to float32 rounding)."""
+    points, index = plane_scan()
+    row, col = index // 128, index % 128
+    segments = []
+    for r0, r1, c0, c1 in ((10, 37, 10, 61), (50, 93, 20, 29)):
+        keep = (row >= r0) & (row < r1) & (col >= c0) & (col < c1)
+        segments.append((points[keep], index[keep]))
+    net = tiny_raster._scoring_net
+    shapes: list[tuple[int, int]] = []
+    inner_logits = net.inner_logits
+    monkeypatch.setattr(
+        net, "inner_logits", lambda x: shapes.append(tuple(x.shape[2:])) or inner_logits(x)
+    )
+    rounded = tiny_raster.score_batch([p for p, _ in segments], [i for _, i in segments])
+    quantum = raster_module.CANVAS_QUANTUM
+    monkeypatch.setattr("detector.raster.CANVAS_QUANTUM", 1)
+    exact = tiny_raster.score_batch([p for p, _ in segments], [i for _, i in segments])
+    assert quantum == 16 and shapes[0] != shapes[1]
+    assert tuple(shapes[0]) == tuple(-(-n // quantum) * quantum for n in shapes[1])
+    for a, b in zip(rounded, exact, strict=True):
+        np.testing.assert_allclose(a.point_scores, b.point_scores, atol=1e-6)
+        assert a.score == pytest.approx(b.score, abs=1e-6)
+
+
 def test_segment_score_is_the_mean_of_the_largest_logits():
     rng = np.random.default_rng(0)
     logits = rng.normal(size=500)
@@ -340,6 +369,26 @@ def test_ranges_are_numpys_norms_to_the_bit_and_points_must_be_n_by_3():
         assert np.array_equal(_ranges(cloud), norms)
     with pytest.raises(ValueError, match=r"points must be \(N, 3\), got \(4, 2\)"):
         segment_features(np.ones((4, 2)), np.arange(4), Raster())
+
+
+def test_a_scans_float32_points_and_int32_pixels_score_as_float64_and_int64(tiny_raster):
+    """The scorer reads a scan's arrays as they come (no copies): the same bits as from
+    float64 points and int64 pixels; other pixel dtypes are converted, bad clouds named."""
+    points, index = plane_scan()
+    points = points.astype(np.float32)  # as a scan holds them
+    wide = tiny_raster.score(points.astype(np.float64), index.astype(np.int64))
+    for cloud, pixels in ((points, index.astype(np.int32)), (points, index.astype(np.uint16))):
+        narrow = tiny_raster.score(cloud, pixels)
+        assert narrow.score == wide.score
+        np.testing.assert_array_equal(narrow.point_scores, wide.point_scores)
+        np.testing.assert_array_equal(narrow.point_depths, wide.point_depths)
+    assert index_array(index.astype(np.int32)).dtype == np.int32
+    assert index_array(np.array([1.0, 2.0])).dtype == np.int64
+    assert validate_cloud(points) is points and check_cloud(points).dtype == np.float64
+    bad = points.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="1 of .* points have NaN or infinite coordinates"):
+        tiny_raster.score(bad, index)
 
 
 def test_a_checkpoint_without_the_separable_field_loads_full_convolutions(tmp_path):

@@ -5,8 +5,9 @@ episodes of the default budget (20 scans; resets are timed apart, the evidence m
 empty at each): steps/s with the shipped detector (when ``assets/detector/detector.pt``
 exists; on 1 and 2 threads, with the previous resample gate, with every chunk given all four
 resamples instead of the gated ones, and with one resample a chunk), the raster scorer (when
-``assets/detector/raster.pt`` exists), the oracle and the nominal-model detector, in
-viewpoint mode (moves between viewpoints already checked, see below) and joint mode; reset
+``assets/detector/raster.pt`` exists; also on new stations, where every scan is new), the
+oracle and the nominal-model detector, in viewpoint mode (moves between viewpoints already
+checked, see below) and joint mode; reset
 time on the fixed layout with new damage, and with ``station="random"``; rgb_array frames/s;
 and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm) steps/s on the same machine as the
 reference.
@@ -162,7 +163,9 @@ def _shipped_detector_rows(steps: int) -> Iterator[str]:
 
 
 def _raster_rows(steps: int) -> Iterator[str]:
-    """The raster scorer's rows on 1 and 2 threads, then the map alone with its evidence."""
+    """The raster scorer's rows on 1 and 2 threads, on new stations (a random layout each
+    episode, its library built in a temporary cache, resets excluded: every scan is new, as in
+    a survey of unseen stations), then the map alone with its evidence."""
     for threads in (1, 2):
         try:
             raster = InspectStationEnv(detector="raster", detector_threads=threads)
@@ -170,6 +173,11 @@ def _raster_rows(steps: int) -> Iterator[str]:
             yield "steps/s, raster scorer: not measured (assets/detector/raster.pt missing)"
             return
         yield _scoring_row("raster scorer", raster, {"detector_threads": threads}, steps)
+    with tempfile.TemporaryDirectory() as cache, _cache_at(cache):
+        new_stations = InspectStationEnv(detector="raster", station="random")
+        yield _scoring_row(
+            "raster scorer, new stations", new_stations, {"detector_threads": 1}, steps
+        )
     yield _map_cost(raster, min(steps, 200))
 
 

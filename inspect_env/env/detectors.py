@@ -269,28 +269,28 @@ class LearnedSegmentDetector:
         self.peak_evidence = None if peak is None else float(peak)
 
     def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
-        points = np.asarray(result.point_scores, dtype=np.float64).ravel()
+        given = np.asarray(result.point_scores).ravel()
+        points = given.astype(np.float64)
         if len(points) != n:
             raise ValueError(
                 f"detector {self.name!r} gave {len(points)} point scores for a cloud of {n} points"
             )
-        if not np.all(np.isfinite(points)) or not np.isfinite(float(result.score)):
+        low, high = points.min(initial=0.0), points.max(initial=0.0)  # NaN if any is NaN
+        if not (np.isfinite(low) and np.isfinite(high) and np.isfinite(float(result.score))):
             raise ValueError(f"detector {self.name!r} gave NaN or infinite scores")
-        if points.min(initial=0.0) < 0.0 or points.max(initial=0.0) > 1.0:
+        if low < 0.0 or high > 1.0:
             raise ValueError(
                 f"detector {self.name!r} gave point scores outside [0, 1]; point_scores must be "
                 "probabilities of damage"
             )
+        log_odds = logit(points, POINT_LOG_ODDS_LIMIT)
+        log_odds -= self.log_odds_offset
         depths = getattr(result, "point_depths", None)
         return SegmentScore(
             float(result.score),
             is_damaged,
-            points.astype(np.float32),
-            np.clip(
-                logit(points, POINT_LOG_ODDS_LIMIT) - self.log_odds_offset,
-                -POINT_LOG_ODDS_LIMIT,
-                POINT_LOG_ODDS_LIMIT,
-            ),
+            given.astype(np.float32, copy=given.dtype != np.float32),
+            np.clip(log_odds, -POINT_LOG_ODDS_LIMIT, POINT_LOG_ODDS_LIMIT, out=log_odds),
             None if depths is None else np.asarray(depths, np.float32).reshape(n),
         )
 

@@ -591,4 +591,6 @@ def _sigmoid(x: float) -> float:
 def logit(p: np.ndarray, limit: float) -> np.ndarray:
     """Log-odds of probabilities ``p``, kept within ``[-limit, limit]``."""
     q = np.clip(np.asarray(p, np.float64), 1e-12, 1.0 - 1e-12)
-    return np.clip(np.log(q) - np.log1p(-q), -limit, limit)
+    odds = np.log(q)
+    odds -= np.log1p(np.negative(q, out=q), out=q)
+    return np.clip(odds, -limit, limit, out=odds)
