@@ -7,10 +7,9 @@ exists; on 1 and 2 threads, with the previous resample gate, with every chunk gi
 resamples instead of the gated ones, and with one resample a chunk), the raster scorer (when
 ``assets/detector/raster.pt`` exists; also on new stations, where every scan is new), the
 oracle and the nominal-model detector, in viewpoint mode (moves between viewpoints already
-checked, see below) and joint mode; reset
-time on the fixed layout with new damage, and with ``station="random"``; rgb_array frames/s;
-and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm) steps/s on the same machine as the
-reference.
+checked, see below) and joint mode; reset time on the fixed layout with new damage, and with
+``station="random"``; rgb_array frames/s; and Gymnasium's ``Pusher-v5`` (a 7-DoF MuJoCo arm)
+steps/s on the same machine as the reference.
 """
 
 from __future__ import annotations
