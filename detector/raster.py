@@ -165,6 +165,10 @@ class RasterScore:
     point_depths: np.ndarray
     """(N,) range residual against the smallest window's plane, metres (positive: farther
     than the surroundings, as a dent)."""
+    point_logits: np.ndarray
+    """(N,) float64 calibrated logit of each return's damage probability (``point_scores``
+    before the sigmoid and its float32 rounding): the log-odds the environment's evidence map
+    fuses."""
 
 
 @jit
@@ -310,9 +314,11 @@ class RasterDetector:
     def _verdict(self, point_logits: np.ndarray, depths: np.ndarray) -> RasterScore:
         """A segment's :class:`RasterScore` from its returns' logits and depths."""
         score = segment_score(point_logits)
+        calibrated = self.scaling(point_logits)
         return RasterScore(
             score=score,
             is_damaged=score > self.threshold,
-            point_scores=(1.0 / (1.0 + np.exp(-self.scaling(point_logits)))).astype(np.float32),
+            point_scores=(1.0 / (1.0 + np.exp(-calibrated))).astype(np.float32),
             point_depths=depths,
+            point_logits=calibrated,
         )

@@ -229,7 +229,10 @@ def test_registration_undoes_a_small_pose_error():
     assert scan_correction(moved, _map()) is None  # nothing to register to
 
 
-@pytest.mark.parametrize("kind,message", [("short", "point scores for a cloud"), ("nan", "NaN")])
+@pytest.mark.parametrize(
+    "kind,message",
+    [("short", "point scores for a cloud"), ("nan", "NaN"), ("nan-logits", "NaN point logits")],
+)
 def test_a_detector_with_bad_point_scores_is_named(station, site_views, kind, message):
     from inspect_env.env.detectors import split_segments
     from inspect_env.lidar import Lidar, LidarConfig
@@ -241,8 +244,17 @@ def test_a_detector_with_bad_point_scores_is_named(station, site_views, kind, me
         station.set_arm(station.kinematics.home)
     segments = [s for s in split_segments(scan) if len(s) >= 16]
     assert segments
-    fake = FakeDetector(short_by=1) if kind == "short" else FakeDetector(point_score=np.nan)
+    fake = {
+        "short": FakeDetector(short_by=1),
+        "nan": FakeDetector(point_score=np.nan),
+        "nan-logits": FakeDetector(point_logit=np.nan),
+    }[kind]
     detector = BatchDetector(fake, name="mine")
+    if kind == "nan":  # given logits are the map's log-odds, less the offset, kept in range
+        fake = FakeDetector(point_logit=25.0)
+        scores = BatchDetector(fake, name="mine").score_segments(station, scan, segments)
+        offset = detector.log_odds_offset
+        assert np.all(scores[0].point_log_odds == np.clip(10.0 - offset, -10.0, 10.0))
     with pytest.raises(ValueError, match=f"'mine'.*{message}"):
         detector.score_segments(station, scan, segments)
 

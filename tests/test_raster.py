@@ -38,7 +38,7 @@ from detector.scan_io import check_cloud, validate_cloud
 from detector.scoring import Detector, DetectorNet
 from detector.train_raster import RasterTrainConfig, train_raster
 from inspect_env.captures import CaptureConfig, capture
-from inspect_env.env.detectors import RasterSegmentDetector
+from inspect_env.env.detectors import RasterSegmentDetector, split_segments
 from inspect_env.lidar import LidarConfig
 from tests.test_detector import TINY
 
@@ -427,6 +427,19 @@ def test_the_env_scores_with_the_raster_scorer(tmp_path, tiny_raster):
         assert isinstance(u._detector, RasterSegmentDetector)
         _, _, _, _, info = env.step(env.action_space.sample())
         assert info["segments"] and len(u.last_point_log_odds) == len(u.last_scan.points_sensor)
+        # the map fuses the calibrated logits, not the logit of the float32 probabilities
+        segment = next(s for s in split_segments(u.last_scan) if len(s) >= 16)
+        scan = u.last_scan
+        result = u._detector.model.score(
+            scan.points_sensor[segment.index], scan.ray_index[segment.index]
+        )
+        (verdict,) = u._detector.score_segments(u.station, scan, [segment])
+        offset = u._detector.log_odds_offset
+        np.testing.assert_array_equal(
+            verdict.point_log_odds, np.clip(np.clip(result.point_logits, -10, 10) - offset, -10, 10)
+        )
+        probabilities = 1 / (1 + np.exp(-result.point_logits))
+        np.testing.assert_allclose(result.point_scores, probabilities, rtol=1e-6)
     finally:
         env.close()
     small = gym.make(

@@ -6,7 +6,8 @@ hit) and asks a :class:`SegmentDetector` to score them. Three kinds:
 * ``"pointnet"`` (default): the shipped learned detector, ``detector.load()``; a checkpoint
   path loads another; any object with the detector protocol's ``score_batch(clouds)`` (clouds
   of ``(N, 3)`` float32 points in the sensor frame -> objects with ``score``, ``is_damaged``,
-  ``point_scores``) is used as it is (:class:`BatchDetector`). Segments with fewer than 16
+  ``point_scores``, and optionally ``point_logits``, the log-odds behind the probabilities,
+  and ``point_depths``) is used as it is (:class:`BatchDetector`). Segments with fewer than 16
   returns are not scored.
 * ``"raster"`` (:class:`RasterSegmentDetector`): the shipped raster scorer,
   ``detector.load_raster()`` (:mod:`detector.raster`), which judges each return against its
@@ -250,8 +251,8 @@ class LearnedSegmentDetector:
     (``InspectStationConfig.detector_threads``), the evidence-map settings of its checkpoint's
     ``metadata`` (``map_log_odds_offset``, ``map_cell_threshold``, ``detection_evidence``,
     ``map_peak_evidence``; the ``LEARNED_*`` defaults for those it lacks), and its verdicts as
-    :class:`SegmentScore`: point probabilities checked, their logits less the offset as the
-    map's log-odds."""
+    :class:`SegmentScore`: point probabilities checked, their logits (the detector's own
+    ``point_logits`` where it gives them) less the offset as the map's log-odds."""
 
     independent_returns = False
     min_points = MIN_DETECTOR_POINTS
@@ -269,13 +270,15 @@ class LearnedSegmentDetector:
         self.peak_evidence = None if peak is None else float(peak)
 
     def _segment_score(self, result: Any, is_damaged: bool, n: int) -> SegmentScore:
+        """``result``'s verdict checked; the map's log-odds are its ``point_logits`` where it
+        has them (the raster scorer's), else the logit of its probabilities, less the
+        offset."""
         given = np.asarray(result.point_scores).ravel()
-        points = given.astype(np.float64)
-        if len(points) != n:
+        if len(given) != n:
             raise ValueError(
-                f"detector {self.name!r} gave {len(points)} point scores for a cloud of {n} points"
+                f"detector {self.name!r} gave {len(given)} point scores for a cloud of {n} points"
             )
-        low, high = points.min(initial=0.0), points.max(initial=0.0)  # NaN if any is NaN
+        low, high = given.min(initial=0.0), given.max(initial=0.0)  # NaN if any is NaN
         if not (np.isfinite(low) and np.isfinite(high) and np.isfinite(float(result.score))):
             raise ValueError(f"detector {self.name!r} gave NaN or infinite scores")
         if low < 0.0 or high > 1.0:
@@ -283,7 +286,14 @@ class LearnedSegmentDetector:
                 f"detector {self.name!r} gave point scores outside [0, 1]; point_scores must be "
                 "probabilities of damage"
             )
-        log_odds = logit(points, POINT_LOG_ODDS_LIMIT)
+        logits = getattr(result, "point_logits", None)
+        if logits is None:
+            log_odds = logit(given.astype(np.float64), POINT_LOG_ODDS_LIMIT)
+        else:
+            logits = np.asarray(logits, np.float64).reshape(n)
+            if np.isnan(logits.min(initial=0.0)):
+                raise ValueError(f"detector {self.name!r} gave NaN point logits")
+            log_odds = np.clip(logits, -POINT_LOG_ODDS_LIMIT, POINT_LOG_ODDS_LIMIT)
         log_odds -= self.log_odds_offset
         depths = getattr(result, "point_depths", None)
         return SegmentScore(
