@@ -299,7 +299,7 @@ class LearnedSegmentDetector:
         return SegmentScore(
             float(result.score),
             is_damaged,
-            given.astype(np.float32, copy=given.dtype != np.float32),
+            np.asarray(given, np.float32),
             np.clip(log_odds, -POINT_LOG_ODDS_LIMIT, POINT_LOG_ODDS_LIMIT, out=log_odds),
             None if depths is None else np.asarray(depths, np.float32).reshape(n),
         )
