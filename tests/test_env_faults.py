@@ -90,6 +90,30 @@ def test_gymnasium_check_env_with_its_default_arguments(monkeypatch):
     env.close()
 
 
+def test_an_old_stations_meshes_are_freed_within_a_round_of_resets():
+    """Trimesh meshes sit in reference cycles: the env's periodic full collection frees the
+    meshes of earlier episodes' stations (automatic collections are off here)."""
+    import gc
+    import weakref
+
+    from inspect_env.env.heap import RESETS_PER_COLLECTION
+
+    env = InspectStationEnv(**FAST)
+    gc.collect()
+    gc.disable()
+    try:
+        env.reset(seed=0)
+        first = weakref.ref(env.station.meshes[0])
+        for _ in range(RESETS_PER_COLLECTION - 2):
+            env.reset()
+        assert first() is not None  # a cycle: refcounting alone does not free it
+        env.reset()  # the 16th reset collects
+        assert first() is None
+    finally:
+        gc.enable()
+        env.close()
+
+
 def test_soak_reports_resident_memory_and_its_growth():
     from inspect_env.env.soak import resident_bytes, run, trim_heap
 

@@ -24,7 +24,7 @@ from inspect_env.env.detectors import (
 from inspect_env.env.evidence import Detection, EvidenceMap
 from inspect_env.env.fused_cloud import FusedCloud, ScanLog
 from inspect_env.env.ground_truth import FindabilityCache, SiteFindability, scan_every_viewpoint
-from inspect_env.env.heap import trim_heap
+from inspect_env.env.heap import release_episode
 from inspect_env.env.motion import (
     JOINT_SPEEDS,
     path_time,
@@ -167,6 +167,7 @@ class InspectStationEnv(gym.Env):
         self._min_points = max(cfg.min_segment_points, self._detector.min_points)
         self._independent = bool(self._detector.independent_returns)
         self._findability = FindabilityCache()
+        self._resets = 0
         self._lower, self._upper = arm_joint_limits()
         self.action_space = action_space(cfg)
         self.observation_space = observation_space(cfg, self._lower, self._upper)
@@ -264,7 +265,8 @@ class InspectStationEnv(gym.Env):
         """Start an episode. ``options={"episode_seed": s}`` replays the episode drawn with
         ``s`` (``info["episode_seed"]`` of any reset), whatever the generator's state."""
         super().reset(seed=seed)
-        trim_heap()  # hand the last episode's freed pages back (see inspect_env.env.heap)
+        self._resets += 1
+        release_episode(self._resets)  # the last episode's cycles and pages (inspect_env.env.heap)
         cfg = self.config
         episode_seed = (options or {}).get("episode_seed")
         if episode_seed is None:

@@ -2,20 +2,39 @@
 
 glibc's allocator keeps pages a process has freed, so the resident set of a long run grows
 with the peak of its temporary arrays (scans, segments, map updates) long after they are
-gone, though no Python object leaks. The env calls :func:`trim_heap` at every reset;
-``python -m inspect_env soak`` (:mod:`inspect_env.env.soak`) measures what is left.
+gone, though no Python object leaks. The env calls :func:`release_episode` at every reset
+(a full garbage collection now and then, then :func:`trim_heap`); ``python -m inspect_env
+soak`` (:mod:`inspect_env.env.soak`) measures what is left.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
 import sys
 
 PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 _libc: ctypes.CDLL | bool | None = None  # None: not looked up yet; False: no libc
+
+
+RESETS_PER_COLLECTION = 16
+"""Resets between the env's full garbage collections (:func:`release_episode`). A station's
+trimesh meshes sit in reference cycles (each mesh's cache and helpers point back at it), so
+the meshes of an episode's station, with their arrays and ray-casting structures, outlive it
+until a full collection, which Python runs rarely in a process of some 300,000 objects: 16,000
+random steps grew the resident set by 60 % without these. One costs about 0.12 s here, so
+they are spread out."""
+
+
+def release_episode(resets: int) -> None:
+    """Free what the last episode left at reset number ``resets`` (from 1): a full garbage
+    collection every :data:`RESETS_PER_COLLECTION` resets, then :func:`trim_heap`."""
+    if resets % RESETS_PER_COLLECTION == 0:
+        gc.collect()
+    trim_heap()
 
 
 def trim_heap() -> None:
