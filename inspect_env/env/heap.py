@@ -24,9 +24,9 @@ RESETS_PER_COLLECTION = 16
 """Resets between the env's full garbage collections (:func:`release_episode`). A station's
 trimesh meshes sit in reference cycles (each mesh's cache and helpers point back at it), so
 the meshes of an episode's station, with their arrays and ray-casting structures, outlive it
-until a full collection, which Python runs rarely in a process of some 300,000 objects: 16,000
-random steps grew the resident set by 60 % without these. One costs about 0.12 s here, so
-they are spread out."""
+until a full collection, which Python runs rarely in a process of some 300,000 objects, so
+a long run's resident set climbs without them (``docs/benchmarks.md``, the soak). One costs
+about 0.12 s here, so they are spread out."""
 
 
 def release_episode(resets: int) -> None:
