@@ -114,6 +114,22 @@ def test_an_old_stations_meshes_are_freed_within_a_round_of_resets():
         env.close()
 
 
+def test_the_heap_is_trimmed_with_each_collection_not_at_every_reset(monkeypatch):
+    """A trim hands back pages the next steps fault in again: the env trims only with its
+    periodic full collection."""
+    from inspect_env.env import heap
+
+    trims: list[int] = []
+    monkeypatch.setattr(heap, "trim_heap", lambda: trims.append(env._resets))
+    env = InspectStationEnv(**FAST)
+    try:
+        for _ in range(2 * heap.RESETS_PER_COLLECTION):
+            env.reset(seed=0)
+    finally:
+        env.close()
+    assert trims == [heap.RESETS_PER_COLLECTION, 2 * heap.RESETS_PER_COLLECTION]
+
+
 def test_soak_reports_resident_memory_and_its_growth():
     from inspect_env.env.soak import resident_bytes, run, trim_heap
 

@@ -3,7 +3,7 @@
 glibc's allocator keeps pages a process has freed, so the resident set of a long run grows
 with the peak of its temporary arrays (scans, segments, map updates) long after they are
 gone, though no Python object leaks. The env calls :func:`release_episode` at every reset
-(a full garbage collection now and then, then :func:`trim_heap`); ``python -m inspect_env
+(now and then a full garbage collection, then :func:`trim_heap`); ``python -m inspect_env
 soak`` (:mod:`inspect_env.env.soak`) measures what is left.
 """
 
@@ -21,20 +21,23 @@ _libc: ctypes.CDLL | bool | None = None  # None: not looked up yet; False: no li
 
 
 RESETS_PER_COLLECTION = 16
-"""Resets between the env's full garbage collections (:func:`release_episode`). A station's
-trimesh meshes sit in reference cycles (each mesh's cache and helpers point back at it), so
-the meshes of an episode's station, with their arrays and ray-casting structures, outlive it
-until a full collection, which Python runs rarely in a process of some 300,000 objects, so
-a long run's resident set climbs without them (``docs/benchmarks.md``, the soak). One costs
-about 0.12 s here, so they are spread out."""
+"""Resets between the env's full garbage collections and heap trims (:func:`release_episode`).
+
+A station's trimesh meshes sit in reference cycles (each mesh's cache and helpers point back
+at it), so the meshes of an episode's station, with their arrays and ray-casting structures,
+outlive it until a full collection, which Python runs rarely in a process of some 300,000
+objects, so a long run's resident set climbs without them (``docs/benchmarks.md``, the soak).
+One costs about 0.12 s here, so they are spread out. So is the trim: the next steps' arrays
+fault the pages it hands back in again, one by one, and a trim at every reset cost a tenth of
+the raster scorer's time a step (``docs/benchmarks.md``)."""
 
 
 def release_episode(resets: int) -> None:
-    """Free what the last episode left at reset number ``resets`` (from 1): a full garbage
-    collection every :data:`RESETS_PER_COLLECTION` resets, then :func:`trim_heap`."""
+    """Free what the last episodes left at reset number ``resets`` (from 1): every
+    :data:`RESETS_PER_COLLECTION` resets, a full garbage collection, then :func:`trim_heap`."""
     if resets % RESETS_PER_COLLECTION == 0:
         gc.collect()
-    trim_heap()
+        trim_heap()
 
 
 def trim_heap() -> None:

@@ -2,9 +2,9 @@
 
 glibc's allocator keeps pages a process has freed, so the resident set of a long run grows
 with the peak of its temporary arrays (scans, segments, map updates) long after they are
-gone, though no Python object leaks. The env hands such pages back at every reset
-(:func:`inspect_env.env.heap.release_episode`: a full garbage collection every
-:data:`~inspect_env.env.heap.RESETS_PER_COLLECTION` resets, then
+gone, though no Python object leaks. The env hands such pages back now and then
+(:func:`inspect_env.env.heap.release_episode`: every
+:data:`~inspect_env.env.heap.RESETS_PER_COLLECTION` resets, a full garbage collection, then
 :func:`~inspect_env.env.heap.trim_heap`); this command measures what is left: the resident
 set after a warm-up and at the end of a run of random actions, episodes reset as they end.
 """
