@@ -46,6 +46,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from detector.validation import check_bool, check_int, check_real
+from inspect_env.env.cell_table import CellTable, fuse_returns
 
 INITIAL_CELLS = 65536
 """Cells the map has room for before it first grows (it doubles as needed)."""
@@ -183,7 +184,8 @@ class EvidenceMap:
         self._position_sum = np.zeros((cap, 3), np.float64)
         self._depth_sum = np.zeros(cap, np.float64)
         self._depth_count = np.zeros(cap, np.int32)
-        self._index = _KeyIndex()
+        self._index = CellTable()
+        self._slot = np.full(cap, -1, np.int64)  # scratch of fuse_returns, all -1
         self._component_cells = np.zeros(0, np.int64)  # cells per component
         self._cell_track = np.zeros(cap, np.int32)  # detection id of each cell, -1 none
         self._tracked = np.zeros(0, np.int64)  # the cells with a detection id
@@ -299,53 +301,50 @@ class EvidenceMap:
             self._update_detections()
             return
         keys = self.cell_keys(points_world, component_id)
-        unique, first, inverse, counts = np.unique(
-            keys, return_index=True, return_inverse=True, return_counts=True
+        cells = self._cells_for(keys, np.asarray(component_id))
+        depths = np.zeros(0) if point_depths is None else np.asarray(point_depths, np.float64)
+        fuse_returns(
+            cells,
+            np.asarray(point_log_odds, np.float64),
+            np.asarray(points_world, np.float64),
+            depths,
+            independent,
+            float(self.config.clamp),
+            self.n_scans,
+            self._slot,
+            self._log_odds,
+            self._returns,
+            self._scans,
+            self._last_scan,
+            self._position_sum,
+            self._depth_sum,
+            self._depth_count,
         )
-        cells = self._cells_for(unique, np.asarray(component_id)[first])
-        lo: np.ndarray = np.bincount(inverse, weights=np.asarray(point_log_odds, np.float64))
-        if not independent:
-            lo = lo / counts
-        c = self.config.clamp
-        self._log_odds[cells] = np.clip(self._log_odds[cells] + lo, -c, c)
-        self._returns[cells] += counts.astype(np.int32)
-        self._scans[cells] += 1
-        self._last_scan[cells] = self.n_scans
-        pos = np.asarray(points_world, np.float64)
-        for axis in range(3):
-            self._position_sum[cells, axis] += np.bincount(inverse, weights=pos[:, axis])
-        if point_depths is not None:
-            depth = np.asarray(point_depths, np.float64)
-            ok = np.isfinite(depth)
-            self._depth_sum[cells] += np.bincount(
-                inverse[ok], weights=depth[ok], minlength=len(unique)
-            )
-            self._depth_count[cells] += np.bincount(inverse[ok], minlength=len(unique)).astype(
-                np.int32
-            )
         self._update_detections()
 
-    def _cells_for(self, unique_keys: np.ndarray, components: np.ndarray) -> np.ndarray:
-        """Cell indices of sorted ``unique_keys``, creating the missing cells."""
-        cells = self._index.lookup(unique_keys)
-        new = np.flatnonzero(cells < 0)
-        if len(new):
+    def _cells_for(self, keys: np.ndarray, components: np.ndarray) -> np.ndarray:
+        """(N,) the cell of each key, creating the missing cells (in the order of their keys)."""
+        cells = self._index.lookup(keys)
+        missing = np.flatnonzero(cells < 0)
+        if len(missing):
+            new_keys, first = np.unique(keys[missing], return_index=True)
             start = self._size
-            self._grow(start + len(new))
-            ids = np.arange(start, start + len(new))
-            self._keys[ids] = unique_keys[new]
-            self._voxel[ids] = self._key_voxel(unique_keys[new])
-            self._component[ids] = components[new]
-            added = np.bincount(components[new])
+            self._grow(start + len(new_keys))
+            ids = np.arange(start, start + len(new_keys))
+            self._keys[ids] = new_keys
+            self._voxel[ids] = self._key_voxel(new_keys)
+            new_components = components[missing[first]]
+            self._component[ids] = new_components
+            added = np.bincount(new_components)
             if len(added) > len(self._component_cells):
                 grown = np.zeros(len(added), np.int64)
                 grown[: len(self._component_cells)] = self._component_cells
                 self._component_cells = grown
             self._component_cells[: len(added)] += added
             self._cell_track[ids] = -1
-            self._size = start + len(new)
-            cells[new] = ids
-            self._index.insert(unique_keys[new], ids)
+            self._size = start + len(new_keys)
+            self._index.insert(new_keys, ids)
+            cells[missing] = ids[np.searchsorted(new_keys, keys[missing])]
         return cells
 
     def _grow(self, needed: int) -> None:
@@ -371,6 +370,7 @@ class EvidenceMap:
             grown = np.zeros((cap, *old.shape[1:]), old.dtype)
             grown[: len(old)] = old
             setattr(self, name, grown)
+        self._slot = np.full(cap, -1, np.int64)
 
     # ------------------------------------------------------------------ detections
     def _clusters(self, cells: np.ndarray, distance: float | None) -> tuple[int, np.ndarray]:
@@ -545,43 +545,6 @@ class EvidenceMap:
             :n_components
         ]
         return {"cells": cells, "max_log_odds": peak, "detections": open_}
-
-
-class _KeyIndex:
-    """Cell keys -> cell indices, kept in two sorted runs: a large one and a small one that
-    takes the insertions and is merged into the large one when it outgrows a quarter of it,
-    so a scan's new cells cost the small run, not the whole map."""
-
-    MERGE_MIN = 65536
-
-    def __init__(self) -> None:
-        empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-        self._large, self._small = empty, empty
-
-    def lookup(self, keys: np.ndarray) -> np.ndarray:
-        """(N,) the cell of each key, -1 where it has none."""
-        out = np.full(len(keys), -1, np.int64)
-        for run_keys, run_cells in (self._large, self._small):
-            if not len(run_keys):
-                continue
-            pos = np.minimum(np.searchsorted(run_keys, keys), len(run_keys) - 1)
-            hit = run_keys[pos] == keys
-            out[hit] = run_cells[pos[hit]]
-        return out
-
-    def insert(self, keys: np.ndarray, cells: np.ndarray) -> None:
-        """Add sorted, new ``keys`` with their ``cells``."""
-        small_keys, small_cells = self._small
-        pos = np.searchsorted(small_keys, keys)
-        small_keys = np.insert(small_keys, pos, keys)
-        small_cells = np.insert(small_cells, pos, cells)
-        if len(small_keys) > max(self.MERGE_MIN, len(self._large[0]) // 4):
-            all_keys = np.concatenate([self._large[0], small_keys])
-            order = np.argsort(all_keys, kind="stable")
-            all_cells = np.concatenate([self._large[1], small_cells])
-            self._large = (all_keys[order], all_cells[order])
-            small_keys, small_cells = small_keys[:0], small_cells[:0]
-        self._small = (small_keys, small_cells)
 
 
 def _sigmoid(x: float) -> float:
