@@ -28,7 +28,7 @@ at it), so the meshes of an episode's station, with their arrays and ray-casting
 outlive it until a full collection, which Python runs rarely in a process of some 300,000
 objects, so a long run's resident set climbs without them (``docs/benchmarks.md``, the soak).
 One costs about 0.12 s here, so they are spread out. So is the trim: the next steps' arrays
-fault the pages it hands back in again, one by one, and a trim at every reset cost a tenth of
+fault the pages it hands back in again, one by one, and a trim at every reset cost 6-10 % of
 the raster scorer's time a step (``docs/benchmarks.md``)."""
 
 
