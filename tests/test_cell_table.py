@@ -56,14 +56,17 @@ def test_fusion_gives_numpys_sums_to_the_bit():
         compiled = _state(n_cells, np.random.default_rng(2))
         reference = _state(n_cells, np.random.default_rng(2))
         slot = np.full(n_cells, -1, np.int64)
-        fuse_returns(
+        peak = fuse_returns(
             cells, log_odds, positions, depths, independent, 6.0, 3, slot, *compiled.values()
         )
         _numpy_fusion(cells, log_odds, positions, depths, independent, 6.0, reference)
         seen = np.unique(cells)
+        before = _state(n_cells, np.random.default_rng(2))["log_odds"][seen].astype(np.float64)
         reference["scans"][seen] += 1
         reference["last_scan"][seen] = 3
         for name in compiled:
             assert np.array_equal(compiled[name], reference[name]), name
         assert np.all(slot == -1)  # the scratch is left as it was found
         assert np.abs(compiled["log_odds"]).max() <= 6.0
+        # the highest evidence a touched cell had or has (the map's test for new detections)
+        assert peak == max(before.max(), compiled["log_odds"][seen].max())

@@ -102,6 +102,25 @@ def test_returns_that_move_a_cells_centre_relink_the_detections():
     assert linked.cells == 2
 
 
+def test_a_scan_that_touches_no_hot_cell_leaves_the_detections_standing(monkeypatch):
+    """The detections are recomputed only where a scan touched a cell that was or is hot
+    (or a verifier may change its mind)."""
+    evidence_map = _map()
+    _add(evidence_map, _patch((0.0, 0.0)), 3.0)
+    standing = evidence_map.detections
+    assert len(standing) == 1
+    updates: list[int] = []
+    update = evidence_map._update_detections
+    monkeypatch.setattr(evidence_map, "_update_detections", lambda: updates.append(1) or update())
+    _add(evidence_map, _patch((1.0, 0.0)), 0.5)  # warm, never hot (threshold 1.0)
+    assert updates == [] and evidence_map.detections is standing
+    _add(evidence_map, _patch((0.0, 0.0)), -0.5)  # cools the hot cells: recomputed
+    assert updates == [1] and evidence_map.detections[0].id == standing[0].id
+    evidence_map.verifier = lambda detection: True
+    _add(evidence_map, _patch((1.0, 0.0)), 0.1)
+    assert updates == [1, 1]
+
+
 def test_a_verifier_holds_a_cluster_back_until_it_accepts_it_and_not_after():
     evidence_map, asked = _map(), []
 

@@ -110,7 +110,8 @@ def fuse_returns(
 ):  # pragma: no cover
     """Add one scan's returns (their ``cells`` (N,), float64 ``log_odds`` (N,), ``positions``
     (N, 3) and ``depths`` (N,), NaN where none; ``depths`` of length 0 where the detector
-    gives none) to the map's per-cell arrays.
+    gives none) to the map's per-cell arrays; returns the highest evidence any touched cell
+    had before or has after (-inf for no returns).
 
     A cell's observation is the sum of its returns' log-odds (``independent``) or their mean,
     added to its evidence in float64 and kept within ``±clamp``; ``scan`` is the scan's number.
@@ -124,6 +125,7 @@ def fuse_returns(
     depth_count = np.zeros(n, np.int64)
     position_sum = np.zeros((n, 3))
     m = 0
+    peak = -np.inf
     for i in range(n):
         c = cells[i]
         k = slot[c]
@@ -143,8 +145,9 @@ def fuse_returns(
         c = touched[k]
         slot[c] = -1
         lo = lo_sum[k] if independent else lo_sum[k] / count[k]
-        evidence = min(max(np.float64(cell_log_odds[c]) + lo, -clamp), clamp)
-        cell_log_odds[c] = evidence
+        before = np.float64(cell_log_odds[c])
+        cell_log_odds[c] = min(max(before + lo, -clamp), clamp)
+        peak = max(peak, before, np.float64(cell_log_odds[c]))
         cell_returns[c] += count[k]
         cell_scans[c] += 1
         cell_last_scan[c] = scan
@@ -153,3 +156,4 @@ def fuse_returns(
         if has_depths:
             cell_depth_sum[c] += depth_sum[k]
             cell_depth_count[c] += depth_count[k]
+    return peak

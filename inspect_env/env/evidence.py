@@ -303,7 +303,7 @@ class EvidenceMap:
         keys = self.cell_keys(points_world, component_id)
         cells = self._cells_for(keys, np.asarray(component_id))
         depths = np.zeros(0) if point_depths is None else np.asarray(point_depths, np.float64)
-        fuse_returns(
+        peak = fuse_returns(
             cells,
             np.asarray(point_log_odds, np.float64),
             np.asarray(points_world, np.float64),
@@ -320,6 +320,8 @@ class EvidenceMap:
             self._depth_sum,
             self._depth_count,
         )
+        if self.verifier is None and peak <= self.cell_threshold:
+            return  # no cell was or is hot: the same clusters, so the same detections
         self._update_detections()
 
     def _cells_for(self, keys: np.ndarray, components: np.ndarray) -> np.ndarray:
