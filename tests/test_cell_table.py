@@ -55,9 +55,9 @@ def test_fusion_gives_numpys_sums_to_the_bit():
         depths = np.where(rng.random(n) < 0.2, np.nan, rng.normal(0, 0.01, n))
         compiled = _state(n_cells, np.random.default_rng(2))
         reference = _state(n_cells, np.random.default_rng(2))
-        slot = np.full(n_cells, -1, np.int64)
+        scratch = np.full(n_cells, -1, np.int64)
         peak = fuse_returns(
-            cells, log_odds, positions, depths, independent, 6.0, 3, slot, *compiled.values()
+            cells, log_odds, positions, depths, independent, 6.0, 3, scratch, *compiled.values()
         )
         _numpy_fusion(cells, log_odds, positions, depths, independent, 6.0, reference)
         seen = np.unique(cells)
@@ -66,7 +66,7 @@ def test_fusion_gives_numpys_sums_to_the_bit():
         reference["last_scan"][seen] = 3
         for name in compiled:
             assert np.array_equal(compiled[name], reference[name]), name
-        assert np.all(slot == -1)  # the scratch is left as it was found
+        assert np.all(scratch == -1)  # the scratch is left as it was found
         assert np.abs(compiled["log_odds"]).max() <= 6.0
         # the highest evidence a touched cell had or has (the map's test for new detections)
         assert peak == max(before.max(), compiled["log_odds"][seen].max())

@@ -99,7 +99,7 @@ def fuse_returns(
     independent,
     clamp,
     scan,
-    slot,
+    scratch,
     cell_log_odds,
     cell_returns,
     cell_scans,
@@ -115,7 +115,7 @@ def fuse_returns(
 
     A cell's observation is the sum of its returns' log-odds (``independent``) or their mean,
     added to its evidence in float64 and kept within ``±clamp``; ``scan`` is the scan's number.
-    ``slot`` (one entry per cell of the map, all -1) is scratch space, all -1 again after.
+    ``scratch`` (one entry per cell of the map, all -1) is left all -1 again.
     """
     n = len(cells)
     has_depths = len(depths) > 0
@@ -128,10 +128,10 @@ def fuse_returns(
     peak = -np.inf
     for i in range(n):
         c = cells[i]
-        k = slot[c]
+        k = scratch[c]
         if k < 0:
             k = m
-            slot[c] = k
+            scratch[c] = k
             touched[k] = c
             m += 1
         lo_sum[k] += log_odds[i]
@@ -143,7 +143,7 @@ def fuse_returns(
             depth_count[k] += 1
     for k in range(m):
         c = touched[k]
-        slot[c] = -1
+        scratch[c] = -1
         lo = lo_sum[k] if independent else lo_sum[k] / count[k]
         before = np.float64(cell_log_odds[c])
         cell_log_odds[c] = min(max(before + lo, -clamp), clamp)

@@ -185,7 +185,7 @@ class EvidenceMap:
         self._depth_sum = np.zeros(cap, np.float64)
         self._depth_count = np.zeros(cap, np.int32)
         self._index = CellTable()
-        self._slot = np.full(cap, -1, np.int64)  # scratch of fuse_returns, all -1
+        self._scratch = np.full(cap, -1, np.int64)  # scratch of fuse_returns, all -1
         self._component_cells = np.zeros(0, np.int64)  # cells per component
         self._cell_track = np.zeros(cap, np.int32)  # detection id of each cell, -1 none
         self._tracked = np.zeros(0, np.int64)  # the cells with a detection id
@@ -311,7 +311,7 @@ class EvidenceMap:
             independent,
             float(self.config.clamp),
             self.n_scans,
-            self._slot,
+            self._scratch,
             self._log_odds,
             self._returns,
             self._scans,
@@ -372,7 +372,7 @@ class EvidenceMap:
             grown = np.zeros((cap, *old.shape[1:]), old.dtype)
             grown[: len(old)] = old
             setattr(self, name, grown)
-        self._slot = np.full(cap, -1, np.int64)
+        self._scratch = np.full(cap, -1, np.int64)
 
     # ------------------------------------------------------------------ detections
     def _clusters(self, cells: np.ndarray, distance: float | None) -> tuple[int, np.ndarray]:
