@@ -329,7 +329,9 @@ class EvidenceMap:
         cells = self._index.lookup(keys)
         missing = np.flatnonzero(cells < 0)
         if len(missing):
-            new_keys, first = np.unique(keys[missing], return_index=True)
+            new_keys, first, inverse = np.unique(
+                keys[missing], return_index=True, return_inverse=True
+            )
             start = self._size
             self._grow(start + len(new_keys))
             ids = np.arange(start, start + len(new_keys))
@@ -346,7 +348,7 @@ class EvidenceMap:
             self._cell_track[ids] = -1
             self._size = start + len(new_keys)
             self._index.insert(new_keys, ids)
-            cells[missing] = ids[np.searchsorted(new_keys, keys[missing])]
+            cells[missing] = ids[inverse]
         return cells
 
     def _grow(self, needed: int) -> None:
