@@ -172,16 +172,18 @@ class RasterScore:
 
 
 @jit
-def _gather_returns(logits, residuals, rows, cols, radius):  # pragma: no cover
+def _gather_returns(logits, residuals, rows, cols, row, col, radius):  # pragma: no cover
     """Each return's logit (float64) from the inner logits (their pixel ``(0, 0)`` the
-    crop's ``(radius, radius)``) and its depth in metres (float32, the residual channel times
-    :data:`RESIDUAL_UNIT` in float32, as numpy multiplies them) at ``(rows, cols)`` of the crop."""
+    canvas's ``(radius, radius)``) and its depth in metres (float32, the residual channel times
+    :data:`RESIDUAL_UNIT` in float32, as numpy multiplies them) at ``(rows, cols)`` of a crop
+    whose corner lies at ``(row, col)`` of the canvas."""
     n = rows.shape[0]
     point_logits, depths = np.empty(n), np.empty(n, np.float32)
     unit = np.float32(RESIDUAL_UNIT)
     for k in range(n):
-        point_logits[k] = logits[rows[k] - radius, cols[k] - radius]
-        depths[k] = residuals[rows[k], cols[k]] * unit
+        i, j = rows[k] + row, cols[k] + col
+        point_logits[k] = logits[i - radius, j - radius]
+        depths[k] = residuals[i, j] * unit
     return point_logits, depths
 
 
@@ -293,9 +295,7 @@ class RasterDetector:
         x = torch.from_numpy(canvas.transpose(1, 2, 0))[None].permute(0, 3, 1, 2)
         logits = self._scoring_net.inner_logits(x.to(self.device))[0].cpu().numpy()
         return [
-            self._verdict(
-                *_gather_returns(logits, canvas[0], crop.at[0] + row, crop.at[1] + col, radius)
-            )
+            self._verdict(*_gather_returns(logits, canvas[0], *crop.at, row, col, radius))
             for crop, (row, col) in zip(crops, corners, strict=True)
         ]
 

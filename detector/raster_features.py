@@ -99,7 +99,10 @@ def _segment_crop(
             f"a segment needs one range per pixel, at least one: got ranges {ranges.shape} "
             f"and pixels {pixels.shape}"
         )
-    low, high, first_row, last_row, first_col, last_col = _pixel_box(pixels, raster.cols)
+    rows, cols = np.empty(len(pixels), np.int64), np.empty(len(pixels), np.int64)
+    low, high, first_row, last_row, first_col, last_col = _pixel_places(
+        pixels, raster.cols, rows, cols
+    )
     if low < 0 or high >= raster.rows * raster.cols:
         raise ValueError(
             f"pixels must lie in 0..{raster.rows * raster.cols - 1} "
@@ -108,42 +111,56 @@ def _segment_crop(
     r0, c0 = int(first_row) - PAD, int(first_col) - PAD
     shape = (int(last_row) - r0 + PAD + 1, int(last_col) - c0 + PAD + 1)
     image, mask = np.zeros(shape), np.zeros(shape, bool)
-    rows, cols = np.empty(len(pixels), np.int64), np.empty(len(pixels), np.int64)
-    _fill_image(ranges, pixels, raster.cols, r0, c0, image, mask, rows, cols)
+    _fill_image(ranges, rows, cols, r0, c0, image, mask)
     return image, mask, (r0, c0), (rows, cols)
 
 
 @jit
 def _ranges(points):  # pragma: no cover
     """(N,) float64 range of each point (N, 3), summed as ``np.linalg.norm(p, axis=1)`` sums
-    it (``(x^2 + y^2) + z^2`` in float64), so the same to the bit."""
+    it (``(x^2 + y^2) + z^2`` in float64), so the same to the bit; the square roots in a loop
+    of their own, which vectorises."""
     out = np.empty(points.shape[0])
     for k in range(points.shape[0]):
         x, y, z = np.float64(points[k, 0]), np.float64(points[k, 1]), np.float64(points[k, 2])
-        out[k] = np.sqrt((x * x + y * y) + z * z)
+        out[k] = (x * x + y * y) + z * z
+    for k in range(out.shape[0]):
+        out[k] = np.sqrt(out[k])
     return out
 
 
 @jit
-def _pixel_box(pixels, cols):  # pragma: no cover
-    """``(lowest pixel, highest pixel, first row, last row, first column, last column)`` of
-    row-major ``pixels`` (N,), N >= 1, in one pass."""
+def _pixel_places(pixels, cols, rows_out, columns_out):  # pragma: no cover
+    """Write the row and column of each row-major pixel of ``pixels`` (N,), N >= 1, into
+    ``rows_out`` and ``columns_out``, and return ``(lowest pixel, highest pixel, first row,
+    last row, first column, last column)`` (the places are meaningless where the lowest pixel
+    is negative). The row is ``pixel * (1 / cols)`` truncated and corrected by one where that
+    rounds across a multiple: the same as ``pixel // cols`` for pixels >= 0, without an
+    integer division a return."""
+    inverse = 1.0 / cols
     low, high = pixels[0], pixels[0]
-    row0, col0 = pixels[0] // cols, pixels[0] % cols
-    row1, col1 = row0, col0
-    for p in pixels:
-        row, col = p // cols, p % cols
+    for k in range(pixels.shape[0]):
+        p = pixels[k]
         low, high = min(low, p), max(high, p)
-        row0, row1, col0, col1 = min(row0, row), max(row1, row), min(col0, col), max(col1, col)
+        row = np.int64(p * inverse)
+        if row * cols > p:
+            row -= 1
+        elif (row + 1) * cols <= p:
+            row += 1
+        rows_out[k], columns_out[k] = row, p - row * cols
+    row0, row1, col0, col1 = rows_out[0], rows_out[0], columns_out[0], columns_out[0]
+    for k in range(pixels.shape[0]):
+        row0, row1 = min(row0, rows_out[k]), max(row1, rows_out[k])
+        col0, col1 = min(col0, columns_out[k]), max(col1, columns_out[k])
     return low, high, row0, row1, col0, col1
 
 
 @jit
-def _fill_image(ranges, pixels, cols, row0, col0, image, mask, rows, columns):  # pragma: no cover
-    """Write each return's range into ``image`` and ``mask`` at its pixel less ``(row0,
-    col0)``, and that place into ``rows``, ``columns``."""
-    for k in range(len(pixels)):
-        row, col = pixels[k] // cols - row0, pixels[k] % cols - col0
+def _fill_image(ranges, rows, columns, row0, col0, image, mask):  # pragma: no cover
+    """Write each return's range into ``image`` and ``mask`` at its place less ``(row0,
+    col0)``, and shift ``rows`` and ``columns`` by as much (in place)."""
+    for k in range(rows.shape[0]):
+        row, col = rows[k] - row0, columns[k] - col0
         image[row, col] = ranges[k]
         mask[row, col] = True
         rows[k], columns[k] = row, col

@@ -28,6 +28,7 @@ from detector.raster_features import (
     PAD,
     RESIDUAL_UNIT,
     Raster,
+    _pixel_places,
     _ranges,
     index_array,
     raster_features,
@@ -369,6 +370,17 @@ def test_ranges_are_numpys_norms_to_the_bit_and_points_must_be_n_by_3():
         assert np.array_equal(_ranges(cloud), norms)
     with pytest.raises(ValueError, match=r"points must be \(N, 3\), got \(4, 2\)"):
         segment_features(np.ones((4, 2)), np.arange(4), Raster())
+
+
+def test_pixel_places_are_floor_division_and_remainder_without_dividing():
+    pixels = np.arange(1 << 21, dtype=np.int64)
+    for cols in (1, 3, 97, 128, 1000, 4099):
+        rows, columns = np.empty_like(pixels), np.empty_like(pixels)
+        box = _pixel_places(pixels[::-1], cols, rows, columns)
+        assert np.array_equal(rows, pixels[::-1] // cols)
+        assert np.array_equal(columns, pixels[::-1] % cols)
+        last = len(pixels) - 1
+        assert box == (0, last, 0, last // cols, 0, min(cols - 1, last))
 
 
 def test_a_scans_float32_points_and_int32_pixels_score_as_float64_and_int64(tiny_raster):
