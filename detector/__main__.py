@@ -92,6 +92,11 @@ def main(argv: list[str] | None = None) -> int:
         help="depthwise-separable dilated layers, as the shipped model (a third of the "
         "multiply-adds); without it full 3 x 3 convolutions, as the first raster scorer",
     )
+    tr.add_argument(
+        "--separable-first",
+        action="store_true",
+        help="the first 3 x 3 layer depthwise-separable too (a sixth of its multiply-adds)",
+    )
     _device_argument(tr)
 
     cal = sub.add_parser(
@@ -221,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
                 eval_every=args.eval_every,
                 pos_weight=args.pos_weight,
                 separable=args.separable,
+                separable_first=args.separable_first,
                 device=args.device,
             )
             print(f"wrote {train_raster(args.data, args.out, config)}")

@@ -487,6 +487,7 @@ def save_raster_detector(
     config = {
         "width": detector.net.width,
         "separable": detector.net.separable,
+        "separable_first": detector.net.separable_first,
         "raster": {k: getattr(raster, k) for k in ("rows", "cols", "h_fov", "v_fov")},
         "scales": list(SCALES),
         "residual_unit": RESIDUAL_UNIT,
@@ -529,7 +530,11 @@ def _raster_payload(path: Path) -> tuple[dict, RasterDetector]:
             f"are not this code's (scales {list(SCALES)}, unit {RESIDUAL_UNIT})",
         )
     try:
-        net = RasterNet(int(config["width"]), bool(config.get("separable", False)))
+        net = RasterNet(
+            int(config["width"]),
+            bool(config.get("separable", False)),
+            bool(config.get("separable_first", False)),
+        )
         raster = Raster(**config["raster"])
         scaling = LogitScaling(**config.get("logit_scaling", {}))  # files before it: identity
     except (KeyError, TypeError, ValueError) as e:

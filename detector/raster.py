@@ -97,13 +97,26 @@ class RasterNet(nn.Module):
     :func:`detector.raster_features.raster_features`: a 3 x 3 convolution, then 3 x 3
     convolutions at dilations 2 and 4, then a 1 x 1 read-out. ``separable`` makes the dilated
     ones depthwise-separable (a 3 x 3 filter per channel, then a 1 x 1 mix): 2,049 weights
-    instead of 5,825 at width 16, a third of the multiply-adds."""
+    instead of 5,825 at width 16, a third of the multiply-adds. ``separable_first`` makes the
+    first one so too (a 3 x 3 filter per feature, then a 1 x 1 mix to ``width``): a sixth of
+    its multiply-adds."""
 
-    def __init__(self, width: int = 16, separable: bool = False) -> None:
+    def __init__(
+        self, width: int = 16, separable: bool = False, separable_first: bool = False
+    ) -> None:
         super().__init__()
         self.width = width
         self.separable = separable
-        layers: list[nn.Module] = [nn.Conv2d(N_FEATURES, width, 3, padding=1), nn.ReLU()]
+        self.separable_first = separable_first
+        first: list[nn.Module] = (
+            [
+                nn.Conv2d(N_FEATURES, N_FEATURES, 3, padding=1, groups=N_FEATURES),
+                nn.Conv2d(N_FEATURES, width, 1),
+            ]
+            if separable_first
+            else [nn.Conv2d(N_FEATURES, width, 3, padding=1)]
+        )
+        layers: list[nn.Module] = [*first, nn.ReLU()]
         for dilation in (2, 4):
             if separable:
                 layers += [

@@ -52,6 +52,8 @@ class RasterTrainConfig:
     separable: bool = False
     """Depthwise-separable dilated layers (:class:`~detector.raster.RasterNet`), the shipped
     model's architecture; False: full 3 x 3 convolutions, the first raster scorer's."""
+    separable_first: bool = False
+    """The first 3 x 3 layer depthwise-separable too (:class:`~detector.raster.RasterNet`)."""
     learning_rate: float = 3e-3
     weight_decay: float = 1e-4
     pos_weight: float = 3.0
@@ -74,6 +76,7 @@ class RasterTrainConfig:
         check_int(_OWNER, "seed", self.seed, 0)
         check_int(_OWNER, "threads", self.threads, 1)
         check_bool(_OWNER, "separable", self.separable)
+        check_bool(_OWNER, "separable_first", self.separable_first)
         for name in ("learning_rate", "pos_weight"):
             check_real(_OWNER, name, getattr(self, name), positive=True)
         check_real(_OWNER, "weight_decay", self.weight_decay)
@@ -201,7 +204,7 @@ def train_raster(
     train, val = split(datasets, raster, config.val_fraction)
     torch.manual_seed(config.seed)
     device = resolve_device(config.device, f"{_OWNER}.device")
-    net = RasterNet(config.width, config.separable).to(device)
+    net = RasterNet(config.width, config.separable, config.separable_first).to(device)
     optimizer = torch.optim.AdamW(
         net.parameters(), config.learning_rate, weight_decay=config.weight_decay
     )
@@ -280,7 +283,7 @@ def train_raster(
         append_csv(log_path, row)  # after the save: a resumed run writes no row twice
         print(", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
     assert best_state is not None
-    best_net = RasterNet(config.width, config.separable)
+    best_net = RasterNet(config.width, config.separable, config.separable_first)
     best_net.load_state_dict(best_state)
     record = {**metadata, "best_step": best_step, "minutes": row["minutes"]}
     chosen = RasterDetector(best_net, 0.5, raster, record)

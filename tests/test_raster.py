@@ -330,11 +330,14 @@ def test_training_config_names_the_field():
         RasterTrainConfig(val_fraction=1.0)
     with pytest.raises(ValueError, match="RasterTrainConfig.separable"):
         RasterTrainConfig(separable="yes")
+    with pytest.raises(ValueError, match="RasterTrainConfig.separable_first"):
+        RasterTrainConfig(separable_first=1)
 
 
-def test_a_separable_network_scores_saves_and_loads_as_one(tmp_path):
+@pytest.mark.parametrize("separable_first", [False, True])
+def test_a_separable_network_scores_saves_and_loads_as_one(tmp_path, separable_first):
     torch.manual_seed(0)
-    net = RasterNet(4, separable=True)
+    net = RasterNet(4, separable=True, separable_first=separable_first)
     assert net.radius == 7 and sum(p.numel() for p in net.parameters()) < sum(
         p.numel() for p in RasterNet(4).parameters()
     )
@@ -344,6 +347,8 @@ def test_a_separable_network_scores_saves_and_loads_as_one(tmp_path):
     scorer = RasterDetector(net, threshold=0.5)
     loaded = detector.load_raster(save_raster_detector(tmp_path / "sep.pt", scorer))
     assert loaded.net.separable and detector.load_raster().net.separable  # the shipped one
+    assert loaded.net.separable_first == separable_first
+    assert not detector.load_raster().net.separable_first
     points, index = plane_scan()
     assert np.array_equal(loaded.score(points[:700], index[:700]).point_scores,
                           scorer.score(points[:700], index[:700]).point_scores)  # fmt: skip
