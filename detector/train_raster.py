@@ -216,7 +216,8 @@ def train_raster(
     log_path = out / "log.csv"
     if (out / "last.pt").exists():
         saved, optimizer_state, state = load_raster_training(out / "last.pt")
-        if state["config"] != asdict(config):
+        # a field added since the run started took its default there
+        if {**asdict(RasterTrainConfig()), **state["config"]} != asdict(config):
             raise ValueError(
                 f"{out / 'last.pt'} was trained with other settings ({state['config']}); "
                 "use another --out or the same settings"

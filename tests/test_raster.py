@@ -288,6 +288,10 @@ def test_training_writes_a_calibrated_scorer_and_resumes_identically(
     with pytest.raises(KeyboardInterrupt):
         train_raster([small_capture], tmp_path / "part", TINY_TRAINING)
     monkeypatch.setattr(module, "validate", real)
+    last = tmp_path / "part" / "last.pt"  # as a run started before the separable_first field
+    payload = torch.load(last, weights_only=True)
+    del payload["training"]["config"]["separable_first"]
+    torch.save(payload, last)
     resumed = detector.load_raster(train_raster([small_capture], tmp_path / "part", TINY_TRAINING))
     for name, tensor in model.net.state_dict().items():
         assert torch.equal(tensor, resumed.net.state_dict()[name]), name
