@@ -136,9 +136,10 @@ def _pixel_places(pixels, cols, rows_out, columns_out):  # pragma: no cover
     last row, first column, last column)`` (the places are meaningless where the lowest pixel
     is negative). The row is ``pixel * (1 / cols)`` truncated and corrected by one where that
     rounds across a multiple: the same as ``pixel // cols`` for pixels >= 0, without an
-    integer division a return."""
+    integer division a return. The first and last rows are the lowest and highest pixels'."""
     inverse = 1.0 / cols
     low, high = pixels[0], pixels[0]
+    col0, col1 = cols, -1
     for k in range(pixels.shape[0]):
         p = pixels[k]
         low, high = min(low, p), max(high, p)
@@ -147,12 +148,10 @@ def _pixel_places(pixels, cols, rows_out, columns_out):  # pragma: no cover
             row -= 1
         elif (row + 1) * cols <= p:
             row += 1
-        rows_out[k], columns_out[k] = row, p - row * cols
-    row0, row1, col0, col1 = rows_out[0], rows_out[0], columns_out[0], columns_out[0]
-    for k in range(pixels.shape[0]):
-        row0, row1 = min(row0, rows_out[k]), max(row1, rows_out[k])
-        col0, col1 = min(col0, columns_out[k]), max(col1, columns_out[k])
-    return low, high, row0, row1, col0, col1
+        col = p - row * cols
+        rows_out[k], columns_out[k] = row, col
+        col0, col1 = min(col0, col), max(col1, col)
+    return low, high, low // cols, high // cols, col0, col1
 
 
 @jit
